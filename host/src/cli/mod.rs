@@ -1,0 +1,31 @@
+//! The `transgrasp` command line: one module per subcommand, each with an `Args` (clap) and a
+//! `run(args) -> anyhow::Result<()>`. Errors reach the user as one line naming the problem and
+//! the fix; [`ExitCode`]s tell bad input from failure.
+
+/// Exit codes shared by every subcommand.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExitCode {
+    /// Success.
+    Ok = 0,
+    /// The command ran and failed (a trial did not hold, training diverged, ...).
+    Failure = 1,
+    /// The input was unusable: a missing or malformed file, a bad flag value.
+    BadInput = 2,
+}
+
+/// An error caused by the user's input (not by a failure of the system): the CLI exits with
+/// [`ExitCode::BadInput`] when the error chain contains one.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+pub struct BadInput(pub String);
+
+/// Exit code for an error returned by a subcommand.
+pub fn exit_code_for(err: &anyhow::Error) -> ExitCode {
+    if err.chain().any(|e| {
+        e.downcast_ref::<BadInput>().is_some() || e.downcast_ref::<std::io::Error>().is_some()
+    }) {
+        ExitCode::BadInput
+    } else {
+        ExitCode::Failure
+    }
+}

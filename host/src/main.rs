@@ -1,0 +1,43 @@
+//! `transgrasp`: category-level grasping from one partial view. See `transgrasp --help`.
+
+use clap::{Parser, Subcommand};
+use transgrasp::cli;
+
+/// Category-level grasp transfer and refinement from a single partial point cloud.
+#[derive(Debug, Parser)]
+#[command(name = "transgrasp", version, about, long_about = None)]
+struct Cli {
+    /// More log output (-v info, -vv debug, -vvv trace); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {}
+
+fn init_tracing(verbose: u8) {
+    let level = match verbose {
+        0 => "warn",
+        1 => "info",
+        2 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(level));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).init();
+}
+
+fn main() -> std::process::ExitCode {
+    let args = Cli::parse();
+    init_tracing(args.verbose);
+    let result: anyhow::Result<()> = match args.command {};
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(err) => {
+            eprintln!("error: {err:#}");
+            std::process::ExitCode::from(cli::exit_code_for(&err) as u8)
+        }
+    }
+}
