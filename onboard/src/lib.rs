@@ -16,6 +16,11 @@
 #[cfg(any(feature = "std", test))]
 extern crate std;
 
+pub mod grasp;
+pub mod gripper_points;
+pub mod quant;
+pub mod refine;
 pub mod sdf;
+pub mod shapes;
 
 pub use sdf::{Sdf, Vec3};

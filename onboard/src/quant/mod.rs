@@ -1,0 +1,450 @@
+//! The quantized DIF-Decoder of the onboard core: sdf(x) = T(x + D(z, x)) with int8 weights,
+//! evaluated with its input gradient on blocks of points, without allocation or panics.
+//!
+//! - [`format`]: the `.tgq` model image (spec: `onboard/FORMAT.md`), parsed zero-copy from a
+//!   `&[u8]` ([`Model::parse`]) and written by [`emit`] (the host's `export-onboard` uses it).
+//! - [`kernels`]: the blocked int8 x f32 kernels, the branchless sine, the activations.
+//! - [`decoder`]: per-object setup ([`Decoder::new`] folds the latent code into the
+//!   Deform-Net's first-layer bias once) and the [`crate::Sdf`] implementation.
+//! - `synth` (feature `std`): random models in the trained models' regime, for tests/benches.
+//!
+//! # Number format: int8 weights, f32 activations (and why)
+//!
+//! Weights are int8 with one f32 scale per output channel; activations, their three
+//! forward-mode tangents and the accumulators are f32. Layer 0 of each net (three point
+//! inputs, SIREN's w0 = 30 folded in) keeps f32 weights: it is 3 MACs per neuron, and its
+//! weights are 30x larger than the rest, so int8 there would put the largest phase error into
+//! every sine that follows. The alternative, fixed-point activations (int16 values and
+//! tangents with i32 accumulation), was measured against this (see docs/MEASUREMENTS.md,
+//! "quantized decoder"): the tangents of a SIREN grow by ~w0 per layer and change range from
+//! block to block, so they need a per-block dynamic scale and a requantization after every
+//! layer; without a pairwise multiply-add that the compiler emits for this loop shape the
+//! integer kernel is no faster here, and its SDF error is larger. With f32 lanes each int8
+//! weight is converted once and then used by `P x C` lanes (8 points x 4 columns in a
+//! gradient block), so the conversion costs ~1/8 of the multiply-adds and the kernel runs at
+//! the f32 multiply-add rate, while the weights take a quarter of the flash.
+//!
+//! # Non-finite and out-of-range input
+//!
+//! A point with a NaN or infinite coordinate gets a NaN distance and a NaN gradient; the
+//! other points of its block are unaffected (lanes are independent). Finite points always get
+//! an answer after the same amount of work; a sine pre-activation beyond
+//! [`kernels::MAX_SINE_ARG`] (a point thousands of shape units away) yields NaN rather than a
+//! wrong number. The decoder works in shape space (points in [-0.5, 0.5]^3 for the object).
+
+pub mod decoder;
+pub mod format;
+pub mod kernels;
+#[cfg(feature = "std")]
+pub mod synth;
+
+pub use decoder::{BLOCK, Decoder, SetupError};
+pub use format::{
+    Activation, EmitError, FormatError, LayerSpec, LayerView, MAX_LATENT, MAX_LAYERS, MAX_WIDTH,
+    Model, ModelSpec, NetKind, NetSpec, NetView, crc32, emit, encoded_len,
+};
+
+#[cfg(test)]
+mod tests {
+    use super::synth::{SynthShape, random_latent, random_model};
+    use super::*;
+    use crate::sdf::{Sdf, Vec3};
+    use proptest::prelude::*;
+    use std::vec::Vec;
+
+    /// Max |decoder - f64 reference on the same (dequantized) weights|, SDF.
+    const KERNEL_SDF_TOL: f64 = 2e-4;
+    /// Same, per gradient component, relative to the gradient's norm.
+    const KERNEL_GRAD_TOL: f64 = 2e-3;
+    /// Central finite-difference step (shape units) and agreement with the tangents.
+    const FD_STEP: f32 = 1e-3;
+    const FD_TOL: f32 = 2e-2;
+
+    fn shape(act: Activation, width: usize, latent: usize) -> SynthShape {
+        SynthShape {
+            latent_dim: latent,
+            template_hidden: std::vec![width, width],
+            deform_hidden: std::vec![width, width - 3],
+            activation: act,
+        }
+    }
+
+    fn points(seed: u64, n: usize) -> Vec<Vec3> {
+        let mut rng = synth::SplitMix64::new(seed);
+        (0..n).map(|_| Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5))).collect()
+    }
+
+    /// Straightforward f64 evaluation of a parsed model: value and gradient (forward mode).
+    fn reference(model: &Model<'_>, z: &[f32], p: &Vec3) -> (f64, [f64; 3]) {
+        fn act(a: Activation, h: f64) -> (f64, f64) {
+            match a {
+                Activation::Sine => (h.sin(), h.cos()),
+                Activation::Relu => {
+                    if h > 0.0 {
+                        (h, 1.0)
+                    } else {
+                        (0.0, 0.0)
+                    }
+                }
+                Activation::Softplus { beta } => {
+                    let b = f64::from(beta);
+                    let bh = b * h;
+                    let v = if bh > 20.0 { h } else { bh.exp().ln_1p() / b };
+                    (v, 1.0 / (1.0 + (-bh).exp()))
+                }
+            }
+        }
+        fn net(n: &NetView<'_>, z: &[f32], x: &[[f64; 4]]) -> Vec<[f64; 4]> {
+            let mut cur: Vec<[f64; 4]> = x.to_vec();
+            let layers = n.layers();
+            for (i, l) in layers.iter().enumerate() {
+                let mut next = Vec::new();
+                let biases: Vec<f32> = l.biases().collect();
+                if i == 0 {
+                    let scales: Vec<f32> = l.row_scales().collect();
+                    let rows: Vec<&[u8]> = l.rows().collect();
+                    for (r, w) in l.point_rows().enumerate() {
+                        let mut h = [0.0f64; 4];
+                        for k in 0..3 {
+                            for c in 0..4 {
+                                h[c] += f64::from(w[k]) * cur[k][c];
+                            }
+                        }
+                        h[0] += f64::from(biases[r]);
+                        if !scales.is_empty() {
+                            let dot: f64 = rows[r]
+                                .iter()
+                                .zip(z)
+                                .map(|(&q, &zz)| f64::from(q as i8) * f64::from(zz))
+                                .sum();
+                            h[0] += f64::from(scales[r]) * dot;
+                        }
+                        next.push(h);
+                    }
+                } else {
+                    for ((row, s), b) in l.rows().zip(l.row_scales()).zip(&biases) {
+                        let mut h = [0.0f64; 4];
+                        for (j, &q) in row.iter().take(l.in_dim).enumerate() {
+                            for c in 0..4 {
+                                h[c] += f64::from(q as i8) * f64::from(s) * cur[j][c];
+                            }
+                        }
+                        h[0] += f64::from(*b);
+                        next.push(h);
+                    }
+                }
+                if i + 1 < layers.len() {
+                    for h in next.iter_mut() {
+                        let (v, d) = act(n.activation, h[0]);
+                        h[0] = v;
+                        for c in 1..4 {
+                            h[c] *= d;
+                        }
+                    }
+                }
+                cur = next;
+            }
+            cur
+        }
+        let x: Vec<[f64; 4]> = (0..3)
+            .map(|k| {
+                let mut v = [0.0; 4];
+                v[0] = f64::from(p[k]);
+                v[k + 1] = 1.0;
+                v
+            })
+            .collect();
+        let d = net(model.deform(), z, &x);
+        let y: Vec<[f64; 4]> = x
+            .iter()
+            .zip(&d)
+            .map(|(a, b)| [a[0] + b[0], a[1] + b[1], a[2] + b[2], a[3] + b[3]])
+            .collect();
+        let t = net(model.template(), z, &y);
+        (t[0][0], [t[0][1], t[0][2], t[0][3]])
+    }
+
+    #[test]
+    fn crc32_check_value() {
+        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+        assert_eq!(crc32(b""), 0);
+    }
+
+    #[test]
+    fn emitted_model_parses_with_its_shapes() {
+        let s = shape(Activation::Sine, 24, 5);
+        let bytes = random_model(1, &s).expect("emit");
+        assert_eq!(bytes.len() % 16, 4, "arrays end aligned, then the CRC");
+        let m = Model::parse(&bytes).expect("parse");
+        assert_eq!(m.latent_dim(), 5);
+        let tdims: Vec<(usize, usize)> =
+            m.template().layers().iter().map(|l| (l.in_dim, l.out_dim)).collect();
+        assert_eq!(tdims, [(3, 24), (24, 24), (24, 1)]);
+        let ddims: Vec<(usize, usize)> =
+            m.deform().layers().iter().map(|l| (l.in_dim, l.out_dim)).collect();
+        assert_eq!(ddims, [(8, 24), (24, 21), (21, 3)]);
+        assert_eq!(m.macs_per_point(), 3 * 24 + 24 * 24 + 24 + 3 * 24 + 24 * 21 + 21 * 3);
+        // A longer slice (a flash partition) parses to the same model.
+        let mut padded = bytes.clone();
+        padded.extend_from_slice(&[0xFF; 100]);
+        assert_eq!(Model::parse(&padded).expect("padded").bytes(), m.bytes());
+    }
+
+    #[test]
+    fn decoder_matches_f64_reference_for_every_activation() {
+        for (seed, act) in [
+            (2, Activation::Sine),
+            (3, Activation::Relu),
+            (4, Activation::Softplus { beta: 100.0 }),
+        ] {
+            let bytes = random_model(seed, &shape(act, 32, 7)).expect("emit");
+            let model = Model::parse(&bytes).expect("parse");
+            let z = random_latent(seed, 7);
+            let dec = Decoder::new(model, &z).expect("setup");
+            let pts = points(seed, 37);
+            let mut d = std::vec![0.0; pts.len()];
+            let mut g = std::vec![Vec3::zeros(); pts.len()];
+            dec.distance_gradient_batch(&pts, &mut d, &mut g);
+            let mut dv = std::vec![0.0; pts.len()];
+            dec.distance_batch(&pts, &mut dv);
+            for (i, p) in pts.iter().enumerate() {
+                let (rv, rg) = reference(&model, &z, p);
+                let gn = rg.iter().map(|x| x * x).sum::<f64>().sqrt().max(1.0);
+                assert!(
+                    (f64::from(d[i]) - rv).abs() < KERNEL_SDF_TOL,
+                    "{act:?} sdf {} vs {rv}",
+                    d[i]
+                );
+                assert!((f64::from(dv[i]) - rv).abs() < KERNEL_SDF_TOL, "{act:?} value path");
+                for k in 0..3 {
+                    assert!(
+                        (f64::from(g[i][k]) - rg[k]).abs() / gn < KERNEL_GRAD_TOL,
+                        "{act:?} grad {k}: {} vs {}",
+                        g[i][k],
+                        rg[k]
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn gradient_matches_finite_differences() {
+        let bytes = random_model(5, &shape(Activation::Sine, 32, 4)).expect("emit");
+        let dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(5, 4))
+            .expect("setup");
+        for p in points(6, 10) {
+            let (_, g) = dec.distance_gradient(&p);
+            for k in 0..3 {
+                let mut e = Vec3::zeros();
+                e[k] = FD_STEP;
+                let fd = (dec.distance(&(p + e)) - dec.distance(&(p - e))) / (2.0 * FD_STEP);
+                assert!(
+                    (fd - g[k]).abs() <= FD_TOL * g.norm().max(1.0),
+                    "{k}: fd {fd} vs {}",
+                    g[k]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn block_sizes_and_single_points_agree() {
+        let bytes = random_model(7, &shape(Activation::Sine, 20, 3)).expect("emit");
+        let dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(7, 3))
+            .expect("setup");
+        let pts = points(8, 16);
+        let block: [Vec3; 16] = core::array::from_fn(|i| pts[i]);
+        let (d16, g16) = dec.distance_gradient_block(&block);
+        let v16 = dec.distance_block(&block);
+        for (i, p) in pts.iter().enumerate() {
+            let (d1, g1) = dec.distance_gradient(p);
+            assert!((d1 - d16[i]).abs() < 1e-5 && (g1 - g16[i]).norm() < 1e-4);
+            assert!((dec.distance(p) - v16[i]).abs() < 1e-5);
+        }
+        // Batches shorter than their outputs write only their own entries.
+        let mut out = [7.0f32; 5];
+        dec.distance_batch(&pts[..3], &mut out);
+        assert_eq!(out[3], 7.0);
+        assert!((out[2] - d16[2]).abs() < 1e-5);
+    }
+
+    #[test]
+    fn non_finite_points_give_nan_without_touching_neighbours() {
+        let bytes = random_model(9, &shape(Activation::Relu, 16, 2)).expect("emit");
+        let dec =
+            Decoder::new(Model::parse(&bytes).expect("parse"), &[0.05, -0.02]).expect("setup");
+        let good = Vec3::new(0.1, 0.2, -0.1);
+        let (dg, gg) = dec.distance_gradient(&good);
+        for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+            let mut block = [good; 8];
+            block[3].y = bad;
+            let (d, g) = dec.distance_gradient_block(&block);
+            assert!(d[3].is_nan() && g[3].iter().all(|c| c.is_nan()));
+            for i in [0, 1, 2, 4, 5, 6, 7] {
+                assert!((d[i] - dg).abs() < 1e-6 && (g[i] - gg).norm() < 1e-5);
+            }
+        }
+        // Far but finite points: an answer, not a panic.
+        let far = Vec3::new(1e6, -1e6, 3e5);
+        let _ = dec.distance_gradient(&far);
+    }
+
+    #[test]
+    fn setup_rejects_bad_latents() {
+        let bytes = random_model(10, &shape(Activation::Sine, 16, 3)).expect("emit");
+        let model = Model::parse(&bytes).expect("parse");
+        assert_eq!(
+            Decoder::new(model, &[0.0; 2]).err(),
+            Some(SetupError::LatentLength { expected: 3, got: 2 })
+        );
+        assert_eq!(
+            Decoder::new(model, &[0.0, f32::NAN, 0.0]).err(),
+            Some(SetupError::NonFiniteLatent)
+        );
+        let mut dec = Decoder::new(model, &[0.0; 3]).expect("setup");
+        let before = dec.distance(&Vec3::zeros());
+        assert!(dec.set_latent(&[1.0; 4]).is_err());
+        assert_eq!(dec.distance(&Vec3::zeros()), before, "a refused latent changes nothing");
+    }
+
+    fn recrc(bytes: &mut [u8]) {
+        let n = bytes.len() - 4;
+        let crc = crc32(&bytes[..n]);
+        bytes[n..].copy_from_slice(&crc.to_le_bytes());
+    }
+
+    #[test]
+    fn malformed_images_give_typed_errors() {
+        let good = random_model(11, &shape(Activation::Sine, 16, 3)).expect("emit");
+        assert!(matches!(Model::parse(&good[..10]), Err(FormatError::Truncated { .. })));
+        assert!(matches!(
+            Model::parse(&good[..good.len() - 1]),
+            Err(FormatError::Truncated { .. })
+        ));
+        let mut b = good.clone();
+        b[0] = b'X';
+        assert_eq!(Model::parse(&b), Err(FormatError::BadMagic));
+        let mut b = good.clone();
+        b[4] = 2;
+        assert_eq!(Model::parse(&b), Err(FormatError::UnsupportedVersion(2)));
+        let mut b = good.clone();
+        let last = b.len() - 10;
+        b[last] ^= 1;
+        assert!(matches!(Model::parse(&b), Err(FormatError::BadCrc { .. })));
+        let mut b = good.clone();
+        b[6..8].copy_from_slice(&(MAX_LATENT as u16 + 1).to_le_bytes());
+        assert_eq!(Model::parse(&b), Err(FormatError::LatentTooLarge(MAX_LATENT + 1)));
+        let mut b = good.clone();
+        b[8] = MAX_LAYERS as u8 + 1;
+        assert!(matches!(
+            Model::parse(&b),
+            Err(FormatError::BadLayerCount { net: NetKind::Template, .. })
+        ));
+        let mut b = good.clone();
+        b[11] = 9;
+        assert!(matches!(Model::parse(&b), Err(FormatError::UnknownActivation { code: 9, .. })));
+        // A hidden width over capacity (template dims start at byte 24: 3, 16, 16, 1).
+        let mut b = good.clone();
+        b[26..28].copy_from_slice(&(MAX_WIDTH as u16 + 1).to_le_bytes());
+        assert!(matches!(Model::parse(&b), Err(FormatError::BadWidth { width: 129, .. })));
+        let mut b = good.clone();
+        b[24..26].copy_from_slice(&4u16.to_le_bytes());
+        assert_eq!(Model::parse(&b), Err(FormatError::BadInterface { net: NetKind::Template }));
+        // A NaN point weight, with the CRC fixed up so that the finite check is what fires.
+        let mut b = good.clone();
+        b[48..52].copy_from_slice(&f32::NAN.to_le_bytes());
+        recrc(&mut b);
+        assert_eq!(
+            Model::parse(&b),
+            Err(FormatError::NonFinite { net: NetKind::Template, layer: 0 })
+        );
+        // Every error reads as a sentence.
+        let msg = std::format!("{}", FormatError::BadCrc { stored: 1, computed: 2 });
+        assert!(msg.contains("CRC"));
+    }
+
+    #[test]
+    fn emit_rejects_bad_specs() {
+        let w = [0.0f32; 6];
+        let bad = LayerSpec {
+            in_dim: 3,
+            out_dim: 2,
+            point_weights: &w,
+            scales: &[],
+            weights: &[],
+            bias: &[0.0; 3],
+        };
+        let out = LayerSpec {
+            in_dim: 2,
+            out_dim: 1,
+            point_weights: &[],
+            scales: &[1.0],
+            weights: &[1, 2],
+            bias: &[0.0],
+        };
+        let deform0 = LayerSpec {
+            in_dim: 3,
+            out_dim: 3,
+            point_weights: &[0.0; 9],
+            scales: &[1.0; 3],
+            weights: &[],
+            bias: &[0.0; 3],
+        };
+        let spec = ModelSpec {
+            latent_dim: 0,
+            template: NetSpec { activation: Activation::Sine, layers: &[bad, out] },
+            deform: NetSpec { activation: Activation::Sine, layers: &[deform0] },
+        };
+        let mut buf = [0u8; 1024];
+        assert_eq!(
+            emit(&spec, &mut buf),
+            Err(EmitError::ArrayLength { net: NetKind::Template, layer: 0 })
+        );
+        let good0 = LayerSpec { bias: &[0.0; 2], ..bad };
+        let spec = ModelSpec {
+            template: NetSpec { activation: Activation::Sine, layers: &[good0, out] },
+            ..spec
+        };
+        let n = emit(&spec, &mut buf).expect("minimal model");
+        assert!(Model::parse(&buf[..n]).is_ok());
+        assert!(matches!(emit(&spec, &mut buf[..n - 1]), Err(EmitError::BufferTooSmall { .. })));
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+
+        #[test]
+        fn parse_never_panics_on_arbitrary_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..2048)) {
+            let _ = Model::parse(&bytes);
+        }
+
+        #[test]
+        fn any_single_byte_change_is_detected(at in 0usize..4096, flip in 1u8..=255) {
+            let good = random_model(12, &shape(Activation::Sine, 16, 3)).expect("emit");
+            let mut b = good.clone();
+            let i = at % b.len();
+            b[i] ^= flip;
+            prop_assert!(Model::parse(&b).is_err());
+        }
+
+        #[test]
+        fn mutated_images_with_fixed_crc_never_panic(
+            edits in proptest::collection::vec((0usize..4096, any::<u8>()), 1..8),
+            p in proptest::array::uniform3(-2.0f32..2.0),
+        ) {
+            let mut b = random_model(13, &shape(Activation::Softplus { beta: 50.0 }, 16, 3)).expect("emit");
+            for (at, v) in edits {
+                let i = at % (b.len() - 4);
+                b[i] = v;
+            }
+            recrc(&mut b);
+            if let Ok(model) = Model::parse(&b) {
+                let z: Vec<f32> = (0..model.latent_dim()).map(|i| i as f32 * 0.01).collect();
+                let dec = Decoder::new(model, &z).expect("latent of the right size");
+                let _ = dec.distance_gradient(&Vec3::new(p[0], p[1], p[2]));
+                let _ = dec.distance_block(&[Vec3::new(p[0], p[1], p[2]); 8]);
+            }
+        }
+    }
+}
