@@ -2,4 +2,5 @@
 
 pub mod cli;
 pub mod mesh;
+pub mod nn;
 pub mod samples;

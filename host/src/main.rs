@@ -15,7 +15,12 @@ struct Cli {
 }
 
 #[derive(Debug, Subcommand)]
-enum Command {}
+enum Command {
+    /// Train a category's DIF-Decoder and Shape Encoder.
+    Train(cli::train::Args),
+    /// Reconstruct a complete shape from a partial cloud.
+    Reconstruct(cli::reconstruct::Args),
+}
 
 fn init_tracing(verbose: u8) {
     let level = match verbose {
@@ -32,7 +37,10 @@ fn init_tracing(verbose: u8) {
 fn main() -> std::process::ExitCode {
     let args = Cli::parse();
     init_tracing(args.verbose);
-    let result: anyhow::Result<()> = match args.command {};
+    let result: anyhow::Result<()> = match args.command {
+        Command::Train(a) => cli::train::run(a),
+        Command::Reconstruct(a) => cli::reconstruct::run(a),
+    };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(err) => {

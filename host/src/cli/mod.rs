@@ -2,6 +2,9 @@
 //! `run(args) -> anyhow::Result<()>`. Errors reach the user as one line naming the problem and
 //! the fix; [`ExitCode`]s tell bad input from failure.
 
+pub mod reconstruct;
+pub mod train;
+
 /// Exit codes shared by every subcommand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ExitCode {

@@ -1,0 +1,155 @@
+//! `transgrasp train --category mug|bottle|bowl [--quick] [--seed S] [--out DIR]`: generates the
+//! category's training shapes, trains the DIF-Decoder (auto-decoder) and the Shape Encoder, and
+//! writes `<out>/<category>.safetensors` + `<out>/<category>.json` (config, loss curves, times,
+//! the command line). With `--eval N` it then measures the model on N held-out shapes and writes
+//! `<out>/<category>.eval.json`.
+
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use super::BadInput;
+use crate::nn::data::{sample_split, spec};
+use crate::nn::eval::{SURFACE_RESOLUTION, evaluate};
+use crate::nn::fit::FitConfig;
+use crate::nn::train::{Progress, TrainConfig, default_model_config, train_model};
+use crate::samples::SampleCounts;
+use crate::shapes::Category;
+use crate::shapes::dataset::Split;
+
+/// Arguments of `transgrasp train`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Category: mug, bottle or bowl.
+    #[arg(long)]
+    pub category: Category,
+    /// A few-minute run (fewer shapes and steps) to check the pipeline.
+    #[arg(long)]
+    pub quick: bool,
+    /// Seed of the dataset and of every training draw.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output folder of the model files.
+    #[arg(long, default_value = "assets/models")]
+    pub out: PathBuf,
+    /// Training shapes (after augmentation); default 240 (quick: 40).
+    #[arg(long)]
+    pub shapes: Option<usize>,
+    /// DIF-Decoder steps; default 6000 (quick: 400).
+    #[arg(long)]
+    pub steps: Option<usize>,
+    /// Encoder steps; default 2000 (quick: 200).
+    #[arg(long)]
+    pub encoder_steps: Option<usize>,
+    /// Measure on this many held-out shapes after training (0: skip).
+    #[arg(long, default_value_t = 0)]
+    pub eval: usize,
+}
+
+fn bar(len: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>10} [{elapsed_precise}] {bar:40} {pos}/{len} {msg} (eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+/// Runs `transgrasp train`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let t_all = Instant::now();
+    let mut cfg = if args.quick { TrainConfig::quick() } else { TrainConfig::default() };
+    cfg.seed = args.seed;
+    if let Some(s) = args.steps {
+        cfg.steps = s;
+    }
+    if let Some(s) = args.encoder_steps {
+        cfg.encoder_steps = s;
+    }
+    if args.category == Category::Bowl {
+        // REFERENCE: deformation smoothness 4 for bowls, 5 otherwise.
+        cfg.weights.deform_smooth = 4.0;
+    }
+    let n_train = args.shapes.unwrap_or(if args.quick { 40 } else { 240 });
+    if n_train == 0 {
+        return Err(BadInput("--shapes must be at least 1".into()).into());
+    }
+    let n_test = args.eval.max(1);
+    let name = args.category.name();
+    let dataset = spec(args.category, n_train, n_test, args.seed);
+    let counts = SampleCounts::default();
+
+    let t0 = Instant::now();
+    let pb = bar(n_train, "shapes");
+    let done = AtomicUsize::new(0);
+    let data = sample_split(&dataset, Split::Train, &counts, &|| {
+        done.fetch_add(1, Ordering::Relaxed);
+        pb.inc(1);
+    })
+    .with_context(|| format!("generating the {name} training shapes"))?;
+    pb.finish();
+    let data_seconds = t0.elapsed().as_secs_f64();
+    let samples: Vec<_> = data.iter().map(|s| s.samples.clone()).collect();
+
+    let dec_bar = bar(cfg.steps, "decoder");
+    let enc_bar = bar(cfg.encoder_steps, "encoder");
+    let mut progress = |p: Progress| match p {
+        Progress::Decoder { step, loss, .. } => {
+            dec_bar.set_position(step as u64);
+            if step % 10 == 0 {
+                dec_bar.set_message(format!("loss {loss:.2}"));
+            }
+        }
+        Progress::Encoder { step, loss, .. } => {
+            enc_bar.set_position(step as u64);
+            if step % 10 == 0 {
+                enc_bar.set_message(format!("L1x100 {loss:.3}"));
+            }
+        }
+    };
+    let mut model = train_model(name, &default_model_config(name), &samples, &cfg, &mut progress)
+        .with_context(|| format!("training the {name} model"))?;
+    dec_bar.finish();
+    enc_bar.finish();
+    if let Some(r) = model.config.report.as_mut() {
+        r.command = std::env::args().collect::<Vec<_>>().join(" ");
+    }
+    model
+        .save(&args.out)
+        .with_context(|| format!("writing the {name} model to {}", args.out.display()))?;
+    println!(
+        "{name}: {n_train} shapes sampled in {data_seconds:.0} s, decoder {:.0} s, encoder {:.0} s, total {:.0} s -> {}",
+        model.config.report.as_ref().map_or(0.0, |r| r.decoder_seconds),
+        model.config.report.as_ref().map_or(0.0, |r| r.encoder_seconds),
+        t_all.elapsed().as_secs_f64(),
+        args.out.join(format!("{name}.safetensors")).display()
+    );
+
+    if args.eval > 0 {
+        let pb = bar(args.eval, "test shapes");
+        let test = sample_split(&dataset, Split::Test, &counts, &|| pb.inc(1))
+            .with_context(|| format!("generating the {name} test shapes"))?;
+        pb.finish();
+        let pb = bar(test.len(), "evaluate");
+        let report = evaluate(
+            &model,
+            &test,
+            &FitConfig::default(),
+            SURFACE_RESOLUTION,
+            args.seed,
+            &mut || pb.inc(1),
+        )?;
+        pb.finish();
+        let path = args.out.join(format!("{name}.eval.json"));
+        std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    }
+    Ok(())
+}

@@ -1,0 +1,103 @@
+//! Deform-Net D: (z, x) -> dx (paper: D(z, p) = dp), and the DIF-Decoder sdf(x) = T(x + D(z, x)).
+//!
+//! REFERENCE drives a SIREN Deform-Net with a ~14M-parameter hypernetwork from a 128-d code. Here
+//! the code is concatenated to the point (DeepSDF / Deep Implicit Templates style): layer 0 takes
+//! `[x0, x1, x2, z0..z_{L-1}]`, so the latent's share of the first layer is a per-object bias,
+//! computed once per object by the onboard core. Default (3 + 32) -> 64 x 3 -> 3.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::MlpConfig;
+use super::tangent::Mlp;
+use super::template_net::TemplateNet;
+
+/// Scale of the last layer's initial weights: the deformation starts near zero, so the template
+/// first learns the category's mean shape.
+const DEFORM_INIT_SCALE: f32 = 0.1;
+
+/// Configuration of a Deform-Net (the `deform` object of the model JSON).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct DeformNetConfig {
+    /// Hidden widths and activation.
+    #[serde(flatten)]
+    pub mlp: MlpConfig,
+}
+
+impl Default for DeformNetConfig {
+    fn default() -> Self {
+        Self { mlp: MlpConfig::siren(64, 3) }
+    }
+}
+
+/// Deform-Net.
+#[derive(Module, Debug)]
+pub struct DeformNet {
+    /// The MLP (3 + L) -> hidden -> 3.
+    pub mlp: Mlp,
+}
+
+impl DeformNet {
+    /// A freshly initialised Deform-Net for latent codes of `latent_dim`.
+    pub fn new(
+        cfg: &DeformNetConfig,
+        latent_dim: usize,
+        rng: &mut ChaCha8Rng,
+        device: &Device,
+    ) -> Self {
+        Self { mlp: Mlp::init(&cfg.mlp, 3 + latent_dim, 3, DEFORM_INIT_SCALE, rng, device) }
+    }
+
+    /// Offsets dx at points `x` (`[N, 3]`) of the shapes with codes `z` (`[N, L]`, one row per
+    /// point).
+    pub fn forward(&self, x: Tensor<2>, z: Tensor<2>) -> Tensor<2> {
+        self.mlp.forward(Tensor::cat(vec![x, z], 1))
+    }
+
+    /// Offsets and their Jacobian with respect to x: `([N, 3], [3, N, 3])`, block j of the
+    /// Jacobian being d dx / d x_j.
+    pub fn forward_with_jacobian(&self, x: Tensor<2>, z: Tensor<2>) -> (Tensor<2>, Tensor<3>) {
+        self.mlp.forward_with_tangents(Tensor::cat(vec![x, z], 1), 3)
+    }
+}
+
+/// Everything the DIF-Decoder's losses need at a batch of points.
+#[derive(Debug, Clone)]
+pub struct DifEval {
+    /// sdf(x) = T(x + D(z, x)), `[N, 1]`.
+    pub sdf: Tensor<2>,
+    /// d sdf / d x, `[N, 3]` (exact, by tangents).
+    pub gradient: Tensor<2>,
+    /// Template gradient at the deformed point, grad T(x + dx), `[N, 3]`.
+    pub template_gradient: Tensor<2>,
+    /// The deformation dx, `[N, 3]`.
+    pub offset: Tensor<2>,
+    /// d dx / d x, `[3, N, 3]`.
+    pub jacobian: Tensor<3>,
+}
+
+/// sdf(x) = T(x + D(z, x)) at `x` (`[N, 3]`) with codes `z` (`[N, L]`).
+pub fn dif_sdf(
+    template: &TemplateNet,
+    deform: &DeformNet,
+    x: Tensor<2>,
+    z: Tensor<2>,
+) -> Tensor<2> {
+    let dx = deform.forward(x.clone(), z);
+    template.forward(x + dx)
+}
+
+/// The DIF-Decoder with exact input derivatives: three tangents through each net, then the chain
+/// rule d sdf / d x_j = dT/dy_j + sum_i dT/dy_i * d dx_i / d x_j.
+pub fn dif_eval(template: &TemplateNet, deform: &DeformNet, x: Tensor<2>, z: Tensor<2>) -> DifEval {
+    let [n, _] = x.dims();
+    let (dx, jacobian) = deform.forward_with_jacobian(x.clone(), z);
+    let (sdf, gt) = template.forward_with_gradient(x + dx.clone());
+    let through = (gt.clone().unsqueeze_dim::<3>(0) * jacobian.clone())
+        .sum_dim(2)
+        .reshape([3, n])
+        .transpose();
+    DifEval { sdf, gradient: gt.clone() + through, template_gradient: gt, offset: dx, jacobian }
+}

@@ -1,0 +1,291 @@
+//! Measurements of a trained category model on held-out shapes: reconstruction (Chamfer-L1 and
+//! normal consistency, from latent fitting on dense samples and from the encoder on one partial
+//! view), correspondence through the template (part-label agreement, height-fraction error),
+//! timings (encoder + surface extraction per object, SDF+gradient throughput).
+//!
+//! Chamfer-L1 (shape-space units): the mean of the two directed mean nearest-neighbour Euclidean
+//! distances between 4000 area-weighted points of the reconstruction and 4000 of the ground-truth
+//! mesh. Normal consistency: the mean |n_a . n_b| over the same nearest-neighbour pairs, both ways.
+
+use std::time::Instant;
+
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use transgrasp_onboard::Vec3;
+
+use super::data::SampledShape;
+use super::decoder::Decoder;
+use super::fit::{FitConfig, FitTarget, FrozenDecoder};
+use super::io::ShapeModel;
+use super::train::random_view;
+use super::{NnError, Result};
+use crate::mesh::TriMesh;
+use crate::mesh::marching::{Grid, march};
+use crate::samples::SurfaceSampler;
+
+/// Points per surface in the Chamfer and normal-consistency measures.
+pub const CHAMFER_POINTS: usize = 4000;
+/// Default surface-extraction resolution (cells along each side of the shape-space box).
+pub const SURFACE_RESOLUTION: usize = 64;
+/// Lipschitz bound assumed for the decoder's narrow band: the field is trained to be a distance
+/// (eikonal) but is not exactly one, so the band is kept twice as wide as for a true distance.
+pub const DECODER_LIPSCHITZ: f32 = 2.0;
+
+/// Zero level set of a decoder on the shape-space box [-0.5, 0.5]^3 with `resolution` cells a side.
+pub fn extract_surface(decoder: &Decoder, resolution: usize) -> Result<TriMesh> {
+    let grid = Grid::new([-0.5; 3], [0.5; 3], resolution)
+        .map_err(|e| NnError::Data(format!("surface grid: {e}")))?;
+    march(|pts: &[[f32; 3]]| decoder.sdf_many(pts), &grid, Some(DECODER_LIPSCHITZ))
+        .map_err(|e| NnError::Data(format!("surface extraction: {e}")))
+}
+
+/// Nearest neighbour of every point of `a` among `b`: `(index, distance)`.
+fn nearest(a: &[[f32; 3]], b: &[[f32; 3]]) -> Vec<(usize, f32)> {
+    a.par_iter()
+        .map(|p| {
+            let mut best = (0usize, f32::INFINITY);
+            for (i, q) in b.iter().enumerate() {
+                let d = (p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + (p[2] - q[2]).powi(2);
+                if d < best.1 {
+                    best = (i, d);
+                }
+            }
+            (best.0, best.1.sqrt())
+        })
+        .collect()
+}
+
+/// Chamfer-L1 and normal consistency between two oriented point sets.
+pub fn chamfer_and_normals(
+    a: &[[f32; 3]],
+    na: &[[f32; 3]],
+    b: &[[f32; 3]],
+    nb: &[[f32; 3]],
+) -> (f32, f32) {
+    let ab = nearest(a, b);
+    let ba = nearest(b, a);
+    let mean_d = |v: &[(usize, f32)]| v.iter().map(|x| x.1).sum::<f32>() / v.len().max(1) as f32;
+    let dot = |x: [f32; 3], y: [f32; 3]| (x[0] * y[0] + x[1] * y[1] + x[2] * y[2]).abs();
+    let nc_ab = ab.iter().enumerate().map(|(i, &(j, _))| dot(na[i], nb[j])).sum::<f32>()
+        / ab.len().max(1) as f32;
+    let nc_ba = ba.iter().enumerate().map(|(i, &(j, _))| dot(nb[i], na[j])).sum::<f32>()
+        / ba.len().max(1) as f32;
+    (0.5 * (mean_d(&ab) + mean_d(&ba)), 0.5 * (nc_ab + nc_ba))
+}
+
+/// Mean and 90th percentile.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Stats {
+    /// Mean.
+    pub mean: f32,
+    /// 90th percentile.
+    pub p90: f32,
+    /// Samples.
+    pub n: usize,
+}
+
+impl Stats {
+    /// Of `v` (empty gives zeros).
+    pub fn of(v: &[f32]) -> Self {
+        if v.is_empty() {
+            return Self::default();
+        }
+        let mut s = v.to_vec();
+        s.sort_by(f32::total_cmp);
+        let p90 = s[((s.len() as f32 * 0.9).ceil() as usize).clamp(1, s.len()) - 1];
+        Self { mean: s.iter().sum::<f32>() / s.len() as f32, p90, n: s.len() }
+    }
+}
+
+/// Reconstruction quality of one way of getting the code.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct ReconstructionReport {
+    /// Chamfer-L1, shape-space units.
+    pub chamfer: Stats,
+    /// Normal consistency.
+    pub normal_consistency: Stats,
+    /// Shapes whose reconstruction had no surface.
+    pub empty: usize,
+}
+
+/// Everything [`evaluate`] measures.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Held-out shapes.
+    pub n_shapes: usize,
+    /// From latent fitting on dense samples.
+    pub fitted: ReconstructionReport,
+    /// From the encoder on one simulated partial view.
+    pub encoder: ReconstructionReport,
+    /// From latent fitting on the same partial view's points only.
+    pub fitted_partial: ReconstructionReport,
+    /// Part-label agreement through the template (mean over test pairs).
+    pub part_agreement: Stats,
+    /// Height-fraction error of the matched points (mean over test pairs of the mean).
+    pub height_error: Stats,
+    /// Encoder + surface extraction per object (ms): mean and p90.
+    pub encode_and_extract_ms: Stats,
+    /// Surface extraction alone (ms).
+    pub extract_ms: Stats,
+    /// Latent fitting per object (ms).
+    pub fit_ms: Stats,
+    /// SDF+gradient queries per second, all threads of rayon's pool.
+    pub queries_per_second: f64,
+    /// SDF+gradient queries per second on one thread.
+    pub queries_per_second_one_thread: f64,
+    /// Surface-extraction resolution.
+    pub resolution: usize,
+}
+
+fn oriented_samples(mesh: &TriMesh, seed: u64) -> Option<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+    let sampler = SurfaceSampler::new(mesh).ok()?;
+    Some(sampler.sample_n(CHAMFER_POINTS, &mut ChaCha8Rng::seed_from_u64(seed)))
+}
+
+fn quality(
+    decoder: &Decoder,
+    truth: &SampledShape,
+    resolution: usize,
+    seed: u64,
+) -> Result<Option<(f32, f32)>> {
+    let mesh = extract_surface(decoder, resolution)?;
+    let Some((pa, na)) = oriented_samples(&mesh, seed) else {
+        return Ok(None);
+    };
+    let n = CHAMFER_POINTS.min(truth.samples.surface.len());
+    Ok(Some(chamfer_and_normals(
+        &pa,
+        &na,
+        &truth.samples.surface[..n],
+        &truth.samples.normals[..n],
+    )))
+}
+
+fn push(r: &mut (Vec<f32>, Vec<f32>, usize), q: Option<(f32, f32)>) {
+    match q {
+        Some((c, n)) => {
+            r.0.push(c);
+            r.1.push(n);
+        }
+        None => r.2 += 1,
+    }
+}
+
+fn report(r: &(Vec<f32>, Vec<f32>, usize)) -> ReconstructionReport {
+    ReconstructionReport {
+        chamfer: Stats::of(&r.0),
+        normal_consistency: Stats::of(&r.1),
+        empty: r.2,
+    }
+}
+
+/// Measures `model` on held-out `shapes` (see the module docs); `progress` is called per shape.
+pub fn evaluate(
+    model: &ShapeModel,
+    shapes: &[SampledShape],
+    fit: &FitConfig,
+    resolution: usize,
+    seed: u64,
+    progress: &mut dyn FnMut(),
+) -> Result<EvalReport> {
+    let frozen = FrozenDecoder::new(model);
+    let encoder = model.encoder.as_ref();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut fitted, mut enc, mut partial) =
+        ((vec![], vec![], 0), (vec![], vec![], 0), (vec![], vec![], 0));
+    let (mut t_enc, mut t_ext, mut t_fit) = (vec![], vec![], vec![]);
+    let mut codes = Vec::new();
+    for (k, s) in shapes.iter().enumerate() {
+        let t0 = Instant::now();
+        let (z, _) = frozen.fit(FitTarget::Dense(&s.samples), fit)?;
+        t_fit.push(t0.elapsed().as_secs_f32() * 1e3);
+        let dec = model.dif.decoder(&z)?;
+        push(&mut fitted, quality(&dec, s, resolution, seed ^ k as u64)?);
+        let n_points = encoder.map_or(1024, |e| e.n_points);
+        let view = random_view(&s.samples, n_points, false, &mut rng);
+        if let Some(e) = encoder {
+            let t0 = Instant::now();
+            let ze = e.encode(&view)?;
+            let de = model.dif.decoder(&ze)?;
+            let t1 = Instant::now();
+            let mesh = extract_surface(&de, resolution)?;
+            let t2 = Instant::now();
+            t_enc.push((t2 - t0).as_secs_f32() * 1e3);
+            t_ext.push((t2 - t1).as_secs_f32() * 1e3);
+            let q = oriented_samples(&mesh, seed ^ k as u64).map(|(pa, na)| {
+                let n = CHAMFER_POINTS.min(s.samples.surface.len());
+                chamfer_and_normals(&pa, &na, &s.samples.surface[..n], &s.samples.normals[..n])
+            });
+            push(&mut enc, q);
+        }
+        let (zp, _) = frozen.fit(FitTarget::Surface(&view), fit)?;
+        push(&mut partial, quality(&model.dif.decoder(&zp)?, s, resolution, seed ^ k as u64)?);
+        codes.push(z);
+        progress();
+    }
+    // Correspondence: shape 0 of the test split is the source; every other one a target.
+    let (mut agree, mut height) = (Vec::new(), Vec::new());
+    if let (Some(src), Some(zs)) = (shapes.first(), codes.first()) {
+        let n = 2000.min(src.samples.surface.len());
+        let src_pts = &src.samples.surface[..n];
+        let src_tmpl = model.dif.decoder(zs)?.to_template(src_pts);
+        let label = |s: &SampledShape, p: [f32; 3]| {
+            let size = s.shape.size();
+            s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size))
+        };
+        let src_sem: Vec<_> = src_pts.iter().map(|p| label(src, *p)).collect();
+        for (t, zt) in shapes.iter().zip(&codes).skip(1) {
+            let m = 2000.min(t.samples.surface.len());
+            let tgt_pts = &t.samples.surface[..m];
+            let tgt_tmpl = model.dif.decoder(zt)?.to_template(tgt_pts);
+            let nn = nearest(&tgt_tmpl, &src_tmpl);
+            let mut same = 0usize;
+            let mut herr = 0.0f32;
+            for (p, (j, _)) in tgt_pts.iter().zip(&nn) {
+                let (part_t, c_t) = label(t, *p);
+                let (part_s, c_s) = src_sem[*j];
+                same += usize::from(part_t == part_s);
+                herr += (c_t.height - c_s.height).abs();
+            }
+            agree.push(same as f32 / m.max(1) as f32);
+            height.push(herr / m.max(1) as f32);
+        }
+    }
+    // Throughput: 150k SDF+gradient queries (the onboard refinement's budget) near the surface.
+    let (qps, qps1) = match (shapes.first(), codes.first()) {
+        (Some(s), Some(z)) => {
+            let dec = model.dif.decoder(z)?;
+            let pts: Vec<[f32; 3]> =
+                (0..150_000).map(|i| s.samples.near[i % s.samples.near.len()]).collect();
+            let t0 = Instant::now();
+            let _ = dec.sdf_gradient_many(&pts);
+            let all = pts.len() as f64 / t0.elapsed().as_secs_f64();
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .build()
+                .map_err(|e| NnError::Data(format!("thread pool: {e}")))?;
+            let t0 = Instant::now();
+            pool.install(|| {
+                let _ = dec.sdf_gradient_many(&pts);
+            });
+            (all, pts.len() as f64 / t0.elapsed().as_secs_f64())
+        }
+        _ => (0.0, 0.0),
+    };
+    Ok(EvalReport {
+        n_shapes: shapes.len(),
+        fitted: report(&fitted),
+        encoder: report(&enc),
+        fitted_partial: report(&partial),
+        part_agreement: Stats::of(&agree),
+        height_error: Stats::of(&height),
+        encode_and_extract_ms: Stats::of(&t_enc),
+        extract_ms: Stats::of(&t_ext),
+        fit_ms: Stats::of(&t_fit),
+        queries_per_second: qps,
+        queries_per_second_one_thread: qps1,
+        resolution,
+    })
+}

@@ -1,0 +1,165 @@
+//! Test-time latent fitting (auto-decoder inference): the networks stay frozen and only the code z
+//! of a new shape moves, by Adam on the SDF loss plus the latent regulariser of training.
+//!
+//! Two targets: dense samples of a known shape ([`FitTarget::Dense`]: surface, near and uniform
+//! points with ground-truth SDF, as in training), or only the surface points of a partial cloud
+//! ([`FitTarget::Surface`]: sdf = 0 there). The gradient with respect to z comes from burn's
+//! autodiff; the update is a hand-written Adam over the L numbers of the code.
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::deform_net::{DeformNet, dif_sdf};
+use super::io::ShapeModel;
+use super::tangent::{Mlp, values};
+use super::template_net::TemplateNet;
+use super::{NnError, Result};
+use crate::samples::ShapeSamples;
+
+/// What the code is fitted to.
+#[derive(Debug, Clone, Copy)]
+pub enum FitTarget<'a> {
+    /// Dense samples with ground-truth SDF.
+    Dense(&'a ShapeSamples),
+    /// Surface points only (a partial cloud in shape space).
+    Surface(&'a [[f32; 3]]),
+}
+
+/// Latent fitting parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FitConfig {
+    /// Adam steps.
+    pub steps: usize,
+    /// Adam learning rate on z.
+    pub lr: f32,
+    /// Points per step.
+    pub points_per_step: usize,
+    /// Weight of the clamped L1 SDF term (training's).
+    pub sdf_weight: f32,
+    /// Weight of mean(z^2) (training's).
+    pub latent_weight: f32,
+    /// SDF clamp.
+    pub clamp: f32,
+    /// Seed of the point sampling.
+    pub seed: u64,
+}
+
+impl Default for FitConfig {
+    fn default() -> Self {
+        Self {
+            steps: 300,
+            lr: 5e-3,
+            points_per_step: 2048,
+            sdf_weight: 3000.0,
+            latent_weight: 1e6,
+            clamp: 0.5,
+            seed: 0,
+        }
+    }
+}
+
+/// Frozen burn copies of a model's networks.
+pub struct FrozenDecoder {
+    template: TemplateNet,
+    deform: DeformNet,
+    device: Device,
+    latent_dim: usize,
+    init: Vec<f32>,
+}
+
+impl FrozenDecoder {
+    /// Burn copies (no parameter gradients) of `model`'s DIF-Decoder on the flex device.
+    pub fn new(model: &ShapeModel) -> Self {
+        let device = Device::flex().autodiff();
+        let dif = &model.dif;
+        let template = TemplateNet {
+            mlp: Mlp::from_folded(&dif.template.layers, dif.template.activation, &device),
+        }
+        .no_grad();
+        let deform =
+            DeformNet { mlp: Mlp::from_folded(&dif.deform.layers, dif.deform.activation, &device) }
+                .no_grad();
+        let l = dif.latent_dim;
+        // Start from the mean training code (zero without codes).
+        let mut init = vec![0.0f32; l];
+        for z in &model.latents {
+            for (m, v) in init.iter_mut().zip(z) {
+                *m += v / model.latents.len() as f32;
+            }
+        }
+        Self { template, deform, device, latent_dim: l, init }
+    }
+
+    /// Starts later fits from `z` (e.g. the encoder's code) instead of the mean training code.
+    pub fn set_initial(&mut self, z: &[f32]) {
+        if z.len() == self.latent_dim {
+            self.init = z.to_vec();
+        }
+    }
+
+    /// Fits a code to `target`; returns it and the final loss.
+    pub fn fit(&self, target: FitTarget<'_>, cfg: &FitConfig) -> Result<(Vec<f32>, f32)> {
+        let (pts, gt): (Vec<[f32; 3]>, Vec<f32>) = match target {
+            FitTarget::Dense(s) => {
+                let mut p = s.surface.clone();
+                let mut g = vec![0.0; p.len()];
+                p.extend_from_slice(&s.near);
+                g.extend_from_slice(&s.near_sdf);
+                p.extend_from_slice(&s.uniform);
+                g.extend_from_slice(&s.uniform_sdf);
+                (p, g)
+            }
+            FitTarget::Surface(c) => (c.to_vec(), vec![0.0; c.len()]),
+        };
+        if pts.is_empty() {
+            return Err(NnError::Cloud("no points to fit a latent code to".into()));
+        }
+        if pts.iter().any(|p| p.iter().any(|v| !v.is_finite())) || gt.iter().any(|v| !v.is_finite())
+        {
+            return Err(NnError::Cloud("a fitting point or SDF value is not finite".into()));
+        }
+        let l = self.latent_dim;
+        let n = cfg.points_per_step.clamp(1, pts.len().max(1) * 4);
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let mut z = self.init.clone();
+        let (mut m1, mut m2) = (vec![0.0f32; l], vec![0.0f32; l]);
+        let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
+        let mut last = f32::NAN;
+        for step in 0..cfg.steps {
+            let mut x = Vec::with_capacity(n * 3);
+            let mut g = Vec::with_capacity(n);
+            for _ in 0..n {
+                let k = rng.random_range(0..pts.len());
+                x.extend_from_slice(&pts[k]);
+                g.push(gt[k]);
+            }
+            let zt = Tensor::<2>::from_data(TensorData::new(z.clone(), [1, l]), &self.device)
+                .require_grad();
+            let xt = Tensor::<2>::from_data(TensorData::new(x, [n, 3]), &self.device);
+            let gtt = Tensor::<2>::from_data(TensorData::new(g, [n, 1]), &self.device);
+            let sdf = dif_sdf(&self.template, &self.deform, xt, zt.clone().repeat_dim(0, n));
+            let c = cfg.clamp;
+            let loss =
+                (sdf.clamp(-c, c) - gtt.clamp(-c, c)).abs().mean().mul_scalar(cfg.sdf_weight)
+                    + zt.clone().square().mean().mul_scalar(cfg.latent_weight);
+            last = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
+            if !last.is_finite() {
+                return Err(NnError::Diverged { step, loss: last });
+            }
+            let grads = loss.backward();
+            let grad = zt.grad(&grads).map(values).transpose()?.unwrap_or_else(|| vec![0.0; l]);
+            let t = (step + 1) as i32;
+            for i in 0..l {
+                m1[i] = b1 * m1[i] + (1.0 - b1) * grad[i];
+                m2[i] = b2 * m2[i] + (1.0 - b2) * grad[i] * grad[i];
+                let mh = m1[i] / (1.0 - b1.powi(t));
+                let vh = m2[i] / (1.0 - b2.powi(t));
+                z[i] -= cfg.lr * mh / (vh.sqrt() + eps);
+            }
+        }
+        Ok((z, last))
+    }
+}

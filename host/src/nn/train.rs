@@ -1,0 +1,943 @@
+//! Training: the DIF-Decoder as an auto-decoder over a category's training shapes (one latent
+//! code per shape, trained jointly with the networks), then the Shape Encoder on partial views
+//! of the same shapes, regressing the fitted codes.
+//!
+//! # Losses (REFERENCE weights) and how each derivative is obtained
+//!
+//! Per step, `shapes_per_step` shapes, each contributing surface points (with normals), near
+//! points and uniform points (both with ground-truth SDF):
+//! - SDF, x3000: |clamp(pred) - clamp(gt)| on all points (gt = 0 on the surface). No derivative.
+//! - off-surface, x500: exp(-100 |pred|) on the uniform points farther than 0.02 from the surface
+//!   (so it never fights the ground truth). No derivative.
+//! - normal, x100: 1 - cos(grad sdf, n) on the surface. Exact gradient by forward tangents.
+//! - eikonal, x50: | |grad sdf| - 1 | on all points. Exact, tangents.
+//! - template normal consistency, x100: 1 - cos(grad T(x + dx), n) on the surface. Exact,
+//!   tangents through Template-Net.
+//! - deformation smoothness, x5 (bowl 4): sum over the three components of D of the norm of their
+//!   gradient with respect to x (DIF-Net's form), on all points. Exact, tangents through
+//!   Deform-Net.
+//! - latent, x1e6: mean(z^2) over the codes of the step (codes start at N(0, 0.01^2), DIF-Net's
+//!   initialisation; with a 32-d code the per-element penalty is 4x REFERENCE's at equal batch,
+//!   see [`LossWeights`]).
+//!
+//! With [`GradientMethod::FiniteDifference`] the normal and eikonal terms use central differences
+//! of the full decoder instead (six more forward passes), for the comparison in MEASUREMENTS.md.
+//!
+//! The encoder's partial views are simulated from the surface samples: a view direction (azimuth
+//! 0-360 deg, elevation 5-55 deg, REFERENCE's camera ranges) keeps the points whose normal faces
+//! the camera and that are not hidden behind nearer points (an orthographic point z-buffer). The
+//! augmentation is REFERENCE's: jitter sigma 0.001 clipped at 0.005, tilts within +-7.5 deg about
+//! x and y, yaw sigma 30 deg clipped at 22.5 deg, translation sigma 0.01 clipped at 0.05.
+
+use std::time::Instant;
+
+use burn::module::{Module, Param};
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::seq::SliceRandom;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use super::decoder::{DifWeights, FloatMlp};
+use super::deform_net::{DeformNet, DeformNetConfig, dif_eval, dif_sdf};
+use super::encoder::{EncoderConfig, ShapeEncoder, subsample};
+use super::io::{ModelConfig, ShapeModel};
+use super::tangent::values;
+use super::template_net::{TemplateNet, TemplateNetConfig};
+use super::{NnError, Result};
+use crate::samples::ShapeSamples;
+
+/// Loss weights (REFERENCE's by default).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LossWeights {
+    /// Clamped L1 SDF.
+    pub sdf: f32,
+    /// exp(-100 |sdf|) on uniform points off the surface.
+    pub off_surface: f32,
+    /// 1 - cos(grad sdf, n) on the surface.
+    pub normal: f32,
+    /// | |grad sdf| - 1 |.
+    pub eikonal: f32,
+    /// mean(z^2) of the step's codes.
+    pub latent: f32,
+    /// 1 - cos(grad T(x + dx), n) on the surface.
+    pub template_normal: f32,
+    /// Norm of the Jacobian of D.
+    pub deform_smooth: f32,
+}
+
+impl Default for LossWeights {
+    fn default() -> Self {
+        Self {
+            sdf: 3000.0,
+            off_surface: 500.0,
+            normal: 100.0,
+            eikonal: 50.0,
+            latent: 1e6,
+            template_normal: 100.0,
+            deform_smooth: 5.0,
+        }
+    }
+}
+
+/// How the input gradient of the SDF is obtained for the normal and eikonal terms.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GradientMethod {
+    /// Exact, forward-mode tangents.
+    Tangent,
+    /// Central finite differences with step `h` (shape-space units).
+    FiniteDifference {
+        /// Step.
+        h: f32,
+    },
+}
+
+/// Training hyper-parameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// Seed of every random choice (initialisation, batches, views, augmentation).
+    pub seed: u64,
+    /// DIF-Decoder optimisation steps.
+    pub steps: usize,
+    /// Shapes per step.
+    pub shapes_per_step: usize,
+    /// Surface points per shape per step.
+    pub surface_per_shape: usize,
+    /// Near points per shape per step.
+    pub near_per_shape: usize,
+    /// Uniform points per shape per step.
+    pub uniform_per_shape: usize,
+    /// Adam learning rate of the networks and codes.
+    pub lr: f64,
+    /// The learning rate is halved at these fractions of the run.
+    pub lr_halve_at: Vec<f32>,
+    /// SDF clamp (shape-space units).
+    pub clamp: f32,
+    /// Loss weights.
+    pub weights: LossWeights,
+    /// Gradient method of the normal and eikonal terms.
+    pub gradient: GradientMethod,
+    /// Encoder optimisation steps (0: no encoder).
+    pub encoder_steps: usize,
+    /// Clouds per encoder step.
+    pub encoder_batch: usize,
+    /// Encoder Adam learning rate.
+    pub encoder_lr: f64,
+    /// Loss curve sampling: one point every this many steps.
+    pub log_every: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            seed: 0,
+            steps: 6000,
+            shapes_per_step: 16,
+            surface_per_shape: 256,
+            near_per_shape: 128,
+            uniform_per_shape: 128,
+            lr: 1e-4,
+            lr_halve_at: vec![0.6, 0.85],
+            clamp: 0.5,
+            weights: LossWeights::default(),
+            gradient: GradientMethod::Tangent,
+            encoder_steps: 2000,
+            encoder_batch: 32,
+            encoder_lr: 1e-3,
+            log_every: 50,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// A few-minute configuration for smoke runs (`--quick`).
+    pub fn quick() -> Self {
+        Self { steps: 400, encoder_steps: 200, log_every: 10, ..Self::default() }
+    }
+
+    fn lr_at(&self, base: f64, step: usize, steps: usize) -> f64 {
+        let frac = step as f32 / steps.max(1) as f32;
+        let halvings = self.lr_halve_at.iter().filter(|&&f| frac >= f).count();
+        base * 0.5f64.powi(halvings as i32)
+    }
+}
+
+/// One point of a loss curve (weighted terms).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossPoint {
+    /// Step.
+    pub step: usize,
+    /// Total weighted loss.
+    pub total: f32,
+    /// Weighted terms: sdf, off_surface, normal, eikonal, latent, template_normal, deform_smooth
+    /// (the encoder curve uses `sdf` for its L1 x100).
+    pub terms: [f32; 7],
+}
+
+/// What training did (stored in the model JSON).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainReport {
+    /// Training shapes.
+    pub n_shapes: usize,
+    /// DIF-Decoder loss curve.
+    pub decoder_curve: Vec<LossPoint>,
+    /// Encoder loss curve (L1 x100 in `total`).
+    pub encoder_curve: Vec<LossPoint>,
+    /// Seconds spent on the DIF-Decoder.
+    pub decoder_seconds: f64,
+    /// Seconds spent on the encoder.
+    pub encoder_seconds: f64,
+    /// Mean L1 between encoder output and code on fresh views of the training shapes.
+    pub encoder_l1: f32,
+    /// The command line that produced the model.
+    #[serde(default)]
+    pub command: String,
+}
+
+/// Progress of a training run, for progress bars.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Progress {
+    /// DIF-Decoder step done, with its loss.
+    Decoder {
+        /// Steps done.
+        step: usize,
+        /// Of.
+        steps: usize,
+        /// Loss.
+        loss: f32,
+    },
+    /// Encoder step done.
+    Encoder {
+        /// Steps done.
+        step: usize,
+        /// Of.
+        steps: usize,
+        /// Loss.
+        loss: f32,
+    },
+}
+
+/// The trainable DIF-Decoder: both nets and the training codes.
+#[derive(Module, Debug)]
+pub struct DifModel {
+    /// Template-Net.
+    pub template: TemplateNet,
+    /// Deform-Net.
+    pub deform: DeformNet,
+    /// One code per training shape, `[n_shapes, L]`.
+    pub latents: Param<Tensor<2>>,
+}
+
+/// Uniform points farther than this from the surface take the off-surface term.
+const OFF_SURFACE_MARGIN: f32 = 0.02;
+/// exp(-OFF_SURFACE_SHARPNESS |sdf|) (REFERENCE: 100).
+const OFF_SURFACE_SHARPNESS: f32 = 100.0;
+/// Keeps norms differentiable at zero.
+const NORM_EPS: f32 = 1e-12;
+/// Standard deviation of the initial codes (DIF-Net).
+const LATENT_INIT_STD: f32 = 0.01;
+
+fn validate(shapes: &[ShapeSamples]) -> Result<()> {
+    if shapes.is_empty() {
+        return Err(NnError::Data("no training shapes".into()));
+    }
+    for (i, s) in shapes.iter().enumerate() {
+        if s.surface.is_empty() || s.surface.len() != s.normals.len() {
+            return Err(NnError::Data(format!(
+                "shape {i}: {} surface points and {} normals (need as many, at least one)",
+                s.surface.len(),
+                s.normals.len()
+            )));
+        }
+        if s.near.len() != s.near_sdf.len() || s.uniform.len() != s.uniform_sdf.len() {
+            return Err(NnError::Data(format!("shape {i}: points and SDF values differ in count")));
+        }
+        if s.near.is_empty() || s.uniform.is_empty() {
+            return Err(NnError::Data(format!("shape {i}: no near or no uniform points")));
+        }
+    }
+    Ok(())
+}
+
+fn tensor2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> {
+    Tensor::from_data(TensorData::new(v, [rows, cols]), device)
+}
+
+fn cosine(a: Tensor<2>, b: Tensor<2>) -> Tensor<2> {
+    let dot = (a.clone() * b.clone()).sum_dim(1);
+    let na = a.square().sum_dim(1).add_scalar(NORM_EPS).sqrt();
+    let nb = b.square().sum_dim(1).add_scalar(NORM_EPS).sqrt();
+    dot / (na * nb)
+}
+
+/// The batch of one step.
+struct Batch {
+    x: Tensor<2>,
+    /// Shape index of every point.
+    idx: Tensor<1, Int>,
+    /// Indices of the step's shapes.
+    shapes: Tensor<1, Int>,
+    gt: Tensor<2>,
+    normals: Tensor<2>,
+    off_mask: Tensor<2>,
+    n_surface: usize,
+    n_total: usize,
+}
+
+fn make_batch(
+    data: &[ShapeSamples],
+    chosen: &[usize],
+    cfg: &TrainConfig,
+    rng: &mut ChaCha8Rng,
+    device: &Device,
+) -> Batch {
+    let (s, m, u) = (cfg.surface_per_shape, cfg.near_per_shape, cfg.uniform_per_shape);
+    let b = chosen.len();
+    let total = b * (s + m + u);
+    let mut x = Vec::with_capacity(total * 3);
+    let mut idx = Vec::with_capacity(total);
+    let mut gt = Vec::with_capacity(total);
+    let mut normals = Vec::with_capacity(b * s * 3);
+    let mut off = Vec::with_capacity(total);
+    for &c in chosen {
+        let sh = &data[c];
+        for _ in 0..s {
+            let k = rng.random_range(0..sh.surface.len());
+            x.extend_from_slice(&sh.surface[k]);
+            normals.extend_from_slice(&sh.normals[k]);
+            idx.push(c as i64);
+            gt.push(0.0);
+            off.push(0.0);
+        }
+    }
+    for &c in chosen {
+        let sh = &data[c];
+        for _ in 0..m {
+            let k = rng.random_range(0..sh.near.len());
+            x.extend_from_slice(&sh.near[k]);
+            idx.push(c as i64);
+            gt.push(sh.near_sdf[k]);
+            off.push(0.0);
+        }
+    }
+    for &c in chosen {
+        let sh = &data[c];
+        for _ in 0..u {
+            let k = rng.random_range(0..sh.uniform.len());
+            x.extend_from_slice(&sh.uniform[k]);
+            idx.push(c as i64);
+            gt.push(sh.uniform_sdf[k]);
+            off.push(if sh.uniform_sdf[k].abs() > OFF_SURFACE_MARGIN { 1.0 } else { 0.0 });
+        }
+    }
+    let shapes: Vec<i64> = chosen.iter().map(|&c| c as i64).collect();
+    Batch {
+        x: tensor2(x, total, 3, device),
+        idx: Tensor::from_data(TensorData::new(idx, [total]), device),
+        shapes: Tensor::from_data(TensorData::new(shapes, [b]), device),
+        gt: tensor2(gt, total, 1, device),
+        normals: tensor2(normals, b * s, 3, device),
+        off_mask: tensor2(off, total, 1, device),
+        n_surface: b * s,
+        n_total: total,
+    }
+}
+
+/// The weighted loss terms of one batch: `(total, [terms])`.
+fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [Tensor<1>; 7]) {
+    let w = &cfg.weights;
+    let codes = model.latents.val();
+    let z = codes.clone().select(0, batch.idx.clone());
+    let eval = dif_eval(&model.template, &model.deform, batch.x.clone(), z.clone());
+    let ns = batch.n_surface;
+    let n = batch.n_total;
+    let gradient = match cfg.gradient {
+        GradientMethod::Tangent => eval.gradient.clone(),
+        GradientMethod::FiniteDifference { h } => {
+            let device = batch.x.device();
+            let mut shifted = Vec::with_capacity(6);
+            for j in 0..3 {
+                for sgn in [1.0f32, -1.0] {
+                    let mut e = [0.0f32; 3];
+                    e[j] = sgn * h;
+                    let off = Tensor::<1>::from_data(TensorData::new(e.to_vec(), [3]), &device)
+                        .unsqueeze::<2>();
+                    shifted.push(batch.x.clone() + off);
+                }
+            }
+            let zs = Tensor::cat(vec![z.clone(); 6], 0);
+            let v = dif_sdf(&model.template, &model.deform, Tensor::cat(shifted, 0), zs);
+            let parts: Vec<Tensor<2>> = (0..3)
+                .map(|j| {
+                    (v.clone().narrow(0, 2 * j * n, n) - v.clone().narrow(0, (2 * j + 1) * n, n))
+                        .div_scalar(2.0 * h)
+                })
+                .collect();
+            Tensor::cat(parts, 1)
+        }
+    };
+    let c = cfg.clamp;
+    let sdf = (eval.sdf.clone().clamp(-c, c) - batch.gt.clone().clamp(-c, c)).abs().mean();
+    let off = (eval.sdf.abs().mul_scalar(-OFF_SURFACE_SHARPNESS).exp() * batch.off_mask.clone())
+        .sum()
+        / (batch.off_mask.clone().sum().add_scalar(1.0));
+    let g_s = gradient.clone().narrow(0, 0, ns);
+    let normal = cosine(g_s, batch.normals.clone()).neg().add_scalar(1.0).mean();
+    let eik = gradient.square().sum_dim(1).add_scalar(NORM_EPS).sqrt().sub_scalar(1.0).abs().mean();
+    let tn = cosine(eval.template_gradient.narrow(0, 0, ns), batch.normals.clone())
+        .neg()
+        .add_scalar(1.0)
+        .mean();
+    // Rows of the Jacobian: component i's gradient is (jac[0][:, i], jac[1][:, i], jac[2][:, i]).
+    let smooth = eval.jacobian.square().sum_dim(0).add_scalar(NORM_EPS).sqrt().sum_dim(2).mean();
+    let lat = codes.select(0, batch.shapes.clone()).square().mean();
+    let terms = [
+        sdf.mul_scalar(w.sdf),
+        off.mul_scalar(w.off_surface),
+        normal.mul_scalar(w.normal),
+        eik.mul_scalar(w.eikonal),
+        lat.mul_scalar(w.latent),
+        tn.mul_scalar(w.template_normal),
+        smooth.mul_scalar(w.deform_smooth),
+    ];
+    let total = terms
+        .iter()
+        .cloned()
+        .reduce(|a, b| a + b)
+        .unwrap_or_else(|| Tensor::zeros([1], &batch.x.device()));
+    (total, terms)
+}
+
+/// A fresh model for `n_shapes` training shapes.
+pub fn init_model(cfg: &ModelConfig, n_shapes: usize, seed: u64, device: &Device) -> DifModel {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let template = TemplateNet::new(&cfg.template, &mut rng, device);
+    let deform = DeformNet::new(&cfg.deform, cfg.latent_dim, &mut rng, device);
+    let codes: Vec<f32> =
+        (0..n_shapes * cfg.latent_dim).map(|_| gaussian(&mut rng, LATENT_INIT_STD)).collect();
+    let latents = Param::from_tensor(tensor2(codes, n_shapes, cfg.latent_dim, device));
+    DifModel { template, deform, latents }
+}
+
+/// A normal sample of standard deviation `sigma` (Box-Muller).
+pub(crate) fn gaussian(rng: &mut ChaCha8Rng, sigma: f32) -> f32 {
+    let u1: f32 = rng.random_range(f32::EPSILON..1.0);
+    let u2: f32 = rng.random_range(0.0f32..1.0);
+    sigma * (-2.0 * u1.ln()).sqrt() * (std::f32::consts::TAU * u2).cos()
+}
+
+/// Trains the DIF-Decoder on `data`: returns the model and the loss curve.
+pub fn train_decoder(
+    model_cfg: &ModelConfig,
+    data: &[ShapeSamples],
+    cfg: &TrainConfig,
+    device: &Device,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(DifModel, Vec<LossPoint>)> {
+    validate(data)?;
+    let mut model = init_model(model_cfg, data.len(), cfg.seed, device);
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0001);
+    let mut order: Vec<usize> = Vec::new();
+    let mut curve = Vec::new();
+    let b = cfg.shapes_per_step.clamp(1, data.len());
+    for step in 0..cfg.steps {
+        // Epochs over a fresh permutation of the shapes.
+        if order.len() < b {
+            let mut perm: Vec<usize> = (0..data.len()).collect();
+            perm.shuffle(&mut rng);
+            order.extend(perm);
+        }
+        let chosen: Vec<usize> = order.drain(..b).collect();
+        let batch = make_batch(data, &chosen, cfg, &mut rng, device);
+        let (total, terms) = dif_loss(&model, &batch, cfg);
+        let loss = values(total.clone())?.first().copied().unwrap_or(f32::NAN);
+        if !loss.is_finite() {
+            return Err(NnError::Diverged { step, loss });
+        }
+        if step % cfg.log_every.max(1) == 0 || step + 1 == cfg.steps {
+            let mut t = [0.0f32; 7];
+            for (o, term) in t.iter_mut().zip(terms.iter()) {
+                *o = values(term.clone())?.first().copied().unwrap_or(f32::NAN);
+            }
+            curve.push(LossPoint { step, total: loss, terms: t });
+        }
+        let grads = GradientsParams::from_grads(total.backward(), &model);
+        model = optim.step(cfg.lr_at(cfg.lr, step, cfg.steps), model, grads);
+        progress(Progress::Decoder { step: step + 1, steps: cfg.steps, loss });
+    }
+    Ok((model, curve))
+}
+
+/// The float form of a trained model's networks.
+pub fn dif_weights(model: &DifModel, cfg: &ModelConfig) -> Result<DifWeights> {
+    Ok(DifWeights {
+        latent_dim: cfg.latent_dim,
+        template: FloatMlp {
+            layers: model.template.mlp.to_folded()?,
+            activation: cfg.template.mlp.activation(),
+        },
+        deform: FloatMlp {
+            layers: model.deform.mlp.to_folded()?,
+            activation: cfg.deform.mlp.activation(),
+        },
+    })
+}
+
+/// The codes of a trained model, one row per training shape.
+pub fn trained_codes(model: &DifModel) -> Result<Vec<Vec<f32>>> {
+    let [_, l] = model.latents.val().dims();
+    Ok(values(model.latents.val())?.chunks(l.max(1)).map(<[f32]>::to_vec).collect())
+}
+
+/// A unit vector from azimuth and elevation (radians), z up.
+fn direction(azimuth: f32, elevation: f32) -> [f32; 3] {
+    [elevation.cos() * azimuth.cos(), elevation.cos() * azimuth.sin(), elevation.sin()]
+}
+
+/// Cells per unit length of the point z-buffer of [`simulate_partial_view`].
+const ZBUFFER_CELLS: f32 = 48.0;
+/// Depth tolerance of the point z-buffer (shape-space units).
+const ZBUFFER_DEPTH_TOL: f32 = 0.02;
+
+/// The points of a shape's surface samples seen from direction `view` (unit, from the object
+/// toward the camera): the normal faces the camera, and no nearer point covers the same cell of
+/// an orthographic z-buffer. A stand-in for rendered views where none are available.
+pub fn simulate_partial_view(
+    surface: &[[f32; 3]],
+    normals: &[[f32; 3]],
+    view: [f32; 3],
+) -> Vec<[f32; 3]> {
+    // An orthonormal frame (u, v, view).
+    let helper = if view[2].abs() < 0.9 { [0.0, 0.0, 1.0] } else { [1.0, 0.0, 0.0] };
+    let cross = |a: [f32; 3], b: [f32; 3]| {
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    };
+    let dot = |a: [f32; 3], b: [f32; 3]| a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    let mut u = cross(helper, view);
+    let nu = dot(u, u).sqrt();
+    u.iter_mut().for_each(|c| *c /= nu);
+    let v = cross(view, u);
+    let cells = ZBUFFER_CELLS as usize;
+    let cell = |p: [f32; 3]| {
+        let a = ((dot(p, u) + 0.5) * ZBUFFER_CELLS).clamp(0.0, ZBUFFER_CELLS - 1.0) as usize;
+        let b = ((dot(p, v) + 0.5) * ZBUFFER_CELLS).clamp(0.0, ZBUFFER_CELLS - 1.0) as usize;
+        b * cells + a
+    };
+    // Depth toward the camera: larger dot(p, view) is nearer.
+    let mut nearest = vec![f32::NEG_INFINITY; cells * cells];
+    for p in surface {
+        let c = cell(*p);
+        nearest[c] = nearest[c].max(dot(*p, view));
+    }
+    surface
+        .iter()
+        .zip(normals)
+        .filter(|(p, n)| {
+            dot(**n, view) > 0.0 && dot(**p, view) >= nearest[cell(**p)] - ZBUFFER_DEPTH_TOL
+        })
+        .map(|(p, _)| *p)
+        .collect()
+}
+
+/// REFERENCE's augmentation of a partial cloud (jitter, small rotation, translation).
+pub fn augment(cloud: &mut [[f32; 3]], rng: &mut ChaCha8Rng) {
+    let gauss =
+        |rng: &mut ChaCha8Rng, sigma: f32, clip: f32| gaussian(rng, sigma).clamp(-clip, clip);
+    let deg = std::f32::consts::PI / 180.0;
+    let ax = rng.random_range(-7.5f32..=7.5) * deg;
+    let ay = rng.random_range(-7.5f32..=7.5) * deg;
+    let az = gauss(rng, 30.0, 22.5) * deg;
+    let (sx, cx, sy, cy, sz, cz) = (ax.sin(), ax.cos(), ay.sin(), ay.cos(), az.sin(), az.cos());
+    let t = [gauss(rng, 0.01, 0.05), gauss(rng, 0.01, 0.05), gauss(rng, 0.01, 0.05)];
+    for p in cloud.iter_mut() {
+        // R = Rz Ry Rx.
+        let [x, y, z] = *p;
+        let (y1, z1) = (cx * y - sx * z, sx * y + cx * z);
+        let (x2, z2) = (cy * x + sy * z1, -sy * x + cy * z1);
+        let (x3, y3) = (cz * x2 - sz * y1, sz * x2 + cz * y1);
+        *p = [
+            x3 + t[0] + gauss(rng, 0.001, 0.005),
+            y3 + t[1] + gauss(rng, 0.001, 0.005),
+            z2 + t[2] + gauss(rng, 0.001, 0.005),
+        ];
+    }
+}
+
+/// A random partial view of shape `s` (REFERENCE's camera ranges), augmented, `n` points.
+pub fn random_view(
+    s: &ShapeSamples,
+    n: usize,
+    augmented: bool,
+    rng: &mut ChaCha8Rng,
+) -> Vec<[f32; 3]> {
+    let deg = std::f32::consts::PI / 180.0;
+    for _ in 0..8 {
+        let view =
+            direction(rng.random_range(0.0f32..360.0) * deg, rng.random_range(5.0f32..55.0) * deg);
+        let pts = simulate_partial_view(&s.surface, &s.normals, view);
+        if pts.len() >= 16 {
+            let mut pts = subsample(&pts, n, rng.random_range(0..u64::MAX));
+            if augmented {
+                augment(&mut pts, rng);
+            }
+            return pts;
+        }
+    }
+    subsample(&s.surface, n, 0)
+}
+
+/// Trains the Shape Encoder to regress `codes` from partial views of `data`.
+pub fn train_encoder(
+    enc_cfg: &EncoderConfig,
+    data: &[ShapeSamples],
+    codes: &[Vec<f32>],
+    cfg: &TrainConfig,
+    device: &Device,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<(ShapeEncoder, Vec<LossPoint>)> {
+    validate(data)?;
+    let l = codes.first().map_or(0, Vec::len);
+    if codes.len() != data.len() || l == 0 {
+        return Err(NnError::Data(format!("{} codes for {} shapes", codes.len(), data.len())));
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0002);
+    let mut enc = ShapeEncoder::new(enc_cfg, l, &mut rng, device);
+    let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
+    let p = enc_cfg.n_points;
+    let b = cfg.encoder_batch.max(1);
+    let mut curve = Vec::new();
+    for step in 0..cfg.encoder_steps {
+        let mut pts = Vec::with_capacity(b * p * 3);
+        let mut target = Vec::with_capacity(b * l);
+        for _ in 0..b {
+            let i = rng.random_range(0..data.len());
+            for q in random_view(&data[i], p, true, &mut rng) {
+                pts.extend_from_slice(&q);
+            }
+            target.extend_from_slice(&codes[i]);
+        }
+        let clouds = Tensor::<3>::from_data(TensorData::new(pts, [b, p, 3]), device);
+        let target = tensor2(target, b, l, device);
+        let loss = (enc.forward(clouds) - target).abs().mean().mul_scalar(100.0);
+        let lv = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
+        if !lv.is_finite() {
+            return Err(NnError::Diverged { step, loss: lv });
+        }
+        if step % cfg.log_every.max(1) == 0 || step + 1 == cfg.encoder_steps {
+            curve.push(LossPoint { step, total: lv, terms: [lv, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] });
+        }
+        let grads = GradientsParams::from_grads(loss.backward(), &enc);
+        enc = optim.step(cfg.lr_at(cfg.encoder_lr, step, cfg.encoder_steps), enc, grads);
+        progress(Progress::Encoder { step: step + 1, steps: cfg.encoder_steps, loss: lv });
+    }
+    Ok((enc, curve))
+}
+
+/// Trains a whole category model (DIF-Decoder, then encoder when `encoder_steps > 0`).
+pub fn train_model(
+    category: &str,
+    model_cfg: &ModelConfig,
+    data: &[ShapeSamples],
+    cfg: &TrainConfig,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<ShapeModel> {
+    let device = Device::flex().autodiff();
+    let t0 = Instant::now();
+    let (model, decoder_curve) = train_decoder(model_cfg, data, cfg, &device, progress)?;
+    let decoder_seconds = t0.elapsed().as_secs_f64();
+    let dif = dif_weights(&model, model_cfg)?;
+    let latents = trained_codes(&model)?;
+    let t1 = Instant::now();
+    let mut config = model_cfg.clone();
+    config.category = category.to_string();
+    config.train = Some(cfg.clone());
+    let (encoder, encoder_curve, encoder_l1) = if cfg.encoder_steps > 0 {
+        let enc_cfg = model_cfg.encoder.clone().unwrap_or_default();
+        let (enc, curve) = train_encoder(&enc_cfg, data, &latents, cfg, &device, progress)?;
+        let weights = enc.to_weights(enc_cfg.n_points)?;
+        // Mean L1 on fresh, unaugmented views (one per shape).
+        let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0003);
+        let mut err = 0.0;
+        let mut count = 0usize;
+        for (s, z) in data.iter().zip(&latents) {
+            let code = weights.encode(&random_view(s, enc_cfg.n_points, false, &mut rng))?;
+            err += code.iter().zip(z).map(|(a, b)| (a - b).abs()).sum::<f32>();
+            count += z.len();
+        }
+        config.encoder = Some(enc_cfg);
+        (Some(weights), curve, err / count.max(1) as f32)
+    } else {
+        config.encoder = None;
+        (None, Vec::new(), 0.0)
+    };
+    config.report = Some(TrainReport {
+        n_shapes: data.len(),
+        decoder_curve,
+        encoder_curve,
+        decoder_seconds,
+        encoder_seconds: t1.elapsed().as_secs_f64(),
+        encoder_l1,
+        command: String::new(),
+    });
+    Ok(ShapeModel { config, dif, latents, encoder })
+}
+
+/// The default model configuration: 64-wide SIREN nets, 32-d codes, the default encoder.
+pub fn default_model_config(category: &str) -> ModelConfig {
+    ModelConfig {
+        latent_dim: 32,
+        template: TemplateNetConfig::default(),
+        deform: DeformNetConfig::default(),
+        encoder: Some(EncoderConfig::default()),
+        category: category.to_string(),
+        train: None,
+        report: None,
+    }
+}
+
+/// A toy category with exact SDFs (spheres and vertical capsules of varying size), so that
+/// training is testable without the shape generators.
+#[cfg(test)]
+pub(crate) mod toy {
+    use super::*;
+
+    /// A sphere (half_length 0) or a capsule along z.
+    #[derive(Debug, Clone, Copy)]
+    pub struct Capsule {
+        pub radius: f32,
+        pub half_length: f32,
+    }
+
+    impl Capsule {
+        pub fn sdf(&self, p: [f32; 3]) -> (f32, [f32; 3]) {
+            let cz = p[2].clamp(-self.half_length, self.half_length);
+            let d = [p[0], p[1], p[2] - cz];
+            let n = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt().max(1e-9);
+            (n - self.radius, [d[0] / n, d[1] / n, d[2] / n])
+        }
+    }
+
+    pub fn shapes(n: usize) -> Vec<Capsule> {
+        (0..n)
+            .map(|i| {
+                let t = i as f32 / n.max(2).saturating_sub(1).max(1) as f32;
+                Capsule { radius: 0.15 + 0.1 * t, half_length: 0.2 * (1.0 - t) }
+            })
+            .collect()
+    }
+
+    pub fn samples(c: &Capsule, n: usize, seed: u64) -> ShapeSamples {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let mut s = ShapeSamples::default();
+        let box_pt = |rng: &mut ChaCha8Rng| {
+            [
+                rng.random_range(-0.5f32..0.5),
+                rng.random_range(-0.5f32..0.5),
+                rng.random_range(-0.5f32..0.5),
+            ]
+        };
+        while s.surface.len() < n {
+            let p = box_pt(&mut rng);
+            let (d, g) = c.sdf(p);
+            let q = [p[0] - d * g[0], p[1] - d * g[1], p[2] - d * g[2]];
+            s.surface.push(q);
+            s.normals.push(g);
+        }
+        for k in 0..n {
+            let q = s.surface[k];
+            let sigma = if k % 2 == 0 { 0.005 } else { 0.05 };
+            let p = [
+                q[0] + gaussian(&mut rng, sigma),
+                q[1] + gaussian(&mut rng, sigma),
+                q[2] + gaussian(&mut rng, sigma),
+            ];
+            s.near_sdf.push(c.sdf(p).0);
+            s.near.push(p);
+            let u = box_pt(&mut rng);
+            s.uniform_sdf.push(c.sdf(u).0);
+            s.uniform.push(u);
+        }
+        s
+    }
+
+    pub fn data(n_shapes: usize, n: usize) -> Vec<ShapeSamples> {
+        shapes(n_shapes).iter().enumerate().map(|(i, c)| samples(c, n, i as u64)).collect()
+    }
+
+    /// A small model configuration for tests.
+    pub fn small_config() -> ModelConfig {
+        let mut cfg = default_model_config("toy");
+        cfg.latent_dim = 8;
+        cfg.template.mlp = crate::nn::MlpConfig::siren(32, 2);
+        cfg.deform.mlp = crate::nn::MlpConfig::siren(32, 2);
+        cfg.encoder = Some(EncoderConfig {
+            point: vec![16, 32],
+            head: vec![32],
+            n_points: 64,
+            ..EncoderConfig::default()
+        });
+        cfg
+    }
+
+    pub fn small_train(steps: usize, seed: u64) -> TrainConfig {
+        TrainConfig {
+            seed,
+            steps,
+            shapes_per_step: 3,
+            surface_per_shape: 64,
+            near_per_shape: 32,
+            uniform_per_shape: 32,
+            lr: 1e-3,
+            encoder_steps: 0,
+            encoder_batch: 4,
+            log_every: 1,
+            ..TrainConfig::default()
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::toy::*;
+    use super::*;
+    use crate::nn::fit::{FitConfig, FitTarget, FrozenDecoder};
+    use transgrasp_onboard::sdf::{Sdf, Vec3};
+
+    /// The float decoder and the burn model agree to this (f32, different summation order).
+    const MAX_FLOAT_VS_BURN: f32 = 1e-4;
+    /// Analytic-vs-finite-difference gradient tolerance of the float decoder.
+    const MAX_DECODER_GRADIENT_ERROR: f32 = 2e-2;
+    const FD_STEP: f32 = 1e-3;
+
+    fn mean(v: &[f32]) -> f32 {
+        v.iter().sum::<f32>() / v.len() as f32
+    }
+
+    #[test]
+    fn a_few_training_steps_lower_the_loss() {
+        let data = data(4, 512);
+        let (_, curve) = train_decoder(
+            &small_config(),
+            &data,
+            &small_train(60, 1),
+            &Device::flex().autodiff(),
+            &mut |_| {},
+        )
+        .unwrap();
+        let totals: Vec<f32> = curve.iter().map(|p| p.total).collect();
+        let (first, last) = (mean(&totals[..5]), mean(&totals[totals.len() - 5..]));
+        assert!(last < 0.7 * first, "loss went from {first} to {last}");
+    }
+
+    #[test]
+    fn training_is_deterministic_for_a_seed() {
+        let data = data(3, 256);
+        let run = |seed| {
+            let (m, curve) = train_decoder(
+                &small_config(),
+                &data,
+                &small_train(4, seed),
+                &Device::flex().autodiff(),
+                &mut |_| {},
+            )
+            .unwrap();
+            (dif_weights(&m, &small_config()).unwrap(), trained_codes(&m).unwrap(), curve)
+        };
+        let (a, b) = (run(5), run(5));
+        assert_eq!(a.0, b.0);
+        assert_eq!(a.1, b.1);
+        assert_eq!(a.2, b.2);
+        let c = run(6);
+        assert_ne!(a.1, c.1, "another seed gives other codes");
+    }
+
+    #[test]
+    fn float_decoder_matches_burn_and_finite_differences() {
+        let cfg = small_config();
+        let data = data(3, 256);
+        let device = Device::flex().autodiff();
+        let (model, _) =
+            train_decoder(&cfg, &data, &small_train(3, 2), &device, &mut |_| {}).unwrap();
+        let dif = dif_weights(&model, &cfg).unwrap();
+        let codes = trained_codes(&model).unwrap();
+        let dec = dif.decoder(&codes[1]).unwrap();
+        let pts: Vec<[f32; 3]> = data[0].uniform[..40].to_vec();
+        let n = pts.len();
+        let x = tensor2(pts.iter().flatten().copied().collect(), n, 3, &device);
+        let z = tensor2(codes[1].repeat(n), n, cfg.latent_dim, &device);
+        let eval = dif_eval(&model.template, &model.deform, x, z);
+        let sdf = values(eval.sdf).unwrap();
+        let grad = values(eval.gradient).unwrap();
+        let (fs, fg) = dec.sdf_gradient_many(&pts);
+        for p in 0..n {
+            assert!((sdf[p] - fs[p]).abs() < MAX_FLOAT_VS_BURN, "sdf {} vs {}", sdf[p], fs[p]);
+            for j in 0..3 {
+                assert!((grad[3 * p + j] - fg[p][j]).abs() < MAX_FLOAT_VS_BURN * 10.0, "gradient");
+            }
+            // Finite differences of the float decoder itself.
+            let v = Vec3::new(pts[p][0], pts[p][1], pts[p][2]);
+            let (d, g) = dec.distance_gradient(&v);
+            assert!((d - fs[p]).abs() < MAX_FLOAT_VS_BURN);
+            for j in 0..3 {
+                let mut e = Vec3::zeros();
+                e[j] = FD_STEP;
+                let fd = (dec.distance(&(v + e)) - dec.distance(&(v - e))) / (2.0 * FD_STEP);
+                assert!(
+                    (fd - g[j]).abs() < MAX_DECODER_GRADIENT_ERROR * 1f32.max(fd.abs()),
+                    "axis {j}: {fd} vs {}",
+                    g[j]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn model_files_round_trip() {
+        let cfg = small_config();
+        let data = data(3, 256);
+        let tc = TrainConfig { encoder_steps: 3, ..small_train(3, 4) };
+        let model = train_model("toy", &cfg, &data, &tc, &mut |_| {}).unwrap();
+        let dir =
+            std::env::temp_dir().join(format!("transgrasp-nn-roundtrip-{}", std::process::id()));
+        model.save(&dir).unwrap();
+        let back = ShapeModel::load(&dir, "toy").unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        assert_eq!(back, model);
+        let missing = ShapeModel::load(&dir, "toy");
+        assert!(matches!(missing, Err(NnError::Io { .. })));
+    }
+
+    #[test]
+    fn latent_fitting_recovers_a_training_shape_better_than_the_mean_code() {
+        let cfg = small_config();
+        let data = data(4, 512);
+        let model = train_model("toy", &cfg, &data, &small_train(150, 3), &mut |_| {}).unwrap();
+        let frozen = FrozenDecoder::new(&model);
+        let target = &data[3];
+        let err = |z: &[f32]| {
+            let dec = model.dif.decoder(z).unwrap();
+            mean(&dec.sdf_many(&target.surface).iter().map(|v| v.abs()).collect::<Vec<_>>())
+        };
+        let fit_cfg =
+            FitConfig { steps: 100, lr: 1e-2, points_per_step: 512, ..FitConfig::default() };
+        let (z, _) = frozen.fit(FitTarget::Dense(target), &fit_cfg).unwrap();
+        let mean_code: Vec<f32> = (0..cfg.latent_dim)
+            .map(|i| mean(&model.latents.iter().map(|z| z[i]).collect::<Vec<_>>()))
+            .collect();
+        assert!(err(&z) < err(&mean_code), "fitted {} vs mean code {}", err(&z), err(&mean_code));
+        let empty: [[f32; 3]; 0] = [];
+        assert!(frozen.fit(FitTarget::Surface(&empty), &fit_cfg).is_err());
+    }
+
+    #[test]
+    fn simulated_views_see_one_side() {
+        let c = Capsule { radius: 0.25, half_length: 0.0 };
+        let s = samples(&c, 2000, 9);
+        let view = simulate_partial_view(&s.surface, &s.normals, [1.0, 0.0, 0.0]);
+        assert!(!view.is_empty() && view.len() < s.surface.len() * 6 / 10);
+        assert!(view.iter().all(|p| p[0] > -0.05), "a point of the far side is visible");
+    }
+}
