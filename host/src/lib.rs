@@ -1,6 +1,9 @@
 #![doc = include_str!("../README.md")]
 
 pub mod cli;
+pub mod cloud;
 pub mod mesh;
 pub mod nn;
+pub mod render;
 pub mod samples;
+pub mod shapes;
