@@ -16,6 +16,7 @@
 #[cfg(any(feature = "std", test))]
 extern crate std;
 
+pub mod driver;
 pub mod grasp;
 pub mod gripper_points;
 pub mod quant;
