@@ -1,0 +1,1112 @@
+//! Grasp pose refinement (the paper's Sec. 3.3) and selection, generic over [`Sdf`], so the
+//! same code runs on the host's float decoder, the onboard quantized decoder and analytic shapes.
+//!
+//! # Parameters and losses
+//! Per grasp, offsets `dp1, dp2` (3 each), `dd` (1) and `dv` (3) start at zero and are refined
+//! jointly by Adam. With `p1 = p1_0 + dp1` etc. and `n = grad sdf / |grad sdf|` the outward
+//! normal:
+//!
+//! - `L_anti = 2 - n1 . unit(p1 - p2) - n2 . unit(p2 - p1)`. **Sign:** the paper's Eq. (2) asks
+//!   `cos<p2 - p1, n1> = 1`, which holds for the *inward* normal; with the outward normal of the
+//!   SDF (negative inside) a perfect antipodal grasp has `n1 = unit(p1 - p2)` and
+//!   `n2 = unit(p2 - p1)`, so `L_anti = 0` exactly there, and `L_anti = 4` at the worst.
+//!   (The paper's Eq. (3) taken literally with outward normals would be *minimised* by pushing
+//!   the normals inwards: the reference implementation uses the form above.)
+//! - `L_touch = |sdf(p1)| + |sdf(p2)|`.
+//! - `L_collision = mean_k max(0, -sdf(q_k))` (the paper's Eq. (5); the sum, as in the
+//!   reference, is an option: [`CollisionReduction`]) over the gripper's surface points `q_k`, posed by
+//!   Algorithm 2 from the current `g`, with the fingers opened to the *initial* width plus
+//!   [`RefineConfig::opening_margin`] (held fixed while refining). The points are sampled once per
+//!   grasp from [`RefineConfig::seed`] by default ([`PointSchedule::Fixed`]: the loss is then one
+//!   deterministic function, so the best evaluated state is chosen on a consistent scale);
+//!   [`PointSchedule::ResampleEveryStep`] reproduces the reference's resampling.
+//! - `L_reg = |dp1| + |dp2| + |dd| + |dv|` (Euclidean norms), or the squared norms as an option
+//!   ([`RegNorm`]): with the paper's weights the Euclidean regulariser's constant pull (200 per
+//!   unit offset) outweighs `L_touch` (20) and the mean `L_collision` (at most 10), so only
+//!   `L_anti` can move a grasp; the tests show it.
+//! - `L = 100 L_anti + 10 L_collision + 20 L_touch + 200 L_reg` ([`LossWeights::PAPER`]).
+//!
+//! # Gradients
+//! All analytic, by hand. `L_collision` is differentiated through Algorithm 2 (the posed points
+//! depend on `p1, p2, d, v` through `R` and `t`). `L_anti` depends on the normals, whose exact
+//! derivative needs the SDF's Hessian: [`NormalDerivative::FiniteDifferenceHessian`] computes it
+//! by central differences of the gradient (6 extra gradient evaluations per grasp point);
+//! [`NormalDerivative::ConstantNormal`] treats `n` as constant (the cheaper approximation).
+//! A test checks the analytic gradient against finite differences of the total loss.
+//!
+//! # Selection and the best state
+//! Each grasp's loss is evaluated at the initial state and after every Adam step (the state
+//! after the last step is evaluated once more, without a gradient), and the grasp keeps its
+//! lowest-total *evaluated* state: the returned offsets are always the ones whose losses are
+//! reported (the reference keeps the state one step past the loss it evaluated). [`select_grasp`]
+//! then picks, among grasps with `L_collision = 0`, the smallest `100 L_anti + 20 L_touch`, or,
+//! if none is collision-free, the smallest total.
+//!
+//! # Capacity, allocation, panics
+//! At most [`MAX_GRASPS_PER_BATCH`] grasps per call and [`MAX_GRIPPER_POINTS`] gripper points;
+//! results go into a caller-provided slice. Per grasp, one block of at most
+//! [`MAX_QUERY_POINTS`] points is evaluated with [`Sdf::distance_gradient_batch`] per step. No
+//! allocation, no panic on any input: a non-finite grasp or field value marks the grasp
+//! invalid ([`GraspStatus`]) instead of propagating NaN.
+
+use core::fmt;
+
+use transgrasp_protocol::gripper::{GripperError, GripperGeometry};
+
+use crate::grasp::{Algorithm2, GraspPoints, GraspPose, Mat3};
+use crate::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts, SampleError};
+use crate::sdf::{Sdf, Vec3};
+
+/// Largest batch [`refine_batch`] accepts.
+pub const MAX_GRASPS_PER_BATCH: usize = 256;
+
+/// Number of refined parameters per grasp: `dp1` (3), `dp2` (3), `dd` (1), `dv` (3).
+pub const PARAMS: usize = 10;
+
+/// Points evaluated per grasp and step: `p1`, `p2`, 12 finite-difference probes, gripper points.
+pub const MAX_QUERY_POINTS: usize = 2 + 12 + MAX_GRIPPER_POINTS;
+
+/// Smallest gradient norm at a grasp point for which the normal is defined.
+const MIN_GRADIENT_NORM: f32 = 1e-8;
+
+/// Weights of the four losses.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossWeights {
+    /// Weight of `L_anti` (paper: 100).
+    pub anti: f32,
+    /// Weight of `L_collision` (paper: 10).
+    pub collision: f32,
+    /// Weight of `L_touch` (paper: 20).
+    pub touch: f32,
+    /// Weight of `L_reg` (paper: 200).
+    pub reg: f32,
+}
+
+impl LossWeights {
+    /// The paper's weights: 100 / 10 / 20 / 200.
+    pub const PAPER: LossWeights =
+        LossWeights { anti: 100.0, collision: 10.0, touch: 20.0, reg: 200.0 };
+}
+
+/// How the derivative of the normal in `L_anti` is obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NormalDerivative {
+    /// The exact chain rule with the SDF's Hessian from central differences of the gradient
+    /// (step [`RefineConfig::hessian_step`]): 12 extra gradient evaluations per grasp and step.
+    FiniteDifferenceHessian,
+    /// Treat the normals as constants: only the direction `unit(p1 - p2)` carries the gradient.
+    ConstantNormal,
+}
+
+/// The norm of the offsets in `L_reg`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RegNorm {
+    /// `|dp1| + |dp2| + |dd| + |dv|` (Euclidean norms): the paper's Eq. (6) and the reference.
+    /// Its gradient has magnitude `w_reg` (200) per offset at any distance from the start,
+    /// more than `L_touch` (20) or a mean `L_collision` (at most 10) can pull against: with the
+    /// paper's weights only `L_anti` moves a grasp.
+    Euclidean,
+    /// `|dp1|^2 + |dp2|^2 + dd^2 + |dv|^2`: a regulariser whose pull vanishes near the start,
+    /// so `L_touch` and `L_collision` can move the grasp (an alternative to measure).
+    Squared,
+}
+
+/// How `L_collision` aggregates the gripper points' penetrations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CollisionReduction {
+    /// The mean over the points: the paper's Eq. (5).
+    Mean,
+    /// The sum over the points: the reference implementation (REFERENCE.md); `N` times the
+    /// mean, so `L_collision` can outweigh the other terms.
+    Sum,
+}
+
+/// When the gripper's surface points are sampled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PointSchedule {
+    /// Once per grasp (from [`RefineConfig::seed`], the same for every grasp of the batch).
+    Fixed,
+    /// Anew at every step (seed mixed with the step index), as in the reference.
+    ResampleEveryStep,
+}
+
+/// Everything refinement can be told.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefineConfig {
+    /// Loss weights.
+    pub weights: LossWeights,
+    /// Adam learning rate (paper: 1e-3).
+    pub learning_rate: f32,
+    /// Adam steps (paper: 10).
+    pub steps: u32,
+    /// Adam first-moment decay.
+    pub beta1: f32,
+    /// Adam second-moment decay.
+    pub beta2: f32,
+    /// Adam denominator epsilon.
+    pub epsilon: f32,
+    /// Normal derivative option of `L_anti`.
+    pub normal_derivative: NormalDerivative,
+    /// Norm of the offsets in `L_reg`.
+    pub reg_norm: RegNorm,
+    /// Aggregation of `L_collision` over the gripper points.
+    pub collision_reduction: CollisionReduction,
+    /// Step of the central finite differences of the Hessian (units of the frame).
+    pub hessian_step: f32,
+    /// Finger opening of the collision points: initial grasp width + this margin (clamped to
+    /// the stroke).
+    pub opening_margin: f32,
+    /// Gripper points on the palm and on each finger.
+    pub point_counts: PointCounts,
+    /// When the gripper points are sampled.
+    pub point_schedule: PointSchedule,
+    /// Seed of the gripper point sampling.
+    pub seed: u64,
+}
+
+impl Default for RefineConfig {
+    /// The paper's settings, the exact (finite-difference Hessian) normal derivative, fixed
+    /// points, a 1 cm opening margin and a 0.1 mm Hessian step (object frame in metres).
+    fn default() -> Self {
+        RefineConfig {
+            weights: LossWeights::PAPER,
+            learning_rate: 1e-3,
+            steps: 10,
+            beta1: 0.9,
+            beta2: 0.999,
+            epsilon: 1e-8,
+            normal_derivative: NormalDerivative::FiniteDifferenceHessian,
+            reg_norm: RegNorm::Euclidean,
+            collision_reduction: CollisionReduction::Mean,
+            hessian_step: 1e-4,
+            opening_margin: 0.01,
+            point_counts: PointCounts::PAPER,
+            point_schedule: PointSchedule::Fixed,
+            seed: 0,
+        }
+    }
+}
+
+/// The four losses and their weighted total, for one grasp state.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LossTerms {
+    /// `L_anti` (0 for a perfect antipodal grasp, at most 4).
+    pub anti: f32,
+    /// `L_touch` (units of the frame).
+    pub touch: f32,
+    /// `L_collision` (mean penetration of the gripper points, units of the frame).
+    pub collision: f32,
+    /// `L_reg` (units of the frame).
+    pub reg: f32,
+    /// The weighted total.
+    pub total: f32,
+}
+
+impl LossTerms {
+    /// `w_anti L_anti + w_touch L_touch`: the selection score of collision-free grasps.
+    pub fn grasp_quality(&self, w: &LossWeights) -> f32 {
+        w.anti * self.anti + w.touch * self.touch
+    }
+}
+
+/// Why a grasp could not be refined.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[non_exhaustive]
+pub enum InvalidReason {
+    /// The input grasp has a non-finite number.
+    NonFiniteGrasp,
+    /// Algorithm 2 failed (coincident points or approach parallel to the closing line).
+    Degenerate,
+    /// The field returned a non-finite distance or gradient.
+    NonFiniteField,
+    /// The field's gradient vanished at a grasp point: no normal.
+    ZeroGradient,
+}
+
+impl fmt::Display for InvalidReason {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            InvalidReason::NonFiniteGrasp => write!(f, "the grasp has a non-finite number"),
+            InvalidReason::Degenerate => {
+                write!(f, "the grasp is degenerate (coincident points or approach along p2 - p1)")
+            }
+            InvalidReason::NonFiniteField => write!(f, "the field returned a non-finite value"),
+            InvalidReason::ZeroGradient => {
+                write!(f, "the field's gradient vanished at a grasp point")
+            }
+        }
+    }
+}
+
+/// Outcome of one grasp's refinement.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GraspStatus {
+    /// The grasp was refined (possibly stopping early at a non-finite state, keeping the best
+    /// state evaluated before it).
+    Refined,
+    /// The initial grasp could not be evaluated; the output echoes the input.
+    Invalid(InvalidReason),
+}
+
+/// One refined grasp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RefinedGrasp {
+    /// The best evaluated state.
+    pub grasp: GraspPoints,
+    /// Its pose by Algorithm 2 (`None` when invalid).
+    pub pose: Option<GraspPose>,
+    /// Its losses.
+    pub loss: LossTerms,
+    /// The losses of the input grasp.
+    pub initial_loss: LossTerms,
+    /// Index of the evaluated state kept (0 = the input, `steps` = after the last step).
+    pub best_step: u32,
+    /// Refined or invalid.
+    pub status: GraspStatus,
+}
+
+impl Default for RefinedGrasp {
+    fn default() -> Self {
+        RefinedGrasp {
+            grasp: GraspPoints {
+                p1: Vec3::zeros(),
+                p2: Vec3::zeros(),
+                depth: 0.0,
+                approach: Vec3::z(),
+            },
+            pose: None,
+            loss: LossTerms::default(),
+            initial_loss: LossTerms::default(),
+            best_step: 0,
+            status: GraspStatus::Invalid(InvalidReason::NonFiniteGrasp),
+        }
+    }
+}
+
+impl RefinedGrasp {
+    /// True when refined.
+    pub fn is_valid(&self) -> bool {
+        self.status == GraspStatus::Refined
+    }
+}
+
+/// Why a whole batch was refused.
+#[derive(Debug, Clone, Copy, PartialEq)]
+#[non_exhaustive]
+pub enum RefineError {
+    /// More grasps than [`MAX_GRASPS_PER_BATCH`].
+    BatchTooLarge {
+        /// Grasps given.
+        len: usize,
+    },
+    /// The output slice is shorter than the input.
+    OutputTooSmall {
+        /// Grasps given.
+        needed: usize,
+        /// Output slots.
+        got: usize,
+    },
+    /// A configuration value is unusable (named).
+    InvalidConfig(&'static str),
+    /// The gripper geometry is invalid.
+    Gripper(GripperError),
+    /// Gripper point sampling failed (too many points for [`MAX_GRIPPER_POINTS`]).
+    Points(SampleError),
+}
+
+impl fmt::Display for RefineError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            RefineError::BatchTooLarge { len } => {
+                write!(f, "{len} grasps given, at most {MAX_GRASPS_PER_BATCH} per batch")
+            }
+            RefineError::OutputTooSmall { needed, got } => {
+                write!(f, "{needed} grasps but only {got} output slots")
+            }
+            RefineError::InvalidConfig(what) => write!(f, "invalid refinement config: {what}"),
+            RefineError::Gripper(e) => write!(f, "invalid gripper: {e}"),
+            RefineError::Points(e) => write!(f, "gripper points: {e}"),
+        }
+    }
+}
+
+impl core::error::Error for RefineError {}
+
+impl RefineConfig {
+    /// Checks every value; `Ok(())` means refinement can run.
+    pub fn validate(&self) -> Result<(), RefineError> {
+        let w = &self.weights;
+        let weights = [w.anti, w.collision, w.touch, w.reg];
+        if weights.iter().any(|x| !(x.is_finite() && *x >= 0.0)) {
+            return Err(RefineError::InvalidConfig("weights must be finite and >= 0"));
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate >= 0.0) {
+            return Err(RefineError::InvalidConfig("learning_rate must be finite and >= 0"));
+        }
+        if !(self.beta1 >= 0.0 && self.beta1 < 1.0 && self.beta2 >= 0.0 && self.beta2 < 1.0) {
+            return Err(RefineError::InvalidConfig("beta1 and beta2 must be in [0, 1)"));
+        }
+        if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
+            return Err(RefineError::InvalidConfig("epsilon must be finite and > 0"));
+        }
+        if !(self.hessian_step.is_finite() && self.hessian_step > 0.0) {
+            return Err(RefineError::InvalidConfig("hessian_step must be finite and > 0"));
+        }
+        if !(self.opening_margin.is_finite() && self.opening_margin >= 0.0) {
+            return Err(RefineError::InvalidConfig("opening_margin must be finite and >= 0"));
+        }
+        if self.point_counts.total() > MAX_GRIPPER_POINTS {
+            return Err(RefineError::Points(SampleError::TooManyPoints {
+                requested: self.point_counts.total(),
+                capacity: MAX_GRIPPER_POINTS,
+            }));
+        }
+        Ok(())
+    }
+}
+
+/// `x / |x|`, or zero at zero: the subgradient of `|x|` used by `L_reg`.
+fn unit_or_zero(x: &Vec3) -> Vec3 {
+    let n = x.norm();
+    if n > 0.0 { x / n } else { Vec3::zeros() }
+}
+
+fn sign_or_zero(x: f32) -> f32 {
+    if x > 0.0 {
+        1.0
+    } else if x < 0.0 {
+        -1.0
+    } else {
+        0.0
+    }
+}
+
+fn finite3(v: &Vec3) -> bool {
+    v.iter().all(|c| c.is_finite())
+}
+
+/// Reads three consecutive parameters.
+fn vec_at(params: &[f32; PARAMS], start: usize) -> Vec3 {
+    let get = |i: usize| params.get(start + i).copied().unwrap_or(0.0);
+    Vec3::new(get(0), get(1), get(2))
+}
+
+fn set_vec(params: &mut [f32; PARAMS], start: usize, v: &Vec3) {
+    for (i, c) in v.iter().enumerate() {
+        if let Some(slot) = params.get_mut(start + i) {
+            *slot = *c;
+        }
+    }
+}
+
+/// A grasp's state after applying `params` to `initial`.
+pub fn apply_offsets(initial: &GraspPoints, params: &[f32; PARAMS]) -> GraspPoints {
+    GraspPoints {
+        p1: initial.p1 + vec_at(params, 0),
+        p2: initial.p2 + vec_at(params, 3),
+        depth: initial.depth + params.get(6).copied().unwrap_or(0.0),
+        approach: initial.approach + vec_at(params, 7),
+    }
+}
+
+/// The refinement objective of one grasp: its losses and their analytic gradient as functions
+/// of the offsets. Public so that hosts can inspect losses and tests can check gradients.
+#[derive(Debug, Clone)]
+pub struct GraspObjective<'a, S: ?Sized> {
+    sdf: &'a S,
+    config: RefineConfig,
+    initial: GraspPoints,
+    points: GripperPoints<MAX_GRIPPER_POINTS>,
+}
+
+impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
+    /// The objective of `initial`, with gripper points sampled at the initial width plus the
+    /// margin (from `config.seed`).
+    pub fn new(
+        sdf: &'a S,
+        gripper: &GripperGeometry,
+        initial: &GraspPoints,
+        config: &RefineConfig,
+    ) -> Result<Self, RefineError> {
+        config.validate()?;
+        gripper.validate().map_err(RefineError::Gripper)?;
+        let opening = Self::opening(gripper, initial, config);
+        let points = GripperPoints::sample(gripper, opening, config.point_counts, config.seed)
+            .map_err(RefineError::Points)?;
+        Ok(GraspObjective { sdf, config: *config, initial: *initial, points })
+    }
+
+    fn opening(gripper: &GripperGeometry, initial: &GraspPoints, config: &RefineConfig) -> f32 {
+        let width = initial.width();
+        let width = if width.is_finite() { width } else { gripper.stroke };
+        gripper.clamp_opening(width + config.opening_margin)
+    }
+
+    /// Resamples the gripper points from `seed` (same opening).
+    fn resample(&mut self, gripper: &GripperGeometry, seed: u64) -> Result<(), RefineError> {
+        let opening = Self::opening(gripper, &self.initial, &self.config);
+        self.points = GripperPoints::sample(gripper, opening, self.config.point_counts, seed)
+            .map_err(RefineError::Points)?;
+        Ok(())
+    }
+
+    /// The gripper points in use (gripper frame).
+    pub fn gripper_points(&self) -> &GripperPoints<MAX_GRIPPER_POINTS> {
+        &self.points
+    }
+
+    /// Losses at the offsets `params`; with `gradient`, also writes `dL/dparams` into it.
+    pub fn evaluate(
+        &self,
+        params: &[f32; PARAMS],
+        gradient: Option<&mut [f32; PARAMS]>,
+    ) -> Result<LossTerms, InvalidReason> {
+        if params.iter().any(|p| !p.is_finite()) {
+            return Err(InvalidReason::NonFiniteGrasp);
+        }
+        let g = apply_offsets(&self.initial, params);
+        if !g.is_finite() {
+            return Err(InvalidReason::NonFiniteGrasp);
+        }
+        let frame = Algorithm2::new(&g).map_err(|_| InvalidReason::Degenerate)?;
+        let pose = frame.pose(g.depth);
+        let want_hessian = gradient.is_some()
+            && self.config.normal_derivative == NormalDerivative::FiniteDifferenceHessian;
+        let h = self.config.hessian_step;
+
+        // One block of query points: p1, p2, [12 probes], gripper points.
+        let mut query = [Vec3::zeros(); MAX_QUERY_POINTS];
+        let mut dist = [0.0f32; MAX_QUERY_POINTS];
+        let mut grad = [Vec3::zeros(); MAX_QUERY_POINTS];
+        let mut n = 0usize;
+        let mut push = |q: Vec3, n: &mut usize| {
+            if let Some(slot) = query.get_mut(*n) {
+                *slot = q;
+                *n += 1;
+            }
+        };
+        push(g.p1, &mut n);
+        push(g.p2, &mut n);
+        let probes_start = n;
+        if want_hessian {
+            for p in [g.p1, g.p2] {
+                for axis in [Vec3::x(), Vec3::y(), Vec3::z()] {
+                    push(p + axis * h, &mut n);
+                    push(p - axis * h, &mut n);
+                }
+            }
+        }
+        let gripper_start = n;
+        for q in self.points.points() {
+            push(pose.transform_point(q), &mut n);
+        }
+        let (Some(qs), Some(ds), Some(gs)) = (query.get(..n), dist.get_mut(..n), grad.get_mut(..n))
+        else {
+            return Err(InvalidReason::NonFiniteField);
+        };
+        self.sdf.distance_gradient_batch(qs, ds, gs);
+        if ds.iter().any(|d| !d.is_finite()) || gs.iter().any(|g| !finite3(g)) {
+            return Err(InvalidReason::NonFiniteField);
+        }
+        let at = |i: usize| {
+            (dist.get(i).copied().unwrap_or(0.0), grad.get(i).copied().unwrap_or_else(Vec3::zeros))
+        };
+
+        // L_anti.
+        let (s1, g1) = at(0);
+        let (s2, g2) = at(1);
+        let (g1n, g2n) = (g1.norm(), g2.norm());
+        if !(g1n > MIN_GRADIENT_NORM && g2n > MIN_GRADIENT_NORM) {
+            return Err(InvalidReason::ZeroGradient);
+        }
+        let n1 = g1 / g1n;
+        let n2 = g2 / g2n;
+        let a = g.p1 - g.p2;
+        let len = frame.width;
+        let u = a / len;
+        let w = n1 - n2;
+        let anti = 2.0 - w.dot(&u);
+        // L_touch.
+        let touch = s1.abs() + s2.abs();
+        // L_collision.
+        let count = self.points.len();
+        let inv_count = match self.config.collision_reduction {
+            CollisionReduction::Mean if count > 0 => 1.0 / count as f32,
+            CollisionReduction::Mean => 0.0,
+            CollisionReduction::Sum => 1.0,
+        };
+        let mut collision = 0.0f32;
+        for i in gripper_start..n {
+            let (s, _) = at(i);
+            if s < 0.0 {
+                collision -= s;
+            }
+        }
+        collision *= inv_count;
+        // L_reg.
+        let dp1 = vec_at(params, 0);
+        let dp2 = vec_at(params, 3);
+        let dd = params.get(6).copied().unwrap_or(0.0);
+        let dv = vec_at(params, 7);
+        let reg = match self.config.reg_norm {
+            RegNorm::Euclidean => dp1.norm() + dp2.norm() + dd.abs() + dv.norm(),
+            RegNorm::Squared => {
+                dp1.norm_squared() + dp2.norm_squared() + dd * dd + dv.norm_squared()
+            }
+        };
+
+        let wts = &self.config.weights;
+        let total = wts.anti * anti + wts.collision * collision + wts.touch * touch + wts.reg * reg;
+        let terms = LossTerms { anti, touch, collision, reg, total };
+        if !total.is_finite() {
+            return Err(InvalidReason::NonFiniteField);
+        }
+
+        let Some(out) = gradient else {
+            return Ok(terms);
+        };
+
+        // dL_anti / dp: through u = unit(p1 - p2) ...
+        let pu_w = (w - u * u.dot(&w)) / len;
+        let mut gp1 = -pu_w * wts.anti;
+        let mut gp2 = pu_w * wts.anti;
+        // ... and through the normals (Hessian option).
+        if want_hessian {
+            let hessian = |base: usize| -> Mat3 {
+                let mut cols = [Vec3::zeros(); 3];
+                for (j, col) in cols.iter_mut().enumerate() {
+                    let (_, plus) = at(base + 2 * j);
+                    let (_, minus) = at(base + 2 * j + 1);
+                    *col = (plus - minus) / (2.0 * h);
+                }
+                let m = Mat3::from_columns(&cols);
+                (m + m.transpose()) * 0.5
+            };
+            let h1 = hessian(probes_start);
+            let h2 = hessian(probes_start + 6);
+            let t1 = u - n1 * n1.dot(&u);
+            let t2 = u - n2 * n2.dot(&u);
+            gp1 -= (h1 * t1) * (wts.anti / g1n);
+            gp2 += (h2 * t2) * (wts.anti / g2n);
+        }
+        // dL_touch / dp.
+        gp1 += g1 * (sign_or_zero(s1) * wts.touch);
+        gp2 += g2 * (sign_or_zero(s2) * wts.touch);
+
+        // dL_collision: upstream gradients on R's columns, the mid-point and the depth.
+        let mut gx = Vec3::zeros();
+        let mut gy = Vec3::zeros();
+        let mut gz = Vec3::zeros();
+        let mut gm = Vec3::zeros();
+        for (k, c) in self.points.points().iter().enumerate() {
+            let (s, gq) = at(gripper_start + k);
+            if s < 0.0 {
+                let dq = gq * (-inv_count * wts.collision);
+                gx += dq * c.x;
+                gy += dq * c.y;
+                gz += dq * (c.z - g.depth);
+                gm += dq;
+            }
+        }
+        let g_depth_coll = -frame.z.dot(&gm);
+        // Back through Algorithm 2: z = x cross y, x = unit(c), c = y cross v, y = unit(p2 - p1).
+        gx += frame.y.cross(&gz);
+        gy += gz.cross(&frame.x);
+        let gc = (gx - frame.x * frame.x.dot(&gx)) / frame.cross_norm;
+        gy += g.approach.cross(&gc);
+        let gv = gc.cross(&frame.y);
+        let ga = (gy - frame.y * frame.y.dot(&gy)) / len;
+        gp2 += ga + gm * 0.5;
+        gp1 += -ga + gm * 0.5;
+
+        // dL_reg (Euclidean: subgradient 0 at 0).
+        let (r1, r2, rd, rv) = match self.config.reg_norm {
+            RegNorm::Euclidean => {
+                (unit_or_zero(&dp1), unit_or_zero(&dp2), sign_or_zero(dd), unit_or_zero(&dv))
+            }
+            RegNorm::Squared => (dp1 * 2.0, dp2 * 2.0, 2.0 * dd, dv * 2.0),
+        };
+        gp1 += r1 * wts.reg;
+        gp2 += r2 * wts.reg;
+        let g_depth = g_depth_coll + rd * wts.reg;
+        let gv = gv + rv * wts.reg;
+
+        set_vec(out, 0, &gp1);
+        set_vec(out, 3, &gp2);
+        if let Some(slot) = out.get_mut(6) {
+            *slot = g_depth;
+        }
+        set_vec(out, 7, &gv);
+        if out.iter().any(|x| !x.is_finite()) {
+            return Err(InvalidReason::NonFiniteField);
+        }
+        Ok(terms)
+    }
+}
+
+/// Mixes a step index into a seed (for [`PointSchedule::ResampleEveryStep`]).
+fn step_seed(seed: u64, step: u32) -> u64 {
+    let mut rng = crate::gripper_points::SplitMix64::new(seed ^ (u64::from(step) << 32));
+    rng.next_u64()
+}
+
+/// Refines one grasp; never panics.
+pub fn refine_grasp<S: Sdf + ?Sized>(
+    sdf: &S,
+    gripper: &GripperGeometry,
+    initial: &GraspPoints,
+    config: &RefineConfig,
+) -> Result<RefinedGrasp, RefineError> {
+    let mut objective = GraspObjective::new(sdf, gripper, initial, config)?;
+    let mut result = RefinedGrasp { grasp: *initial, ..RefinedGrasp::default() };
+    let mut params = [0.0f32; PARAMS];
+    let mut m = [0.0f32; PARAMS];
+    let mut v = [0.0f32; PARAMS];
+    let mut grad = [0.0f32; PARAMS];
+    let mut best: Option<([f32; PARAMS], LossTerms, u32)> = None;
+    let (b1, b2) = (config.beta1, config.beta2);
+    let (mut b1t, mut b2t) = (1.0f32, 1.0f32);
+    for step in 0..=config.steps {
+        if step > 0 && config.point_schedule == PointSchedule::ResampleEveryStep {
+            objective.resample(gripper, step_seed(config.seed, step))?;
+        }
+        let last = step == config.steps;
+        let evaluated = objective.evaluate(&params, if last { None } else { Some(&mut grad) });
+        let loss = match evaluated {
+            Ok(loss) => loss,
+            Err(reason) => {
+                if step == 0 {
+                    result.status = GraspStatus::Invalid(reason);
+                    return Ok(result);
+                }
+                break;
+            }
+        };
+        if step == 0 {
+            result.initial_loss = loss;
+        }
+        if best.as_ref().is_none_or(|(_, b, _)| loss.total < b.total) {
+            best = Some((params, loss, step));
+        }
+        if last {
+            break;
+        }
+        b1t *= b1;
+        b2t *= b2;
+        for (((p, mi), vi), gi) in
+            params.iter_mut().zip(m.iter_mut()).zip(v.iter_mut()).zip(grad.iter())
+        {
+            *mi = b1 * *mi + (1.0 - b1) * gi;
+            *vi = b2 * *vi + (1.0 - b2) * gi * gi;
+            let m_hat = *mi / (1.0 - b1t);
+            let v_hat = *vi / (1.0 - b2t);
+            *p -= config.learning_rate * m_hat / (libm::sqrtf(v_hat) + config.epsilon);
+        }
+    }
+    if let Some((p, loss, step)) = best {
+        let g = apply_offsets(initial, &p);
+        result.grasp = g;
+        result.pose = g.to_pose().ok();
+        result.loss = loss;
+        result.best_step = step;
+        result.status = if result.pose.is_some() {
+            GraspStatus::Refined
+        } else {
+            GraspStatus::Invalid(InvalidReason::Degenerate)
+        };
+    }
+    Ok(result)
+}
+
+/// Refines every grasp of `grasps` into `out` (same order); returns the number written.
+///
+/// Grasps are independent: a grasp's result does not depend on the others or on its position
+/// in the batch. Fails as a whole only on a bad configuration, gripper or buffer size; bad
+/// grasps are marked invalid in their slot.
+pub fn refine_batch<S: Sdf + ?Sized>(
+    sdf: &S,
+    gripper: &GripperGeometry,
+    grasps: &[GraspPoints],
+    config: &RefineConfig,
+    out: &mut [RefinedGrasp],
+) -> Result<usize, RefineError> {
+    if grasps.len() > MAX_GRASPS_PER_BATCH {
+        return Err(RefineError::BatchTooLarge { len: grasps.len() });
+    }
+    if out.len() < grasps.len() {
+        return Err(RefineError::OutputTooSmall { needed: grasps.len(), got: out.len() });
+    }
+    config.validate()?;
+    gripper.validate().map_err(RefineError::Gripper)?;
+    for (g, o) in grasps.iter().zip(out.iter_mut()) {
+        *o = refine_grasp(sdf, gripper, g, config)?;
+    }
+    Ok(grasps.len())
+}
+
+/// The selection rule: among valid grasps with `L_collision = 0`, the one with the smallest
+/// `w_anti L_anti + w_touch L_touch`; if none is collision-free, the valid grasp with the smallest
+/// total. Ties go to the lowest index; `None` when no grasp is valid.
+pub fn select_grasp(results: &[RefinedGrasp], weights: &LossWeights) -> Option<usize> {
+    let valid = || results.iter().enumerate().filter(|(_, r)| r.is_valid());
+    let argmin = |score: &dyn Fn(&RefinedGrasp) -> f32, free_only: bool| {
+        let mut best: Option<(usize, f32)> = None;
+        for (i, r) in valid() {
+            if free_only && r.loss.collision != 0.0 {
+                continue;
+            }
+            let s = score(r);
+            if best.is_none_or(|(_, b)| s < b) {
+                best = Some((i, s));
+            }
+        }
+        best.map(|(i, _)| i)
+    };
+    argmin(&|r| r.loss.grasp_quality(weights), true).or_else(|| argmin(&|r| r.loss.total, false))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sdf::Sphere;
+    use crate::shapes::{Cuboid, Cylinder};
+
+    /// Relative tolerance of the analytic gradient against central differences of the loss.
+    const GRADIENT_RELATIVE_TOLERANCE: f32 = 0.02;
+    /// Step of the finite differences of the total loss.
+    const LOSS_FD_STEP: f32 = 2e-4;
+
+    fn franka() -> GripperGeometry {
+        GripperGeometry::FRANKA
+    }
+
+    fn mid_depth() -> f32 {
+        0.5 * (franka().finger_base_z + franka().finger_tip_z)
+    }
+
+    /// An antipodal grasp across `center` along `axis`, half width `r`, approaching along
+    /// `approach`.
+    fn antipodal(center: Vec3, axis: Vec3, r: f32, approach: Vec3, depth: f32) -> GraspPoints {
+        let y = axis.normalize();
+        GraspPoints {
+            p1: center - y * r,
+            p2: center + y * r,
+            depth,
+            approach: approach.normalize(),
+        }
+    }
+
+    fn loss_at<S: Sdf>(obj: &GraspObjective<'_, S>, p: &[f32; PARAMS]) -> f32 {
+        obj.evaluate(p, None).unwrap().total
+    }
+
+    fn gradient_check<S: Sdf>(sdf: &S, g: &GraspPoints, params: [f32; PARAMS]) {
+        let config = RefineConfig::default();
+        let obj = GraspObjective::new(sdf, &franka(), g, &config).unwrap();
+        let mut grad = [0.0; PARAMS];
+        let terms = obj.evaluate(&params, Some(&mut grad)).unwrap();
+        assert!(terms.collision > 0.0, "the check must exercise the collision term: {terms:?}");
+        assert!(terms.anti > 1e-3 && terms.touch > 1e-4 && terms.reg > 0.0, "{terms:?}");
+        let mut fd = [0.0; PARAMS];
+        for i in 0..PARAMS {
+            let mut plus = params;
+            let mut minus = params;
+            plus[i] += LOSS_FD_STEP;
+            minus[i] -= LOSS_FD_STEP;
+            fd[i] = (loss_at(&obj, &plus) - loss_at(&obj, &minus)) / (2.0 * LOSS_FD_STEP);
+        }
+        let scale = fd.iter().map(|x| x * x).sum::<f32>().sqrt();
+        for i in 0..PARAMS {
+            assert!(
+                (grad[i] - fd[i]).abs() <= GRADIENT_RELATIVE_TOLERANCE * scale,
+                "param {i}: analytic {} vs finite difference {} (scale {scale})\n{grad:?}\n{fd:?}",
+                grad[i],
+                fd[i]
+            );
+        }
+    }
+
+    #[test]
+    fn analytic_gradient_matches_finite_differences() {
+        // Objects wider than the stroke, approached shallowly: the palm and both fingers dip
+        // into them, so every term (and the chain rule through Algorithm 2) is active.
+        let sphere = Sphere { center: Vec3::new(0.0, 0.0, 0.0), radius: 0.045 };
+        let g = antipodal(
+            sphere.center + Vec3::new(0.0, 0.0, 0.004),
+            Vec3::new(0.1, 1.0, 0.05),
+            0.046,
+            Vec3::new(0.1, 0.0, -1.0),
+            0.066 + 0.02,
+        );
+        let params = [0.002, -0.001, 0.003, -0.002, 0.001, 0.0015, 0.001, 0.02, -0.03, 0.01];
+        gradient_check(&sphere, &g, params);
+
+        // A lying cylinder (smooth away from its caps and axis), approached from above.
+        let cylinder =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::x(), radius: 0.045, half_height: 0.3 };
+        let g = antipodal(
+            Vec3::new(0.01, 0.0, 0.003),
+            Vec3::new(0.0, 1.0, 0.1),
+            0.046,
+            Vec3::new(0.0, 0.05, -1.0),
+            0.066 + 0.025,
+        );
+        let params = [0.001, 0.002, -0.001, 0.0015, -0.002, 0.001, -0.001, -0.01, 0.02, 0.015];
+        gradient_check(&cylinder, &g, params);
+    }
+
+    fn refine(sdf: &dyn Sdf, g: &GraspPoints, config: &RefineConfig) -> RefinedGrasp {
+        let r = refine_grasp(sdf, &franka(), g, config).unwrap();
+        assert!(r.is_valid(), "{r:?}");
+        r
+    }
+
+    /// Depth that keeps the palm (top face at z = 0.066) 5 mm clear of objects reaching 0.03 m
+    /// towards it, with the contacts inside the finger band.
+    const CLEAR_DEPTH: f32 = 0.066 + 0.035;
+
+    fn perturbed_shapes() -> (Sphere, Cuboid, Cylinder) {
+        (
+            Sphere { center: Vec3::zeros(), radius: 0.03 },
+            Cuboid { center: Vec3::zeros(), half_extents: Vec3::new(0.02, 0.025, 0.05) },
+            Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.025, half_height: 0.05 },
+        )
+    }
+
+    /// Antipodal grasps across y, approached along -x, with both contacts pushed 2.5-3 mm off
+    /// the surface and a little sideways.
+    fn perturbed(r: f32) -> GraspPoints {
+        let mut g = antipodal(Vec3::zeros(), Vec3::y(), r, -Vec3::x(), CLEAR_DEPTH);
+        g.p1 += Vec3::new(0.001, -0.003, 0.0015);
+        g.p2 += Vec3::new(-0.0005, 0.0025, -0.001);
+        g
+    }
+
+    /// With the paper's weights refinement never returns a worse state than its input (the
+    /// best evaluated state is kept), and strictly improves grasps whose contacts are pushed
+    /// sideways along the surface (the antipodal term's gradient outweighs the regulariser's).
+    #[test]
+    fn refinement_lowers_the_loss_of_perturbed_grasps() {
+        let (sphere, cube, cylinder) = perturbed_shapes();
+        let shapes: [(&dyn Sdf, f32); 3] = [(&sphere, 0.03), (&cube, 0.025), (&cylinder, 0.025)];
+        for (sdf, r) in shapes {
+            let out = refine(sdf, &perturbed(r), &RefineConfig::default());
+            assert!(out.loss.total <= out.initial_loss.total, "{out:?}");
+            assert_eq!(out.loss.collision, 0.0);
+        }
+        // Sideways perturbations on the sphere and the cylinder (curved: the normals tilt).
+        let curved: [(&dyn Sdf, f32); 2] = [(&sphere, 0.03), (&cylinder, 0.025)];
+        for (sdf, r) in curved {
+            let mut g = antipodal(Vec3::zeros(), Vec3::y(), r, -Vec3::x(), CLEAR_DEPTH);
+            g.p1 = Vec3::new(0.0, -libm::sqrtf(r * r - 0.009 * 0.009), 0.009);
+            let out = refine(sdf, &g, &RefineConfig::default());
+            assert!(
+                out.loss.total < out.initial_loss.total && out.loss.anti < out.initial_loss.anti,
+                "{:?} -> {:?}",
+                out.initial_loss,
+                out.loss
+            );
+        }
+    }
+
+    /// With the paper's Euclidean regulariser, whose gradient (200 per unit offset) outweighs
+    /// L_touch's (20), L_touch cannot pull a contact back along its normal (and L_anti does not
+    /// see that motion): the kept state is the input. With the squared regulariser the contacts
+    /// return to the surface.
+    #[test]
+    fn with_a_squared_regulariser_contacts_return_to_the_surface() {
+        /// Within two Adam steps of this learning rate.
+        const ON_SURFACE: f32 = 1e-3;
+        let (sphere, cube, cylinder) = perturbed_shapes();
+        let shapes: [(&dyn Sdf, f32); 3] = [(&sphere, 0.03), (&cube, 0.025), (&cylinder, 0.025)];
+        let config = RefineConfig {
+            reg_norm: RegNorm::Squared,
+            learning_rate: 5e-4,
+            steps: 30,
+            ..RefineConfig::default()
+        };
+        for (sdf, r) in shapes {
+            let paper = refine(sdf, &perturbed(r), &RefineConfig::default());
+            assert_eq!(paper.best_step, 0, "paper weights keep the input: {paper:?}");
+            let out = refine(sdf, &perturbed(r), &config);
+            assert!(
+                out.loss.touch < 0.5 * out.initial_loss.touch,
+                "{:?} -> {:?}",
+                out.initial_loss,
+                out.loss
+            );
+            for p in [out.grasp.p1, out.grasp.p2] {
+                let d = sdf.distance(&p);
+                assert!(d.abs() < ON_SURFACE, "{p:?} is {d} from the surface");
+            }
+        }
+    }
+
+    #[test]
+    fn a_grasp_in_collision_is_pushed_out() {
+        // A block reaching x = 0.02 towards a gripper approaching along -x; the depth puts the
+        // palm's top face (z = 0.066) 15 mm inside it.
+        let block = Cuboid { center: Vec3::zeros(), half_extents: Vec3::new(0.02, 0.03, 0.1) };
+        let g = antipodal(Vec3::zeros(), Vec3::y(), 0.03, -Vec3::x(), 0.066 + 0.005);
+        let point_counts = PointCounts { palm: 100, per_finger: 30 };
+        let paper = refine(&block, &g, &RefineConfig { point_counts, ..RefineConfig::default() });
+        assert!(paper.initial_loss.collision > 0.0, "{:?}", paper.initial_loss);
+        // The mean collision loss (weight 10, a few points inside) cannot pay for the
+        // regulariser and the contacts' jitter that Adam's first step brings:
+        assert_eq!(paper.best_step, 0, "{paper:?}");
+        // Summed over the points with a squared regulariser, it pushes the gripper out.
+        let config = RefineConfig {
+            steps: 30,
+            point_counts,
+            reg_norm: RegNorm::Squared,
+            collision_reduction: CollisionReduction::Sum,
+            ..RefineConfig::default()
+        };
+        let r = refine(&block, &g, &config);
+        assert!(
+            r.loss.collision < 0.5 * r.initial_loss.collision,
+            "{:?} -> {:?}",
+            r.initial_loss,
+            r.loss
+        );
+        assert!(r.grasp.depth > g.depth, "the gripper backs off: {} -> {}", g.depth, r.grasp.depth);
+    }
+
+    #[test]
+    fn both_normal_derivatives_reduce_the_antipodal_loss() {
+        // A cylinder lying along x, gripped across y by a chord that misses the axis and is
+        // skewed along it: both the direction and the normals carry an antipodal gradient.
+        let r = 0.025f32;
+        let cylinder =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::x(), radius: r, half_height: 0.1 };
+        let (o1, o2) = (0.008f32, -0.003f32);
+        let g = GraspPoints {
+            p1: Vec3::new(0.004, -libm::sqrtf(r * r - o1 * o1), o1),
+            p2: Vec3::new(-0.003, libm::sqrtf(r * r - o2 * o2), o2),
+            depth: CLEAR_DEPTH,
+            approach: -Vec3::z(),
+        };
+        let mut refined = [0.0f32; 2];
+        for (k, mode) in
+            [NormalDerivative::FiniteDifferenceHessian, NormalDerivative::ConstantNormal]
+                .into_iter()
+                .enumerate()
+        {
+            let config = RefineConfig { normal_derivative: mode, ..RefineConfig::default() };
+            let out = refine(&cylinder, &g, &config);
+            assert!(
+                out.loss.anti < out.initial_loss.anti,
+                "{mode:?}: {:?} -> {:?}",
+                out.initial_loss,
+                out.loss
+            );
+            refined[k] = out.loss.anti;
+        }
+        assert_ne!(refined[0], refined[1], "the two options take different paths");
+    }
+
+    /// On a sphere `n1 - n2 = (p1 - p2) / r` is always parallel to `unit(p1 - p2)`: the
+    /// constant-normal approximation has no antipodal gradient at all, only the Hessian option
+    /// improves an off-centre chord.
+    #[test]
+    fn on_a_sphere_only_the_hessian_option_sees_an_off_centre_chord() {
+        let r = 0.03f32;
+        let sphere = Sphere { center: Vec3::zeros(), radius: r };
+        let (o1, o2) = (0.008f32, -0.003f32);
+        let g = GraspPoints {
+            p1: Vec3::new(0.0, -libm::sqrtf(r * r - o1 * o1), o1),
+            p2: Vec3::new(0.0, libm::sqrtf(r * r - o2 * o2), o2),
+            depth: CLEAR_DEPTH,
+            approach: -Vec3::x(),
+        };
+        let exact = refine(&sphere, &g, &RefineConfig::default());
+        assert!(exact.loss.anti < exact.initial_loss.anti, "{exact:?}");
+        let config = RefineConfig {
+            normal_derivative: NormalDerivative::ConstantNormal,
+            ..RefineConfig::default()
+        };
+        let approx = refine(&sphere, &g, &config);
+        assert_eq!(approx.best_step, 0, "{approx:?}");
+    }
+
+    #[test]
+    fn invalid_grasps_are_marked_not_propagated() {
+        let sphere = Sphere { center: Vec3::zeros(), radius: 0.03 };
+        let good = antipodal(Vec3::zeros(), Vec3::y(), 0.03, -Vec3::x(), mid_depth());
+        let mut nan = good;
+        nan.p1.x = f32::NAN;
+        let mut degenerate = good;
+        degenerate.p2 = degenerate.p1;
+        let mut parallel = good;
+        parallel.approach = Vec3::y();
+        let grasps = [nan, good, degenerate, parallel];
+        let mut out = [RefinedGrasp::default(); 4];
+        let n =
+            refine_batch(&sphere, &franka(), &grasps, &RefineConfig::default(), &mut out).unwrap();
+        assert_eq!(n, 4);
+        assert_eq!(out[0].status, GraspStatus::Invalid(InvalidReason::NonFiniteGrasp));
+        assert!(out[1].is_valid());
+        assert_eq!(out[2].status, GraspStatus::Invalid(InvalidReason::Degenerate));
+        assert_eq!(out[3].status, GraspStatus::Invalid(InvalidReason::Degenerate));
+        assert_eq!(select_grasp(&out, &LossWeights::PAPER), Some(1));
+
+        // A field that returns NaN everywhere.
+        struct NanField;
+        impl Sdf for NanField {
+            fn distance(&self, _: &Vec3) -> f32 {
+                f32::NAN
+            }
+            fn distance_gradient(&self, _: &Vec3) -> (f32, Vec3) {
+                (f32::NAN, Vec3::zeros())
+            }
+        }
+        let r = refine_grasp(&NanField, &franka(), &good, &RefineConfig::default()).unwrap();
+        assert_eq!(r.status, GraspStatus::Invalid(InvalidReason::NonFiniteField));
+
+        // Batch and buffer limits.
+        let mut small = [RefinedGrasp::default(); 1];
+        assert!(matches!(
+            refine_batch(&sphere, &franka(), &grasps, &RefineConfig::default(), &mut small),
+            Err(RefineError::OutputTooSmall { .. })
+        ));
+        let bad = RefineConfig { learning_rate: f32::NAN, ..RefineConfig::default() };
+        assert!(matches!(
+            refine_batch(&sphere, &franka(), &grasps, &bad, &mut out),
+            Err(RefineError::InvalidConfig(_))
+        ));
+    }
+
+    #[test]
+    fn the_kept_state_is_the_one_whose_loss_was_evaluated() {
+        let sphere = Sphere { center: Vec3::zeros(), radius: 0.03 };
+        let mut g = antipodal(Vec3::zeros(), Vec3::y(), 0.03, -Vec3::x(), mid_depth());
+        g.p1 += Vec3::new(0.0, -0.002, 0.001);
+        let config = RefineConfig::default();
+        let r = refine(&sphere, &g, &config);
+        // Re-evaluating the returned grasp from scratch gives the reported losses (except the
+        // regulariser, which is measured from the input).
+        let obj = GraspObjective::new(&sphere, &franka(), &r.grasp, &config).unwrap();
+        let fresh = obj.evaluate(&[0.0; PARAMS], None).unwrap();
+        const SAME_LOSS: f32 = 1e-5;
+        assert!((fresh.anti - r.loss.anti).abs() < SAME_LOSS);
+        assert!((fresh.touch - r.loss.touch).abs() < SAME_LOSS);
+        assert!((fresh.collision - r.loss.collision).abs() < SAME_LOSS);
+        assert!(r.best_step <= config.steps);
+    }
+
+    #[test]
+    fn selection_prefers_collision_free_then_quality() {
+        let mk = |anti: f32, touch: f32, collision: f32, total: f32| RefinedGrasp {
+            loss: LossTerms { anti, touch, collision, reg: 0.0, total },
+            status: GraspStatus::Refined,
+            ..RefinedGrasp::default()
+        };
+        let w = LossWeights::PAPER;
+        let results =
+            [mk(0.01, 0.0, 0.001, 1.0), mk(0.2, 0.0, 0.0, 30.0), mk(0.1, 0.001, 0.0, 20.0)];
+        assert_eq!(select_grasp(&results, &w), Some(2));
+        let colliding = [mk(0.01, 0.0, 0.01, 5.0), mk(0.0, 0.0, 0.02, 3.0)];
+        assert_eq!(select_grasp(&colliding, &w), Some(1));
+        assert_eq!(select_grasp(&[RefinedGrasp::default()], &w), None);
+    }
+}
