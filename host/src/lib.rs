@@ -2,6 +2,8 @@
 
 pub mod cli;
 pub mod cloud;
+pub mod grasps_file;
+pub mod gripper;
 pub mod mesh;
 pub mod nn;
 pub mod render;
