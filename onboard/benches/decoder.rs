@@ -9,7 +9,7 @@
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
 use std::hint::black_box;
 use transgrasp_onboard::quant::synth::{SplitMix64, SynthShape, random_latent, random_model};
-use transgrasp_onboard::quant::{Decoder, Model};
+use transgrasp_onboard::quant::{Decoder, Model, kernels};
 use transgrasp_onboard::{Sdf, Vec3};
 
 const POINTS: usize = 1024;
@@ -23,8 +23,11 @@ fn points(seed: u64) -> Vec<Vec3> {
 /// A plain f32 MLP over dequantized weights: per point, matrix-vector products, three
 /// forward-mode tangents, `f32::sin_cos`. The host's reference forward does the same.
 struct FloatReference {
-    nets: [Vec<(usize, usize, Vec<f32>, Vec<f32>)>; 2],
+    nets: [Vec<RefLayer>; 2],
 }
+
+/// (in, out, weights `[out][in]`, bias).
+type RefLayer = (usize, usize, Vec<f32>, Vec<f32>);
 
 impl FloatReference {
     fn new(model: &Model<'_>, z: &[f32]) -> Self {
@@ -61,7 +64,7 @@ impl FloatReference {
         Self { nets: [net(model.deform(), true), net(model.template(), false)] }
     }
 
-    fn run(net: &[(usize, usize, Vec<f32>, Vec<f32>)], x: &[[f32; 4]]) -> Vec<[f32; 4]> {
+    fn run(net: &[RefLayer], x: &[[f32; 4]]) -> Vec<[f32; 4]> {
         let mut cur = x.to_vec();
         for (i, (in_dim, _out, w, b)) in net.iter().enumerate() {
             let mut next: Vec<[f32; 4]> = w
@@ -99,6 +102,86 @@ impl FloatReference {
         let t = Self::run(&self.nets[1], &y);
         (t[0][0], Vec3::new(t[0][1], t[0][2], t[0][3]))
     }
+}
+
+/// The fixed-point alternative to the f32-activation kernel, for the number-format choice:
+/// int16 activations (per-block scale), int8 weights, i32 accumulators, then the requantization
+/// every layer needs (to f32, scale, bias, activation, back to int16 with a fresh block scale).
+/// `N` lanes = points x columns.
+fn fixed_layer<const N: usize>(
+    weights: &[u8],
+    stride: usize,
+    scales: &[f32],
+    bias: &[f32],
+    in_scale: f32,
+    input: &[[i16; N]],
+    out: &mut [[i16; N]],
+) -> f32 {
+    let mut wide = [[0.0f32; N]; 128];
+    for (((o, row), s), b) in
+        wide.iter_mut().zip(weights.chunks_exact(stride)).zip(scales).zip(bias)
+    {
+        let mut acc = [0i32; N];
+        for (a, &q) in input.iter().zip(row) {
+            let w = i32::from(q as i8);
+            for (s, x) in acc.iter_mut().zip(a) {
+                *s += w * i32::from(*x);
+            }
+        }
+        for (ov, a) in o.iter_mut().zip(acc) {
+            *ov = kernels::sincos(a as f32 * s * in_scale + b).0;
+        }
+    }
+    let max = wide.iter().flatten().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-30);
+    let inv = 32767.0 / max;
+    for (o, w) in out.iter_mut().zip(&wide) {
+        for (ov, v) in o.iter_mut().zip(w) {
+            *ov = (v * inv).round() as i16;
+        }
+    }
+    max / 32767.0
+}
+
+/// The same layer with the decoder's f32 kernel (int8 weights, f32 lanes).
+fn float_layer<const P: usize, const C: usize>(
+    weights: &[u8],
+    stride: usize,
+    scales: &[u8],
+    bias: &[f32],
+    input: &[[[f32; P]; C]],
+    out: &mut [[[f32; P]; C]],
+) {
+    kernels::dense_i8(weights, stride, scales, input, out);
+    kernels::add_bias(out, bias.iter().copied());
+    kernels::activate(transgrasp_onboard::quant::Activation::Sine, out);
+}
+
+fn bench_number_format(c: &mut Criterion) {
+    const W: usize = 64;
+    let mut rng = SplitMix64::new(9);
+    let weights: Vec<u8> = (0..W * W).map(|_| rng.uniform(127.0) as i8 as u8).collect();
+    let scales: Vec<f32> = (0..W).map(|_| 0.3 / 127.0).collect();
+    let scale_bytes: Vec<u8> = scales.iter().flat_map(|s| s.to_le_bytes()).collect();
+    let bias: Vec<f32> = (0..W).map(|_| rng.uniform(1.0)).collect();
+    let mut g = c.benchmark_group("layer64_number_format");
+    // One 64x64 sine layer on an 8-point block with the 3 tangents (32 lanes per channel).
+    g.throughput(Throughput::Elements((W * W * 32) as u64));
+    let input_f = vec![[[0.1f32; 8]; 4]; W];
+    let mut out_f = vec![[[0.0f32; 8]; 4]; W];
+    g.bench_function("int8w_f32act_grad", |b| {
+        b.iter(|| {
+            float_layer::<8, 4>(&weights, W, &scale_bytes, &bias, black_box(&input_f), &mut out_f);
+            out_f[3][1][2]
+        })
+    });
+    let input_i = vec![[1000i16; 32]; W];
+    let mut out_i = vec![[0i16; 32]; W];
+    g.bench_function("int8w_int16act_grad", |b| {
+        b.iter(|| {
+            fixed_layer::<32>(&weights, W, &scales, &bias, 1e-4, black_box(&input_i), &mut out_i)
+        })
+    });
+    g.finish();
 }
 
 fn blocks<const P: usize>(dec: &Decoder<'_>, pts: &[Vec3], grad: bool) -> f32 {
@@ -169,6 +252,6 @@ fn bench(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(20).warm_up_time(std::time::Duration::from_millis(500)).measurement_time(std::time::Duration::from_secs(2));
-    targets = bench
+    targets = bench, bench_number_format
 }
 criterion_main!(benches);

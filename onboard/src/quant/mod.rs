@@ -137,8 +137,8 @@ mod tests {
                     for h in next.iter_mut() {
                         let (v, d) = act(n.activation, h[0]);
                         h[0] = v;
-                        for c in 1..4 {
-                            h[c] *= d;
+                        for t in h.iter_mut().skip(1) {
+                            *t *= d;
                         }
                     }
                 }
@@ -362,6 +362,85 @@ mod tests {
         // Every error reads as a sentence.
         let msg = std::format!("{}", FormatError::BadCrc { stored: 1, computed: 2 });
         assert!(msg.contains("CRC"));
+    }
+
+    /// The worked example of onboard/FORMAT.md, byte for byte (header, offsets, CRC).
+    #[test]
+    fn worked_example_of_format_md() {
+        let inv127 = (1.0f64 / 127.0) as f32;
+        let t0 = LayerSpec {
+            in_dim: 3,
+            out_dim: 4,
+            point_weights: &[1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0],
+            scales: &[],
+            weights: &[],
+            bias: &[0.0, 0.0, 0.0, 0.5],
+        };
+        let t1 = LayerSpec {
+            in_dim: 4,
+            out_dim: 1,
+            point_weights: &[],
+            scales: &[inv127],
+            weights: &[64, -64, 32, 127],
+            bias: &[-0.1],
+        };
+        let d0 = LayerSpec {
+            in_dim: 5,
+            out_dim: 4,
+            point_weights: &[0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0],
+            scales: &[0.01; 4],
+            weights: &[1, 2, 3, 4, 5, 6, 7, 8],
+            bias: &[0.0; 4],
+        };
+        let d1 = LayerSpec {
+            in_dim: 4,
+            out_dim: 3,
+            point_weights: &[],
+            scales: &[0.001; 3],
+            weights: &[1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0],
+            bias: &[0.0; 3],
+        };
+        let spec = ModelSpec {
+            latent_dim: 2,
+            template: NetSpec { activation: Activation::Sine, layers: &[t0, t1] },
+            deform: NetSpec { activation: Activation::Sine, layers: &[d0, d1] },
+        };
+        let mut buf = [0u8; 388];
+        assert_eq!(encoded_len(&spec), Ok(388));
+        assert_eq!(emit(&spec, &mut buf), Ok(388));
+        assert_eq!(
+            buf[..36],
+            [
+                0x54, 0x47, 0x51, 0x4d, 1, 0, 2, 0, 2, 0, 2, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0x84, 1, 0,
+                0, 3, 0, 4, 0, 1, 0, 5, 0, 4, 0, 3, 0
+            ]
+        );
+        assert_eq!(buf[144..148], [0x40, 0xc0, 0x20, 0x7f]);
+        assert_eq!(buf[240..244], [1, 2, 0, 0]);
+        assert_eq!(buf[256..258], [3, 4]);
+        assert_eq!(buf[384..], 0x9929_7E2Fu32.to_le_bytes());
+        let m = Model::parse(&buf).expect("parse");
+        let offsets = |l: &LayerView<'_>| {
+            let base = buf.as_ptr() as usize;
+            let at = |s: &[u8]| if s.is_empty() { None } else { Some(s.as_ptr() as usize - base) };
+            (at(l.point_weights), at(l.bias), at(l.scales), at(l.weights))
+        };
+        let t = m.template().layers();
+        let d = m.deform().layers();
+        assert_eq!(offsets(&t[0]), (Some(48), Some(96), None, None));
+        assert_eq!(offsets(&t[1]), (None, Some(128), Some(112), Some(144)));
+        assert_eq!(offsets(&d[0]), (Some(160), Some(208), Some(224), Some(240)));
+        assert_eq!(offsets(&d[1]), (None, Some(320), Some(304), Some(336)));
+        // The per-object bias of the document's z = (1, -1).
+        let dec = Decoder::new(m, &[1.0, -1.0]).expect("setup");
+        let mut out = [0.0f32; 1];
+        dec.distance_batch(&[Vec3::zeros()], &mut out);
+        // x = 0: D = 0.001 * sin(-0.01) per axis, y = D, T(y) = s . q . sin(P y + b) - 0.1.
+        let dy = 0.001 * (-0.01f64).sin();
+        let h = [dy.sin(), dy.sin(), dy.sin(), (3.0 * dy + 0.5).sin()];
+        let expect =
+            f64::from(inv127) * (64.0 * h[0] - 64.0 * h[1] + 32.0 * h[2] + 127.0 * h[3]) - 0.1;
+        assert!((f64::from(out[0]) - expect).abs() < 1e-6, "{} vs {expect}", out[0]);
     }
 
     #[test]
