@@ -2,6 +2,7 @@
 
 pub mod cli;
 pub mod cloud;
+pub mod export;
 pub mod grasps_file;
 pub mod gripper;
 pub mod mesh;

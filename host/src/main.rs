@@ -16,6 +16,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Quantize a category's DIF-Decoder for the onboard core (.tgq).
+    ExportOnboard(cli::export_onboard::Args),
     /// Train a category's DIF-Decoder and Shape Encoder.
     Train(cli::train::Args),
     /// Reconstruct a complete shape from a partial cloud.
@@ -38,6 +40,7 @@ fn main() -> std::process::ExitCode {
     let args = Cli::parse();
     init_tracing(args.verbose);
     let result: anyhow::Result<()> = match args.command {
+        Command::ExportOnboard(a) => cli::export_onboard::run(a),
         Command::Train(a) => cli::train::run(a),
         Command::Reconstruct(a) => cli::reconstruct::run(a),
     };
