@@ -16,6 +16,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Generate, check (and later import) category shapes.
+    Shapes(cli::shapes::Args),
     /// Quantize a category's DIF-Decoder for the onboard core (.tgq).
     ExportOnboard(cli::export_onboard::Args),
     /// Train a category's DIF-Decoder and Shape Encoder.
@@ -40,6 +42,7 @@ fn main() -> std::process::ExitCode {
     let args = Cli::parse();
     init_tracing(args.verbose);
     let result: anyhow::Result<()> = match args.command {
+        Command::Shapes(a) => cli::shapes::run(a),
         Command::ExportOnboard(a) => cli::export_onboard::run(a),
         Command::Train(a) => cli::train::run(a),
         Command::Reconstruct(a) => cli::reconstruct::run(a),

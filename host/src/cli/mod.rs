@@ -4,6 +4,7 @@
 
 pub mod export_onboard;
 pub mod reconstruct;
+pub mod shapes;
 pub mod train;
 
 /// Exit codes shared by every subcommand.
