@@ -16,10 +16,12 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Generate, check (and later import) category shapes.
-    Shapes(cli::shapes::Args),
     /// Quantize a category's DIF-Decoder for the onboard core (.tgq).
     ExportOnboard(cli::export_onboard::Args),
+    /// Generate, check (and later import) category shapes.
+    Shapes(cli::shapes::Args),
+    /// Render partial views (segmented depth clouds + ground-truth pose) of a mesh.
+    Render(cli::render::Args),
     /// Train a category's DIF-Decoder and Shape Encoder.
     Train(cli::train::Args),
     /// Reconstruct a complete shape from a partial cloud.
@@ -42,8 +44,9 @@ fn main() -> std::process::ExitCode {
     let args = Cli::parse();
     init_tracing(args.verbose);
     let result: anyhow::Result<()> = match args.command {
-        Command::Shapes(a) => cli::shapes::run(a),
         Command::ExportOnboard(a) => cli::export_onboard::run(a),
+        Command::Shapes(a) => cli::shapes::run(a),
+        Command::Render(a) => cli::render::run(a),
         Command::Train(a) => cli::train::run(a),
         Command::Reconstruct(a) => cli::reconstruct::run(a),
     };

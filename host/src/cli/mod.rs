@@ -4,6 +4,8 @@
 
 pub mod export_onboard;
 pub mod reconstruct;
+pub mod import;
+pub mod render;
 pub mod shapes;
 pub mod train;
 
