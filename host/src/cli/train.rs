@@ -5,7 +5,6 @@
 //! `<out>/<category>.eval.json`.
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Instant;
 
 use anyhow::Context;
@@ -15,10 +14,11 @@ use super::BadInput;
 use crate::nn::data::{sample_split, spec};
 use crate::nn::eval::{SURFACE_RESOLUTION, evaluate};
 use crate::nn::fit::FitConfig;
+use crate::nn::io::ShapeModel;
 use crate::nn::train::{Progress, TrainConfig, default_model_config, train_model};
 use crate::samples::SampleCounts;
 use crate::shapes::Category;
-use crate::shapes::dataset::Split;
+use crate::shapes::dataset::{DatasetSpec, Split};
 
 /// Arguments of `transgrasp train`.
 #[derive(Debug, clap::Args)]
@@ -47,7 +47,35 @@ pub struct Args {
     /// Measure on this many held-out shapes after training (0: skip).
     #[arg(long, default_value_t = 0)]
     pub eval: usize,
+    /// Do not train: load `<out>/<category>` and measure it on `--eval` held-out shapes of the
+    /// dataset it was trained on (same seed and training-set size).
+    #[arg(long)]
+    pub evaluate_only: bool,
+    /// Surface-extraction cells per side for the measurements.
+    #[arg(long, default_value_t = SURFACE_RESOLUTION)]
+    pub resolution: usize,
 }
+
+/// Measures `model` on `n_test` held-out shapes of `dataset` and writes `<out>/<name>.eval.json`.
+fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::Result<()> {
+    let name = args.category.name();
+    let counts = SampleCounts::default();
+    let pb = bar(args.eval, "test shapes");
+    let test = sample_split(dataset, Split::Test, &counts, 1, &|| pb.inc(1))
+        .with_context(|| format!("generating the {name} test shapes"))?;
+    pb.finish();
+    let pb = bar(test.len(), "evaluate");
+    let report = evaluate(model, &test, &FitConfig::default(), args.resolution, args.seed, &mut || pb.inc(1))?;
+    pb.finish();
+    let path = args.out.join(format!("{name}.eval.json"));
+    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+/// Rendered partial views per training shape for the encoder (REFERENCE renders 100).
+const VIEWS_PER_SHAPE: usize = 12;
 
 fn bar(len: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len as u64);
@@ -76,26 +104,42 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         // REFERENCE: deformation smoothness 4 for bowls, 5 otherwise.
         cfg.weights.deform_smooth = 4.0;
     }
+    if args.evaluate_only {
+        if args.eval == 0 {
+            return Err(BadInput("--evaluate-only needs --eval N (N held-out shapes)".into()).into());
+        }
+        let name = args.category.name();
+        let model = ShapeModel::load(&args.out, name)
+            .with_context(|| format!("loading the {name} model from {}", args.out.display()))?;
+        let n_train = model.config.report.as_ref().map_or(0, |r| r.n_shapes);
+        let seed = model.config.train.as_ref().map_or(args.seed, |t| t.seed);
+        if n_train == 0 {
+            return Err(BadInput(format!("{name}.json records no training-set size")).into());
+        }
+        return run_eval(&model, &spec(args.category, n_train, args.eval, seed), &args);
+    }
     let n_train = args.shapes.unwrap_or(if args.quick { 40 } else { 240 });
     if n_train == 0 {
         return Err(BadInput("--shapes must be at least 1".into()).into());
     }
     let n_test = args.eval.max(1);
+    if !(4..=512).contains(&args.resolution) {
+        return Err(BadInput(format!("--resolution {} is outside 4..=512", args.resolution)).into());
+    }
     let name = args.category.name();
     let dataset = spec(args.category, n_train, n_test, args.seed);
     let counts = SampleCounts::default();
 
     let t0 = Instant::now();
     let pb = bar(n_train, "shapes");
-    let done = AtomicUsize::new(0);
-    let data = sample_split(&dataset, Split::Train, &counts, &|| {
-        done.fetch_add(1, Ordering::Relaxed);
+    let data = sample_split(&dataset, Split::Train, &counts, VIEWS_PER_SHAPE, &|| {
         pb.inc(1);
     })
     .with_context(|| format!("generating the {name} training shapes"))?;
     pb.finish();
     let data_seconds = t0.elapsed().as_secs_f64();
     let samples: Vec<_> = data.iter().map(|s| s.samples.clone()).collect();
+    let views: Vec<_> = data.iter().map(|s| s.views.clone()).collect();
 
     let dec_bar = bar(cfg.steps, "decoder");
     let enc_bar = bar(cfg.encoder_steps, "encoder");
@@ -113,7 +157,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let mut model = train_model(name, &default_model_config(name), &samples, &cfg, &mut progress)
+    let mut model = train_model(name, &default_model_config(name), &samples, &views, &cfg, &mut progress)
         .with_context(|| format!("training the {name} model"))?;
     dec_bar.finish();
     enc_bar.finish();
@@ -132,24 +176,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
 
     if args.eval > 0 {
-        let pb = bar(args.eval, "test shapes");
-        let test = sample_split(&dataset, Split::Test, &counts, &|| pb.inc(1))
-            .with_context(|| format!("generating the {name} test shapes"))?;
-        pb.finish();
-        let pb = bar(test.len(), "evaluate");
-        let report = evaluate(
-            &model,
-            &test,
-            &FitConfig::default(),
-            SURFACE_RESOLUTION,
-            args.seed,
-            &mut || pb.inc(1),
-        )?;
-        pb.finish();
-        let path = args.out.join(format!("{name}.eval.json"));
-        std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
-            .with_context(|| format!("writing {}", path.display()))?;
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        run_eval(&model, &dataset, &args)?;
     }
     Ok(())
 }

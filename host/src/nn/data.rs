@@ -1,11 +1,15 @@
 //! Training and test data of a category from the shape generators: the dataset plan of
 //! [`crate::shapes::dataset`] (base shapes, the paper's augmentation variants, a test split of
 //! fresh base shapes), each shape meshed and sampled by [`crate::samples::sample_shape`] in shape
-//! space.
+//! space, plus partial views rendered by [`crate::render`] with the paper's camera (192 x 192
+//! pixels, 20 degrees, distance 0.6-1.1 m, elevation 5-55 degrees, any azimuth), noise-free,
+//! mapped back to shape space.
 
 use rayon::prelude::*;
 
+use super::encoder::subsample;
 use super::{NnError, Result};
+use crate::render::{Intrinsics, RenderOptions, Renderer};
 use crate::samples::{SampleCounts, ShapeSamples, sample_shape};
 use crate::shapes::dataset::{DatasetSpec, PlannedShape, Split, build, plan};
 use crate::shapes::{Category, GeneratedShape};
@@ -19,6 +23,36 @@ pub struct SampledShape {
     pub shape: GeneratedShape,
     /// Its samples in shape space.
     pub samples: ShapeSamples,
+    /// Rendered partial views in shape space (at most [`VIEW_POINTS`] points each).
+    pub views: Vec<Vec<[f32; 3]>>,
+}
+
+/// Points kept per rendered view.
+pub const VIEW_POINTS: usize = 1024;
+
+/// `n` rendered partial views of `shape` (object-frame `mesh`) in shape space, seeded.
+pub fn render_views(mesh: &crate::mesh::TriMesh, shape: &GeneratedShape, n: usize, seed: u64) -> Result<Vec<Vec<[f32; 3]>>> {
+    if n == 0 {
+        return Ok(Vec::new());
+    }
+    let size = shape.size();
+    let options = RenderOptions { intrinsics: Intrinsics::paper(), camera_name: "paper".into(), ..RenderOptions::default() };
+    let renderer = Renderer::new(mesh, size, options).map_err(|e| NnError::Data(format!("rendering: {e}")))?;
+    Ok((0..n)
+        .map(|i| {
+            let v = renderer.render_view(i, seed);
+            let pose = v.meta.object_to_camera;
+            let t = pose.translation;
+            let pts: Vec<[f32; 3]> = v
+                .cloud
+                .points
+                .iter()
+                .map(|p| pose.direction_to_object([p[0] - t[0], p[1] - t[1], p[2] - t[2]]).map(|c| c / size))
+                .collect();
+            subsample(&pts, VIEW_POINTS.min(pts.len()), seed ^ i as u64)
+        })
+        .filter(|v| !v.is_empty())
+        .collect())
 }
 
 /// Cells along the longest side when meshing a generated shape for sampling: enough for the
@@ -38,12 +72,13 @@ pub fn spec(category: Category, n_train: usize, n_test: usize, seed: u64) -> Dat
     }
 }
 
-/// Generates, meshes and samples the shapes of `split` (in parallel; `progress` is called once
-/// per finished shape, from worker threads).
+/// Generates, meshes, samples and renders (`n_views` views) the shapes of `split`, in parallel;
+/// `progress` is called once per finished shape, from worker threads.
 pub fn sample_split(
     spec: &DatasetSpec,
     split: Split,
     counts: &SampleCounts,
+    n_views: usize,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<SampledShape>> {
     let planned: Vec<PlannedShape> = plan(spec).into_iter().filter(|p| p.split == split).collect();
@@ -58,8 +93,9 @@ pub fn sample_split(
             let samples =
                 sample_shape(&mesh, &shape, shape.size(), counts, p.base_seed ^ p.index as u64)
                     .map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
+            let views = render_views(&mesh, &shape, n_views, p.base_seed ^ p.index as u64 ^ 0x7669_6577)?;
             progress();
-            Ok(SampledShape { planned: *p, shape, samples })
+            Ok(SampledShape { planned: *p, shape, samples, views })
         })
         .collect()
 }

@@ -25,29 +25,59 @@ pub struct FloatLayer {
 }
 
 impl FloatLayer {
-    /// `out[p] = W a[p] (+ b)` for `n` rows of `a`.
-    #[inline]
-    fn apply(&self, a: &[f32], n: usize, with_bias: bool, out: &mut Vec<f32>) {
-        out.clear();
-        out.resize(n * self.n_out, 0.0);
-        for p in 0..n {
-            let row = &a[p * self.n_in..(p + 1) * self.n_in];
-            let dst = &mut out[p * self.n_out..(p + 1) * self.n_out];
-            for (o, d) in dst.iter_mut().enumerate() {
-                let w = &self.weight[o * self.n_in..(o + 1) * self.n_in];
-                let mut acc = if with_bias { self.bias[o] } else { 0.0 };
-                for (x, y) in row.iter().zip(w) {
-                    acc += x * y;
-                }
-                *d = acc;
-            }
-        }
-    }
-
     /// Number of parameters.
     pub fn n_params(&self) -> usize {
         self.weight.len() + self.bias.len()
     }
+
+    /// The layer with its weight transposed to `[n_in, n_out]`, for the vectorised kernel.
+    fn kernel(&self) -> KernelLayer {
+        let mut wt = vec![0.0; self.n_in * self.n_out];
+        for o in 0..self.n_out {
+            for i in 0..self.n_in {
+                wt[i * self.n_out + o] = self.weight[o * self.n_in + i];
+            }
+        }
+        KernelLayer { wt, bias: self.bias.clone(), n_in: self.n_in, n_out: self.n_out }
+    }
+}
+
+/// A layer in kernel form: `wt` is `[n_in, n_out]`, so a point's outputs accumulate as
+/// `out += a_i * wt[i]`, independent lanes the compiler vectorises (a dot product over the
+/// inputs would be a strict-order float reduction, which it does not).
+#[derive(Debug, Clone, PartialEq)]
+struct KernelLayer {
+    wt: Vec<f32>,
+    bias: Vec<f32>,
+    n_in: usize,
+    n_out: usize,
+}
+
+impl KernelLayer {
+    /// `out[p] = a[p] W^T (+ b)` for `n` rows of `a`.
+    #[inline]
+    fn apply(&self, a: &[f32], n: usize, with_bias: bool, out: &mut Vec<f32>) {
+        let (ni, no) = (self.n_in, self.n_out);
+        out.clear();
+        out.resize(n * no, 0.0);
+        for (row, dst) in a.chunks_exact(ni).zip(out.chunks_exact_mut(no)).take(n) {
+            if with_bias {
+                dst.copy_from_slice(&self.bias);
+            }
+            for (&x, w) in row.iter().zip(self.wt.chunks_exact(no)) {
+                for (d, &wv) in dst.iter_mut().zip(w) {
+                    *d += x * wv;
+                }
+            }
+        }
+    }
+}
+
+/// An MLP in kernel form.
+#[derive(Debug, Clone, PartialEq)]
+struct KernelMlp {
+    layers: Vec<KernelLayer>,
+    activation: Activation,
 }
 
 /// An MLP in model-file form: hidden layers apply `activation`, the last is linear.
@@ -66,6 +96,7 @@ struct Scratch {
     z: Vec<f32>,
     t: Vec<f32>,
     tz: Vec<f32>,
+    d: Vec<f32>,
 }
 
 impl FloatMlp {
@@ -74,33 +105,32 @@ impl FloatMlp {
         self.layers.iter().map(FloatLayer::n_params).sum()
     }
 
+    fn kernel(&self) -> KernelMlp {
+        KernelMlp { layers: self.layers.iter().map(FloatLayer::kernel).collect(), activation: self.activation }
+    }
+}
+
+impl KernelMlp {
     /// Output (`[n, out]`) at `n` rows of `input` (`[n, in]`), and, when `tangents` is given,
     /// the derivatives with respect to the first 3 input columns as `[3][n, out]` blocks.
-    fn eval(
-        &self,
-        input: &[f32],
-        n: usize,
-        mut tangents: Option<&mut Vec<f32>>,
-        s: &mut Scratch,
-    ) -> Vec<f32> {
+    fn eval(&self, input: &[f32], n: usize, mut tangents: Option<&mut Vec<f32>>, s: &mut Scratch) -> Vec<f32> {
         let last = self.layers.len() - 1;
         s.a.clear();
         s.a.extend_from_slice(input);
+        let act = self.activation;
         for (l, layer) in self.layers.iter().enumerate() {
             layer.apply(&s.a, n, true, &mut s.z);
             let want_t = tangents.is_some();
+            let no = layer.n_out;
             if want_t {
                 if l == 0 {
-                    // Basis tangents: row j of W^T (column j of W), the same for every point.
+                    // Basis tangents: d z / d a_j is row j of W^T, the same for every point.
                     s.tz.clear();
-                    s.tz.resize(3 * n * layer.n_out, 0.0);
+                    s.tz.resize(3 * n * no, 0.0);
                     for j in 0..3 {
-                        for p in 0..n {
-                            let dst =
-                                &mut s.tz[(j * n + p) * layer.n_out..(j * n + p + 1) * layer.n_out];
-                            for (o, d) in dst.iter_mut().enumerate() {
-                                *d = layer.weight[o * layer.n_in + j];
-                            }
+                        let row = &layer.wt[j * no..(j + 1) * no];
+                        for dst in s.tz[j * n * no..(j + 1) * n * no].chunks_exact_mut(no) {
+                            dst.copy_from_slice(row);
                         }
                     }
                 } else {
@@ -112,25 +142,28 @@ impl FloatMlp {
                 if let Some(t) = tangents.as_deref_mut() {
                     std::mem::swap(t, &mut s.tz);
                 }
-            } else {
-                let act = self.activation;
-                let width = layer.n_out;
-                for (idx, zv) in s.z.iter_mut().enumerate() {
+                continue;
+            }
+            if want_t {
+                s.d.clear();
+                s.d.resize(n * no, 0.0);
+                for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
                     let (h, d) = act.eval_folded(*zv);
                     *zv = h;
-                    if want_t {
-                        let p = idx / width;
-                        let o = idx % width;
-                        for j in 0..3 {
-                            s.tz[(j * n + p) * width + o] *= d;
-                        }
+                    *dv = d;
+                }
+                for j in 0..3 {
+                    for (t, d) in s.tz[j * n * no..(j + 1) * n * no].iter_mut().zip(&s.d) {
+                        *t *= d;
                     }
                 }
-                std::mem::swap(&mut s.a, &mut s.z);
-                if want_t {
-                    std::mem::swap(&mut s.t, &mut s.tz);
+                std::mem::swap(&mut s.t, &mut s.tz);
+            } else {
+                for zv in s.z.iter_mut() {
+                    *zv = act.value_folded(*zv);
                 }
             }
+            std::mem::swap(&mut s.a, &mut s.z);
         }
         s.a.clone()
     }
@@ -172,7 +205,7 @@ impl DifWeights {
         }
         let mut deform = self.deform.clone();
         deform.layers[0] = FloatLayer { weight, bias, n_in: 3, n_out: first.n_out };
-        Ok(Decoder { template: self.template.clone(), deform, code: z.to_vec() })
+        Ok(Decoder { template: self.template.kernel(), deform: deform.kernel(), code: z.to_vec() })
     }
 }
 
@@ -182,9 +215,9 @@ const BLOCK: usize = 128;
 /// The float decoder of one object (shape space): sdf(x) = T(x + D(z, x)).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decoder {
-    template: FloatMlp,
+    template: KernelMlp,
     /// Deform-Net with the code folded into layer 0 (input 3).
-    deform: FloatMlp,
+    deform: KernelMlp,
     code: Vec<f32>,
 }
 

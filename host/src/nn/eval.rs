@@ -117,7 +117,7 @@ pub struct EvalReport {
     pub n_shapes: usize,
     /// From latent fitting on dense samples.
     pub fitted: ReconstructionReport,
-    /// From the encoder on one simulated partial view.
+    /// From the encoder on one partial view (rendered; simulated when none was rendered).
     pub encoder: ReconstructionReport,
     /// From latent fitting on the same partial view's points only.
     pub fitted_partial: ReconstructionReport,
@@ -204,7 +204,10 @@ pub fn evaluate(
         let dec = model.dif.decoder(&z)?;
         push(&mut fitted, quality(&dec, s, resolution, seed ^ k as u64)?);
         let n_points = encoder.map_or(1024, |e| e.n_points);
-        let view = random_view(&s.samples, n_points, false, &mut rng);
+        let view = match s.views.first() {
+            Some(v) => v.clone(),
+            None => random_view(&s.samples, n_points, false, &mut rng),
+        };
         if let Some(e) = encoder {
             let t0 = Instant::now();
             let ze = e.encode(&view)?;

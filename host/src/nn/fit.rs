@@ -50,11 +50,11 @@ pub struct FitConfig {
 impl Default for FitConfig {
     fn default() -> Self {
         Self {
-            steps: 300,
+            steps: 200,
             lr: 5e-3,
-            points_per_step: 2048,
+            points_per_step: 1024,
             sdf_weight: 3000.0,
-            latent_weight: 1e6,
+            latent_weight: 2.5e5,
             clamp: 0.5,
             seed: 0,
         }

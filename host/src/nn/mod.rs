@@ -73,6 +73,19 @@ impl Activation {
         }
     }
 
+    /// Value of the activation at a folded pre-activation `z`.
+    #[inline]
+    pub fn value_folded(&self, z: f32) -> f32 {
+        match self.kind {
+            ActivationKind::Sine => z.sin(),
+            ActivationKind::Relu => z.max(0.0),
+            ActivationKind::Softplus => {
+                let bz = self.beta * z;
+                if bz > 20.0 { z } else { bz.exp().ln_1p() / self.beta }
+            }
+        }
+    }
+
     /// Value and derivative of the activation at a pre-activation `z` already multiplied by the
     /// fold scale (the form the model files store).
     #[inline]

@@ -16,9 +16,11 @@
 //! - deformation smoothness, x5 (bowl 4): sum over the three components of D of the norm of their
 //!   gradient with respect to x (DIF-Net's form), on all points. Exact, tangents through
 //!   Deform-Net.
-//! - latent, x1e6: mean(z^2) over the codes of the step (codes start at N(0, 0.01^2), DIF-Net's
-//!   initialisation; with a 32-d code the per-element penalty is 4x REFERENCE's at equal batch,
-//!   see [`LossWeights`]).
+//! - latent: mean(z^2) over the codes of the step (codes start at N(0, 0.01^2), DIF-Net's
+//!   initialisation). REFERENCE weighs it x1e6 for a 128-d code; the balance between a shape's
+//!   SDF gradient and its code's penalty is 3000 L / (2 w) whatever the batch, so a 32-d code
+//!   takes w = 1e6 x 32 / 128 = 2.5e5 for REFERENCE's balance (with 1e6 the codes collapsed to
+//!   ~0.003 rms in a 400-step run and carried little shape).
 //!
 //! With [`GradientMethod::FiniteDifference`] the normal and eikonal terms use central differences
 //! of the full decoder instead (six more forward passes), for the comparison in MEASUREMENTS.md.
@@ -74,7 +76,7 @@ impl Default for LossWeights {
             off_surface: 500.0,
             normal: 100.0,
             eikonal: 50.0,
-            latent: 1e6,
+            latent: 2.5e5,
             template_normal: 100.0,
             deform_smooth: 5.0,
         }
@@ -109,8 +111,11 @@ pub struct TrainConfig {
     pub near_per_shape: usize,
     /// Uniform points per shape per step.
     pub uniform_per_shape: usize,
-    /// Adam learning rate of the networks and codes.
+    /// Adam learning rate of the networks.
     pub lr: f64,
+    /// The codes are trained as `z / latent_lr_scale`, so Adam moves them `latent_lr_scale`
+    /// times faster than the weights (each code only moves when its shape is in the batch).
+    pub latent_lr_scale: f32,
     /// The learning rate is halved at these fractions of the run.
     pub lr_halve_at: Vec<f32>,
     /// SDF clamp (shape-space units).
@@ -133,18 +138,19 @@ impl Default for TrainConfig {
     fn default() -> Self {
         Self {
             seed: 0,
-            steps: 6000,
-            shapes_per_step: 16,
-            surface_per_shape: 256,
-            near_per_shape: 128,
-            uniform_per_shape: 128,
+            steps: 2400,
+            shapes_per_step: 12,
+            surface_per_shape: 192,
+            near_per_shape: 96,
+            uniform_per_shape: 96,
             lr: 1e-4,
+            latent_lr_scale: 10.0,
             lr_halve_at: vec![0.6, 0.85],
             clamp: 0.5,
             weights: LossWeights::default(),
             gradient: GradientMethod::Tangent,
-            encoder_steps: 2000,
-            encoder_batch: 32,
+            encoder_steps: 1500,
+            encoder_batch: 16,
             encoder_lr: 1e-3,
             log_every: 50,
         }
@@ -154,7 +160,7 @@ impl Default for TrainConfig {
 impl TrainConfig {
     /// A few-minute configuration for smoke runs (`--quick`).
     pub fn quick() -> Self {
-        Self { steps: 400, encoder_steps: 200, log_every: 10, ..Self::default() }
+        Self { steps: 300, encoder_steps: 150, log_every: 10, ..Self::default() }
     }
 
     fn lr_at(&self, base: f64, step: usize, steps: usize) -> f64 {
@@ -226,8 +232,18 @@ pub struct DifModel {
     pub template: TemplateNet,
     /// Deform-Net.
     pub deform: DeformNet,
-    /// One code per training shape, `[n_shapes, L]`.
+    /// One code per training shape divided by the latent learning-rate scale, `[n_shapes, L]`.
     pub latents: Param<Tensor<2>>,
+    /// z = latents * latent_scale.
+    #[module(skip)]
+    pub latent_scale: f32,
+}
+
+impl DifModel {
+    /// The codes, `[n_shapes, L]`.
+    pub fn codes(&self) -> Tensor<2> {
+        self.latents.val().mul_scalar(self.latent_scale)
+    }
 }
 
 /// Uniform points farther than this from the surface take the off-surface term.
@@ -348,7 +364,7 @@ fn make_batch(
 /// The weighted loss terms of one batch: `(total, [terms])`.
 fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [Tensor<1>; 7]) {
     let w = &cfg.weights;
-    let codes = model.latents.val();
+    let codes = model.codes();
     let z = codes.clone().select(0, batch.idx.clone());
     let eval = dif_eval(&model.template, &model.deform, batch.x.clone(), z.clone());
     let ns = batch.n_surface;
@@ -411,14 +427,14 @@ fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [
 }
 
 /// A fresh model for `n_shapes` training shapes.
-pub fn init_model(cfg: &ModelConfig, n_shapes: usize, seed: u64, device: &Device) -> DifModel {
+pub fn init_model(cfg: &ModelConfig, n_shapes: usize, seed: u64, latent_scale: f32, device: &Device) -> DifModel {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let template = TemplateNet::new(&cfg.template, &mut rng, device);
     let deform = DeformNet::new(&cfg.deform, cfg.latent_dim, &mut rng, device);
     let codes: Vec<f32> =
-        (0..n_shapes * cfg.latent_dim).map(|_| gaussian(&mut rng, LATENT_INIT_STD)).collect();
+        (0..n_shapes * cfg.latent_dim).map(|_| gaussian(&mut rng, LATENT_INIT_STD) / latent_scale).collect();
     let latents = Param::from_tensor(tensor2(codes, n_shapes, cfg.latent_dim, device));
-    DifModel { template, deform, latents }
+    DifModel { template, deform, latents, latent_scale }
 }
 
 /// A normal sample of standard deviation `sigma` (Box-Muller).
@@ -437,7 +453,7 @@ pub fn train_decoder(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(DifModel, Vec<LossPoint>)> {
     validate(data)?;
-    let mut model = init_model(model_cfg, data.len(), cfg.seed, device);
+    let mut model = init_model(model_cfg, data.len(), cfg.seed, cfg.latent_lr_scale.max(f32::MIN_POSITIVE), device);
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0001);
     let mut order: Vec<usize> = Vec::new();
@@ -489,7 +505,7 @@ pub fn dif_weights(model: &DifModel, cfg: &ModelConfig) -> Result<DifWeights> {
 /// The codes of a trained model, one row per training shape.
 pub fn trained_codes(model: &DifModel) -> Result<Vec<Vec<f32>>> {
     let [_, l] = model.latents.val().dims();
-    Ok(values(model.latents.val())?.chunks(l.max(1)).map(<[f32]>::to_vec).collect())
+    Ok(values(model.codes())?.chunks(l.max(1)).map(<[f32]>::to_vec).collect())
 }
 
 /// A unit vector from azimuth and elevation (radians), z up.
@@ -589,10 +605,16 @@ pub fn random_view(
     subsample(&s.surface, n, 0)
 }
 
-/// Trains the Shape Encoder to regress `codes` from partial views of `data`.
+/// Rendered partial views per training shape (shape space); an empty list for a shape falls back
+/// to [`simulate_partial_view`].
+pub type Views<'a> = &'a [Vec<Vec<[f32; 3]>>];
+
+/// Trains the Shape Encoder to regress `codes` from partial views of `data` (rendered `views`
+/// where given, simulated otherwise), augmented as REFERENCE.
 pub fn train_encoder(
     enc_cfg: &EncoderConfig,
     data: &[ShapeSamples],
+    views: Views<'_>,
     codes: &[Vec<f32>],
     cfg: &TrainConfig,
     device: &Device,
@@ -614,7 +636,15 @@ pub fn train_encoder(
         let mut target = Vec::with_capacity(b * l);
         for _ in 0..b {
             let i = rng.random_range(0..data.len());
-            for q in random_view(&data[i], p, true, &mut rng) {
+            let cloud = match views.get(i).filter(|v| !v.is_empty()) {
+                Some(v) => {
+                    let mut c = subsample(&v[rng.random_range(0..v.len())], p, rng.random_range(0..u64::MAX));
+                    augment(&mut c, &mut rng);
+                    c
+                }
+                None => random_view(&data[i], p, true, &mut rng),
+            };
+            for q in cloud {
                 pts.extend_from_slice(&q);
             }
             target.extend_from_slice(&codes[i]);
@@ -641,6 +671,7 @@ pub fn train_model(
     category: &str,
     model_cfg: &ModelConfig,
     data: &[ShapeSamples],
+    views: Views<'_>,
     cfg: &TrainConfig,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<ShapeModel> {
@@ -656,14 +687,18 @@ pub fn train_model(
     config.train = Some(cfg.clone());
     let (encoder, encoder_curve, encoder_l1) = if cfg.encoder_steps > 0 {
         let enc_cfg = model_cfg.encoder.clone().unwrap_or_default();
-        let (enc, curve) = train_encoder(&enc_cfg, data, &latents, cfg, &device, progress)?;
+        let (enc, curve) = train_encoder(&enc_cfg, data, views, &latents, cfg, &device, progress)?;
         let weights = enc.to_weights(enc_cfg.n_points)?;
-        // Mean L1 on fresh, unaugmented views (one per shape).
+        // Mean L1 on unaugmented views (the first rendered one, or a fresh simulated one).
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0003);
         let mut err = 0.0;
         let mut count = 0usize;
-        for (s, z) in data.iter().zip(&latents) {
-            let code = weights.encode(&random_view(s, enc_cfg.n_points, false, &mut rng))?;
+        for (i, (s, z)) in data.iter().zip(&latents).enumerate() {
+            let cloud = match views.get(i).and_then(|v| v.first()) {
+                Some(v) => v.clone(),
+                None => random_view(s, enc_cfg.n_points, false, &mut rng),
+            };
+            let code = weights.encode(&cloud)?;
             err += code.iter().zip(z).map(|(a, b)| (a - b).abs()).sum::<f32>();
             count += z.len();
         }
@@ -899,7 +934,7 @@ mod tests {
         let cfg = small_config();
         let data = data(3, 256);
         let tc = TrainConfig { encoder_steps: 3, ..small_train(3, 4) };
-        let model = train_model("toy", &cfg, &data, &tc, &mut |_| {}).unwrap();
+        let model = train_model("toy", &cfg, &data, &[], &tc, &mut |_| {}).unwrap();
         let dir =
             std::env::temp_dir().join(format!("transgrasp-nn-roundtrip-{}", std::process::id()));
         model.save(&dir).unwrap();
@@ -914,7 +949,7 @@ mod tests {
     fn latent_fitting_recovers_a_training_shape_better_than_the_mean_code() {
         let cfg = small_config();
         let data = data(4, 512);
-        let model = train_model("toy", &cfg, &data, &small_train(150, 3), &mut |_| {}).unwrap();
+        let model = train_model("toy", &cfg, &data, &[], &small_train(150, 3), &mut |_| {}).unwrap();
         let frozen = FrozenDecoder::new(&model);
         let target = &data[3];
         let err = |z: &[f32]| {
