@@ -6,7 +6,7 @@
 //! Run: `cargo bench -p transgrasp-onboard --bench decoder`. Models: `quant::synth` random
 //! SIREN models (latent 32, three hidden layers per net).
 
-use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group};
 use std::hint::black_box;
 use transgrasp_onboard::quant::synth::{SplitMix64, SynthShape, random_latent, random_model};
 use transgrasp_onboard::quant::{Decoder, Model, kernels};
@@ -254,4 +254,33 @@ criterion_group! {
     config = Criterion::default().sample_size(20).warm_up_time(std::time::Duration::from_millis(500)).measurement_time(std::time::Duration::from_secs(2));
     targets = bench, bench_number_format
 }
-criterion_main!(benches);
+/// Instruction counting: `DECODER_CALLGRIND=<grad|sdf|ref>:<width>:<points>` runs exactly that
+/// many SDF(+gradient) evaluations in 8-point blocks (or through the f32 reference) and exits,
+/// so that `valgrind --tool=callgrind` totals at two point counts give instructions per point.
+fn count_mode(spec: &str) -> Option<f32> {
+    let mut it = spec.split(':');
+    let (mode, width, n) =
+        (it.next()?, it.next()?.parse::<usize>().ok()?, it.next()?.parse::<usize>().ok()?);
+    let bytes = random_model(width as u64, &SynthShape::siren(width, LATENT)).ok()?;
+    let model = Model::parse(&bytes).ok()?;
+    let z = random_latent(3, LATENT);
+    let dec = Decoder::new(model, &z).ok()?;
+    let reference = FloatReference::new(&model, &z);
+    let mut rng = SplitMix64::new(5);
+    let pts: Vec<Vec3> =
+        (0..n).map(|_| Vec3::new(rng.uniform(0.5), rng.uniform(0.5), rng.uniform(0.5))).collect();
+    Some(match mode {
+        "grad" => blocks::<8>(&dec, &pts, true),
+        "sdf" => blocks::<8>(&dec, &pts, false),
+        _ => pts.iter().map(|p| reference.sdf_gradient(black_box(p)).0).sum(),
+    })
+}
+
+fn main() {
+    if let Ok(spec) = std::env::var("DECODER_CALLGRIND") {
+        println!("{spec}: checksum {:?}", count_mode(&spec));
+        return;
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}

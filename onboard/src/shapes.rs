@@ -125,7 +125,55 @@ impl<S: Sdf> Sdf for Scaled<S> {
         let (d, g) = self.inner.distance_gradient(&(p / self.scale));
         (self.scale * d, g)
     }
+
+    /// Forwards to the inner field's batched form in blocks of [`SCALED_BLOCK`] points.
+    fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
+        let mut local = [Vec3::zeros(); SCALED_BLOCK];
+        for (pts, dst) in points.chunks(SCALED_BLOCK).zip(out.chunks_mut(SCALED_BLOCK)) {
+            for (l, p) in local.iter_mut().zip(pts) {
+                *l = p / self.scale;
+            }
+            let n = pts.len().min(dst.len());
+            if let (Some(l), Some(d)) = (local.get(..n), dst.get_mut(..n)) {
+                self.inner.distance_batch(l, d);
+                for di in d.iter_mut() {
+                    *di *= self.scale;
+                }
+            }
+        }
+    }
+
+    /// Forwards to the inner field's batched form in blocks of [`SCALED_BLOCK`] points.
+    fn distance_gradient_batch(
+        &self,
+        points: &[Vec3],
+        distances: &mut [f32],
+        gradients: &mut [Vec3],
+    ) {
+        let mut local = [Vec3::zeros(); SCALED_BLOCK];
+        let blocks = points
+            .chunks(SCALED_BLOCK)
+            .zip(distances.chunks_mut(SCALED_BLOCK))
+            .zip(gradients.chunks_mut(SCALED_BLOCK));
+        for ((pts, dst), grd) in blocks {
+            for (l, p) in local.iter_mut().zip(pts) {
+                *l = p / self.scale;
+            }
+            let n = pts.len().min(dst.len()).min(grd.len());
+            if let (Some(l), Some(d), Some(g)) =
+                (local.get(..n), dst.get_mut(..n), grd.get_mut(..n))
+            {
+                self.inner.distance_gradient_batch(l, d, g);
+                for di in d.iter_mut() {
+                    *di *= self.scale;
+                }
+            }
+        }
+    }
 }
+
+/// Block size of [`Scaled`]'s batched forwarding.
+pub const SCALED_BLOCK: usize = 64;
 
 #[cfg(test)]
 mod tests {
@@ -178,5 +226,18 @@ mod tests {
         let s = Scaled { inner: unit, scale: 0.2 };
         assert!((s.distance(&Vec3::new(0.2, 0.0, 0.0)) - 0.1).abs() < TOLERANCE);
         check_gradient(&s, Vec3::new(0.05, 0.12, -0.03));
+        // The batched forms agree with the single-point forms across block boundaries.
+        let pts: std::vec::Vec<Vec3> =
+            (0..150).map(|i| Vec3::new(0.001 * i as f32, 0.05, -0.02)).collect();
+        let mut d = std::vec![0.0; 150];
+        let mut g = std::vec![Vec3::zeros(); 150];
+        s.distance_gradient_batch(&pts, &mut d, &mut g);
+        let mut d2 = std::vec![0.0; 150];
+        s.distance_batch(&pts, &mut d2);
+        for (i, p) in pts.iter().enumerate() {
+            let (di, gi) = s.distance_gradient(p);
+            assert!((d[i] - di).abs() < TOLERANCE && (d2[i] - di).abs() < TOLERANCE);
+            assert!((g[i] - gi).norm() < TOLERANCE);
+        }
     }
 }

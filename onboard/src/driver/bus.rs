@@ -18,6 +18,7 @@
 use core::fmt;
 
 use embedded_can::nb::Can;
+use embedded_can::{Frame, Id};
 use embedded_io::{Read, ReadReady, Write};
 use transgrasp_protocol::can::{
     ACTUATOR_FRAMES, ActuatorReceiver, CanEvent, Channel, DEFAULT_REASSEMBLY_TIMEOUT_US,
@@ -111,11 +112,60 @@ fn is_for_controller(repr: &ActuatorRepr) -> bool {
     repr.destination == Address::CONTROLLER && !repr.source.is_controller()
 }
 
+/// The last frame received on one identifier.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct LastFrame {
+    id: Id,
+    len: usize,
+    data: [u8; 8],
+}
+
+/// Drops a frame identical to the one received just before it on the same identifier.
+///
+/// On a CAN bus a frame can arrive twice (a transmitter that missed the acknowledgement of a
+/// frame the receiver took sends it again). ISO-TP reassembly would take a repeated consecutive
+/// frame as a sequence error and lose the message; a repeated first frame would restart it. No
+/// legitimate stream repeats a frame back to back on one identifier (consecutive frames count
+/// their sequence number, and a message's first frame follows the previous message's last
+/// consecutive frame), so such a repeat is always a duplicate.
+#[derive(Debug, Clone, Copy, Default)]
+struct DuplicateFilter {
+    last: [Option<LastFrame>; CAN_RX_SLOTS],
+    next: usize,
+}
+
+impl DuplicateFilter {
+    /// `true` when `frame` repeats the previous frame on its identifier.
+    fn is_duplicate<F: Frame>(&mut self, frame: &F) -> bool {
+        let data = frame.data();
+        let mut copy = [0u8; 8];
+        let len = data.len().min(8);
+        if let (Some(dst), Some(src)) = (copy.get_mut(..len), data.get(..len)) {
+            dst.copy_from_slice(src);
+        }
+        let this = LastFrame { id: frame.id(), len, data: copy };
+        if let Some(slot) = self.last.iter_mut().find(|l| l.is_some_and(|l| l.id == this.id)) {
+            let repeated = *slot == Some(this);
+            *slot = Some(this);
+            return repeated;
+        }
+        if let Some(slot) = self.last.get_mut(self.next) {
+            *slot = Some(this);
+        }
+        self.next = (self.next + 1) % CAN_RX_SLOTS;
+        false
+    }
+}
+
 /// The actuator bus on classic CAN through the protocol's mapping.
+///
+/// Received frames that repeat the previous frame on their identifier are dropped as
+/// duplicates before reassembly (see `DuplicateFilter` in the source).
 #[derive(Debug)]
 pub struct CanBus<C: Can> {
     can: C,
     rx: ActuatorReceiver<CAN_RX_SLOTS>,
+    duplicates: DuplicateFilter,
     tx: [Option<C::Frame>; CAN_TX_QUEUE],
     tx_head: usize,
     tx_len: usize,
@@ -132,6 +182,7 @@ impl<C: Can> CanBus<C> {
         Self {
             can,
             rx: ActuatorReceiver::new(timeout_us),
+            duplicates: DuplicateFilter::default(),
             tx: core::array::from_fn(|_| None),
             tx_head: 0,
             tx_len: 0,
@@ -258,6 +309,9 @@ impl<C: Can> ActuatorBus for CanBus<C> {
                     )));
                 }
             };
+            if self.duplicates.is_duplicate(&frame) {
+                continue;
+            }
             match self.rx.push(&frame, now_us) {
                 Ok(None) | Ok(Some(CanEvent::Heartbeat(_))) => {}
                 Ok(Some(CanEvent::Message { channel, bytes })) => {

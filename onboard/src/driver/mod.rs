@@ -812,7 +812,7 @@ impl<B: ActuatorBus> Driver<B> {
     pub fn poll(&mut self, now_us: u64) -> State {
         self.now_us = now_us;
         let heartbeat = *self.last_heartbeat_us.get_or_insert(now_us);
-        if self.state.accepts_motion() && now_us.saturating_sub(heartbeat) > self.config.watchdog_us
+        if self.state.accepts_motion() && now_us.saturating_sub(heartbeat) >= self.config.watchdog_us
         {
             self.raise(FaultKind::HostWatchdog, Address::CONTROLLER, now_us);
             self.hold(State::Stopped, now_us);
@@ -917,11 +917,12 @@ impl<B: ActuatorBus> Driver<B> {
         let Some(f) = self.fingers.get_mut(i) else { return };
         f.error = Some(code);
         let address = f.address;
+        // The actuator refused whatever it was asked (an error report answers the request).
+        f.pending = None;
         if latched {
             return;
         }
-        // The actuator refused whatever it was asked: clear the fault, then ask again.
-        f.pending = None;
+        // Clear the fault, then ask again.
         if f.clears < max_clears {
             f.clears += 1;
             f.need_clear = Some(code);
