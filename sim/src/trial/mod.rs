@@ -1,0 +1,645 @@
+//! Physics grasp trials: does a parallel-jaw grasp hold the object?
+//!
+//! A trial takes the object ([`PreparedObject`]: its mesh, convex decomposition and volume),
+//! the gripper ([`GripperGeometry`]), a grasp ([`GraspPose`]: rotation, translation and width
+//! in the object frame), a [`Protocol`] and a seed, and returns a [`TrialOutcome`]:
+//!
+//! 1. The seed's generator perturbs the grasp pose by at most [`PoseJitter`] (the execution
+//!    error of an arm; zero for an exact replay) and picks the shake motions' signs.
+//! 2. The fingers open to twice the grasp width where the stroke allows, else fully; a grasp
+//!    wider than the stroke is [`TrialReason::TooWide`]. If the palm or a finger box then
+//!    overlaps the object (its decomposition or its mesh, tested with parry), the trial stops:
+//!    [`TrialReason::InitialCollision`].
+//! 3. The scene (see `scene.rs`) is built with the object at rest; the finger motors close at
+//!    [`PhysicsSettings::close_speed_mps`] with the gripper's force limit until the fingers
+//!    stop. Unless both touch the object: [`TrialReason::NoContact`].
+//! 4. The protocol runs (see [`protocol`]): the reference load test or the lift-shake test.
+//!
+//! A trial is deterministic: the same inputs and seed give the same outcome, bit for bit, on
+//! one machine and build (rapier's single-threaded pipeline is deterministic; this crate does
+//! not enable its `parallel` feature). [`run_batch`] runs many grasps on one object in
+//! parallel with rayon, each with its own seed derived from the batch seed and its index, so a
+//! batch's outcomes do not depend on the number of threads.
+//!
+//! Early exit ([`TrialSettings::early_exit`], on by default): the reference protocol stops with
+//! a success once the object has been under load for at least 1 s and has moved slower than
+//! 1 mm/s for 0.5 s, provided that even creeping at 1 mm/s for the rest of the load it could
+//! not reach half the failure displacement (a body at rest under a constant load stays at
+//! rest); both protocols stop with a failure as soon as the object is past recovery. The
+//! outcome says when it ended early ([`TrialOutcome::ended_early`]).
+
+mod collision;
+pub mod outcome;
+pub mod protocol;
+mod scene;
+
+use std::sync::Arc;
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rapier3d::glamx::{Mat3, Quat};
+use rapier3d::math::{Pose, Vector};
+use rapier3d::parry::mass_properties::MassProperties;
+use rapier3d::parry::shape::SharedShape;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use transgrasp_protocol::gripper::GripperGeometry;
+
+pub use outcome::{ContactInfo, TrialOutcome, TrialReason};
+pub use protocol::{LiftShakeProtocol, Protocol, ReferenceProtocol, ShakeKind, ShakeMotion};
+
+use crate::SimError;
+use crate::decompose::{CacheSource, ConvexDecomposition, DecompositionCache, VhacdSettings};
+use crate::object::ObjectMesh;
+use scene::Scene;
+
+/// Largest deviation of `R^T R` from the identity accepted for a grasp rotation.
+const ORTHONORMAL_TOLERANCE: f32 = 1e-3;
+/// Finger speed below which the closing fingers count as stopped (m/s).
+const CLOSE_STILL_SPEED: f32 = 0.005;
+/// How long the fingers must be still to end the closing (s).
+const CLOSE_STILL_TIME: f32 = 0.05;
+/// Opening below which the fingers closed on nothing (m).
+const CLOSED_EMPTY_OPENING: f32 = 2e-4;
+/// Early success: object speed below which it counts as at rest (m/s).
+const QUIET_SPEED: f32 = 1e-3;
+/// Early success: how long it must be at rest (s).
+const QUIET_TIME: f32 = 0.5;
+/// Early success: load time before it may be declared (s).
+const MIN_LOAD_TIME: f32 = 1.0;
+/// Lift-shake: drift in the palm frame at which the object is gone for good (m).
+const LOST_DRIFT: f32 = 0.25;
+
+/// A grasp in the object frame: the gripper frame's pose and the grasp width.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct GraspPose {
+    /// Rotation, row-major (`rotation[i][j]` = R_ij): its columns are the gripper's x, y
+    /// (closing) and z (approach) axes in the object frame.
+    pub rotation: [[f32; 3]; 3],
+    /// Position of the gripper frame's origin (the centre of the palm's mounting face) in
+    /// the object frame (m).
+    pub translation: [f32; 3],
+    /// Distance between the two contacts (m).
+    pub width: f32,
+}
+
+impl GraspPose {
+    /// A grasp from its gripper axes (columns of R) in the object frame.
+    pub fn from_axes(
+        x: [f32; 3],
+        y: [f32; 3],
+        z: [f32; 3],
+        translation: [f32; 3],
+        width: f32,
+    ) -> Self {
+        let rotation = [[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]];
+        Self { rotation, translation, width }
+    }
+
+    /// Checks finiteness, orthonormality (within 1e-3, determinant +1) and width > 0.
+    pub fn validate(&self) -> Result<(), SimError> {
+        let finite = self.rotation.iter().flatten().chain(&self.translation).all(|v| v.is_finite());
+        if !finite || !self.width.is_finite() {
+            return Err(SimError::InvalidGrasp("grasp has a non-finite value".to_string()));
+        }
+        if self.width <= 0.0 {
+            return Err(SimError::InvalidGrasp(format!(
+                "grasp width {} is not positive",
+                self.width
+            )));
+        }
+        let m = self.matrix();
+        let gram = m.transpose() * m;
+        let err =
+            (gram - Mat3::IDENTITY).to_cols_array().iter().fold(0.0f32, |a, v| a.max(v.abs()));
+        if err > ORTHONORMAL_TOLERANCE || m.determinant() <= 0.0 {
+            return Err(SimError::InvalidGrasp(format!(
+                "grasp rotation is not a rotation (|R^T R - I| = {err:.2e}, det = {:.3})",
+                m.determinant()
+            )));
+        }
+        Ok(())
+    }
+
+    fn matrix(&self) -> Mat3 {
+        let r = &self.rotation;
+        Mat3::from_cols(
+            Vector::new(r[0][0], r[1][0], r[2][0]),
+            Vector::new(r[0][1], r[1][1], r[2][1]),
+            Vector::new(r[0][2], r[1][2], r[2][2]),
+        )
+    }
+
+    /// The gripper frame's pose in the object frame.
+    pub fn pose(&self) -> Pose {
+        let [x, y, z] = self.translation;
+        Pose::from_parts(Vector::new(x, y, z), Quat::from_mat3(&self.matrix()).normalize())
+    }
+}
+
+/// The largest random perturbation of the grasp pose a trial applies (seeded).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PoseJitter {
+    /// Largest translation (m), uniform in a ball. Default 0.5 mm.
+    pub translation_m: f32,
+    /// Largest rotation (rad) about a uniformly random axis through the gripper origin.
+    /// Default 0.5 degrees.
+    pub rotation_rad: f32,
+}
+
+impl Default for PoseJitter {
+    fn default() -> Self {
+        Self { translation_m: 5e-4, rotation_rad: 0.5f32.to_radians() }
+    }
+}
+
+impl PoseJitter {
+    /// No perturbation.
+    pub const NONE: Self = Self { translation_m: 0.0, rotation_rad: 0.0 };
+
+    fn apply(&self, pose: Pose, rng: &mut ChaCha8Rng) -> Pose {
+        let dir = random_unit_vector(rng);
+        let radius = self.translation_m * rng.random::<f32>().cbrt();
+        let axis = random_unit_vector(rng);
+        let angle = self.rotation_rad * rng.random::<f32>();
+        let rotated = pose * Pose::from_rotation(Quat::from_axis_angle(axis, angle));
+        Pose::from_parts(rotated.translation + dir * radius, rotated.rotation)
+    }
+}
+
+fn random_unit_vector(rng: &mut ChaCha8Rng) -> Vector {
+    // Marsaglia: uniform on the sphere, a fixed number of draws per accepted sample.
+    loop {
+        let v = Vector::new(
+            rng.random_range(-1.0f32..1.0),
+            rng.random_range(-1.0f32..1.0),
+            rng.random_range(-1.0f32..1.0),
+        );
+        let n = v.length_squared();
+        if n > 1e-4 && n <= 1.0 {
+            return v / n.sqrt();
+        }
+    }
+}
+
+/// Simulation parameters shared by the protocols.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct PhysicsSettings {
+    /// Time step (s). Default 1/240.
+    pub dt: f32,
+    /// rapier's length unit (m): scales its tolerances (allowed penetration 0.005 x this,
+    /// contact prediction 0.02 x this). Default 0.1, for objects of about 0.1-0.3 m.
+    pub length_unit: f32,
+    /// Solver iterations per step. Default 4.
+    pub solver_iterations: usize,
+    /// Contact stiffness as a natural frequency (Hz). Default 1000: rapier's 30 Hz lets a
+    /// 20 N finger sink ~13 mm into the object; the stiffness it stands for scales with the
+    /// finger's mass, and with 15 g Franka fingers at 70 N, 300 Hz still let each sink 0.65 mm,
+    /// 1000 Hz 0.05 mm (measured on the closed opening).
+    pub contact_natural_frequency_hz: f32,
+    /// Closing speed of each finger (m/s). Default 0.25: fast enough that the first finger
+    /// to touch does not push the free object out of the hand.
+    pub close_speed_mps: f32,
+    /// Longest closing phase (s). Default 1.0.
+    pub close_timeout_s: f32,
+}
+
+impl Default for PhysicsSettings {
+    fn default() -> Self {
+        Self {
+            dt: 1.0 / 240.0,
+            length_unit: 0.1,
+            solver_iterations: 4,
+            contact_natural_frequency_hz: 1000.0,
+            close_speed_mps: 0.25,
+            close_timeout_s: 1.0,
+        }
+    }
+}
+
+/// Everything about a trial besides its object, gripper, grasp, protocol and seed.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TrialSettings {
+    /// Simulation parameters.
+    pub physics: PhysicsSettings,
+    /// Seeded perturbation of the grasp pose.
+    pub jitter: PoseJitter,
+    /// Whether a trial may stop once its result is settled (see the module docs).
+    #[serde(default = "default_true")]
+    pub early_exit: bool,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+impl Default for TrialSettings {
+    fn default() -> Self {
+        Self {
+            physics: PhysicsSettings::default(),
+            jitter: PoseJitter::default(),
+            early_exit: true,
+        }
+    }
+}
+
+impl TrialSettings {
+    /// The defaults without the pose jitter (an exact replay of the grasp).
+    pub fn exact() -> Self {
+        Self { jitter: PoseJitter::NONE, ..Self::default() }
+    }
+
+    fn validate(&self) -> Result<(), SimError> {
+        let p = &self.physics;
+        let checks = [
+            ("dt", p.dt, p.dt > 0.0 && p.dt <= 0.05),
+            ("length_unit", p.length_unit, p.length_unit > 0.0),
+            (
+                "contact_natural_frequency_hz",
+                p.contact_natural_frequency_hz,
+                p.contact_natural_frequency_hz > 0.0,
+            ),
+            ("close_speed_mps", p.close_speed_mps, p.close_speed_mps > 0.0),
+            ("close_timeout_s", p.close_timeout_s, p.close_timeout_s > 0.0),
+            ("jitter translation_m", self.jitter.translation_m, self.jitter.translation_m >= 0.0),
+            ("jitter rotation_rad", self.jitter.rotation_rad, self.jitter.rotation_rad >= 0.0),
+        ];
+        for (name, value, ok) in checks {
+            if !(value.is_finite() && ok) {
+                return Err(SimError::InvalidSettings(format!("{name} = {value} is out of range")));
+            }
+        }
+        if p.solver_iterations == 0 {
+            return Err(SimError::InvalidSettings("solver_iterations must be >= 1".to_string()));
+        }
+        Ok(())
+    }
+}
+
+/// An object ready for trials: its mesh, its convex decomposition and their parry shapes.
+#[derive(Clone)]
+pub struct PreparedObject {
+    mesh: Arc<ObjectMesh>,
+    decomposition: Arc<ConvexDecomposition>,
+    compound: SharedShape,
+    trimesh: SharedShape,
+    unit_density: MassProperties,
+    volume: f32,
+    source: CacheSource,
+}
+
+impl std::fmt::Debug for PreparedObject {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PreparedObject")
+            .field("vertices", &self.mesh.vertices.len())
+            .field("triangles", &self.mesh.triangles.len())
+            .field("convex_parts", &self.decomposition.hulls.len())
+            .field("volume", &self.volume)
+            .field("source", &self.source)
+            .finish()
+    }
+}
+
+impl PreparedObject {
+    /// Validates `mesh` and fetches (or computes) its decomposition through `cache`.
+    pub fn new(
+        mesh: ObjectMesh,
+        vhacd: &VhacdSettings,
+        cache: &DecompositionCache,
+    ) -> Result<Self, SimError> {
+        mesh.validate()?;
+        let (decomposition, source) = cache.get_or_compute(&mesh, vhacd)?;
+        let compound = decomposition.compound()?;
+        let trimesh = SharedShape::trimesh(mesh.parry_vertices(), mesh.triangles.clone())
+            .map_err(|e| SimError::InvalidMesh(format!("parry rejected the mesh: {e}")))?;
+        let unit_density = mesh.mass_properties(1.0);
+        let volume = mesh.volume();
+        Ok(Self {
+            mesh: Arc::new(mesh),
+            decomposition,
+            compound,
+            trimesh,
+            unit_density,
+            volume,
+            source,
+        })
+    }
+
+    /// The mesh.
+    pub fn mesh(&self) -> &ObjectMesh {
+        &self.mesh
+    }
+
+    /// The convex decomposition the physics collides with.
+    pub fn decomposition(&self) -> &ConvexDecomposition {
+        &self.decomposition
+    }
+
+    /// Where the decomposition came from.
+    pub fn cache_source(&self) -> CacheSource {
+        self.source
+    }
+
+    /// Volume of the mesh (m^3).
+    pub fn volume(&self) -> f32 {
+        self.volume
+    }
+
+    fn mass_properties(&self, mass: f32) -> MassProperties {
+        let mut props = self.unit_density;
+        props.set_mass(mass, true);
+        props
+    }
+}
+
+/// Checks that a gripper description can be simulated ([`GripperGeometry::validate`]).
+pub fn validate_gripper(gripper: &GripperGeometry) -> Result<(), SimError> {
+    gripper.validate().map_err(|e| SimError::InvalidGripper(e.to_string()))
+}
+
+/// The seed of trial `index` of a batch seeded with `seed` (SplitMix64 of both).
+pub fn trial_seed(seed: u64, index: u64) -> u64 {
+    splitmix64(seed ^ splitmix64(index.wrapping_add(0x5851_F42D_4C95_7F2D)))
+}
+
+fn splitmix64(mut z: u64) -> u64 {
+    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+/// Runs the trials of `grasps` on one object in parallel (rayon's current pool); trial `i`
+/// uses [`trial_seed`]`(seed, i)`. The outcomes are in the order of `grasps`.
+pub fn run_batch(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasps: &[GraspPose],
+    protocol: &Protocol,
+    settings: &TrialSettings,
+    seed: u64,
+) -> Vec<Result<TrialOutcome, SimError>> {
+    grasps
+        .par_iter()
+        .enumerate()
+        .map(|(i, grasp)| {
+            run_trial(object, gripper, grasp, protocol, settings, trial_seed(seed, i as u64))
+        })
+        .collect()
+}
+
+/// Runs one trial (see the module docs).
+pub fn run_trial(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasp: &GraspPose,
+    protocol: &Protocol,
+    settings: &TrialSettings,
+    seed: u64,
+) -> Result<TrialOutcome, SimError> {
+    validate_gripper(gripper)?;
+    grasp.validate()?;
+    protocol.validate()?;
+    settings.validate()?;
+
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let pose = settings.jitter.apply(grasp.pose(), &mut rng);
+    let shake_signs: Vec<f32> = match protocol {
+        Protocol::LiftShake(p) => {
+            p.shake.iter().map(|_| if rng.random::<bool>() { 1.0 } else { -1.0 }).collect()
+        }
+        Protocol::Reference(_) => Vec::new(),
+    };
+
+    if grasp.width > gripper.stroke {
+        return Ok(TrialOutcome::not_simulated(TrialReason::TooWide, gripper.stroke));
+    }
+    let opening = (2.0 * grasp.width).min(gripper.stroke);
+    if collision::gripper_overlaps(&object.compound, &object.trimesh, gripper, &pose, opening)? {
+        return Ok(TrialOutcome::not_simulated(TrialReason::InitialCollision, opening));
+    }
+
+    let mass = match protocol {
+        Protocol::Reference(p) => p.object_mass_kg,
+        Protocol::LiftShake(p) => p.density_kg_m3 * object.volume,
+    };
+    let mut scene = Scene::new(
+        object.compound.clone(),
+        object.mass_properties(mass),
+        gripper,
+        pose,
+        opening,
+        &settings.physics,
+    );
+    let mut run = Run::new(&scene, settings, opening);
+
+    // Close.
+    let dt = settings.physics.dt;
+    let max_close_steps = (settings.physics.close_timeout_s / dt).ceil() as u32;
+    let still_steps = ((CLOSE_STILL_TIME / dt).ceil() as u32).max(3);
+    let mut still = 0;
+    let mut previous = scene.opening();
+    for _ in 0..max_close_steps {
+        if !run.step(&mut scene) {
+            return Ok(run.finish(&scene, TrialReason::Unstable, 0.0, false));
+        }
+        let now = scene.opening();
+        if now <= CLOSED_EMPTY_OPENING {
+            break;
+        }
+        still = if (previous - now).abs() < CLOSE_STILL_SPEED * dt { still + 1 } else { 0 };
+        previous = now;
+        if still >= still_steps {
+            break;
+        }
+    }
+    let (touching, force) = scene.finger_contacts();
+    run.contact.closed_opening_m = scene.opening();
+    run.contact.touching_after_close = touching;
+    run.contact.grip_force_n = force;
+    if !(touching[0] && touching[1]) {
+        return Ok(run.finish(&scene, TrialReason::NoContact, 0.0, false));
+    }
+
+    match protocol {
+        Protocol::Reference(p) => Ok(reference(&mut scene, run, p, settings)),
+        Protocol::LiftShake(p) => Ok(lift_shake(&mut scene, run, p, settings, &shake_signs)),
+    }
+}
+
+/// Book-keeping of a running trial.
+struct Run {
+    com_start: Vector,
+    steps: u32,
+    dt: f32,
+    contact: ContactInfo,
+}
+
+impl Run {
+    fn new(scene: &Scene, settings: &TrialSettings, opening: f32) -> Self {
+        Self {
+            com_start: scene.object_com(),
+            steps: 0,
+            dt: settings.physics.dt,
+            contact: ContactInfo { initial_opening_m: opening, ..ContactInfo::default() },
+        }
+    }
+
+    /// One physics step; false if the state became non-finite.
+    fn step(&mut self, scene: &mut Scene) -> bool {
+        scene.step();
+        self.steps += 1;
+        self.contact.max_penetration_m =
+            self.contact.max_penetration_m.max(scene.max_penetration());
+        scene.object_is_finite()
+    }
+
+    fn finish(
+        mut self,
+        scene: &Scene,
+        reason: TrialReason,
+        displacement: f32,
+        early: bool,
+    ) -> TrialOutcome {
+        self.contact.touching_at_end = scene.finger_contacts().0;
+        let from_start = (scene.object_com() - self.com_start).length();
+        TrialOutcome {
+            success: reason.is_success(),
+            reason,
+            displacement_m: if displacement.is_finite() { displacement } else { f32::MAX },
+            displacement_from_start_m: if from_start.is_finite() { from_start } else { f32::MAX },
+            simulated_time_s: self.steps as f32 * self.dt,
+            steps: self.steps,
+            ended_early: early,
+            contact: self.contact,
+        }
+    }
+}
+
+fn reference(
+    scene: &mut Scene,
+    mut run: Run,
+    p: &ReferenceProtocol,
+    settings: &TrialSettings,
+) -> TrialOutcome {
+    let dt = settings.physics.dt;
+    let com0 = scene.object_com();
+    scene.add_object_force(Vector::new(0.0, 0.0, -p.load_n));
+    let load_steps = (p.load_duration_s / dt).round() as u32;
+    let quiet_steps = (QUIET_TIME / dt).ceil() as u32;
+    let min_steps = (MIN_LOAD_TIME / dt).ceil() as u32;
+    let mut quiet = 0;
+    let mut displacement = 0.0;
+    for i in 1..=load_steps {
+        if !run.step(scene) {
+            return run.finish(scene, TrialReason::Unstable, f32::MAX, false);
+        }
+        displacement = (scene.object_com() - com0).length();
+        if std::env::var("TG_DEBUG").is_ok() && i % 60 == 0 {
+            let palm = scene.palm_pose();
+            let ys: Vec<f32> = scene.fingers.iter().map(|f| palm.inverse_transform_point(scene.world.bodies[*f].translation()).y).collect();
+            eprintln!("t={:.2} d={:?} fingers_y={:?} f={:?}", i as f32 * dt, scene.object_com() - com0, ys, scene.finger_contacts().1);
+        }
+        if displacement >= p.max_displacement_m {
+            let touching = scene.finger_contacts().0;
+            let reason = if touching[0] || touching[1] {
+                TrialReason::Slipped
+            } else {
+                TrialReason::Dropped
+            };
+            return run.finish(scene, reason, displacement, i < load_steps);
+        }
+        if settings.early_exit {
+            quiet = if scene.object_speed() < QUIET_SPEED { quiet + 1 } else { 0 };
+            let remaining = (load_steps - i) as f32 * dt;
+            if i >= min_steps
+                && quiet >= quiet_steps
+                && displacement + QUIET_SPEED * remaining < 0.5 * p.max_displacement_m
+            {
+                return run.finish(scene, TrialReason::Held, displacement, i < load_steps);
+            }
+        }
+    }
+    run.finish(scene, TrialReason::Held, displacement, false)
+}
+
+/// The palm's trajectory in lift-shake: pieces of `(duration, motion)` after the closing.
+fn lift_shake_palm_pose(base: &Pose, p: &LiftShakeProtocol, signs: &[f32], t: f32) -> Pose {
+    let mut t = t - p.settle_s;
+    if t <= 0.0 {
+        return *base;
+    }
+    let lift_fraction = (t / p.lift_duration_s).min(1.0);
+    let s = lift_fraction
+        * lift_fraction
+        * lift_fraction
+        * (10.0 - 15.0 * lift_fraction + 6.0 * lift_fraction * lift_fraction);
+    let lifted = Pose::from_parts(
+        base.translation + Vector::new(0.0, 0.0, p.lift_height_m * s),
+        base.rotation,
+    );
+    t -= p.lift_duration_s;
+    if t <= 0.0 {
+        return lifted;
+    }
+    for (motion, sign) in p.shake.iter().zip(signs) {
+        let duration = motion.duration_s();
+        if t < duration {
+            let phase = std::f32::consts::TAU * motion.frequency_hz * t;
+            let amount = sign * motion.amplitude * 0.5 * (1.0 - phase.cos());
+            let axis = Vector::new(motion.axis[0], motion.axis[1], motion.axis[2]).normalize();
+            return match motion.kind {
+                ShakeKind::Translate => {
+                    Pose::from_parts(lifted.translation + axis * amount, lifted.rotation)
+                }
+                ShakeKind::Rotate => Pose::from_parts(
+                    lifted.translation,
+                    Quat::from_axis_angle(axis, amount) * lifted.rotation,
+                ),
+            };
+        }
+        t -= duration;
+    }
+    lifted
+}
+
+fn lift_shake(
+    scene: &mut Scene,
+    mut run: Run,
+    p: &LiftShakeProtocol,
+    settings: &TrialSettings,
+    signs: &[f32],
+) -> TrialOutcome {
+    let dt = settings.physics.dt;
+    let base = scene.palm_pose();
+    let rel0 = base.inverse_transform_point(scene.object_com());
+    scene.world.gravity = Vector::new(0.0, 0.0, -p.gravity_mps2);
+    scene.set_object_gravity_scale(1.0);
+    let total = p.settle_s
+        + p.lift_duration_s
+        + p.shake.iter().map(ShakeMotion::duration_s).sum::<f32>()
+        + p.hold_s;
+    let total_steps = (total / dt).round() as u32;
+    let mut drift = 0.0;
+    for i in 1..=total_steps {
+        scene.set_palm_pose(lift_shake_palm_pose(&base, p, signs, i as f32 * dt));
+        if !run.step(scene) {
+            return run.finish(scene, TrialReason::Unstable, f32::MAX, false);
+        }
+        let rel = scene.palm_pose().inverse_transform_point(scene.object_com());
+        drift = (rel - rel0).length();
+        if settings.early_exit && drift >= LOST_DRIFT {
+            return run.finish(scene, TrialReason::Dropped, drift, i < total_steps);
+        }
+    }
+    let touching = scene.finger_contacts().0;
+    let reason = if !(touching[0] || touching[1]) {
+        TrialReason::Dropped
+    } else if drift >= p.max_drift_m {
+        TrialReason::Slipped
+    } else {
+        TrialReason::Held
+    };
+    run.finish(scene, reason, drift, false)
+}
