@@ -15,6 +15,10 @@ use transgrasp::mesh::{MeshSdf, TriMesh, UpAxis, save_mesh};
 const MIN_SIGN_AGREEMENT: f64 = 0.99;
 /// Points per mesh of the sign test here (the measurement uses 100k).
 const SIGN_POINTS: usize = 3000;
+/// Sizes (bounding-box diagonals, metres) the scans must come out with: they span 0.116 m (the
+/// 5-HTP pill bottle) to 0.303 m (the serving bowl, 20.8 x 20.9 x 6.9 cm in the folder's README),
+/// so this catches unit mistakes (millimetres, centimetres), not the scans' real spread.
+const SCAN_SIZE: std::ops::Range<f32> = 0.05..0.5;
 
 fn real_meshes_dir() -> Option<PathBuf> {
     let d = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/meshes/real");
@@ -44,7 +48,7 @@ fn the_seven_scans_import_weld_and_get_the_right_sign() {
         let (object, frame, clean, report) = import_one(f, UpAxis::Z).unwrap();
         assert!(clean.vertices_after < clean.vertices_before, "{f:?}: seams welded");
         assert!(
-            report.components >= 1 && frame.size > 0.05 && frame.size < 0.3,
+            report.components >= 1 && SCAN_SIZE.contains(&frame.size),
             "{f:?}: {report:?} {frame:?}"
         );
         let (lo, hi) = object.bounding_box().unwrap();
@@ -111,6 +115,10 @@ fn bad_input_exits_with_code_two_and_a_message() {
     let dir = temp_dir("bad");
     let garbage = dir.join("garbage.stl");
     std::fs::write(&garbage, b"not a mesh").unwrap();
+    let garbage_ply = dir.join("garbage.ply");
+    std::fs::write(&garbage_ply, b"ply\nformat ascii 1.0\nelement vertex x\nend_header\n").unwrap();
+    let binary_obj = dir.join("binary.obj");
+    std::fs::write(&binary_obj, [0u8, 159, 146, 150, 0, 1, 2, 3]).unwrap();
     let empty = dir.join("empty.obj");
     std::fs::write(&empty, b"").unwrap();
     let nan = dir.join("nan.obj");
@@ -119,10 +127,12 @@ fn bad_input_exits_with_code_two_and_a_message() {
     std::fs::write(&flat, b"v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n").unwrap();
     let out = dir.join("out");
     let out = out.to_str().unwrap();
-    let cases: [(PathBuf, &str); 6] = [
+    let cases: [(PathBuf, &str); 8] = [
         (dir.join("missing.obj"), "cannot read"),
         (dir.join("mesh.fbx"), "unsupported mesh file extension"),
         (garbage, "not a valid STL"),
+        (garbage_ply, "not a valid PLY"),
+        (binary_obj, "not a valid OBJ"),
         (empty, "no triangles"),
         (nan, "not finite"),
         (flat, "zero area"),

@@ -415,13 +415,16 @@ impl GeneratedShape {
     }
 
     /// The thinnest wall of the shape (metres): the wall thickness for mugs and bowls (shrunk by
-    /// a mouth factor below 1), the lip thickness for bottles.
+    /// a mouth factor below 1), the lip thickness for bottles (how far the lip bead stands out
+    /// of the neck: a ring that thin, with 0.8 mm fillets, is what a coarse grid loses first;
+    /// counting it twice, as the bead's diameter, left tall bottles at 2.2 mm cells for a 2 mm
+    /// bead and 0.1% of uniform points with the wrong mesh sign).
     pub fn min_feature(&self) -> f32 {
         let mouth = self.augmentation.mouth.min(1.0);
         match &self.params {
             ShapeParams::Mug(p) => p.wall * mouth,
             ShapeParams::Bowl(p) => p.wall * mouth,
-            ShapeParams::Bottle(p) => 2.0 * p.lip_thickness,
+            ShapeParams::Bottle(p) => p.lip_thickness,
         }
     }
 
