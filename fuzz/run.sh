@@ -1,22 +1,27 @@
 #!/usr/bin/env bash
-# Fuzzes one target for a fixed time, at the lowest CPU priority, and prints libFuzzer's final
-# statistics (executions, crashes go to fuzz/artifacts/<target>/).
+# Fuzzes one target until it has run `runs` inputs or for `seconds`, whichever comes first, at a
+# low CPU priority (nice 10, one job), and prints libFuzzer's final statistics (executions;
+# crashes go to fuzz/artifacts/<target>/). No sanitizer (`-s none`): every crate fuzzed here denies
+# `unsafe_code`, so a sanitizer adds little over the panic check and costs executions.
 #
-#   fuzz/run.sh <target> [seconds]      targets: link_frame actuator_parse can_reassembly
+#   fuzz/run.sh <target> [seconds] [runs]
+#   targets: link_frame actuator_parse can_reassembly service_loop
 #
-# New inputs go to fuzz/corpus-work/<target>/ (not committed); the committed seeds in
-# fuzz/corpus/<target>/ are read, never written.
+# New inputs go to fuzz/corpus-work/<target>/ (not committed); the committed corpus in
+# fuzz/corpus/<target>/ is read, never written (minimize into it with `cargo fuzz cmin`).
 set -euo pipefail
 cd "$(dirname "$0")"
 target="$1"
 seconds="${2:-300}"
+runs="${3:-10000000}"
 case "$target" in
     link_frame) max_len=4096 ;;
     actuator_parse) max_len=256 ;;
     can_reassembly) max_len=1024 ;;
-    *) echo "unknown target $target" >&2; exit 2 ;;
+    service_loop) max_len=4096 ;;
+    *) echo "unknown target $target (link_frame actuator_parse can_reassembly service_loop)" >&2; exit 2 ;;
 esac
 command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --locked
 mkdir -p "corpus-work/$target"
-exec nice -n 19 cargo +nightly fuzz run "$target" "corpus-work/$target" "corpus/$target" -- \
-    -max_total_time="$seconds" -max_len="$max_len" -print_final_stats=1
+exec nice -n 10 cargo +nightly fuzz run -s none "$target" "corpus-work/$target" "corpus/$target" -- \
+    -max_total_time="$seconds" -runs="$runs" -max_len="$max_len" -print_final_stats=1
