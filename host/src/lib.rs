@@ -5,6 +5,7 @@ pub mod cloud;
 pub mod export;
 pub mod grasps_file;
 pub mod gripper;
+pub mod link;
 pub mod mesh;
 pub mod nn;
 pub mod render;

@@ -22,6 +22,7 @@ pub mod gripper_points;
 pub mod quant;
 pub mod refine;
 pub mod sdf;
+pub mod service;
 pub mod shapes;
 
 pub use sdf::{Sdf, Vec3};
