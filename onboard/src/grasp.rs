@@ -496,6 +496,83 @@ pub fn grasp_points_from_pose<S: Sdf + ?Sized>(
     Ok(GraspPoints { p1, p2, depth: base + (tip - base) * s_mid, approach: pose.approach() })
 }
 
+/// Samples along the chord of [`grasp_across`] before bisection.
+pub const CHORD_SAMPLES: u32 = 64;
+
+/// Bisection iterations of [`grasp_across`]'s crossings.
+const CHORD_BISECTIONS: u32 = 30;
+
+/// A grasp across the object along a chord: `p1` and `p2` are the outermost surface crossings
+/// of the line `center + s axis`, `s` in `[-reach, reach]` (the first inward sign change from
+/// each end, at [`CHORD_SAMPLES`] samples, then bisected), with approach `approach` and depth
+/// `depth`. A quick way to put grasps on any field (benchmarks, tests, perturbed labels); the
+/// paper's way from a gripper pose is [`grasp_points_from_pose`].
+///
+/// Errors: [`ContactError::InvalidPose`] for a zero or non-finite axis, non-finite numbers or
+/// a chord end inside the object; [`ContactError::NoContact`] when the chord misses it;
+/// [`ContactError::NonFiniteField`] when the field returns NaN.
+pub fn grasp_across<S: Sdf + ?Sized>(
+    sdf: &S,
+    center: &Vec3,
+    axis: &Vec3,
+    approach: &Vec3,
+    depth: f32,
+    reach: f32,
+) -> Result<GraspPoints, ContactError> {
+    let len = axis.norm();
+    if !(len > 0.0 && len.is_finite())
+        || !finite_vec(center)
+        || !finite_vec(approach)
+        || !depth.is_finite()
+        || !(reach.is_finite() && reach > 0.0)
+    {
+        return Err(ContactError::InvalidPose);
+    }
+    let dir = axis / len;
+    let at = |s: f32| center + dir * s;
+    // Crossing from the end at `from` towards `to`: the last outside and first inside
+    // parameters, bisected.
+    let crossing = |from: f32, to: f32| -> Result<Vec3, ContactError> {
+        let mut outside = from;
+        let d0 = sdf.distance(&at(from));
+        if d0.is_nan() {
+            return Err(ContactError::NonFiniteField);
+        }
+        if d0 < 0.0 {
+            return Err(ContactError::InvalidPose);
+        }
+        let step = (to - from) / CHORD_SAMPLES as f32;
+        for i in 1..=CHORD_SAMPLES {
+            let s = from + step * i as f32;
+            let d = sdf.distance(&at(s));
+            if d.is_nan() {
+                return Err(ContactError::NonFiniteField);
+            }
+            if d < 0.0 {
+                let mut inside = s;
+                for _ in 0..CHORD_BISECTIONS {
+                    let mid = 0.5 * (outside + inside);
+                    let dm = sdf.distance(&at(mid));
+                    if dm.is_nan() {
+                        return Err(ContactError::NonFiniteField);
+                    }
+                    if dm < 0.0 {
+                        inside = mid;
+                    } else {
+                        outside = mid;
+                    }
+                }
+                return Ok(at(0.5 * (outside + inside)));
+            }
+            outside = s;
+        }
+        Err(ContactError::NoContact)
+    };
+    let p1 = crossing(-reach, reach)?;
+    let p2 = crossing(reach, -reach)?;
+    Ok(GraspPoints { p1, p2, depth, approach: *approach })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -715,5 +792,25 @@ mod tests {
         let g = grasp_points_from_pose(&sphere, &gripper, &pose, &search).unwrap();
         let depth_error = (g.depth - (mid_depth(&gripper) + 0.0033)).abs();
         assert!(depth_error <= step, "depth error {depth_error} beyond one step {step}");
+    }
+
+    #[test]
+    fn grasp_across_finds_the_outer_crossings() {
+        use crate::sdf::Sphere;
+        let sphere = Sphere { center: Vec3::new(0.01, 0.0, 0.0), radius: 0.03 };
+        let g = grasp_across(&sphere, &Vec3::zeros(), &Vec3::y(), &-Vec3::x(), 0.1, 0.1).unwrap();
+        let half = libm::sqrtf(0.03 * 0.03 - 0.01 * 0.01);
+        assert_close(&g.p1, &Vec3::new(0.0, -half, 0.0), 1e-6, "p1");
+        assert_close(&g.p2, &Vec3::new(0.0, half, 0.0), 1e-6, "p2");
+        assert_eq!(g.depth, 0.1);
+        let miss =
+            grasp_across(&sphere, &Vec3::new(0.0, 0.0, 0.05), &Vec3::y(), &Vec3::x(), 0.1, 0.1);
+        assert_eq!(miss, Err(ContactError::NoContact));
+        let inside = grasp_across(&sphere, &Vec3::zeros(), &Vec3::y(), &Vec3::x(), 0.1, 0.01);
+        assert_eq!(inside, Err(ContactError::InvalidPose));
+        let zero = grasp_across(&sphere, &Vec3::zeros(), &Vec3::zeros(), &Vec3::x(), 0.1, 0.1);
+        assert_eq!(zero, Err(ContactError::InvalidPose));
+        let nan = grasp_across(&sphere, &Vec3::zeros(), &Vec3::y(), &Vec3::x(), f32::NAN, 0.1);
+        assert_eq!(nan, Err(ContactError::InvalidPose));
     }
 }

@@ -29,10 +29,25 @@
 //! # Gradients
 //! All analytic, by hand. `L_collision` is differentiated through Algorithm 2 (the posed points
 //! depend on `p1, p2, d, v` through `R` and `t`). `L_anti` depends on the normals, whose exact
-//! derivative needs the SDF's Hessian: [`NormalDerivative::FiniteDifferenceHessian`] computes it
-//! by central differences of the gradient (6 extra gradient evaluations per grasp point);
-//! [`NormalDerivative::ConstantNormal`] treats `n` as constant (the cheaper approximation).
-//! A test checks the analytic gradient against finite differences of the total loss.
+//! derivative needs the SDF's Hessian `H`. The chain rule only needs one Hessian-vector product
+//! per contact, `dL_anti/dp1 |_n = -H1 t1 / |grad sdf(p1)|` with `t1 = u - n1 (n1 . u)` (and the
+//! mirror for `p2`), so [`NormalDerivative::FiniteDifferenceHessian`] takes the central
+//! difference of the gradient *along `t`*: `H t ~ |t| (grad(p + h t^) - grad(p - h t^)) / 2h`,
+//! 4 extra gradient evaluations per grasp and step (the full 3x3 Hessian by central differences
+//! would take 12, for the same product). [`NormalDerivative::ConstantNormal`] treats `n` as
+//! constant (the cheaper approximation: no extra evaluations, but no gradient from the normals,
+//! which on a sphere removes the antipodal gradient entirely). A test checks the analytic
+//! gradient against finite differences of the total loss.
+//!
+//! # Culling gripper points
+//! Only gripper points inside the object (`sdf < 0`) contribute to `L_collision`. By default
+//! ([`Culling::DEFAULT`]) the field is evaluated once, distances only, at every gripper point of
+//! the initial pose (the *anchors* `s0_k` at `q0_k`); at later states a point is skipped when
+//! `s0_k - lambda |q_k - q0_k| > 0`, which proves `sdf(q_k) > 0` for any field with gradient
+//! norm at most `lambda` ([`Culling::Lipschitz`]). The losses and gradients are then exactly
+//! those of the unculled objective; only the cost changes (most of the 150 points are
+//! centimetres from the surface and a refinement moves them by millimetres).
+//! [`Culling::Off`] evaluates every point at every step (the reference's cost).
 //!
 //! # Selection and the best state
 //! Each grasp's loss is evaluated at the initial state and after every Adam step (the state
@@ -53,7 +68,7 @@ use core::fmt;
 
 use transgrasp_protocol::gripper::{GripperError, GripperGeometry};
 
-use crate::grasp::{Algorithm2, GraspPoints, GraspPose, Mat3};
+use crate::grasp::{Algorithm2, GraspPoints, GraspPose};
 use crate::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts, SampleError};
 use crate::sdf::{Sdf, Vec3};
 
@@ -63,8 +78,17 @@ pub const MAX_GRASPS_PER_BATCH: usize = 256;
 /// Number of refined parameters per grasp: `dp1` (3), `dp2` (3), `dd` (1), `dv` (3).
 pub const PARAMS: usize = 10;
 
-/// Points evaluated per grasp and step: `p1`, `p2`, 12 finite-difference probes, gripper points.
-pub const MAX_QUERY_POINTS: usize = 2 + 12 + MAX_GRIPPER_POINTS;
+/// Most points evaluated per grasp and step: `p1`, `p2`, the gripper points (one batch), then
+/// the 4 Hessian-vector probes (a second batch).
+pub const MAX_QUERY_POINTS: usize = 2 + MAX_GRIPPER_POINTS;
+
+/// Finite-difference probes per grasp and step of [`NormalDerivative::FiniteDifferenceHessian`]:
+/// `p1 +- h t1^`, `p2 +- h t2^`.
+pub const HESSIAN_PROBES: usize = 4;
+
+/// Gradient-norm bound of [`Culling::DEFAULT`]: twice a true distance's 1, the margin the
+/// trained decoders are measured against (docs/MEASUREMENTS.md, issue 5).
+pub const DEFAULT_CULL_LIPSCHITZ: f32 = 2.0;
 
 /// Smallest gradient norm at a grasp point for which the normal is defined.
 const MIN_GRADIENT_NORM: f32 = 1e-8;
@@ -91,8 +115,9 @@ impl LossWeights {
 /// How the derivative of the normal in `L_anti` is obtained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum NormalDerivative {
-    /// The exact chain rule with the SDF's Hessian from central differences of the gradient
-    /// (step [`RefineConfig::hessian_step`]): 12 extra gradient evaluations per grasp and step.
+    /// The exact chain rule, with the Hessian-vector product it needs from central differences
+    /// of the gradient along that vector (step [`RefineConfig::hessian_step`]):
+    /// [`HESSIAN_PROBES`] extra gradient evaluations per grasp and step.
     FiniteDifferenceHessian,
     /// Treat the normals as constants: only the direction `unit(p1 - p2)` carries the gradient.
     ConstantNormal,
@@ -128,6 +153,43 @@ pub enum PointSchedule {
     Fixed,
     /// Anew at every step (seed mixed with the step index), as in the reference.
     ResampleEveryStep,
+}
+
+/// Which gripper points the collision loss evaluates (see the module docs). A cost option:
+/// where its bound holds, the losses and gradients do not depend on it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Culling {
+    /// Every gripper point at every step.
+    Off,
+    /// Skip a point whose anchor distance `s0` (distance at the initial pose) exceeds
+    /// `constant` times how far the point has moved since: exact for fields whose gradient
+    /// norm is at most `constant` (1 for a true distance).
+    Lipschitz {
+        /// The assumed bound on the field's gradient norm (> 0, finite).
+        constant: f32,
+    },
+}
+
+impl Culling {
+    /// What [`refine_batch`] and [`refine_grasp`] use: [`Culling::Lipschitz`] with
+    /// [`DEFAULT_CULL_LIPSCHITZ`].
+    pub const DEFAULT: Culling = Culling::Lipschitz { constant: DEFAULT_CULL_LIPSCHITZ };
+
+    fn validate(&self) -> Result<(), RefineError> {
+        match *self {
+            Culling::Off => Ok(()),
+            Culling::Lipschitz { constant } if constant.is_finite() && constant > 0.0 => Ok(()),
+            Culling::Lipschitz { .. } => {
+                Err(RefineError::InvalidConfig("culling constant must be finite and > 0"))
+            }
+        }
+    }
+}
+
+impl Default for Culling {
+    fn default() -> Self {
+        Culling::DEFAULT
+    }
 }
 
 /// Everything refinement can be told.
@@ -415,25 +477,73 @@ pub fn apply_offsets(initial: &GraspPoints, params: &[f32; PARAMS]) -> GraspPoin
 pub struct GraspObjective<'a, S: ?Sized> {
     sdf: &'a S,
     config: RefineConfig,
+    culling: Culling,
     initial: GraspPoints,
     points: GripperPoints<MAX_GRIPPER_POINTS>,
+    /// Field distance at each gripper point posed at the initial grasp (NaN: not known).
+    anchor_distance: [f32; MAX_GRIPPER_POINTS],
+    /// Those posed points.
+    anchor_point: [Vec3; MAX_GRIPPER_POINTS],
 }
 
 impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     /// The objective of `initial`, with gripper points sampled at the initial width plus the
-    /// margin (from `config.seed`).
+    /// margin (from `config.seed`) and [`Culling::DEFAULT`].
     pub fn new(
         sdf: &'a S,
         gripper: &GripperGeometry,
         initial: &GraspPoints,
         config: &RefineConfig,
     ) -> Result<Self, RefineError> {
+        Self::with_culling(sdf, gripper, initial, config, Culling::DEFAULT)
+    }
+
+    /// [`GraspObjective::new`] with a chosen [`Culling`]. With culling on, this evaluates the
+    /// field's distance at every gripper point once (the anchors).
+    pub fn with_culling(
+        sdf: &'a S,
+        gripper: &GripperGeometry,
+        initial: &GraspPoints,
+        config: &RefineConfig,
+        culling: Culling,
+    ) -> Result<Self, RefineError> {
         config.validate()?;
+        culling.validate()?;
         gripper.validate().map_err(RefineError::Gripper)?;
         let opening = Self::opening(gripper, initial, config);
         let points = GripperPoints::sample(gripper, opening, config.point_counts, config.seed)
             .map_err(RefineError::Points)?;
-        Ok(GraspObjective { sdf, config: *config, initial: *initial, points })
+        let mut objective = GraspObjective {
+            sdf,
+            config: *config,
+            culling,
+            initial: *initial,
+            points,
+            anchor_distance: [f32::NAN; MAX_GRIPPER_POINTS],
+            anchor_point: [Vec3::zeros(); MAX_GRIPPER_POINTS],
+        };
+        objective.set_anchors();
+        Ok(objective)
+    }
+
+    /// Evaluates the anchors of the culling bound (distances at the initial pose); leaves them
+    /// NaN (every point evaluated) without culling or for an initial grasp without a pose.
+    fn set_anchors(&mut self) {
+        self.anchor_distance = [f32::NAN; MAX_GRIPPER_POINTS];
+        if self.culling == Culling::Off || !self.initial.is_finite() {
+            return;
+        }
+        let Ok(frame) = Algorithm2::new(&self.initial) else { return };
+        let pose = frame.pose(self.initial.depth);
+        let n = self.points.len();
+        for (a, q) in self.anchor_point.iter_mut().zip(self.points.points()) {
+            *a = pose.transform_point(q);
+        }
+        if let (Some(pts), Some(out)) =
+            (self.anchor_point.get(..n), self.anchor_distance.get_mut(..n))
+        {
+            self.sdf.distance_batch(pts, out);
+        }
     }
 
     fn opening(gripper: &GripperGeometry, initial: &GraspPoints, config: &RefineConfig) -> f32 {
@@ -442,17 +552,35 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         gripper.clamp_opening(width + config.opening_margin)
     }
 
-    /// Resamples the gripper points from `seed` (same opening).
+    /// Resamples the gripper points from `seed` (same opening), and their anchors.
     fn resample(&mut self, gripper: &GripperGeometry, seed: u64) -> Result<(), RefineError> {
         let opening = Self::opening(gripper, &self.initial, &self.config);
         self.points = GripperPoints::sample(gripper, opening, self.config.point_counts, seed)
             .map_err(RefineError::Points)?;
+        self.set_anchors();
         Ok(())
     }
 
     /// The gripper points in use (gripper frame).
     pub fn gripper_points(&self) -> &GripperPoints<MAX_GRIPPER_POINTS> {
         &self.points
+    }
+
+    /// The culling in use.
+    pub fn culling(&self) -> Culling {
+        self.culling
+    }
+
+    /// True unless the culling bound proves that gripper point `k`, now at `posed`, is outside
+    /// the object.
+    fn may_penetrate(&self, k: usize, posed: &Vec3) -> bool {
+        let Culling::Lipschitz { constant } = self.culling else { return true };
+        let (Some(&s0), Some(q0)) = (self.anchor_distance.get(k), self.anchor_point.get(k)) else {
+            return true;
+        };
+        // NaN (no anchor) compares false: the point is evaluated.
+        let outside = s0 - constant * (posed - q0).norm() > 0.0;
+        !outside
     }
 
     /// Losses at the offsets `params`; with `gradient`, also writes `dL/dparams` into it.
@@ -472,12 +600,13 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let pose = frame.pose(g.depth);
         let want_hessian = gradient.is_some()
             && self.config.normal_derivative == NormalDerivative::FiniteDifferenceHessian;
-        let h = self.config.hessian_step;
 
-        // One block of query points: p1, p2, [12 probes], gripper points.
+        // One batch: p1, p2, the gripper points the culling bound cannot rule out.
         let mut query = [Vec3::zeros(); MAX_QUERY_POINTS];
         let mut dist = [0.0f32; MAX_QUERY_POINTS];
         let mut grad = [Vec3::zeros(); MAX_QUERY_POINTS];
+        // The gripper point (index into `self.points`) of each query slot from 2 on.
+        let mut which = [0usize; MAX_GRIPPER_POINTS];
         let mut n = 0usize;
         let mut push = |q: Vec3, n: &mut usize| {
             if let Some(slot) = query.get_mut(*n) {
@@ -487,18 +616,15 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         };
         push(g.p1, &mut n);
         push(g.p2, &mut n);
-        let probes_start = n;
-        if want_hessian {
-            for p in [g.p1, g.p2] {
-                for axis in [Vec3::x(), Vec3::y(), Vec3::z()] {
-                    push(p + axis * h, &mut n);
-                    push(p - axis * h, &mut n);
-                }
-            }
-        }
         let gripper_start = n;
-        for q in self.points.points() {
-            push(pose.transform_point(q), &mut n);
+        for (k, q) in self.points.points().iter().enumerate() {
+            let posed = pose.transform_point(q);
+            if self.may_penetrate(k, &posed) {
+                if let Some(w) = which.get_mut(n - gripper_start) {
+                    *w = k;
+                }
+                push(posed, &mut n);
+            }
         }
         let (Some(qs), Some(ds), Some(gs)) = (query.get(..n), dist.get_mut(..n), grad.get_mut(..n))
         else {
@@ -570,24 +696,13 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let pu_w = (w - u * u.dot(&w)) / len;
         let mut gp1 = -pu_w * wts.anti;
         let mut gp2 = pu_w * wts.anti;
-        // ... and through the normals (Hessian option).
+        // ... and through the normals (Hessian option): dn/dp^T u = H (u - n (n . u)) / |grad|.
         if want_hessian {
-            let hessian = |base: usize| -> Mat3 {
-                let mut cols = [Vec3::zeros(); 3];
-                for (j, col) in cols.iter_mut().enumerate() {
-                    let (_, plus) = at(base + 2 * j);
-                    let (_, minus) = at(base + 2 * j + 1);
-                    *col = (plus - minus) / (2.0 * h);
-                }
-                let m = Mat3::from_columns(&cols);
-                (m + m.transpose()) * 0.5
-            };
-            let h1 = hessian(probes_start);
-            let h2 = hessian(probes_start + 6);
             let t1 = u - n1 * n1.dot(&u);
             let t2 = u - n2 * n2.dot(&u);
-            gp1 -= (h1 * t1) * (wts.anti / g1n);
-            gp2 += (h2 * t2) * (wts.anti / g2n);
+            let [h1t1, h2t2] = self.hessian_products(&[(g.p1, t1), (g.p2, t2)])?;
+            gp1 -= h1t1 * (wts.anti / g1n);
+            gp2 += h2t2 * (wts.anti / g2n);
         }
         // dL_touch / dp.
         gp1 += g1 * (sign_or_zero(s1) * wts.touch);
@@ -598,8 +713,9 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let mut gy = Vec3::zeros();
         let mut gz = Vec3::zeros();
         let mut gm = Vec3::zeros();
-        for (k, c) in self.points.points().iter().enumerate() {
-            let (s, gq) = at(gripper_start + k);
+        for (slot, &k) in which.iter().enumerate().take(n - gripper_start) {
+            let (s, gq) = at(gripper_start + slot);
+            let Some(c) = self.points.points().get(k) else { continue };
             if s < 0.0 {
                 let dq = gq * (-inv_count * wts.collision);
                 gx += dq * c.x;
@@ -642,6 +758,34 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         }
         Ok(terms)
     }
+
+    /// `H(p) t` for two `(p, t)` pairs by central differences of the gradient along `t`, in
+    /// one batch of [`HESSIAN_PROBES`] points (`t = 0` gives 0).
+    fn hessian_products(&self, at: &[(Vec3, Vec3); 2]) -> Result<[Vec3; 2], InvalidReason> {
+        let h = self.config.hessian_step;
+        let mut probes = [Vec3::zeros(); HESSIAN_PROBES];
+        let mut lengths = [0.0f32; 2];
+        for ((pair, (p, t)), len) in probes.chunks_exact_mut(2).zip(at).zip(lengths.iter_mut()) {
+            *len = t.norm();
+            let dir = if *len > 0.0 { t / *len } else { Vec3::zeros() };
+            for (probe, sign) in pair.iter_mut().zip([1.0f32, -1.0]) {
+                *probe = p + dir * (sign * h);
+            }
+        }
+        let mut dist = [0.0f32; HESSIAN_PROBES];
+        let mut grad = [Vec3::zeros(); HESSIAN_PROBES];
+        self.sdf.distance_gradient_batch(&probes, &mut dist, &mut grad);
+        if grad.iter().any(|g| !finite3(g)) {
+            return Err(InvalidReason::NonFiniteField);
+        }
+        let mut products = [Vec3::zeros(); 2];
+        for ((prod, pair), len) in products.iter_mut().zip(grad.chunks_exact(2)).zip(lengths) {
+            if let [plus, minus] = pair {
+                *prod = (plus - minus) * (len / (2.0 * h));
+            }
+        }
+        Ok(products)
+    }
 }
 
 /// Mixes a step index into a seed (for [`PointSchedule::ResampleEveryStep`]).
@@ -650,14 +794,25 @@ fn step_seed(seed: u64, step: u32) -> u64 {
     rng.next_u64()
 }
 
-/// Refines one grasp; never panics.
+/// Refines one grasp (with [`Culling::DEFAULT`]); never panics.
 pub fn refine_grasp<S: Sdf + ?Sized>(
     sdf: &S,
     gripper: &GripperGeometry,
     initial: &GraspPoints,
     config: &RefineConfig,
 ) -> Result<RefinedGrasp, RefineError> {
-    let mut objective = GraspObjective::new(sdf, gripper, initial, config)?;
+    refine_grasp_with(sdf, gripper, initial, config, Culling::DEFAULT)
+}
+
+/// [`refine_grasp`] with a chosen [`Culling`].
+pub fn refine_grasp_with<S: Sdf + ?Sized>(
+    sdf: &S,
+    gripper: &GripperGeometry,
+    initial: &GraspPoints,
+    config: &RefineConfig,
+    culling: Culling,
+) -> Result<RefinedGrasp, RefineError> {
+    let mut objective = GraspObjective::with_culling(sdf, gripper, initial, config, culling)?;
     let mut result = RefinedGrasp { grasp: *initial, ..RefinedGrasp::default() };
     let mut params = [0.0f32; PARAMS];
     let mut m = [0.0f32; PARAMS];
@@ -718,7 +873,8 @@ pub fn refine_grasp<S: Sdf + ?Sized>(
     Ok(result)
 }
 
-/// Refines every grasp of `grasps` into `out` (same order); returns the number written.
+/// Refines every grasp of `grasps` into `out` (same order, [`Culling::DEFAULT`]); returns the
+/// number written.
 ///
 /// Grasps are independent: a grasp's result does not depend on the others or on its position
 /// in the batch. Fails as a whole only on a bad configuration, gripper or buffer size; bad
@@ -730,6 +886,18 @@ pub fn refine_batch<S: Sdf + ?Sized>(
     config: &RefineConfig,
     out: &mut [RefinedGrasp],
 ) -> Result<usize, RefineError> {
+    refine_batch_with(sdf, gripper, grasps, config, Culling::DEFAULT, out)
+}
+
+/// [`refine_batch`] with a chosen [`Culling`].
+pub fn refine_batch_with<S: Sdf + ?Sized>(
+    sdf: &S,
+    gripper: &GripperGeometry,
+    grasps: &[GraspPoints],
+    config: &RefineConfig,
+    culling: Culling,
+    out: &mut [RefinedGrasp],
+) -> Result<usize, RefineError> {
     if grasps.len() > MAX_GRASPS_PER_BATCH {
         return Err(RefineError::BatchTooLarge { len: grasps.len() });
     }
@@ -737,9 +905,10 @@ pub fn refine_batch<S: Sdf + ?Sized>(
         return Err(RefineError::OutputTooSmall { needed: grasps.len(), got: out.len() });
     }
     config.validate()?;
+    culling.validate()?;
     gripper.validate().map_err(RefineError::Gripper)?;
     for (g, o) in grasps.iter().zip(out.iter_mut()) {
-        *o = refine_grasp(sdf, gripper, g, config)?;
+        *o = refine_grasp_with(sdf, gripper, g, config, culling)?;
     }
     Ok(grasps.len())
 }
@@ -1027,6 +1196,68 @@ mod tests {
         };
         let approx = refine(&sphere, &g, &config);
         assert_eq!(approx.best_step, 0, "{approx:?}");
+    }
+
+    /// Counts the points a field is asked about.
+    struct Counting<S> {
+        inner: S,
+        points: core::cell::Cell<usize>,
+    }
+
+    impl<S: Sdf> Sdf for Counting<S> {
+        fn distance(&self, p: &Vec3) -> f32 {
+            self.points.set(self.points.get() + 1);
+            self.inner.distance(p)
+        }
+        fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+            self.points.set(self.points.get() + 1);
+            self.inner.distance_gradient(p)
+        }
+    }
+
+    /// Culling changes the cost, not the result: refined grasps are identical with and without
+    /// it, while far fewer points are evaluated.
+    #[test]
+    fn culling_gives_the_same_refinement_for_less_work() {
+        let block = Cuboid { center: Vec3::zeros(), half_extents: Vec3::new(0.02, 0.03, 0.1) };
+        let (sphere, _, cylinder) = perturbed_shapes();
+        let colliding = antipodal(Vec3::zeros(), Vec3::y(), 0.03, -Vec3::x(), 0.066 + 0.005);
+        let cases: [(&dyn Sdf, GraspPoints, RefineConfig); 3] = [
+            (&sphere, perturbed(0.03), RefineConfig::default()),
+            (&cylinder, perturbed(0.025), RefineConfig::default()),
+            (
+                &block,
+                colliding,
+                RefineConfig {
+                    steps: 30,
+                    reg_norm: RegNorm::Squared,
+                    collision_reduction: CollisionReduction::Sum,
+                    ..RefineConfig::default()
+                },
+            ),
+        ];
+        for (case, (sdf, g, config)) in cases.into_iter().enumerate() {
+            let count = |culling: Culling| {
+                let field = Counting { inner: sdf, points: core::cell::Cell::new(0) };
+                let r = refine_grasp_with(&field, &franka(), &g, &config, culling).unwrap();
+                (r, field.points.get())
+            };
+            let (full, full_points) = count(Culling::Off);
+            let (culled, culled_points) = count(Culling::DEFAULT);
+            assert!(full.is_valid());
+            assert_eq!(full, culled);
+            // The 30-step case moves the gripper by centimetres: fewer points are culled.
+            let factor = if case < 2 { 2 } else { 1 };
+            assert!(
+                culled_points * factor < full_points,
+                "case {case}: culling evaluated {culled_points} of {full_points} points"
+            );
+        }
+        let bad = Culling::Lipschitz { constant: f32::NAN };
+        assert!(matches!(
+            refine_grasp_with(&sphere, &franka(), &perturbed(0.03), &RefineConfig::default(), bad),
+            Err(RefineError::InvalidConfig(_))
+        ));
     }
 
     #[test]

@@ -7,9 +7,16 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
+use transgrasp_onboard::grasp::GraspPoints;
 use transgrasp_onboard::quant::synth::{SynthShape, random_latent, random_model};
 use transgrasp_onboard::quant::{Activation, Decoder, Model};
+use transgrasp_onboard::refine::{
+    Culling, NormalDerivative, RefineConfig, RefinedGrasp, refine_batch, refine_batch_with,
+    select_grasp,
+};
+use transgrasp_onboard::shapes::Scaled;
 use transgrasp_onboard::{Sdf, Vec3};
+use transgrasp_protocol::gripper::GripperGeometry;
 
 struct CountingAllocator;
 
@@ -97,4 +104,36 @@ fn decoder_setup_and_queries_allocate_nothing() {
         assert!(checksum.is_finite());
         assert!(distances.iter().all(|d| d.is_finite()));
     }
+}
+
+#[test]
+fn setup_and_refinement_of_a_batch_allocate_nothing() {
+    let image = random_model(3, &SynthShape::siren(32, 16)).expect("model");
+    let latent = random_latent(3, 16);
+    // Grasps across the synthetic object (and one invalid), made before the measurement.
+    let mut grasps: Vec<GraspPoints> = (0..6)
+        .map(|i| {
+            let a = i as f32 * 0.5;
+            let y = Vec3::new(a.cos(), a.sin(), 0.1);
+            GraspPoints { p1: -y * 0.03, p2: y * 0.03, depth: 0.09, approach: Vec3::z() }
+        })
+        .collect();
+    grasps.push(GraspPoints { p1: Vec3::new(f32::NAN, 0.0, 0.0), ..grasps[0] });
+    let mut out = vec![RefinedGrasp::default(); grasps.len()];
+    let config = RefineConfig { steps: 4, ..RefineConfig::default() };
+    let constant = RefineConfig { normal_derivative: NormalDerivative::ConstantNormal, ..config };
+
+    let (count, selected) = allocations_during(|| {
+        let model = Model::parse(&image).expect("parse");
+        let field = Scaled { inner: Decoder::new(model, &latent).expect("setup"), scale: 0.15 };
+        let gripper = GripperGeometry::FRANKA;
+        refine_batch(&field, &gripper, &grasps, &config, &mut out).expect("refine");
+        refine_batch_with(&field, &gripper, &grasps, &constant, Culling::Off, &mut out)
+            .expect("refine, all points");
+        select_grasp(&out, &config.weights)
+    });
+    assert_eq!(count, 0, "refinement allocated {count} times");
+    assert!(out.iter().take(6).any(RefinedGrasp::is_valid), "{out:?}");
+    assert!(!out[6].is_valid());
+    assert!(selected.is_some());
 }

@@ -1,7 +1,7 @@
 //! `transgrasp export-onboard`: quantize a category's trained DIF-Decoder for the onboard core.
 //!
-//! Reads `assets/models/<category>.safetensors` + `.json` (or `--model PATH`, the JSON beside
-//! it), writes the `.tgq` image (`onboard/FORMAT.md`), prints each layer's quantization error
+//! Reads `<models>/<category>.safetensors` + `.json` (`--models`, default `assets/models`; or
+//! `--model PATH`, the JSON beside it), writes the `.tgq` image (`onboard/FORMAT.md`), prints each layer's quantization error
 //! and the quantized-vs-float agreement near the surface for a fitted latent code.
 
 use std::path::PathBuf;
@@ -17,10 +17,14 @@ use crate::export::{
 /// Arguments of `export-onboard`.
 #[derive(Debug, Parser)]
 pub struct Args {
-    /// Category whose model to export (reads assets/models/<category>.safetensors + .json).
+    /// Category whose model to export (reads <models>/<category>.safetensors + .json).
     #[arg(long, default_value = "mug")]
     pub category: String,
-    /// Model weights to read instead (the config is the same path with a .json extension).
+    /// Folder of the trained models.
+    #[arg(long, default_value = "assets/models")]
+    pub models: PathBuf,
+    /// Model weights to read instead of the category's file in --models (the config is the
+    /// same path with a .json extension).
     #[arg(long)]
     pub model: Option<PathBuf>,
     /// Output image [default: assets/onboard/<category>.tgq].
@@ -105,12 +109,12 @@ fn load(args: &Args) -> anyhow::Result<FloatModel> {
     let weights = args
         .model
         .clone()
-        .unwrap_or_else(|| PathBuf::from(format!("assets/models/{}.safetensors", args.category)));
+        .unwrap_or_else(|| args.models.join(format!("{}.safetensors", args.category)));
     let config = weights.with_extension("json");
     for p in [&weights, &config] {
         if !p.exists() {
             return Err(BadInput(format!(
-                "{} not found: train the category first (`transgrasp train --category {}`) or pass --model",
+                "{} not found: train the category first (`transgrasp train --category {}`), or pass --models DIR or --model PATH",
                 p.display(),
                 args.category
             ))

@@ -1,0 +1,134 @@
+//! Shared by the refinement bench and the `refine_profile` example: the field (a shipped
+//! `.tgq` model or a synthetic one), perturbed grasps on it, and a point-counting wrapper.
+
+#![allow(dead_code)]
+
+use std::cell::Cell;
+use std::path::PathBuf;
+
+use transgrasp_onboard::grasp::{GraspPoints, grasp_across};
+use transgrasp_onboard::gripper_points::SplitMix64;
+use transgrasp_onboard::quant::synth::{SynthShape, random_latent, random_model};
+use transgrasp_onboard::quant::{Decoder, Model};
+use transgrasp_onboard::shapes::Scaled;
+use transgrasp_onboard::{Sdf, Vec3};
+use transgrasp_protocol::gripper::GripperGeometry;
+
+/// Grasps per batch (the paper's 100 per object).
+pub const GRASPS: usize = 100;
+/// Contact perturbation of the generated grasps (m, at most, per point).
+pub const PERTURBATION: f32 = 0.003;
+
+/// The model the measurements run on: `$TGQ_MODEL`, else `assets/onboard/mug.tgq` when it
+/// exists, else a synthetic 64-wide SIREN (latent 32). Returns the image bytes, a label and
+/// whether it is synthetic.
+pub fn model_bytes() -> (Vec<u8>, String, bool) {
+    let path = std::env::var_os("TGQ_MODEL").map(PathBuf::from).unwrap_or_else(|| {
+        PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/onboard/mug.tgq"))
+    });
+    match std::fs::read(&path) {
+        Ok(b) => (b, path.display().to_string(), false),
+        Err(_) => (
+            random_model(64, &SynthShape::siren(64, 32)).expect("synthetic model"),
+            "synthetic SIREN 64x3, latent 32".to_string(),
+            true,
+        ),
+    }
+}
+
+/// Object size in metres of one shape-space unit (`$TGQ_SCALE`, default 0.15).
+pub fn object_scale() -> f32 {
+    std::env::var("TGQ_SCALE").ok().and_then(|s| s.parse().ok()).unwrap_or(0.15)
+}
+
+/// The decoder of a model with a zero latent code (the category's mean shape for codes
+/// regularised towards zero; a synthetic model gets a random code).
+pub fn decoder<'a>(model: Model<'a>, synthetic: bool) -> Decoder<'a> {
+    let l = model.latent_dim();
+    let z = if synthetic { random_latent(7, l) } else { vec![0.0; l] };
+    Decoder::new(model, &z).expect("latent")
+}
+
+fn unit(rng: &mut SplitMix64) -> Vec3 {
+    loop {
+        let v = Vec3::new(rng.next_f32() - 0.5, rng.next_f32() - 0.5, rng.next_f32() - 0.5);
+        if v.norm() > 0.1 && v.norm() <= 0.5 {
+            return v.normalize();
+        }
+    }
+}
+
+/// `GRASPS` grasps on `sdf` (metres, object within `reach` of the origin): chords through a
+/// point jittered by 1 cm about the centre along random closing axes, random approaches
+/// perpendicular to them, the closing line at the finger middle, then both contacts moved by
+/// up to [`PERTURBATION`] in random directions (perturbed labels). Deterministic in `seed`.
+pub fn perturbed_grasps<S: Sdf>(sdf: &S, reach: f32, seed: u64) -> Vec<GraspPoints> {
+    let gripper = GripperGeometry::FRANKA;
+    let depth = 0.5 * (gripper.finger_base_z + gripper.finger_tip_z);
+    let mut rng = SplitMix64::new(seed);
+    let mut out = Vec::with_capacity(GRASPS);
+    let mut tries = 0;
+    while out.len() < GRASPS && tries < 100 * GRASPS {
+        tries += 1;
+        let y = unit(&mut rng);
+        let a = unit(&mut rng);
+        let v = a - y * a.dot(&y);
+        if v.norm() < 0.1 {
+            continue;
+        }
+        let center = unit(&mut rng) * (0.01 * rng.next_f32());
+        let Ok(mut g) = grasp_across(sdf, &center, &y, &v.normalize(), depth, reach) else {
+            continue;
+        };
+        if g.width() > gripper.stroke {
+            continue;
+        }
+        g.p1 += unit(&mut rng) * (PERTURBATION * rng.next_f32());
+        g.p2 += unit(&mut rng) * (PERTURBATION * rng.next_f32());
+        out.push(g);
+    }
+    out
+}
+
+/// The field of the measurements in metres and its perturbed grasps.
+pub fn field_and_grasps(
+    model: Model<'_>,
+    synthetic: bool,
+) -> (Scaled<Decoder<'_>>, Vec<GraspPoints>) {
+    let scale = object_scale();
+    let field = Scaled { inner: decoder(model, synthetic), scale };
+    let grasps = perturbed_grasps(&field, 0.5 * scale * 1.8, 11);
+    (field, grasps)
+}
+
+/// Counts the points a field is asked about, distances-only and with gradients.
+pub struct Counting<S> {
+    pub inner: S,
+    pub values: Cell<u64>,
+    pub gradients: Cell<u64>,
+}
+
+impl<S> Counting<S> {
+    pub fn new(inner: S) -> Self {
+        Counting { inner, values: Cell::new(0), gradients: Cell::new(0) }
+    }
+}
+
+impl<S: Sdf> Sdf for Counting<S> {
+    fn distance(&self, p: &Vec3) -> f32 {
+        self.values.set(self.values.get() + 1);
+        self.inner.distance(p)
+    }
+    fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+        self.gradients.set(self.gradients.get() + 1);
+        self.inner.distance_gradient(p)
+    }
+    fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
+        self.values.set(self.values.get() + points.len().min(out.len()) as u64);
+        self.inner.distance_batch(points, out)
+    }
+    fn distance_gradient_batch(&self, points: &[Vec3], d: &mut [f32], g: &mut [Vec3]) {
+        self.gradients.set(self.gradients.get() + points.len().min(d.len()).min(g.len()) as u64);
+        self.inner.distance_gradient_batch(points, d, g)
+    }
+}

@@ -1,0 +1,60 @@
+//! One refinement of 100 perturbed grasps x 10 steps on the quantized decoder, for counting
+//! instructions with callgrind (the setup is outside `refine_batch_with`, so collect only
+//! inside it):
+//!
+//! ```text
+//! cargo build --release -p transgrasp-onboard --example refine_profile
+//! valgrind --tool=callgrind --toggle-collect='*refine_batch_with*' \
+//!     target/release/examples/refine_profile [hessian|constant] [culled|all]
+//! ```
+//!
+//! Instructions per grasp-step = the reported total / 1000. The example prints the field
+//! points evaluated per grasp-step and the multiply-accumulates they cost. Model and object
+//! size as in the `refine` bench (`$TGQ_MODEL`, `$TGQ_SCALE`).
+
+use transgrasp_onboard::quant::Model;
+use transgrasp_onboard::refine::{
+    Culling, NormalDerivative, RefineConfig, RefinedGrasp, refine_batch_with,
+};
+use transgrasp_protocol::gripper::GripperGeometry;
+
+#[path = "../benches/support/mod.rs"]
+mod support;
+
+fn main() -> Result<(), String> {
+    let mut mode = NormalDerivative::FiniteDifferenceHessian;
+    let mut culling = Culling::DEFAULT;
+    for arg in std::env::args().skip(1) {
+        match arg.as_str() {
+            "hessian" => mode = NormalDerivative::FiniteDifferenceHessian,
+            "constant" => mode = NormalDerivative::ConstantNormal,
+            "culled" => culling = Culling::DEFAULT,
+            "all" => culling = Culling::Off,
+            other => {
+                return Err(format!(
+                    "unknown argument `{other}`: expected hessian|constant and culled|all"
+                ));
+            }
+        }
+    }
+    let (bytes, label, synthetic) = support::model_bytes();
+    let model = Model::parse(&bytes).map_err(|e| format!("{label}: {e}"))?;
+    let (field, grasps) = support::field_and_grasps(model, synthetic);
+    let counting = support::Counting::new(&field);
+    let config = RefineConfig { normal_derivative: mode, ..RefineConfig::default() };
+    let mut out = vec![RefinedGrasp::default(); grasps.len()];
+    refine_batch_with(&counting, &GripperGeometry::FRANKA, &grasps, &config, culling, &mut out)
+        .map_err(|e| e.to_string())?;
+    let steps = (grasps.len() * config.steps as usize) as f64;
+    let v = counting.values.get() as f64 / steps;
+    let g = counting.gradients.get() as f64 / steps;
+    let m = model.macs_per_point() as f64;
+    let valid = out.iter().filter(|r| r.is_valid()).count();
+    let improved = out.iter().filter(|r| r.is_valid() && r.best_step > 0).count();
+    println!("model: {label}; {} grasps ({valid} valid, {improved} moved)", grasps.len());
+    println!(
+        "{mode:?}, {culling:?}: per grasp-step {v:.2} distance + {g:.2} gradient points, {:.0} MAC ({m} per SDF point, 4x with gradient)",
+        (v + 4.0 * g) * m
+    );
+    Ok(())
+}
