@@ -8,6 +8,8 @@ pub mod gripper;
 pub mod link;
 pub mod mesh;
 pub mod nn;
+pub mod pose;
 pub mod render;
 pub mod samples;
 pub mod shapes;
+pub mod transfer;

@@ -26,6 +26,10 @@ enum Command {
     Train(cli::train::Args),
     /// Reconstruct a complete shape from a partial cloud.
     Reconstruct(cli::reconstruct::Args),
+    /// Grasps (camera frame) for one segmented partial cloud: pose, transfer, refinement.
+    Estimate(cli::estimate::Args),
+    /// The paper's Table 1 and Table 2, pose metrics and timings, with physics trials.
+    Eval(cli::eval::Args),
 }
 
 fn init_tracing(verbose: u8) {
@@ -49,6 +53,8 @@ fn main() -> std::process::ExitCode {
         Command::Render(a) => cli::render::run(a),
         Command::Train(a) => cli::train::run(a),
         Command::Reconstruct(a) => cli::reconstruct::run(a),
+        Command::Estimate(a) => cli::estimate::run(a),
+        Command::Eval(a) => cli::eval::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -359,7 +359,7 @@ fn run<B: ActuatorBus>(
         "transgrasp-onboard: {} after {:.3} s, {iterations} iterations ({overruns} overruns); \
          link frames in {} bad {} out {} dropped {}; grasps refined {}; final state {:?}",
         match &outcome {
-            Ok(why) => why,
+            Ok(why) => *why,
             Err(why) => why.as_str(),
         },
         start.elapsed().as_secs_f64(),

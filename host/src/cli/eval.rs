@@ -1,0 +1,529 @@
+//! `transgrasp eval --category mug|bottle|bowl|all [--objects N] [--seed S] [--json F]
+//! [--meshes DIR]`: the paper's tables measured on this system, with physics trials.
+//!
+//! Objects: the generated test split of each category's model (the dataset plan of its
+//! training, test part: base shapes it never saw), or with `--meshes DIR` every mesh in
+//! `DIR/<category>/` (e.g. the real scans in `shared/meshes/real`). Per object one partial view
+//! is rendered (the paper's 192 x 192, 20 degree camera, placement as in training) with the
+//! table in the cloud.
+//!
+//! - **Table 1** (ground-truth pose and size; the code from the Shape Encoder on the cloud put
+//!   into shape space with the true pose): direct mapping, direct mapping + refine, transfer,
+//!   transfer + refine, each on the same `--candidates` source grasps; the refine step is the
+//!   onboard refinement on the quantized decoder (`<onboard>/<category>.tgq`; the float decoder
+//!   when it is missing, said in the output). Rate: Eq. 6, the mean over objects of successes
+//!   over grasps tried (a refined grasp that turned invalid is tried unrefined; an object with
+//!   no grasp left counts 0).
+//! - **Table 2** (estimated pose from the cloud with the table, `--table auto`): the one grasp
+//!   selected among the candidates, mapped to the true object through the true pose and
+//!   tried; the rate is the share of objects whose selected grasp holds.
+//! - Pose metrics (NOCS style) and the per-stage times of the estimate.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use nalgebra::{Matrix3, Vector3};
+use serde::Serialize;
+use transgrasp_onboard::grasp::GraspPoints;
+use transgrasp_sim::{
+    DecompositionCache, GraspPose as SimGrasp, ObjectMesh, ObjectTally, PreparedObject, Protocol,
+    TrialSettings, VhacdSettings, run_batch, transfer_success_rate,
+};
+
+use super::BadInput;
+use crate::mesh::{TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
+use crate::nn::data::spec;
+use crate::pose::ObjectPose;
+use crate::pose::metrics::{PoseErrors, PoseSummary, pose_errors, symmetric_about_z};
+use crate::pose::scene::grasp_to_object;
+use crate::render::{Intrinsics, NoiseModel, PixelLabel, RealSenseNoise, RenderOptions, Renderer};
+use crate::shapes::Category;
+use crate::shapes::dataset::{Split, build, plan};
+use crate::transfer::pipeline::{
+    CategoryAssets, EstimateOptions, PipelineError, UpPrior, estimate,
+};
+use crate::transfer::{TransferOptions, direct_mapping};
+
+/// Arguments of `transgrasp eval`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// mug, bottle, bowl or all.
+    #[arg(long, default_value = "all")]
+    pub category: String,
+    /// Objects per category (generated test shapes; with --meshes, at most this many meshes).
+    #[arg(long, default_value_t = 10)]
+    pub objects: usize,
+    /// Seed of the views, candidate choice and trials.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Write the results as JSON here.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Evaluate on the meshes in DIR/<category>/ (OBJ, STL, PLY; z up, metres) instead.
+    #[arg(long)]
+    pub meshes: Option<PathBuf>,
+    /// Source grasps per object (Table 1 tries each, Table 2 selects one of them).
+    #[arg(long, default_value_t = 100)]
+    pub candidates: usize,
+    /// Folder of the model files.
+    #[arg(long, default_value = "assets/models")]
+    pub models: PathBuf,
+    /// Folder of the source labels.
+    #[arg(long, default_value = "assets/labels")]
+    pub labels: PathBuf,
+    /// Folder of the quantized decoders.
+    #[arg(long, default_value = "assets/onboard")]
+    pub onboard: PathBuf,
+    /// Gripper preset or TOML file.
+    #[arg(long, default_value = "franka")]
+    pub gripper: String,
+    /// Physics protocol: reference or lift-shake.
+    #[arg(long, default_value = "reference")]
+    pub protocol: String,
+    /// Depth noise of the rendered views: none or realsense.
+    #[arg(long, default_value = "none", value_parser = ["none", "realsense"])]
+    pub noise: String,
+    /// Up prior of Table 2: table (RANSAC on the rendered table), gravity (the true one) or none.
+    #[arg(long, default_value = "table", value_parser = ["table", "gravity", "none"])]
+    pub prior: String,
+    /// Surface-extraction resolution of the transfer.
+    #[arg(long, default_value_t = 40)]
+    pub resolution: usize,
+    /// Cells along the longest side of generated meshes for physics.
+    #[arg(long, default_value_t = 64)]
+    pub mesh_resolution: usize,
+}
+
+/// One evaluated object.
+#[derive(Debug, Clone, Serialize)]
+struct ObjectResult {
+    category: String,
+    name: String,
+    table1: BTreeMap<&'static str, (usize, usize)>,
+    table2_success: Option<bool>,
+    pose: Option<PoseErrors>,
+    notes: Vec<String>,
+}
+
+struct EvalObject {
+    name: String,
+    mesh: TriMesh,
+    size: f32,
+}
+
+fn sim_grasp(g: &GraspPoints) -> Option<SimGrasp> {
+    let p = g.to_pose().ok()?;
+    let r = p.rotation;
+    Some(SimGrasp {
+        rotation: [0, 1, 2].map(|i| [r[(i, 0)], r[(i, 1)], r[(i, 2)]]),
+        translation: [p.translation.x, p.translation.y, p.translation.z],
+        width: p.width.max(1e-4),
+    })
+}
+
+fn objects_of(
+    category: Category,
+    args: &Args,
+    assets: &CategoryAssets,
+) -> anyhow::Result<Vec<EvalObject>> {
+    if let Some(dir) = &args.meshes {
+        let cat_dir = dir.join(category.name());
+        let mut files: Vec<PathBuf> = std::fs::read_dir(&cat_dir)
+            .with_context(|| format!("reading {}", cat_dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| {
+                matches!(
+                    p.extension().and_then(|e| e.to_str()).map(str::to_ascii_lowercase).as_deref(),
+                    Some("obj" | "stl" | "ply")
+                )
+            })
+            .collect();
+        files.sort();
+        files.truncate(args.objects);
+        let mut out = Vec::new();
+        for f in files {
+            let raw = load_mesh(&f).map_err(|e| BadInput(e.to_string()))?;
+            let (clean, _) = clean_mesh(&raw, &f).map_err(|e| BadInput(e.to_string()))?;
+            let (mesh, frame) =
+                to_object_frame(&clean, UpAxis::Z, &f).map_err(|e| BadInput(e.to_string()))?;
+            let name = f.file_stem().and_then(|s| s.to_str()).unwrap_or("mesh").to_string();
+            out.push(EvalObject { name, mesh, size: frame.size });
+        }
+        return Ok(out);
+    }
+    let cfg = &assets.model.config;
+    let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
+    let seed = cfg.train.as_ref().map_or(0, |t| t.seed);
+    let dataset = spec(category, n_train, args.objects, seed);
+    let mut out = Vec::new();
+    for p in plan(&dataset).into_iter().filter(|p| p.split == Split::Test).take(args.objects) {
+        let shape = build(category, &p).with_context(|| format!("test shape {}", p.index))?;
+        let mesh = shape
+            .mesh(shape.recommended_resolution(args.mesh_resolution))
+            .with_context(|| format!("meshing test shape {}", p.index))?;
+        out.push(EvalObject {
+            name: format!("{}-test-{}", category.name(), p.index),
+            mesh,
+            size: shape.size(),
+        });
+    }
+    Ok(out)
+}
+
+fn rate_of(t: (usize, usize)) -> f64 {
+    if t.1 == 0 { 0.0 } else { t.0 as f64 / t.1 as f64 }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn eval_object(
+    k: usize,
+    obj: &EvalObject,
+    category: Category,
+    assets: &CategoryAssets,
+    args: &Args,
+    protocol: &Protocol,
+    cache: &DecompositionCache,
+    timing: &mut BTreeMap<&'static str, Vec<f64>>,
+) -> anyhow::Result<ObjectResult> {
+    let seed = args.seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
+    let mut notes = Vec::new();
+    let t = Instant::now();
+    let sim_mesh = ObjectMesh::new(obj.mesh.vertices.clone(), obj.mesh.triangles.clone())
+        .map_err(|e| anyhow::anyhow!("{}: {e}", obj.name))?;
+    let prepared = PreparedObject::new(sim_mesh, &VhacdSettings::default(), cache)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", obj.name))?;
+    timing.entry("physics setup").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+
+    let noise = if args.noise == "realsense" {
+        NoiseModel::RealSense(RealSenseNoise::default())
+    } else {
+        NoiseModel::None
+    };
+    let options = RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        noise,
+        table: true,
+        keep_table: true,
+        ..RenderOptions::default()
+    };
+    let renderer =
+        Renderer::new(&obj.mesh, obj.size, options).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let view = renderer.render_view(0, seed);
+    let mut object_pts = Vec::new();
+    let mut it = view.cloud.points.iter();
+    for l in &view.image.label {
+        match l {
+            PixelLabel::Object => {
+                if let Some(p) = it.next() {
+                    object_pts.push(*p);
+                }
+            }
+            PixelLabel::Table => {
+                it.next();
+            }
+            PixelLabel::Empty => {}
+        }
+    }
+    let pose = view.meta.object_to_camera;
+    let gt = ObjectPose {
+        rotation: Matrix3::from_fn(|i, j| pose.rotation[i][j]),
+        translation: Vector3::from(pose.translation),
+        scale: obj.size,
+    };
+    let size = obj.size;
+    let mut table1 = BTreeMap::new();
+    let gripper = assets.gripper;
+    let trial = |grasps: &[GraspPoints], s: u64| -> (usize, usize) {
+        let poses: Vec<SimGrasp> = grasps.iter().filter_map(sim_grasp).collect();
+        let n_bad = grasps.len() - poses.len();
+        let outcomes =
+            run_batch(&prepared, &gripper, &poses, protocol, &TrialSettings::default(), s);
+        let ok = outcomes.iter().filter(|o| o.as_ref().is_ok_and(|o| o.success)).count();
+        (ok, poses.len() + n_bad)
+    };
+
+    // Table 1: ground-truth pose.
+    let encoder = assets.model.encoder.as_ref().context("the model has no Shape Encoder")?;
+    let canonical: Vec<[f32; 3]> = object_pts
+        .iter()
+        .map(|p| {
+            let q = gt.to_shape(&Vector3::new(p[0], p[1], p[2]));
+            [q.x, q.y, q.z]
+        })
+        .collect();
+    if canonical.len() >= 30 {
+        let t = Instant::now();
+        let z = encoder.encode(&canonical).map_err(|e| anyhow::anyhow!("{e}"))?;
+        timing.entry("t1 encoder").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+        let idx = assets.candidate_indices(args.candidates, seed);
+        let src: Vec<GraspPoints> = idx.iter().map(|&i| assets.labels[i]).collect();
+        let direct = direct_mapping(&src, assets.source_size, size, &TransferOptions::default())?;
+        let (transferred, _, _) =
+            assets.transfer(&idx, &z, size, args.resolution).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let t = Instant::now();
+        let refine = |g: &[GraspPoints]| -> anyhow::Result<Vec<GraspPoints>> {
+            let r = assets
+                .refine(g, &z, size, &eval_refine_config())
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            Ok(r.iter().zip(g).map(|(r, g0)| if r.is_valid() { r.grasp } else { *g0 }).collect())
+        };
+        let direct_r = refine(&direct.grasps)?;
+        let transfer_r = refine(&transferred.grasps)?;
+        timing.entry("t1 refine (2 sets)").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+        let t = Instant::now();
+        table1.insert("direct", trial(&direct.grasps, seed));
+        table1.insert("direct+refine", trial(&direct_r, seed));
+        table1.insert("transfer", trial(&transferred.grasps, seed));
+        table1.insert("transfer+refine", trial(&transfer_r, seed));
+        timing.entry("t1 trials").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+    } else {
+        notes.push(format!("only {} object points in view: Table 1 skipped", canonical.len()));
+    }
+
+    // Table 2: estimated pose.
+    let up = match args.prior.as_str() {
+        "gravity" => UpPrior::Gravity(-gt.rotation.column(2).into_owned()),
+        "none" => UpPrior::None,
+        _ => UpPrior::TableAuto,
+    };
+    let cloud: &[[f32; 3]] =
+        if matches!(up, UpPrior::TableAuto) { &view.cloud.points } else { &object_pts };
+    let opts = EstimateOptions {
+        up,
+        candidates: args.candidates,
+        resolution: args.resolution,
+        seed,
+        ..EstimateOptions::default()
+    };
+    let t = Instant::now();
+    let (t2, perr) = match estimate(assets, cloud, &opts) {
+        Ok(out) => {
+            timing.entry("t2 estimate total").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+            for (k, v) in &out.timings {
+                timing.entry(*k).or_default().push(*v);
+            }
+            let perr = pose_errors(&out.pose.pose, &gt, symmetric_about_z(category));
+            let chosen = out.grasps.first().filter(|g| g.refined.is_valid());
+            let ok = match chosen.map(|g| grasp_to_object(&g.camera, &gt)) {
+                Some(g) => trial(&[g], seed ^ 0x7432).0 == 1,
+                None => {
+                    notes.push("no valid grasp selected".into());
+                    false
+                }
+            };
+            (Some(ok), Some(perr))
+        }
+        Err(PipelineError::Cloud(m)) | Err(PipelineError::Stage { message: m, .. }) => {
+            notes.push(format!("estimate failed: {m}"));
+            (Some(false), None)
+        }
+        Err(e) => return Err(e.into()),
+    };
+    Ok(ObjectResult {
+        category: category.name().into(),
+        name: obj.name.clone(),
+        table1,
+        table2_success: t2,
+        pose: perr,
+        notes,
+    })
+}
+
+/// The refinement settings of the evaluation (the onboard defaults: the paper's weights and
+/// steps).
+fn eval_refine_config() -> transgrasp_onboard::refine::RefineConfig {
+    transgrasp_onboard::refine::RefineConfig::default()
+}
+
+fn bar(len: usize) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    pb.set_style(
+        ProgressStyle::with_template(
+            "{prefix:>8} [{elapsed_precise}] {bar:40} {pos}/{len} {msg} (eta {eta})",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    pb.set_prefix("eval");
+    pb
+}
+
+/// Runs `transgrasp eval`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let categories: Vec<Category> = if args.category == "all" {
+        Category::ALL.to_vec()
+    } else {
+        vec![
+            args.category
+                .parse::<Category>()
+                .map_err(|e| BadInput(format!("--category: {e} or all")))?,
+        ]
+    };
+    if args.objects == 0 || args.candidates == 0 {
+        return Err(BadInput("--objects and --candidates must be at least 1".into()).into());
+    }
+    let protocol = Protocol::from_name(&args.protocol).map_err(|e| BadInput(e.to_string()))?;
+    let spec_g = crate::gripper::load(&args.gripper).map_err(|e| BadInput(e.to_string()))?;
+    let cache = match transgrasp_sim::decompose::default_cache_dir() {
+        Some(d) => DecompositionCache::with_dir(d),
+        None => DecompositionCache::in_memory(),
+    };
+    let mut assets_all = Vec::new();
+    for &c in &categories {
+        let t = Instant::now();
+        let a = CategoryAssets::load(c, &args.models, &args.labels, &args.onboard, spec_g.geometry)
+            .map_err(|e| match e {
+                PipelineError::Asset(m) | PipelineError::Cloud(m) => {
+                    anyhow::Error::from(BadInput(m))
+                }
+                other => other.into(),
+            })?;
+        eprintln!(
+            "{}: assets loaded in {:.1} s ({})",
+            c.name(),
+            t.elapsed().as_secs_f64(),
+            a.notes.join("; ")
+        );
+        let objs = objects_of(c, &args, &a)?;
+        assets_all.push((c, a, objs));
+    }
+    let total: usize = assets_all.iter().map(|(_, _, o)| o.len()).sum();
+    let pb = bar(total);
+    let mut results = Vec::new();
+    let mut timing: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    let t_all = Instant::now();
+    for (c, assets, objs) in &assets_all {
+        for (k, o) in objs.iter().enumerate() {
+            pb.set_message(o.name.clone());
+            let r = eval_object(k, o, *c, assets, &args, &protocol, &cache, &mut timing)?;
+            results.push(r);
+            pb.inc(1);
+        }
+    }
+    pb.finish_and_clear();
+    let wall = t_all.elapsed().as_secs_f64();
+    let methods = ["direct", "direct+refine", "transfer", "transfer+refine"];
+    let mut table1 = serde_json::Map::new();
+    let mut table2 = serde_json::Map::new();
+    let mut pose_json = serde_json::Map::new();
+    println!("Table 1: transfer success rate, ground-truth pose (% , Eq. 6 over objects)");
+    println!(
+        "{:<18} {}",
+        "method",
+        categories.iter().map(|c| format!("{:>8}", c.name())).collect::<String>() + "     mean"
+    );
+    let mut rates: BTreeMap<(&str, Category), f64> = BTreeMap::new();
+    for (c, assets, _) in &assets_all {
+        let rs: Vec<&ObjectResult> = results.iter().filter(|r| r.category == c.name()).collect();
+        let mut m = serde_json::Map::new();
+        for meth in methods {
+            let tallies: Vec<ObjectTally> = rs
+                .iter()
+                .filter_map(|r| r.table1.get(meth))
+                .map(|&(s, g)| ObjectTally { successes: s, grasps: g.max(1).max(s) })
+                .collect();
+            let rate = if tallies.is_empty() {
+                0.0
+            } else {
+                transfer_success_rate(&tallies).unwrap_or(0.0)
+            };
+            rates.insert((meth, *c), rate);
+            m.insert(meth.into(), serde_json::json!(rate));
+        }
+        m.insert(
+            "refine_decoder".into(),
+            serde_json::json!(if assets.refines_quantized() { "quantized" } else { "float" }),
+        );
+        table1.insert(c.name().into(), serde_json::Value::Object(m));
+        let t2: Vec<bool> = rs.iter().filter_map(|r| r.table2_success).collect();
+        let r2 = if t2.is_empty() {
+            0.0
+        } else {
+            t2.iter().filter(|b| **b).count() as f64 / t2.len() as f64
+        };
+        table2.insert(c.name().into(), serde_json::json!(r2));
+        let errs: Vec<PoseErrors> = rs.iter().filter_map(|r| r.pose).collect();
+        pose_json.insert(c.name().into(), serde_json::to_value(PoseSummary::of(&errs))?);
+    }
+    for meth in methods {
+        let vals: Vec<f64> = categories.iter().map(|c| rates[&(meth, *c)]).collect();
+        let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+        println!(
+            "{:<18} {}  {:>7.1}",
+            meth,
+            vals.iter().map(|v| format!("{:>8.1}", 100.0 * v)).collect::<String>(),
+            100.0 * mean
+        );
+    }
+    println!("\nTable 2: success of the selected grasp, estimated pose (%, prior: {})", args.prior);
+    let t2v: Vec<f64> =
+        categories.iter().map(|c| table2[c.name()].as_f64().unwrap_or(0.0)).collect();
+    println!(
+        "{:<18} {}  {:>7.1}",
+        "transgrasp-rs",
+        t2v.iter().map(|v| format!("{:>8.1}", 100.0 * v)).collect::<String>(),
+        100.0 * t2v.iter().sum::<f64>() / t2v.len() as f64
+    );
+    println!("\nPose (NOCS style; rotation about the axis only for bottle and bowl)");
+    for c in &categories {
+        let s: PoseSummary =
+            serde_json::from_value(pose_json[c.name()].clone()).unwrap_or_default();
+        println!(
+            "{:<8} n={:<3} 5deg5cm {:>5.1}%  10deg5cm {:>5.1}%  median rot {:>6.2} deg  trans {:>6.1} mm  scale {:>5.1}%",
+            c.name(),
+            s.n,
+            100.0 * s.within_5deg_5cm,
+            100.0 * s.within_10deg_5cm,
+            s.median_rotation_deg,
+            1e3 * s.median_translation_m,
+            100.0 * s.median_scale_rel
+        );
+    }
+    println!(
+        "\nTime per object (ms, mean over objects; estimate stages on {} thread(s))",
+        rayon::current_num_threads()
+    );
+    let mut timing_json = serde_json::Map::new();
+    for (k, v) in &timing {
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        println!("  {k:<20} {mean:10.2}");
+        timing_json.insert((*k).to_string(), serde_json::json!(mean));
+    }
+    println!("wall time {wall:.1} s for {} objects", results.len());
+    for r in &results {
+        for n in &r.notes {
+            eprintln!("note: {} {}: {n}", r.category, r.name);
+        }
+    }
+    if let Some(path) = &args.json {
+        let mut t1_mean = serde_json::Map::new();
+        for meth in methods {
+            let vals: Vec<f64> = categories.iter().map(|c| rates[&(meth, *c)]).collect();
+            t1_mean.insert(
+                meth.into(),
+                serde_json::json!(vals.iter().sum::<f64>() / vals.len() as f64),
+            );
+        }
+        let doc = serde_json::json!({
+            "table1": table1,
+            "table1_mean": t1_mean,
+            "table2": table2,
+            "pose": pose_json,
+            "timing_ms": timing_json,
+            "objects": results,
+            "command": std::env::args().collect::<Vec<_>>().join(" "),
+            "wall_s": wall,
+        });
+        write_json(path, &doc)?;
+    }
+    Ok(())
+}
+
+fn write_json(path: &Path, doc: &serde_json::Value) -> anyhow::Result<()> {
+    let mut s = serde_json::to_string_pretty(doc)?;
+    s.push('\n');
+    std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
+}

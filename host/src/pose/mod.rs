@@ -1,0 +1,520 @@
+//! Pose and scale of an object from a segmented partial cloud in the camera frame, by analysis
+//! by synthesis against a shape prior's SDF.
+//!
+//! The object pose maps the object frame (z up, metres) to the camera frame:
+//! `p_cam = R p_obj + t`; shape space is `x = R^T (p_cam - t) / s` with `s` the object's size
+//! (its bounding-box diagonal).
+//!
+//! # Method
+//! 1. **Upright prior.** With a gravity direction (given, or the normal of a RANSAC table plane,
+//!    [`plane`]) the object's z axis is the camera-frame up and only the yaw is unknown;
+//!    without one, the up axis is searched over a Fibonacci sphere of directions (full SO(3)).
+//! 2. **Hypotheses.** For every up direction, [`PoseOptions::yaw_hypotheses`] yaws (the mug's
+//!    handle makes the yaw matter), each with an initial translation (the visible surface's
+//!    centre pushed back along the view ray) and scale (the cloud's extent along and across
+//!    the up axis). Each is scored by the robust mean |SDF| of a subsample at the prior's mean
+//!    code.
+//! 3. **Pose refinement** of the best few: Levenberg-Marquardt over (yaw or a rotation
+//!    increment, translation, log scale) on the residuals `r_i = s sdf(x_i)` (metres, Huber
+//!    weights), the code fixed at the encoder's code of the canonicalised cloud.
+//! 4. **Joint refinement** of the best: the same with the latent code added (a latent prior
+//!    pulls it towards the encoder's code). The normal equations are dense ((7 + L)^2) and
+//!    solved by `faer`'s Cholesky; 3x3 algebra is `nalgebra`'s.
+//!
+//! Metrics ([`metrics`]) are NOCS-style: rotation error (about the symmetry axis only for
+//! rotationally symmetric categories), translation error, relative scale error.
+
+pub mod metrics;
+pub mod plane;
+pub mod prior;
+pub mod scene;
+
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+
+pub use prior::{DifPrior, ExactPrior, ShapePrior};
+
+/// Errors of the pose estimation.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PoseError {
+    /// Too few usable points.
+    #[error(
+        "the cloud has {got} usable points, at least {needed} are needed for a pose: segment \
+         the object with more of its surface in view"
+    )]
+    TooFewPoints {
+        /// Points given (finite).
+        got: usize,
+        /// Points needed.
+        needed: usize,
+    },
+    /// The gravity direction is unusable.
+    #[error("the gravity direction {0:?} is not a finite non-zero vector: pass --gravity X,Y,Z")]
+    BadGravity([f32; 3]),
+    /// Every hypothesis gave non-finite values.
+    #[error("no pose hypothesis could be evaluated (the shape prior returned non-finite values)")]
+    NoHypothesis,
+}
+
+/// Object frame -> camera frame, with the object's size.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ObjectPose {
+    /// Rotation object -> camera (its columns are the object axes in the camera frame).
+    pub rotation: Matrix3<f32>,
+    /// The object frame's origin in the camera frame (m).
+    pub translation: Vector3<f32>,
+    /// The object's size (bounding-box diagonal, m).
+    pub scale: f32,
+}
+
+impl ObjectPose {
+    /// Camera-frame point -> shape space.
+    pub fn to_shape(&self, p: &Vector3<f32>) -> Vector3<f32> {
+        self.rotation.transpose() * (p - self.translation) / self.scale
+    }
+
+    /// Object-frame point (m) -> camera frame.
+    pub fn object_to_camera(&self, p: &Vector3<f32>) -> Vector3<f32> {
+        self.rotation * p + self.translation
+    }
+
+    /// Camera-frame point -> object frame (m).
+    pub fn camera_to_object(&self, p: &Vector3<f32>) -> Vector3<f32> {
+        self.rotation.transpose() * (p - self.translation)
+    }
+}
+
+/// Settings of the estimator.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseOptions {
+    /// Yaw hypotheses per up direction.
+    pub yaw_hypotheses: usize,
+    /// Up directions searched without an upright prior.
+    pub up_hypotheses: usize,
+    /// Points used to score hypotheses.
+    pub score_points: usize,
+    /// Points used in the refinements.
+    pub fit_points: usize,
+    /// Hypotheses refined in pose.
+    pub refine_hypotheses: usize,
+    /// Levenberg-Marquardt iterations of the pose refinement.
+    pub pose_iterations: usize,
+    /// Iterations of the joint pose + latent refinement (0: keep the encoder's code).
+    pub joint_iterations: usize,
+    /// Huber threshold of the residuals (m).
+    pub huber: f32,
+    /// Weight of the latent prior per point: `w |z - z_0|^2 * n_points`.
+    pub latent_prior: f32,
+    /// Seed of the point subsampling.
+    pub seed: u64,
+}
+
+impl Default for PoseOptions {
+    fn default() -> Self {
+        Self {
+            yaw_hypotheses: 12,
+            up_hypotheses: 30,
+            score_points: 64,
+            fit_points: 160,
+            refine_hypotheses: 3,
+            pose_iterations: 8,
+            joint_iterations: 4,
+            huber: 0.004,
+            latent_prior: 2e-3,
+            seed: 0,
+        }
+    }
+}
+
+/// The result of [`estimate_pose`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct PoseEstimate {
+    /// The pose and size.
+    pub pose: ObjectPose,
+    /// The fitted latent code.
+    pub latent: Vec<f32>,
+    /// Robust RMS residual of the fit (m).
+    pub residual: f32,
+    /// Hypotheses scored.
+    pub hypotheses: usize,
+}
+
+/// Code initialisation: the encoder on a canonical (shape-space) cloud, or a fixed code.
+pub trait LatentInit {
+    /// The code for `canonical` (shape space).
+    fn code(&self, canonical: &[[f32; 3]]) -> Vec<f32>;
+}
+
+/// A fixed code (the mean training code, or nothing for an [`ExactPrior`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FixedCode(pub Vec<f32>);
+
+impl LatentInit for FixedCode {
+    fn code(&self, _canonical: &[[f32; 3]]) -> Vec<f32> {
+        self.0.clone()
+    }
+}
+
+fn v3(p: &[f32; 3]) -> Vector3<f32> {
+    Vector3::new(p[0], p[1], p[2])
+}
+
+/// A rotation whose third column is `up` and whose first column is the horizontal direction
+/// `away` (projected, normalised).
+fn upright_frame(up: &Vector3<f32>, away: &Vector3<f32>) -> Matrix3<f32> {
+    let mut x = away - up * up.dot(away);
+    if x.norm() < 1e-6 {
+        x = up.cross(&Vector3::x());
+        if x.norm() < 1e-6 {
+            x = up.cross(&Vector3::y());
+        }
+    }
+    let x = x.normalize();
+    let y = up.cross(&x);
+    Matrix3::from_columns(&[x, y, *up])
+}
+
+fn rot_z(a: f32) -> Matrix3<f32> {
+    Rotation3::from_axis_angle(&Vector3::z_axis(), a).into_inner()
+}
+
+/// Initial translation and scale for a rotation whose third column is the up axis.
+fn initial_translation_scale(pts: &[Vector3<f32>], rotation: &Matrix3<f32>) -> (Vector3<f32>, f32) {
+    let up: Vector3<f32> = rotation.column(2).into_owned();
+    let n = pts.len() as f32;
+    let c = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / n;
+    let (mut hmin, mut hmax) = (f32::INFINITY, f32::NEG_INFINITY);
+    for p in pts {
+        let h = up.dot(p);
+        hmin = hmin.min(h);
+        hmax = hmax.max(h);
+    }
+    let view = c.normalize();
+    let away = (view - up * up.dot(&view)).try_normalize(1e-6).unwrap_or_else(Vector3::zeros);
+    let side = up.cross(&away).try_normalize(1e-6).unwrap_or_else(Vector3::x);
+    let (mut smin, mut smax) = (f32::INFINITY, f32::NEG_INFINITY);
+    for p in pts {
+        let w = side.dot(p);
+        smin = smin.min(w);
+        smax = smax.max(w);
+    }
+    let (h, w) = (hmax - hmin, smax - smin);
+    let scale = (h * h + 2.0 * w * w).sqrt().max(1e-3);
+    let base = c - up * (up.dot(&c) - 0.5 * (hmin + hmax));
+    (base + away * (0.2 * w), scale)
+}
+
+/// Fibonacci sphere directions.
+fn fibonacci(n: usize) -> Vec<Vector3<f32>> {
+    let g = std::f32::consts::PI * (3.0 - 5f32.sqrt());
+    (0..n)
+        .map(|i| {
+            let y = 1.0 - 2.0 * (i as f32 + 0.5) / n as f32;
+            let r = (1.0 - y * y).max(0.0).sqrt();
+            let a = g * i as f32;
+            Vector3::new(r * a.cos(), y, r * a.sin())
+        })
+        .collect()
+}
+
+fn huber_weight(r: f32, delta: f32) -> f32 {
+    let a = r.abs();
+    if a <= delta { 1.0 } else { delta / a }
+}
+
+fn huber_cost(r: f32, delta: f32) -> f32 {
+    let a = r.abs();
+    if a <= delta { 0.5 * r * r } else { delta * (a - 0.5 * delta) }
+}
+
+/// One state of the fit.
+#[derive(Debug, Clone)]
+struct State {
+    rotation: Matrix3<f32>,
+    translation: Vector3<f32>,
+    log_scale: f32,
+    latent: Vec<f32>,
+}
+
+impl State {
+    fn scale(&self) -> f32 {
+        self.log_scale.exp()
+    }
+
+    fn canonical(&self, pts: &[Vector3<f32>]) -> Vec<[f32; 3]> {
+        let rt = self.rotation.transpose();
+        let inv = 1.0 / self.scale();
+        pts.iter()
+            .map(|p| {
+                let x = rt * (p - self.translation) * inv;
+                [x.x, x.y, x.z]
+            })
+            .collect()
+    }
+
+    fn cost(&self, prior: &dyn ShapePrior, pts: &[Vector3<f32>], huber: f32) -> f32 {
+        let x = self.canonical(pts);
+        let s = self.scale();
+        let d = prior.sdf(&self.latent, &x);
+        let c: f32 = d.iter().map(|v| huber_cost(s * v, huber)).sum::<f32>() / pts.len() as f32;
+        if c.is_finite() { c } else { f32::INFINITY }
+    }
+}
+
+/// Levenberg-Marquardt over the pose (and the code when `latent` is set).
+#[allow(clippy::too_many_arguments)]
+fn refine(
+    prior: &dyn ShapePrior,
+    pts: &[Vector3<f32>],
+    mut st: State,
+    upright: bool,
+    latent: bool,
+    z0: &[f32],
+    iterations: usize,
+    opts: &PoseOptions,
+) -> (State, f32) {
+    let nr = if upright { 1 } else { 3 };
+    let nl = if latent { prior.latent_dim() } else { 0 };
+    let np = nr + 4 + nl;
+    let lam_z = opts.latent_prior * pts.len() as f32;
+    let total_cost = |s: &State| {
+        let mut c = s.cost(prior, pts, opts.huber) * pts.len() as f32;
+        if latent {
+            c += 0.5 * lam_z * s.latent.iter().zip(z0).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
+        }
+        c
+    };
+    let mut cost = total_cost(&st);
+    let mut mu = 1e-3f64;
+    for _ in 0..iterations {
+        let x = st.canonical(pts);
+        let s = st.scale();
+        let (d, g, gz) = if latent {
+            prior.sdf_grad_latent(&st.latent, &x)
+        } else {
+            let (d, g) = prior.sdf_grad(&st.latent, &x);
+            (d, g, Vec::new())
+        };
+        let mut jtj = faer::Mat::<f64>::zeros(np, np);
+        let mut jtr = faer::Mat::<f64>::zeros(np, 1);
+        let mut row = vec![0.0f64; np];
+        for i in 0..pts.len() {
+            let r = s * d[i];
+            if !r.is_finite() {
+                continue;
+            }
+            let w = f64::from(huber_weight(r, opts.huber));
+            let gi = v3(&g[i]);
+            let xi = v3(&x[i]);
+            let gxx = gi.cross(&xi) * s;
+            if upright {
+                row[0] = f64::from(gxx.z);
+            } else {
+                row[0] = f64::from(gxx.x);
+                row[1] = f64::from(gxx.y);
+                row[2] = f64::from(gxx.z);
+            }
+            let rg = -(st.rotation * gi);
+            row[nr] = f64::from(rg.x);
+            row[nr + 1] = f64::from(rg.y);
+            row[nr + 2] = f64::from(rg.z);
+            row[nr + 3] = f64::from(s * (d[i] - gi.dot(&xi)));
+            for j in 0..nl {
+                row[nr + 4 + j] = f64::from(s * gz[i * nl + j]);
+            }
+            for a in 0..np {
+                let ra = row[a] * w;
+                if ra == 0.0 {
+                    continue;
+                }
+                jtr[(a, 0)] += ra * f64::from(r);
+                for b in a..np {
+                    jtj[(a, b)] += ra * row[b];
+                }
+            }
+        }
+        if latent {
+            for j in 0..nl {
+                let k = nr + 4 + j;
+                jtj[(k, k)] += f64::from(lam_z);
+                jtr[(k, 0)] += f64::from(lam_z * (st.latent[j] - z0[j]));
+            }
+        }
+        for a in 0..np {
+            for b in 0..a {
+                jtj[(a, b)] = jtj[(b, a)];
+            }
+        }
+        let mut improved = false;
+        for _ in 0..4 {
+            let mut m = jtj.clone();
+            for a in 0..np {
+                m[(a, a)] += mu * (jtj[(a, a)] + 1e-9);
+            }
+            let Ok(llt) = m.llt(faer::Side::Lower) else {
+                mu *= 10.0;
+                continue;
+            };
+            let delta = faer::linalg::solvers::Solve::solve(&llt, &jtr);
+            let dv = |k: usize| -(delta[(k, 0)] as f32);
+            let mut next = st.clone();
+            let w = if upright {
+                Vector3::new(0.0, 0.0, dv(0))
+            } else {
+                Vector3::new(dv(0), dv(1), dv(2))
+            };
+            next.rotation = st.rotation * Rotation3::new(w).into_inner();
+            next.translation += Vector3::new(dv(nr), dv(nr + 1), dv(nr + 2));
+            next.log_scale += dv(nr + 3).clamp(-0.3, 0.3);
+            for j in 0..nl {
+                next.latent[j] += dv(nr + 4 + j);
+            }
+            let c = total_cost(&next);
+            if c < cost {
+                st = next;
+                cost = c;
+                mu = (mu * 0.3).max(1e-7);
+                improved = true;
+                break;
+            }
+            mu *= 10.0;
+        }
+        if !improved {
+            break;
+        }
+    }
+    let mean = st.cost(prior, pts, opts.huber);
+    (st, mean)
+}
+
+fn subsample(pts: &[Vector3<f32>], n: usize, rng: &mut ChaCha8Rng) -> Vec<Vector3<f32>> {
+    if pts.len() <= n {
+        return pts.to_vec();
+    }
+    let mut idx: Vec<usize> = (0..pts.len()).collect();
+    idx.shuffle(rng);
+    idx.truncate(n);
+    idx.sort_unstable();
+    idx.into_iter().map(|i| pts[i]).collect()
+}
+
+/// Minimum number of points for a pose.
+pub const MIN_POINTS: usize = 30;
+
+/// Estimates the pose, size and code of the object seen as `cloud` (camera frame, metres;
+/// finite points of the object only). `up` is the camera-frame up direction (minus gravity),
+/// when known.
+pub fn estimate_pose(
+    prior: &dyn ShapePrior,
+    init: &dyn LatentInit,
+    mean_code: &[f32],
+    cloud: &[[f32; 3]],
+    up: Option<Vector3<f32>>,
+    opts: &PoseOptions,
+) -> Result<PoseEstimate, PoseError> {
+    let pts: Vec<Vector3<f32>> =
+        cloud.iter().filter(|p| p.iter().all(|c| c.is_finite())).map(v3).collect();
+    if pts.len() < MIN_POINTS {
+        return Err(PoseError::TooFewPoints { got: pts.len(), needed: MIN_POINTS });
+    }
+    let up = match up {
+        Some(u) => {
+            let n = u.norm();
+            if !(n.is_finite() && n > 0.0) {
+                return Err(PoseError::BadGravity([-u.x, -u.y, -u.z]));
+            }
+            Some(u / n)
+        }
+        None => None,
+    };
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let score_pts = subsample(&pts, opts.score_points, &mut rng);
+    let fit_pts = subsample(&pts, opts.fit_points, &mut rng);
+    let centroid = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / pts.len() as f32;
+    let ups: Vec<Vector3<f32>> = match up {
+        Some(u) => vec![u],
+        None => fibonacci(opts.up_hypotheses.max(1)),
+    };
+    let yaws = opts.yaw_hypotheses.max(1);
+    let mut hyps: Vec<(f32, State)> = Vec::new();
+    for u in &ups {
+        let base = upright_frame(u, &centroid);
+        for k in 0..yaws {
+            let rotation = base * rot_z(std::f32::consts::TAU * k as f32 / yaws as f32);
+            let (translation, scale) = initial_translation_scale(&pts, &rotation);
+            let st =
+                State { rotation, translation, log_scale: scale.ln(), latent: mean_code.to_vec() };
+            let c = st.cost(prior, &score_pts, opts.huber);
+            if c.is_finite() {
+                hyps.push((c, st));
+            }
+        }
+    }
+    let n_hyp = hyps.len();
+    if hyps.is_empty() {
+        return Err(PoseError::NoHypothesis);
+    }
+    hyps.sort_by(|a, b| a.0.total_cmp(&b.0));
+    hyps.truncate(opts.refine_hypotheses.max(1));
+    let upright = up.is_some();
+    let mut best: Option<(f32, State, Vec<f32>)> = None;
+    for (_, mut st) in hyps {
+        // A first pose step at the mean code brings the cloud near the canonical frame, then
+        // the encoder sees it.
+        let (s1, _) = refine(
+            prior,
+            &fit_pts,
+            st.clone(),
+            upright,
+            false,
+            &[],
+            opts.pose_iterations / 2,
+            opts,
+        );
+        st = s1;
+        let z = init.code(&st.canonical(&pts));
+        if z.len() == prior.latent_dim() {
+            st.latent = z;
+        }
+        let (s2, c) = refine(
+            prior,
+            &fit_pts,
+            st,
+            upright,
+            false,
+            &[],
+            opts.pose_iterations - opts.pose_iterations / 2,
+            opts,
+        );
+        if best.as_ref().is_none_or(|(b, _, _)| c < *b) {
+            let z0 = s2.latent.clone();
+            best = Some((c, s2, z0));
+        }
+    }
+    let (_, st, z0) = best.ok_or(PoseError::NoHypothesis)?;
+    let (st, c) = if opts.joint_iterations > 0 && prior.latent_dim() > 0 {
+        refine(prior, &fit_pts, st, upright, true, &z0, opts.joint_iterations, opts)
+    } else {
+        let c = st.cost(prior, &fit_pts, opts.huber);
+        (st, c)
+    };
+    let pose = ObjectPose { rotation: st.rotation, translation: st.translation, scale: st.scale() };
+    Ok(PoseEstimate { pose, latent: st.latent, residual: (2.0 * c).sqrt(), hypotheses: n_hyp })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn upright_frame_is_a_rotation_with_up_as_z() {
+        let up = Vector3::new(0.1, -0.9, -0.3).normalize();
+        let r = upright_frame(&up, &Vector3::new(0.0, 0.0, 1.0));
+        assert!((r.transpose() * r - Matrix3::identity()).abs().max() < 1e-5);
+        assert!((r.determinant() - 1.0).abs() < 1e-5);
+        assert!((r.column(2) - up).norm() < 1e-6);
+    }
+}

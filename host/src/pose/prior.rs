@@ -1,0 +1,255 @@
+//! Shape priors the pose estimator fits against: a signed distance in shape space, with its
+//! gradient in the point and, for learned priors, in the latent code.
+//!
+//! - [`DifPrior`]: the trained DIF-Decoder. The SDF and its point gradient come from the fast
+//!   batched float decoder; the latent gradient from a reverse-mode pass (one backward pass
+//!   through Template-Net, then one through Deform-Net whose input is `[x, z]`), which gives
+//!   `d sdf / d x` and `d sdf / d z` together for the price of about three forward passes.
+//! - [`ExactPrior`]: a known shape (a generated instance), no latent: pose estimation of a known
+//!   object, and the tests' ground truth.
+
+use transgrasp_onboard::{Sdf, Vec3};
+
+use crate::nn::decoder::{DifWeights, FloatMlp};
+use crate::shapes::GeneratedShape;
+
+/// A category (or instance) shape model in shape space.
+pub trait ShapePrior: Sync {
+    /// Size of the latent code (0 for a fixed shape).
+    fn latent_dim(&self) -> usize;
+
+    /// SDF at `points` for code `z`.
+    fn sdf(&self, z: &[f32], points: &[[f32; 3]]) -> Vec<f32>;
+
+    /// SDF and its gradient in the point.
+    fn sdf_grad(&self, z: &[f32], points: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>);
+
+    /// SDF, gradient in the point and gradient in the code (`points.len()` rows of
+    /// [`ShapePrior::latent_dim`], row-major).
+    fn sdf_grad_latent(
+        &self,
+        z: &[f32],
+        points: &[[f32; 3]],
+    ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>);
+}
+
+/// The trained DIF-Decoder as a prior.
+#[derive(Debug, Clone)]
+pub struct DifPrior {
+    dif: DifWeights,
+}
+
+impl DifPrior {
+    /// The prior of a model's decoder.
+    pub fn new(dif: &DifWeights) -> Self {
+        Self { dif: dif.clone() }
+    }
+
+    fn decoder(&self, z: &[f32]) -> Option<crate::nn::decoder::Decoder> {
+        self.dif.decoder(z).ok()
+    }
+}
+
+/// Forward pass storing the activation derivatives of the hidden layers.
+fn forward(mlp: &FloatMlp, input: &[f32], tape: &mut Vec<Vec<f32>>) -> Vec<f32> {
+    tape.clear();
+    let mut a = input.to_vec();
+    let last = mlp.layers.len().saturating_sub(1);
+    for (l, layer) in mlp.layers.iter().enumerate() {
+        let mut z = layer.bias.clone();
+        for (o, zo) in z.iter_mut().enumerate() {
+            let row = &layer.weight[o * layer.n_in..(o + 1) * layer.n_in];
+            let mut acc = 0.0f32;
+            for (w, x) in row.iter().zip(&a) {
+                acc += w * x;
+            }
+            *zo += acc;
+        }
+        if l == last {
+            a = z;
+        } else {
+            let mut d = Vec::with_capacity(z.len());
+            for zv in z.iter_mut() {
+                let (h, dh) = mlp.activation.eval_folded(*zv);
+                *zv = h;
+                d.push(dh);
+            }
+            tape.push(d);
+            a = z;
+        }
+    }
+    a
+}
+
+/// Gradient of `gout . mlp(input)` with respect to the input, from the forward tape.
+fn backward(mlp: &FloatMlp, tape: &[Vec<f32>], gout: &[f32]) -> Vec<f32> {
+    let mut g = gout.to_vec();
+    let last = mlp.layers.len().saturating_sub(1);
+    for (l, layer) in mlp.layers.iter().enumerate().rev() {
+        if l != last {
+            for (gv, d) in g.iter_mut().zip(&tape[l]) {
+                *gv *= d;
+            }
+        }
+        let mut gin = vec![0.0f32; layer.n_in];
+        for (o, go) in g.iter().enumerate() {
+            let row = &layer.weight[o * layer.n_in..(o + 1) * layer.n_in];
+            for (gi, w) in gin.iter_mut().zip(row) {
+                *gi += go * w;
+            }
+        }
+        g = gin;
+    }
+    g
+}
+
+impl ShapePrior for DifPrior {
+    fn latent_dim(&self) -> usize {
+        self.dif.latent_dim
+    }
+
+    fn sdf(&self, z: &[f32], points: &[[f32; 3]]) -> Vec<f32> {
+        match self.decoder(z) {
+            Some(d) => d.sdf_many(points),
+            None => vec![f32::NAN; points.len()],
+        }
+    }
+
+    fn sdf_grad(&self, z: &[f32], points: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
+        match self.decoder(z) {
+            Some(d) => d.sdf_gradient_many(points),
+            None => (vec![f32::NAN; points.len()], vec![[f32::NAN; 3]; points.len()]),
+        }
+    }
+
+    fn sdf_grad_latent(
+        &self,
+        z: &[f32],
+        points: &[[f32; 3]],
+    ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>) {
+        let l = self.dif.latent_dim;
+        let mut sdf = Vec::with_capacity(points.len());
+        let mut gx = Vec::with_capacity(points.len());
+        let mut gz = Vec::with_capacity(points.len() * l);
+        let (mut tape_d, mut tape_t) = (Vec::new(), Vec::new());
+        let mut input = vec![0.0f32; 3 + l];
+        input[3..].copy_from_slice(&z[..l.min(z.len())]);
+        for p in points {
+            input[..3].copy_from_slice(p);
+            let dx = forward(&self.dif.deform, &input, &mut tape_d);
+            let y = [p[0] + dx[0], p[1] + dx[1], p[2] + dx[2]];
+            let s = forward(&self.dif.template, &y, &mut tape_t);
+            let gy = backward(&self.dif.template, &tape_t, &[1.0]);
+            let gin = backward(&self.dif.deform, &tape_d, &gy);
+            sdf.push(s[0]);
+            gx.push([gy[0] + gin[0], gy[1] + gin[1], gy[2] + gin[2]]);
+            gz.extend_from_slice(&gin[3..]);
+        }
+        (sdf, gx, gz)
+    }
+}
+
+/// A fixed, known shape (object frame in metres, divided by its size) as a prior.
+#[derive(Debug, Clone)]
+pub struct ExactPrior {
+    shape: GeneratedShape,
+    size: f32,
+}
+
+impl ExactPrior {
+    /// The prior of a generated instance.
+    pub fn new(shape: GeneratedShape) -> Self {
+        let size = shape.size();
+        Self { shape, size }
+    }
+}
+
+impl ShapePrior for ExactPrior {
+    fn latent_dim(&self) -> usize {
+        0
+    }
+
+    fn sdf(&self, _z: &[f32], points: &[[f32; 3]]) -> Vec<f32> {
+        let s = self.size;
+        points.iter().map(|p| self.shape.distance(&(Vec3::new(p[0], p[1], p[2]) * s)) / s).collect()
+    }
+
+    fn sdf_grad(&self, _z: &[f32], points: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
+        let s = self.size;
+        points
+            .iter()
+            .map(|p| {
+                let (d, g) = self.shape.distance_gradient(&(Vec3::new(p[0], p[1], p[2]) * s));
+                (d / s, [g.x, g.y, g.z])
+            })
+            .unzip()
+    }
+
+    fn sdf_grad_latent(
+        &self,
+        z: &[f32],
+        points: &[[f32; 3]],
+    ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>) {
+        let (d, g) = self.sdf_grad(z, points);
+        (d, g, Vec::new())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::decoder::FloatLayer;
+    use crate::nn::{Activation, ActivationKind};
+
+    /// Agreement of the reverse-mode gradients with central differences.
+    const GRADIENT_TOLERANCE: f32 = 2e-3;
+
+    fn layer(n_in: usize, n_out: usize, seed: u32) -> FloatLayer {
+        let mut x = seed;
+        let mut next = || {
+            x = x.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            ((x >> 8) as f32 / (1u32 << 24) as f32 - 0.5) * 1.5
+        };
+        FloatLayer {
+            weight: (0..n_in * n_out).map(|_| next()).collect(),
+            bias: (0..n_out).map(|_| next()).collect(),
+            n_in,
+            n_out,
+        }
+    }
+
+    #[test]
+    fn reverse_mode_gradients_match_finite_differences() {
+        let act = Activation { kind: ActivationKind::Sine, w0: 30.0, beta: 100.0 };
+        let l = 4;
+        let dif = DifWeights {
+            latent_dim: l,
+            template: FloatMlp { layers: vec![layer(3, 16, 1), layer(16, 1, 2)], activation: act },
+            deform: FloatMlp {
+                layers: vec![layer(3 + l, 16, 3), layer(16, 3, 4)],
+                activation: act,
+            },
+        };
+        let prior = DifPrior::new(&dif);
+        let z = vec![0.1, -0.2, 0.05, 0.3];
+        let p = [[0.1f32, -0.05, 0.2]];
+        let (s, gx, gz) = prior.sdf_grad_latent(&z, &p);
+        let (s2, gx2) = prior.sdf_grad(&z, &p);
+        assert!((s[0] - s2[0]).abs() < 1e-5);
+        for k in 0..3 {
+            assert!((gx[0][k] - gx2[0][k]).abs() < GRADIENT_TOLERANCE * (1.0 + gx2[0][k].abs()));
+        }
+        let h = 1e-3f32;
+        for j in 0..l {
+            let (mut zp, mut zm) = (z.clone(), z.clone());
+            zp[j] += h;
+            zm[j] -= h;
+            let fd = (prior.sdf(&zp, &p)[0] - prior.sdf(&zm, &p)[0]) / (2.0 * h);
+            assert!(
+                (fd - gz[j]).abs() < GRADIENT_TOLERANCE * (1.0 + fd.abs()),
+                "{j}: {fd} {}",
+                gz[j]
+            );
+        }
+    }
+}

@@ -1,0 +1,166 @@
+//! Scene awareness (beyond the paper, which ignores the table): a grasp is rejected when a
+//! point of its gripper (palm and fingers, opened to the grasp width plus a margin) goes below
+//! the table plane, or comes within a radius of an observed point that is not the object
+//! (clutter: points of the cloud far from the fitted object surface, and off the table).
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use nalgebra::Vector3;
+use transgrasp_onboard::Vec3;
+use transgrasp_onboard::grasp::{GraspPoints, GraspPose};
+use transgrasp_onboard::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts};
+use transgrasp_protocol::gripper::GripperGeometry;
+
+use super::ObjectPose;
+use super::plane::Plane;
+
+/// What the scene check decided.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub enum SceneVerdict {
+    /// No conflict.
+    Clear,
+    /// A gripper point is this far (m) below the table.
+    BelowTable(f32),
+    /// A gripper point is this close (m) to a non-object point.
+    HitsClutter(f32),
+}
+
+/// The scene around the object, camera frame.
+pub struct SceneCheck {
+    table: Option<Plane>,
+    clutter: Option<ImmutableKdTree<f32, 3>>,
+    /// A gripper point may be this far below the table plane before the grasp is rejected (m).
+    pub table_clearance: f32,
+    /// A gripper point closer than this to a clutter point rejects the grasp (m).
+    pub clutter_radius: f32,
+    /// Finger opening margin over the grasp width (m).
+    pub opening_margin: f32,
+    /// Gripper points sampled.
+    pub counts: PointCounts,
+}
+
+impl std::fmt::Debug for SceneCheck {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SceneCheck")
+            .field("table", &self.table)
+            .field("clutter", &self.clutter.is_some())
+            .finish()
+    }
+}
+
+impl SceneCheck {
+    /// A check against an optional `table` and `clutter` points (camera frame).
+    pub fn new(table: Option<Plane>, clutter: &[[f32; 3]]) -> Self {
+        let clutter = if clutter.is_empty() {
+            None
+        } else {
+            ImmutableKdTree::<f32, 3>::new_from_slice(clutter).ok()
+        };
+        Self {
+            table,
+            clutter,
+            table_clearance: 0.002,
+            clutter_radius: 0.005,
+            opening_margin: 0.01,
+            counts: PointCounts::PAPER,
+        }
+    }
+
+    /// True when there is nothing to check against.
+    pub fn is_empty(&self) -> bool {
+        self.table.is_none() && self.clutter.is_none()
+    }
+
+    /// Checks a camera-frame gripper pose.
+    pub fn check(&self, pose: &GraspPose, gripper: &GripperGeometry) -> SceneVerdict {
+        if self.is_empty() {
+            return SceneVerdict::Clear;
+        }
+        let opening = gripper.clamp_opening(pose.width + self.opening_margin);
+        let Ok(points) =
+            GripperPoints::<MAX_GRIPPER_POINTS>::sample(gripper, opening, self.counts, 0)
+        else {
+            return SceneVerdict::Clear;
+        };
+        let mut worst_table = 0.0f32;
+        let mut nearest = f32::INFINITY;
+        for q in points.points() {
+            let p = pose.transform_point(q);
+            if let Some(t) = &self.table {
+                let d = t.distance(&Vector3::new(p.x, p.y, p.z));
+                worst_table = worst_table.min(d);
+            }
+            if let Some(tree) = &self.clutter {
+                let r =
+                    tree.query(&[p.x, p.y, p.z]).nearest_one::<SquaredEuclidean<f32>>().execute();
+                nearest = nearest.min(r.distance.sqrt());
+            }
+        }
+        if worst_table < -self.table_clearance {
+            SceneVerdict::BelowTable(-worst_table)
+        } else if nearest < self.clutter_radius {
+            SceneVerdict::HitsClutter(nearest)
+        } else {
+            SceneVerdict::Clear
+        }
+    }
+}
+
+/// An object-frame grasp (m) in the camera frame under `pose`.
+pub fn grasp_to_camera(g: &GraspPoints, pose: &ObjectPose) -> GraspPoints {
+    let r = pose.rotation;
+    let t = pose.translation;
+    let map = |p: &Vec3| r * p + t;
+    GraspPoints { p1: map(&g.p1), p2: map(&g.p2), depth: g.depth, approach: r * g.approach }
+}
+
+/// A camera-frame grasp in the object frame (m) under `pose`.
+pub fn grasp_to_object(g: &GraspPoints, pose: &ObjectPose) -> GraspPoints {
+    let rt = pose.rotation.transpose();
+    let t = pose.translation;
+    let map = |p: &Vec3| rt * (p - t);
+    GraspPoints { p1: map(&g.p1), p2: map(&g.p2), depth: g.depth, approach: rt * g.approach }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_gripper_through_the_table_is_rejected_and_one_above_is_not() {
+        // Table y = 0.1 (camera y down), normal up (-y).
+        let table = Plane { normal: Vector3::new(0.0, -1.0, 0.0), offset: 0.1 };
+        let check = SceneCheck::new(Some(table), &[]);
+        let gripper = GripperGeometry::FRANKA;
+        // Approach straight down (+y) with the contacts 1 cm above the table: the fingertips
+        // (beyond the contact line) go through it.
+        let low = GraspPoints {
+            p1: Vec3::new(-0.03, 0.09, 0.8),
+            p2: Vec3::new(0.03, 0.09, 0.8),
+            depth: 0.5 * (gripper.finger_base_z + gripper.finger_tip_z),
+            approach: Vec3::new(0.0, 1.0, 0.0),
+        };
+        assert!(matches!(
+            check.check(&low.to_pose().unwrap(), &gripper),
+            SceneVerdict::BelowTable(_)
+        ));
+        let high =
+            GraspPoints { p1: Vec3::new(-0.03, 0.0, 0.8), p2: Vec3::new(0.03, 0.0, 0.8), ..low };
+        assert_eq!(check.check(&high.to_pose().unwrap(), &gripper), SceneVerdict::Clear);
+        // Clutter filling a 16 cm cube around the grasp on a 4 mm grid: every gripper point
+        // is within half a cell diagonal (3.5 mm) of one.
+        let mut grid = Vec::new();
+        for i in 0..40 {
+            for j in 0..40 {
+                for k in 0..40 {
+                    let c = |n: i32| -0.08 + 0.004 * n as f32;
+                    grid.push([c(i), c(j), 0.8 + c(k)]);
+                }
+            }
+        }
+        let clutter = SceneCheck::new(None, &grid);
+        assert!(matches!(
+            clutter.check(&high.to_pose().unwrap(), &gripper),
+            SceneVerdict::HitsClutter(_)
+        ));
+    }
+}

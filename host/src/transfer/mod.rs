@@ -1,0 +1,320 @@
+//! Grasp transfer (the paper's Sec. 3.2) and the direct-mapping baseline of its ablation.
+//!
+//! **Transfer:** source grasp points (object frame of the labelled instance, metres) are moved
+//! into shape space (divided by the source's size) and onto the template by the Deform-Net at
+//! the source's code, `x + D(z_s, x)`. The target's surface points (vertices of the zero level
+//! set of its decoder, shape space) are deformed the same way with `z_t`; each template grasp
+//! point takes the nearest deformed target point (a kd-tree, `kiddo`) and the grasp gets that
+//! point's *original* position, scaled back to metres by the target's size. The approach depth
+//! `d` and vector `v` are kept (metres and unit vector: the gripper does not scale). A grasp
+//! whose two points land on one target point, closer than [`TransferOptions::min_width`], or
+//! whose approach is parallel to its closing line (Algorithm 2 fails) is dropped.
+//!
+//! **Direct mapping** (the ablation's baseline): the source points scaled by
+//! `size_target / size_source`, `d` and `v` kept.
+//!
+//! The template maps are a trait ([`TemplateMap`]) so that the same matching runs on the
+//! Deform-Net ([`crate::nn::decoder::Decoder`]) and on known analytic correspondences (tests).
+
+pub mod pipeline;
+
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
+use transgrasp_onboard::Vec3;
+use transgrasp_onboard::grasp::GraspPoints;
+
+use crate::nn::decoder::Decoder;
+
+/// A map from an instance's shape space into the category template.
+pub trait TemplateMap {
+    /// `x -> x + D(z, x)` for every point (shape space in, template space out).
+    fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]>;
+}
+
+impl TemplateMap for Decoder {
+    fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        Decoder::to_template(self, points)
+    }
+}
+
+/// Errors of the transfer.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum TransferError {
+    /// The target surface has no point (its reconstruction is empty).
+    #[error(
+        "the target's reconstructed surface has no point: the latent code gives no surface \
+         (check the partial cloud and the pose)"
+    )]
+    EmptySurface,
+    /// A size is not positive and finite.
+    #[error("object size {0} is not positive and finite")]
+    BadSize(f32),
+    /// The kd-tree could not be built.
+    #[error("kd-tree construction failed: {0}")]
+    KdTree(String),
+}
+
+/// Options of the transfer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TransferOptions {
+    /// Grasps narrower than this after transfer are dropped (metres).
+    pub min_width: f32,
+}
+
+impl Default for TransferOptions {
+    /// 2 mm: two contacts closer than that are one point of the surface.
+    fn default() -> Self {
+        Self { min_width: 0.002 }
+    }
+}
+
+/// Source grasps on the template (shape space of the template), with their `d` and `v`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TemplateGrasps {
+    /// Template-space `p1` of every source grasp.
+    pub p1: Vec<[f32; 3]>,
+    /// Template-space `p2`.
+    pub p2: Vec<[f32; 3]>,
+    /// Approach depth of every source grasp (metres, kept).
+    pub depth: Vec<f32>,
+    /// Approach vector of every source grasp (kept).
+    pub approach: Vec<Vec3>,
+}
+
+impl TemplateGrasps {
+    /// Number of grasps.
+    pub fn len(&self) -> usize {
+        self.p1.len()
+    }
+
+    /// True when there is none.
+    pub fn is_empty(&self) -> bool {
+        self.p1.is_empty()
+    }
+}
+
+fn arr(v: &Vec3) -> [f32; 3] {
+    [v.x, v.y, v.z]
+}
+
+/// Moves the source grasps (object frame, metres, object of size `source_size`) onto the
+/// template through `source_map` (the Deform-Net at the source's code).
+pub fn source_to_template(
+    source_map: &dyn TemplateMap,
+    grasps: &[GraspPoints],
+    source_size: f32,
+) -> Result<TemplateGrasps, TransferError> {
+    if !(source_size.is_finite() && source_size > 0.0) {
+        return Err(TransferError::BadSize(source_size));
+    }
+    let inv = 1.0 / source_size;
+    let mut pts = Vec::with_capacity(2 * grasps.len());
+    for g in grasps {
+        pts.push(arr(&(g.p1 * inv)));
+        pts.push(arr(&(g.p2 * inv)));
+    }
+    let t = source_map.to_template(&pts);
+    Ok(TemplateGrasps {
+        p1: t.iter().step_by(2).copied().collect(),
+        p2: t.iter().skip(1).step_by(2).copied().collect(),
+        depth: grasps.iter().map(|g| g.depth).collect(),
+        approach: grasps.iter().map(|g| g.approach).collect(),
+    })
+}
+
+/// The target's surface points (shape space), their template images and a kd-tree over them.
+pub struct TargetSurface {
+    points: Vec<[f32; 3]>,
+    tree: ImmutableKdTree<f32, 3>,
+}
+
+impl std::fmt::Debug for TargetSurface {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("TargetSurface").field("points", &self.points.len()).finish()
+    }
+}
+
+impl TargetSurface {
+    /// The surface `points` (shape space) of a target whose template map is `target_map`.
+    pub fn new(target_map: &dyn TemplateMap, points: Vec<[f32; 3]>) -> Result<Self, TransferError> {
+        if points.is_empty() {
+            return Err(TransferError::EmptySurface);
+        }
+        let deformed = target_map.to_template(&points);
+        let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&deformed)
+            .map_err(|e| TransferError::KdTree(format!("{e:?}")))?;
+        Ok(Self { points, tree })
+    }
+
+    /// Number of surface points.
+    pub fn len(&self) -> usize {
+        self.points.len()
+    }
+
+    /// Always false (construction refuses an empty surface).
+    pub fn is_empty(&self) -> bool {
+        self.points.is_empty()
+    }
+
+    /// Index of the surface point whose template image is nearest to `q`.
+    pub fn nearest(&self, q: &[f32; 3]) -> usize {
+        let r = self.tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
+        r.item as usize
+    }
+
+    /// Surface point `i` (shape space).
+    pub fn point(&self, i: usize) -> [f32; 3] {
+        self.points[i]
+    }
+}
+
+/// Why a grasp was dropped.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct DropCounts {
+    /// Both points matched the same target point.
+    pub same_point: usize,
+    /// Narrower than [`TransferOptions::min_width`].
+    pub too_narrow: usize,
+    /// Algorithm 2 failed (approach along the closing line, non-finite numbers).
+    pub degenerate: usize,
+}
+
+impl DropCounts {
+    /// All dropped grasps.
+    pub fn total(&self) -> usize {
+        self.same_point + self.too_narrow + self.degenerate
+    }
+}
+
+/// Transferred (or directly mapped) grasps on the target, object frame, metres.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Transferred {
+    /// The kept grasps.
+    pub grasps: Vec<GraspPoints>,
+    /// For each kept grasp, the index of its source grasp.
+    pub source_index: Vec<usize>,
+    /// Why the others were dropped.
+    pub dropped: DropCounts,
+}
+
+fn keep_or_drop(g: GraspPoints, i: usize, opts: &TransferOptions, out: &mut Transferred) {
+    if g.width().is_nan() || g.width() < opts.min_width {
+        out.dropped.too_narrow += 1;
+    } else if g.to_pose().is_err() {
+        out.dropped.degenerate += 1;
+    } else {
+        out.grasps.push(g);
+        out.source_index.push(i);
+    }
+}
+
+/// Transfers the template grasps onto `target` (an object of size `target_size`, metres).
+pub fn transfer(
+    template: &TemplateGrasps,
+    target: &TargetSurface,
+    target_size: f32,
+    opts: &TransferOptions,
+) -> Result<Transferred, TransferError> {
+    if !(target_size.is_finite() && target_size > 0.0) {
+        return Err(TransferError::BadSize(target_size));
+    }
+    let mut out = Transferred {
+        grasps: Vec::new(),
+        source_index: Vec::new(),
+        dropped: DropCounts::default(),
+    };
+    for i in 0..template.len() {
+        let a = target.nearest(&template.p1[i]);
+        let b = target.nearest(&template.p2[i]);
+        if a == b {
+            out.dropped.same_point += 1;
+            continue;
+        }
+        let pa = target.point(a);
+        let pb = target.point(b);
+        let g = GraspPoints {
+            p1: Vec3::new(pa[0], pa[1], pa[2]) * target_size,
+            p2: Vec3::new(pb[0], pb[1], pb[2]) * target_size,
+            depth: template.depth[i],
+            approach: template.approach[i],
+        };
+        keep_or_drop(g, i, opts, &mut out);
+    }
+    Ok(out)
+}
+
+/// The direct-mapping baseline: source points scaled by `target_size / source_size`, `d` and
+/// `v` kept.
+pub fn direct_mapping(
+    grasps: &[GraspPoints],
+    source_size: f32,
+    target_size: f32,
+    opts: &TransferOptions,
+) -> Result<Transferred, TransferError> {
+    for s in [source_size, target_size] {
+        if !(s.is_finite() && s > 0.0) {
+            return Err(TransferError::BadSize(s));
+        }
+    }
+    let k = target_size / source_size;
+    let mut out = Transferred {
+        grasps: Vec::new(),
+        source_index: Vec::new(),
+        dropped: DropCounts::default(),
+    };
+    for (i, g) in grasps.iter().enumerate() {
+        let m = GraspPoints { p1: g.p1 * k, p2: g.p2 * k, depth: g.depth, approach: g.approach };
+        keep_or_drop(m, i, opts, &mut out);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A template map that scales z (a known correspondence between a shape and its
+    /// height-scaled copy).
+    struct ScaleZ(f32);
+
+    impl TemplateMap for ScaleZ {
+        fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+            points.iter().map(|p| [p[0], p[1], p[2] * self.0]).collect()
+        }
+    }
+
+    #[test]
+    fn degenerate_grasps_are_dropped_and_kept_ones_keep_d_and_v() {
+        // Target surface: two points only; a grasp whose points both map to one is dropped.
+        let target =
+            TargetSurface::new(&ScaleZ(1.0), vec![[0.0, -0.1, 0.0], [0.0, 0.1, 0.0]]).unwrap();
+        let t = TemplateGrasps {
+            p1: vec![[0.0, -0.09, 0.0], [0.0, 0.09, 0.0]],
+            p2: vec![[0.0, 0.09, 0.0], [0.0, 0.08, 0.0]],
+            depth: vec![0.09, 0.09],
+            approach: vec![Vec3::x(), Vec3::x()],
+        };
+        let out = transfer(&t, &target, 0.2, &TransferOptions::default()).unwrap();
+        assert_eq!(out.grasps.len(), 1);
+        assert_eq!(out.dropped.same_point, 1);
+        assert_eq!(out.source_index, vec![0]);
+        let g = out.grasps[0];
+        assert!((g.p1 - Vec3::new(0.0, -0.02, 0.0)).norm() < 1e-6);
+        assert!((g.depth - 0.09).abs() < 1e-7 && g.approach == Vec3::x());
+        assert!(TargetSurface::new(&ScaleZ(1.0), vec![]).is_err());
+    }
+
+    #[test]
+    fn direct_mapping_scales_points_only() {
+        let g = GraspPoints {
+            p1: Vec3::new(0.0, -0.03, 0.01),
+            p2: Vec3::new(0.0, 0.03, 0.01),
+            depth: 0.1,
+            approach: Vec3::x(),
+        };
+        let out = direct_mapping(&[g], 0.2, 0.1, &TransferOptions::default()).unwrap();
+        assert!((out.grasps[0].p2 - Vec3::new(0.0, 0.015, 0.005)).norm() < 1e-7);
+        assert!((out.grasps[0].depth - 0.1).abs() < 1e-7);
+        assert!(direct_mapping(&[g], 0.0, 0.1, &TransferOptions::default()).is_err());
+    }
+}

@@ -1,0 +1,693 @@
+//! The method end to end on one partial cloud: cloud checks, table / gravity, pose + scale +
+//! code, surface extraction, transfer of the source labels, onboard refinement (quantized
+//! decoder when its `.tgq` is present), scene checks, selection. Every stage is timed.
+//!
+//! A category's assets ([`CategoryAssets`]) are loaded once: the model
+//! (`<models>/<category>.{safetensors,json}`), the source labels (`<labels>/<category>.json`,
+//! a grasps file in the source's object frame) with the source's code fitted on dense samples
+//! of its shape, and the quantized decoder (`<onboard>/<category>.tgq`, optional).
+
+use std::path::Path;
+use std::time::Instant;
+
+use nalgebra::Vector3;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use transgrasp_onboard::grasp::GraspPoints;
+use transgrasp_onboard::refine::{RefineConfig, RefinedGrasp, refine_batch};
+use transgrasp_onboard::{Sdf, Vec3};
+use transgrasp_protocol::gripper::GripperGeometry;
+
+use super::{
+    TargetSurface, TemplateGrasps, TransferOptions, Transferred, source_to_template, transfer,
+};
+use crate::grasps_file::{Frame, GraspsFile};
+use crate::mesh::TriMesh;
+use crate::nn::decoder::Decoder;
+use crate::nn::encoder::EncoderWeights;
+use crate::nn::eval::extract_surface;
+use crate::nn::fit::{FitConfig, FitTarget, FrozenDecoder};
+use crate::nn::io::ShapeModel;
+use crate::pose::plane::{Plane, RansacOptions, find_table};
+use crate::pose::scene::{SceneCheck, SceneVerdict, grasp_to_camera};
+use crate::pose::{DifPrior, LatentInit, ObjectPose, PoseEstimate, PoseOptions, estimate_pose};
+use crate::samples::{SampleCounts, sample_shape};
+use crate::shapes::{Category, GeneratedShape};
+
+/// Errors of the pipeline, each naming the fix.
+#[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
+pub enum PipelineError {
+    /// The input cloud is unusable.
+    #[error("{0}")]
+    Cloud(String),
+    /// An asset is missing or malformed.
+    #[error("{0}")]
+    Asset(String),
+    /// A stage failed.
+    #[error("{stage}: {message}")]
+    Stage {
+        /// The stage.
+        stage: &'static str,
+        /// What went wrong.
+        message: String,
+    },
+}
+
+fn stage(stage: &'static str) -> impl Fn(String) -> PipelineError {
+    move |message| PipelineError::Stage { stage, message }
+}
+
+/// Most points the pipeline works on; larger clouds are subsampled (seeded).
+pub const MAX_WORKING_POINTS: usize = 20_000;
+/// Fewest finite points accepted.
+pub const MIN_CLOUD_POINTS: usize = 50;
+/// Largest cloud accepted at all.
+pub const MAX_CLOUD_POINTS: usize = 50_000_000;
+
+/// A cloud made usable: finite points, subsampled, with notes of what was done.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PreparedCloud {
+    /// The points (camera frame, metres).
+    pub points: Vec<[f32; 3]>,
+    /// Points in the input.
+    pub input_points: usize,
+    /// Non-finite points dropped.
+    pub dropped_non_finite: usize,
+    /// Notes for the user.
+    pub notes: Vec<String>,
+}
+
+/// Checks and prepares a camera-frame cloud: drops non-finite points, refuses fewer than
+/// [`MIN_CLOUD_POINTS`] or more than [`MAX_CLOUD_POINTS`], subsamples above
+/// [`MAX_WORKING_POINTS`], refuses points at implausible depths.
+pub fn prepare_cloud(points: &[[f32; 3]], seed: u64) -> Result<PreparedCloud, PipelineError> {
+    let n = points.len();
+    if n == 0 {
+        return Err(PipelineError::Cloud(
+            "the cloud is empty: segment the object in a depth frame and save its points (camera \
+             frame, metres)"
+                .into(),
+        ));
+    }
+    if n > MAX_CLOUD_POINTS {
+        return Err(PipelineError::Cloud(format!(
+            "the cloud has {n} points, more than {MAX_CLOUD_POINTS}: crop it to the object first"
+        )));
+    }
+    let finite: Vec<[f32; 3]> =
+        points.iter().filter(|p| p.iter().all(|c| c.is_finite())).copied().collect();
+    let dropped = n - finite.len();
+    let mut notes = Vec::new();
+    if dropped > 0 {
+        notes.push(format!("dropped {dropped} non-finite point(s) of {n}"));
+    }
+    if finite.len() < MIN_CLOUD_POINTS {
+        return Err(PipelineError::Cloud(format!(
+            "the cloud has {} finite point(s), at least {MIN_CLOUD_POINTS} are needed: move the \
+             camera closer or segment more of the object",
+            finite.len()
+        )));
+    }
+    let far = finite.iter().filter(|p| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]) > 100.0).count();
+    if far * 2 > finite.len() {
+        return Err(PipelineError::Cloud(format!(
+            "{far} of {} points are more than 10 m from the camera: the cloud must be in metres \
+             (divide millimetres by 1000)",
+            finite.len()
+        )));
+    }
+    let points = if finite.len() > MAX_WORKING_POINTS {
+        notes.push(format!("subsampled {} points to {MAX_WORKING_POINTS} (seeded)", finite.len()));
+        let mut keep = rand::seq::index::sample(
+            &mut ChaCha8Rng::seed_from_u64(seed),
+            finite.len(),
+            MAX_WORKING_POINTS,
+        )
+        .into_vec();
+        keep.sort_unstable();
+        keep.into_iter().map(|i| finite[i]).collect()
+    } else {
+        finite
+    };
+    Ok(PreparedCloud { points, input_points: n, dropped_non_finite: dropped, notes })
+}
+
+/// Where the up direction comes from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum UpPrior {
+    /// A gravity vector in the camera frame (up is its opposite).
+    Gravity(Vector3<f32>),
+    /// The normal of a table plane found in the cloud (RANSAC); the table's points are removed.
+    TableAuto,
+    /// No prior: full SO(3) search.
+    None,
+}
+
+/// A signed distance in metres from one in shape space: `s * f(p / s)`.
+#[derive(Debug, Clone)]
+pub struct MetricSdf<S> {
+    /// The shape-space field.
+    pub inner: S,
+    /// The object size (m).
+    pub scale: f32,
+}
+
+impl<S: Sdf> Sdf for MetricSdf<S> {
+    fn distance(&self, p: &Vec3) -> f32 {
+        self.scale * self.inner.distance(&(p / self.scale))
+    }
+    fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+        let (d, g) = self.inner.distance_gradient(&(p / self.scale));
+        (self.scale * d, g)
+    }
+    fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
+        let q: Vec<Vec3> = points.iter().map(|p| p / self.scale).collect();
+        self.inner.distance_batch(&q, out);
+        for o in out.iter_mut() {
+            *o *= self.scale;
+        }
+    }
+    fn distance_gradient_batch(&self, points: &[Vec3], d: &mut [f32], g: &mut [Vec3]) {
+        let q: Vec<Vec3> = points.iter().map(|p| p / self.scale).collect();
+        self.inner.distance_gradient_batch(&q, d, g);
+        for o in d.iter_mut() {
+            *o *= self.scale;
+        }
+    }
+}
+
+/// Everything a category needs, loaded once.
+pub struct CategoryAssets {
+    /// The category.
+    pub category: Category,
+    /// The float model.
+    pub model: ShapeModel,
+    /// The pose prior over its decoder.
+    pub prior: DifPrior,
+    /// The mean training code (zeros without codes).
+    pub mean_code: Vec<f32>,
+    /// The source labels (source object frame, metres).
+    pub labels: Vec<GraspPoints>,
+    /// The source's size (m).
+    pub source_size: f32,
+    /// The source's code.
+    pub source_code: Vec<f32>,
+    /// All labels on the template.
+    pub template: TemplateGrasps,
+    /// The quantized decoder file, when present.
+    pub quantized: Option<Vec<u8>>,
+    /// The gripper.
+    pub gripper: GripperGeometry,
+    /// Notes on how the assets were found.
+    pub notes: Vec<String>,
+}
+
+/// The source instance of a labels file: a generated shape named `<category>-<seed>` or
+/// `<category>-source-<seed>` (the generator seed), or a mesh path (object frame).
+fn source_geometry(
+    file: &GraspsFile,
+    category: Category,
+    labels_path: &Path,
+) -> Result<(TriMesh, Box<dyn Sdf + Sync>, f32, String), PipelineError> {
+    let obj = file.header.object.clone().unwrap_or_default();
+    if let Some(name) = &obj.name {
+        let digits: String =
+            name.rsplit(|c: char| !c.is_ascii_digit()).next().unwrap_or("").to_string();
+        if name.starts_with(category.name())
+            && let Ok(seed) = digits.parse::<u64>()
+            && let Ok(shape) = GeneratedShape::sample(category, seed)
+        {
+            let mesh = shape
+                .mesh(shape.recommended_resolution(96))
+                .map_err(|e| PipelineError::Asset(format!("source shape {name}: {e}")))?;
+            let size = shape.size();
+            return Ok((mesh, Box::new(shape), size, format!("generated {name} (seed {seed})")));
+        }
+    }
+    if let Some(mesh_path) = &obj.mesh {
+        let mut p = std::path::PathBuf::from(mesh_path);
+        if !p.exists()
+            && let Some(dir) = labels_path.parent()
+        {
+            p = dir.join(mesh_path);
+        }
+        let mesh = crate::mesh::load_mesh(&p).map_err(|e| {
+            PipelineError::Asset(format!("source mesh of {}: {e}", labels_path.display()))
+        })?;
+        let size = mesh.diagonal();
+        let sdf = crate::mesh::MeshSdf::new(&mesh)
+            .map_err(|e| PipelineError::Asset(format!("source mesh {}: {e}", p.display())))?;
+        return Ok((mesh, Box::new(sdf), size, format!("mesh {}", p.display())));
+    }
+    Err(PipelineError::Asset(format!(
+        "{}: the header names no source instance (`object.name` = \"{}-<seed>\" or \
+         `object.mesh`): re-run the labelling",
+        labels_path.display(),
+        category.name()
+    )))
+}
+
+impl CategoryAssets {
+    /// Loads the assets of `category` from the three folders.
+    pub fn load(
+        category: Category,
+        models: &Path,
+        labels: &Path,
+        onboard: &Path,
+        gripper: GripperGeometry,
+    ) -> Result<Self, PipelineError> {
+        let model = ShapeModel::load(models, category.name()).map_err(|e| {
+            PipelineError::Asset(format!(
+                "{e} (train it with `transgrasp train --category {}` or pass --models DIR)",
+                category.name()
+            ))
+        })?;
+        if model.encoder.is_none() {
+            return Err(PipelineError::Asset(format!(
+                "the {} model in {} has no Shape Encoder: train it with encoder steps",
+                category.name(),
+                models.display()
+            )));
+        }
+        let labels_path = labels.join(format!("{}.json", category.name()));
+        let file = GraspsFile::read(&labels_path).map_err(|e| {
+            PipelineError::Asset(format!(
+                "{e} (label the source with `transgrasp label` or pass --labels DIR)"
+            ))
+        })?;
+        if file.header.frame != Frame::Object {
+            return Err(PipelineError::Asset(format!(
+                "{}: source labels must be in the object frame",
+                labels_path.display()
+            )));
+        }
+        let grasps: Vec<GraspPoints> = file.grasps.iter().map(|g| g.to_points()).collect();
+        if grasps.is_empty() {
+            return Err(PipelineError::Asset(format!("{}: no grasp", labels_path.display())));
+        }
+        let (mesh, sdf, size, what) = source_geometry(&file, category, &labels_path)?;
+        let samples = sample_shape(&mesh, &*sdf, size, &SampleCounts::default(), 7)
+            .map_err(|e| PipelineError::Asset(format!("source samples: {e}")))?;
+        let frozen = FrozenDecoder::new(&model);
+        let (source_code, _) = frozen
+            .fit(FitTarget::Dense(&samples), &FitConfig::default())
+            .map_err(|e| PipelineError::Asset(format!("source code fit: {e}")))?;
+        let decoder =
+            model.dif.decoder(&source_code).map_err(|e| PipelineError::Asset(e.to_string()))?;
+        let template = source_to_template(&decoder, &grasps, size)
+            .map_err(|e| PipelineError::Asset(e.to_string()))?;
+        let l = model.dif.latent_dim;
+        let mut mean_code = vec![0.0f32; l];
+        for z in &model.latents {
+            for (m, v) in mean_code.iter_mut().zip(z) {
+                *m += v / model.latents.len() as f32;
+            }
+        }
+        let tgq = onboard.join(format!("{}.tgq", category.name()));
+        let mut notes = vec![format!("source: {what}, {} labels", grasps.len())];
+        let quantized = match std::fs::read(&tgq) {
+            Ok(b) => {
+                let check = match transgrasp_onboard::quant::format::Model::parse(&b) {
+                    Ok(m) if m.latent_dim() == l => Ok(()),
+                    Ok(_) => Err("its latent size differs from the model's".to_string()),
+                    Err(e) => Err(format!("{e:?}")),
+                };
+                match check {
+                    Ok(()) => Some(b),
+                    Err(why) => {
+                        notes.push(format!(
+                            "{}: {why}; refinement on the float decoder",
+                            tgq.display()
+                        ));
+                        None
+                    }
+                }
+            }
+            Err(_) => {
+                notes.push(format!("{} not found: refinement on the float decoder", tgq.display()));
+                None
+            }
+        };
+        Ok(Self {
+            category,
+            prior: DifPrior::new(&model.dif),
+            model,
+            mean_code,
+            labels: grasps,
+            source_size: size,
+            source_code,
+            template,
+            quantized,
+            gripper,
+            notes,
+        })
+    }
+
+    /// `n` source grasp indices, seeded (all when there are fewer).
+    pub fn candidate_indices(&self, n: usize, seed: u64) -> Vec<usize> {
+        let mut idx: Vec<usize> = (0..self.labels.len()).collect();
+        if n < idx.len() {
+            idx.shuffle(&mut ChaCha8Rng::seed_from_u64(seed));
+            idx.truncate(n);
+            idx.sort_unstable();
+        }
+        idx
+    }
+
+    /// The template grasps of the given source indices.
+    pub fn template_subset(&self, idx: &[usize]) -> TemplateGrasps {
+        TemplateGrasps {
+            p1: idx.iter().map(|&i| self.template.p1[i]).collect(),
+            p2: idx.iter().map(|&i| self.template.p2[i]).collect(),
+            depth: idx.iter().map(|&i| self.template.depth[i]).collect(),
+            approach: idx.iter().map(|&i| self.template.approach[i]).collect(),
+        }
+    }
+
+    /// Whether refinement runs on the quantized decoder.
+    pub fn refines_quantized(&self) -> bool {
+        self.quantized.is_some()
+    }
+
+    /// The float decoder of code `z`.
+    pub fn decoder(&self, z: &[f32]) -> Result<Decoder, PipelineError> {
+        self.model.dif.decoder(z).map_err(|e| PipelineError::Asset(e.to_string()))
+    }
+
+    /// Refines `grasps` (object frame, metres, an object of size `size` with code `z`) with the
+    /// onboard refinement, on the quantized decoder when present, else on the float decoder.
+    pub fn refine(
+        &self,
+        grasps: &[GraspPoints],
+        z: &[f32],
+        size: f32,
+        config: &RefineConfig,
+    ) -> Result<Vec<RefinedGrasp>, PipelineError> {
+        let mut out = vec![RefinedGrasp::default(); grasps.len()];
+        let err = stage("refine");
+        match &self.quantized {
+            Some(bytes) => {
+                let model = transgrasp_onboard::quant::format::Model::parse(bytes)
+                    .map_err(|e| err(format!("{e:?}")))?;
+                let dec = transgrasp_onboard::quant::decoder::Decoder::new(model, z)
+                    .map_err(|e| err(format!("{e:?}")))?;
+                let sdf = MetricSdf { inner: dec, scale: size };
+                for (c_in, c_out) in grasps.chunks(256).zip(out.chunks_mut(256)) {
+                    refine_batch(&sdf, &self.gripper, c_in, config, c_out)
+                        .map_err(|e| err(e.to_string()))?;
+                }
+            }
+            None => {
+                let sdf = MetricSdf { inner: self.decoder(z)?, scale: size };
+                for (c_in, c_out) in grasps.chunks(256).zip(out.chunks_mut(256)) {
+                    refine_batch(&sdf, &self.gripper, c_in, config, c_out)
+                        .map_err(|e| err(e.to_string()))?;
+                }
+            }
+        }
+        Ok(out)
+    }
+
+    /// Transfers the source grasps `idx` onto the object with code `z` and size `size`
+    /// (surface extraction at `resolution`).
+    pub fn transfer(
+        &self,
+        idx: &[usize],
+        z: &[f32],
+        size: f32,
+        resolution: usize,
+    ) -> Result<(Transferred, f64, f64), PipelineError> {
+        let t0 = Instant::now();
+        let dec = self.decoder(z)?;
+        let mesh =
+            extract_surface(&dec, resolution).map_err(|e| stage("surface")(e.to_string()))?;
+        let t1 = Instant::now();
+        let surface = TargetSurface::new(&dec, mesh.vertices)
+            .map_err(|e| stage("transfer")(e.to_string()))?;
+        let mut out =
+            transfer(&self.template_subset(idx), &surface, size, &TransferOptions::default())
+                .map_err(|e| stage("transfer")(e.to_string()))?;
+        out.source_index = out.source_index.iter().map(|&k| idx[k]).collect();
+        let t2 = Instant::now();
+        Ok((out, (t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3))
+    }
+}
+
+/// The encoder as the pose estimator's code initialisation.
+pub struct EncoderInit<'a>(pub &'a EncoderWeights);
+
+impl LatentInit for EncoderInit<'_> {
+    fn code(&self, canonical: &[[f32; 3]]) -> Vec<f32> {
+        self.0.encode(canonical).unwrap_or_default()
+    }
+}
+
+/// Settings of one estimate.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EstimateOptions {
+    /// Up direction source.
+    pub up: UpPrior,
+    /// Source grasps transferred (candidates).
+    pub candidates: usize,
+    /// Surface extraction resolution.
+    pub resolution: usize,
+    /// Pose estimator settings.
+    pub pose: PoseOptions,
+    /// Refinement settings.
+    pub refine: RefineConfig,
+    /// Reject grasps that collide with the table or clutter.
+    pub scene_checks: bool,
+    /// Seed of every random choice.
+    pub seed: u64,
+}
+
+impl Default for EstimateOptions {
+    fn default() -> Self {
+        Self {
+            up: UpPrior::TableAuto,
+            candidates: 100,
+            resolution: 40,
+            pose: PoseOptions::default(),
+            refine: RefineConfig::default(),
+            scene_checks: true,
+            seed: 0,
+        }
+    }
+}
+
+/// One output grasp.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RankedGrasp {
+    /// Object frame (estimated), metres.
+    pub object: GraspPoints,
+    /// Camera frame.
+    pub camera: GraspPoints,
+    /// Refinement result.
+    pub refined: RefinedGrasp,
+    /// Scene verdict.
+    pub scene: SceneVerdict,
+    /// Index of the source label.
+    pub source_index: usize,
+}
+
+/// The output of [`estimate`].
+#[derive(Debug, Clone)]
+pub struct EstimateOutput {
+    /// The prepared cloud's notes.
+    pub notes: Vec<String>,
+    /// The table, when found (camera frame).
+    pub table: Option<Plane>,
+    /// The pose estimate.
+    pub pose: PoseEstimate,
+    /// Grasps in rank order (0 = selected): valid and scene-clear first, by the selection rule.
+    pub grasps: Vec<RankedGrasp>,
+    /// Transferred grasps dropped as degenerate.
+    pub dropped: usize,
+    /// Grasps rejected by the scene checks.
+    pub scene_rejected: usize,
+    /// Per-stage wall time (ms), in order.
+    pub timings: Vec<(&'static str, f64)>,
+}
+
+/// Runs the method on one camera-frame cloud.
+pub fn estimate(
+    assets: &CategoryAssets,
+    cloud: &[[f32; 3]],
+    opts: &EstimateOptions,
+) -> Result<EstimateOutput, PipelineError> {
+    let mut timings = Vec::new();
+    let t = Instant::now();
+    let prepared = prepare_cloud(cloud, opts.seed)?;
+    timings.push(("cloud", t.elapsed().as_secs_f64() * 1e3));
+
+    let t = Instant::now();
+    let mut notes = prepared.notes.clone();
+    let (object_points, up, table) = match opts.up {
+        UpPrior::Gravity(g) => {
+            let n = g.norm();
+            if !(n.is_finite() && n > 0.0) {
+                return Err(PipelineError::Cloud(format!(
+                    "--gravity {:?} is not a finite non-zero vector",
+                    [g.x, g.y, g.z]
+                )));
+            }
+            (prepared.points.clone(), Some(-g / n), None)
+        }
+        UpPrior::None => (prepared.points.clone(), None, None),
+        UpPrior::TableAuto => {
+            let fit = find_table(
+                &prepared.points,
+                &RansacOptions { seed: opts.seed, ..RansacOptions::default() },
+            );
+            match fit {
+                Some(f) => {
+                    let keep: Vec<[f32; 3]> = prepared
+                        .points
+                        .iter()
+                        .zip(&f.inlier)
+                        .filter(|(p, inl)| {
+                            !**inl && f.plane.distance(&Vector3::new(p[0], p[1], p[2])) > 0.004
+                        })
+                        .map(|(p, _)| *p)
+                        .collect();
+                    notes.push(format!(
+                        "table plane: {} inliers, {} object points",
+                        f.inliers,
+                        keep.len()
+                    ));
+                    if keep.len() < MIN_CLOUD_POINTS {
+                        return Err(PipelineError::Cloud(format!(
+                            "only {} points lie above the table plane: the object is not in view",
+                            keep.len()
+                        )));
+                    }
+                    (keep, Some(f.plane.normal), Some(f.plane))
+                }
+                None => {
+                    return Err(PipelineError::Cloud(
+                        "--table auto found no table plane in the cloud (a segmented cloud has \
+                         none): pass --gravity X,Y,Z (camera frame) or leave both out for a \
+                         full-rotation search"
+                            .into(),
+                    ));
+                }
+            }
+        }
+    };
+    timings.push(("table/gravity", t.elapsed().as_secs_f64() * 1e3));
+
+    let t = Instant::now();
+    let encoder = assets
+        .model
+        .encoder
+        .as_ref()
+        .ok_or_else(|| PipelineError::Asset("the model has no Shape Encoder".into()))?;
+    let pose = estimate_pose(
+        &assets.prior,
+        &EncoderInit(encoder),
+        &assets.mean_code,
+        &object_points,
+        up,
+        &PoseOptions { seed: opts.seed, ..opts.pose },
+    )
+    .map_err(|e| stage("pose")(e.to_string()))?;
+    timings.push(("pose+latent", t.elapsed().as_secs_f64() * 1e3));
+
+    let idx = assets.candidate_indices(opts.candidates, opts.seed);
+    let (transferred, t_surface, t_transfer) =
+        assets.transfer(&idx, &pose.latent, pose.pose.scale, opts.resolution)?;
+    timings.push(("surface", t_surface));
+    timings.push(("transfer", t_transfer));
+
+    let t = Instant::now();
+    let refined =
+        assets.refine(&transferred.grasps, &pose.latent, pose.pose.scale, &opts.refine)?;
+    timings.push(("refine", t.elapsed().as_secs_f64() * 1e3));
+
+    let t = Instant::now();
+    let est: ObjectPose = pose.pose;
+    let check = if opts.scene_checks {
+        // Clutter: observed points off the table and far from the fitted surface.
+        let x: Vec<[f32; 3]> = object_points
+            .iter()
+            .map(|p| {
+                let q = est.to_shape(&Vector3::new(p[0], p[1], p[2]));
+                [q.x, q.y, q.z]
+            })
+            .collect();
+        let d = assets.decoder(&pose.latent)?.sdf_many(&x);
+        let clutter: Vec<[f32; 3]> = object_points
+            .iter()
+            .zip(&d)
+            .filter(|(_, v)| (*v * est.scale).abs() > 0.015)
+            .map(|(p, _)| *p)
+            .collect();
+        SceneCheck::new(table, &clutter)
+    } else {
+        SceneCheck::new(None, &[])
+    };
+    let mut grasps: Vec<RankedGrasp> = refined
+        .iter()
+        .zip(&transferred.source_index)
+        .map(|(r, &si)| {
+            let camera = grasp_to_camera(&r.grasp, &est);
+            let scene = match camera.to_pose() {
+                Ok(p) if r.is_valid() => check.check(&p, &assets.gripper),
+                _ => SceneVerdict::Clear,
+            };
+            RankedGrasp { object: r.grasp, camera, refined: *r, scene, source_index: si }
+        })
+        .collect();
+    let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
+    timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
+
+    let t = Instant::now();
+    rank(&mut grasps, &opts.refine);
+    timings.push(("select", t.elapsed().as_secs_f64() * 1e3));
+    Ok(EstimateOutput {
+        notes,
+        table,
+        pose,
+        grasps,
+        dropped: transferred.dropped.total(),
+        scene_rejected,
+        timings,
+    })
+}
+
+/// Orders grasps: the onboard selection rule (`select_grasp`: collision-free by anti + touch,
+/// then by total) as a sort, over the valid scene-clear grasps, then the scene-rejected, then the invalid.
+pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig) {
+    let class = |g: &RankedGrasp| {
+        if !g.refined.is_valid() {
+            2
+        } else if g.scene != SceneVerdict::Clear {
+            1
+        } else {
+            0
+        }
+    };
+    let mut pool: Vec<RankedGrasp> = std::mem::take(grasps);
+    for c in 0..3 {
+        let mut group: Vec<RankedGrasp> = pool.iter().filter(|g| class(g) == c).cloned().collect();
+        if c < 2 {
+            // Collision-free first by anti + touch, then by total: select_grasp's rule as a sort.
+            let w = cfg.weights;
+            group.sort_by(|a, b| {
+                let key = |g: &RankedGrasp| {
+                    let l = &g.refined.loss;
+                    (
+                        l.collision != 0.0,
+                        if l.collision == 0.0 { l.grasp_quality(&w) } else { l.total },
+                    )
+                };
+                let (ka, kb) = (key(a), key(b));
+                ka.0.cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
+            });
+        }
+        grasps.extend(group);
+    }
+    pool.clear();
+}

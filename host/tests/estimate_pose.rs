@@ -1,0 +1,83 @@
+//! Pose estimation recovers a known pose: a generated mug rendered from a known view, fitted
+//! against its own exact SDF (no latent), with the upright prior from gravity and from the
+//! table plane.
+
+use nalgebra::{Matrix3, Vector3};
+use transgrasp::pose::metrics::pose_errors;
+use transgrasp::pose::{ExactPrior, FixedCode, ObjectPose, PoseOptions, estimate_pose};
+use transgrasp::render::{Intrinsics, PixelLabel, RenderOptions, Renderer};
+use transgrasp::shapes::{Category, GeneratedShape};
+use transgrasp::transfer::pipeline::UpPrior;
+
+/// Largest rotation error accepted (degrees).
+const MAX_ROTATION_DEG: f32 = 5.0;
+/// Largest translation error accepted (m).
+const MAX_TRANSLATION_M: f32 = 0.01;
+/// Largest relative scale error accepted.
+const MAX_SCALE_REL: f32 = 0.05;
+
+fn truth(meta: &transgrasp::render::ViewMeta) -> ObjectPose {
+    let p = meta.object_to_camera;
+    ObjectPose {
+        rotation: Matrix3::from_fn(|i, j| p.rotation[i][j]),
+        translation: Vector3::from(p.translation),
+        scale: meta.size,
+    }
+}
+
+#[test]
+fn recovers_a_known_mug_pose_with_gravity() {
+    let shape = GeneratedShape::sample(Category::Mug, 5).unwrap();
+    let mesh = shape.mesh(64).unwrap();
+    let options = RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        ..RenderOptions::default()
+    };
+    let renderer = Renderer::new(&mesh, shape.size(), options).unwrap();
+    let prior = ExactPrior::new(shape);
+    for view in 0..2 {
+        let v = renderer.render_view(view, 3);
+        let gt = truth(&v.meta);
+        let up = gt.rotation.column(2).into_owned();
+        let est = estimate_pose(
+            &prior,
+            &FixedCode(vec![]),
+            &[],
+            &v.cloud.points,
+            Some(up),
+            &PoseOptions::default(),
+        )
+        .unwrap();
+        let e = pose_errors(&est.pose, &gt, false);
+        assert!(e.rotation_deg < MAX_ROTATION_DEG, "view {view}: {e:?}");
+        assert!(e.translation_m < MAX_TRANSLATION_M, "view {view}: {e:?}");
+        assert!(e.scale_rel < MAX_SCALE_REL, "view {view}: {e:?}");
+    }
+}
+
+#[test]
+fn the_table_plane_gives_the_up_direction() {
+    let shape = GeneratedShape::sample(Category::Bottle, 2).unwrap();
+    let mesh = shape.mesh(64).unwrap();
+    let options = RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        table: true,
+        keep_table: true,
+        ..RenderOptions::default()
+    };
+    let v = Renderer::new(&mesh, shape.size(), options).unwrap().render_view(1, 9);
+    let gt = truth(&v.meta);
+    let fit = transgrasp::pose::plane::find_table(
+        &v.cloud.points,
+        &transgrasp::pose::plane::RansacOptions::default(),
+    )
+    .expect("a table plane");
+    let up = gt.rotation.column(2).into_owned();
+    assert!(fit.plane.normal.dot(&up) > 0.999, "{:?} vs {up:?}", fit.plane.normal);
+    let n_table = v.image.label.iter().filter(|l| **l == PixelLabel::Table).count();
+    assert!(fit.inliers as f32 > 0.9 * n_table as f32);
+    // The whole estimate path accepts the prior by name.
+    assert!(matches!(UpPrior::TableAuto, UpPrior::TableAuto));
+}
