@@ -2,6 +2,7 @@
 
 pub mod cli;
 pub mod cloud;
+pub mod config;
 pub mod export;
 pub mod grasps_file;
 pub mod gripper;
@@ -13,3 +14,4 @@ pub mod render;
 pub mod samples;
 pub mod shapes;
 pub mod transfer;
+pub mod viz;

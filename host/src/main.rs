@@ -30,6 +30,8 @@ enum Command {
     Estimate(cli::estimate::Args),
     /// The paper's Table 1 and Table 2, pose metrics and timings, with physics trials.
     Eval(cli::eval::Args),
+    /// The whole system on an unseen object: view, pose, transfer, refinement, execution, verdict.
+    Demo(cli::demo::Args),
 }
 
 fn init_tracing(verbose: u8) {
@@ -55,6 +57,7 @@ fn main() -> std::process::ExitCode {
         Command::Reconstruct(a) => cli::reconstruct::run(a),
         Command::Estimate(a) => cli::estimate::run(a),
         Command::Eval(a) => cli::eval::run(a),
+        Command::Demo(a) => cli::demo::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -2,6 +2,7 @@
 //! `run(args) -> anyhow::Result<()>`. Errors reach the user as one line naming the problem and
 //! the fix; [`ExitCode`]s tell bad input from failure.
 
+pub mod demo;
 pub mod estimate;
 pub mod eval;
 pub mod export_onboard;
