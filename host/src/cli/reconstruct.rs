@@ -55,10 +55,21 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             args.models.display()
         )
     })?;
-    let cloud =
-        load_cloud(&args.cloud).with_context(|| format!("reading {}", args.cloud.display()))?;
+    let cloud = load_cloud(&args.cloud)
+        .map_err(|e| BadInput(format!("reading {}: {e}", args.cloud.display())))?;
     if cloud.points.is_empty() {
         return Err(BadInput(format!("{} holds no points", args.cloud.display())).into());
+    }
+    // Shape space is the object frame divided by the object size: everything lies in
+    // [-0.5, 0.5]^3. A cloud far outside it is in metres or in the camera frame.
+    let extent = cloud.points.iter().flatten().fold(0.0f32, |m, v| m.max(v.abs()));
+    if !extent.is_finite() || extent > 1.0 {
+        return Err(BadInput(format!(
+            "{} reaches {extent} from the origin: the cloud must be in shape space (object frame \
+             divided by the object size, inside [-0.5, 0.5]^3)",
+            args.cloud.display()
+        ))
+        .into());
     }
     let t0 = Instant::now();
     let mut z = match &model.encoder {
@@ -74,7 +85,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.fit {
         let mut frozen = FrozenDecoder::new(&model);
         frozen.set_initial(&z);
-        z = frozen.fit(FitTarget::Surface(&cloud.points), &FitConfig::default())?.0;
+        z = frozen.fit(FitTarget::Surface(&cloud.points), &FitConfig::for_model(&model))?.0;
     }
     let decoder = model.dif.decoder(&z)?;
     let mut mesh = extract_surface(&decoder, args.resolution)?;

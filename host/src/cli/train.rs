@@ -11,8 +11,8 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::BadInput;
-use crate::nn::data::{sample_split, spec};
-use crate::nn::eval::{SURFACE_RESOLUTION, evaluate};
+use crate::nn::data::{sample_mesh_folder, sample_split, spec};
+use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
 use crate::nn::fit::FitConfig;
 use crate::nn::io::ShapeModel;
 use crate::nn::train::{Progress, TrainConfig, default_model_config, train_model};
@@ -38,12 +38,18 @@ pub struct Args {
     /// Training shapes (after augmentation); default 240 (quick: 40).
     #[arg(long)]
     pub shapes: Option<usize>,
-    /// DIF-Decoder steps; default 6000 (quick: 400).
+    /// DIF-Decoder steps; default 2400 (quick: 300).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Encoder steps; default 2000 (quick: 200).
+    /// Encoder steps; default 1500 (quick: 150).
     #[arg(long)]
     pub encoder_steps: Option<usize>,
+    /// Weight of the latent penalty mean(z^2) (default: the config's).
+    #[arg(long)]
+    pub latent_weight: Option<f32>,
+    /// Adam learning rate of the DIF-Decoder networks (default: the config's).
+    #[arg(long)]
+    pub lr: Option<f64>,
     /// Measure on this many held-out shapes after training (0: skip).
     #[arg(long, default_value_t = 0)]
     pub eval: usize,
@@ -51,6 +57,10 @@ pub struct Args {
     /// dataset it was trained on (same seed and training-set size).
     #[arg(long)]
     pub evaluate_only: bool,
+    /// With `--evaluate-only`: also measure reconstruction on the meshes (OBJ / STL / PLY, z up,
+    /// metres) in this folder, e.g. ../shared/meshes/real/mug; writes `<out>/<category>.real.json`.
+    #[arg(long)]
+    pub meshes: Option<PathBuf>,
     /// Surface-extraction cells per side for the measurements.
     #[arg(long, default_value_t = SURFACE_RESOLUTION)]
     pub resolution: usize,
@@ -65,9 +75,41 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
         .with_context(|| format!("generating the {name} test shapes"))?;
     pb.finish();
     let pb = bar(test.len(), "evaluate");
-    let report = evaluate(model, &test, &FitConfig::default(), args.resolution, args.seed, &mut || pb.inc(1))?;
+    let report = evaluate(
+        model,
+        &test,
+        &FitConfig::for_model(model),
+        args.resolution,
+        args.seed,
+        &mut || pb.inc(1),
+    )?;
     pb.finish();
     let path = args.out.join(format!("{name}.eval.json"));
+    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+        .with_context(|| format!("writing {}", path.display()))?;
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}
+
+/// Measures `model`'s reconstruction on the meshes in `dir`, writes `<out>/<name>.real.json`.
+fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyhow::Result<()> {
+    let name = args.category.name();
+    if !dir.is_dir() {
+        return Err(BadInput(format!("--meshes {} is not a folder", dir.display())).into());
+    }
+    let meshes = sample_mesh_folder(dir, &SampleCounts::default(), 1, args.seed)
+        .with_context(|| format!("sampling the meshes in {}", dir.display()))?;
+    let pb = bar(meshes.len(), "meshes");
+    let report = evaluate_meshes(
+        model,
+        &meshes,
+        &FitConfig::for_model(model),
+        args.resolution,
+        args.seed,
+        &mut || pb.inc(1),
+    )?;
+    pb.finish();
+    let path = args.out.join(format!("{name}.real.json"));
     std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
     println!("{}", serde_json::to_string_pretty(&report)?);
@@ -100,13 +142,30 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(s) = args.encoder_steps {
         cfg.encoder_steps = s;
     }
+    if let Some(w) = args.latent_weight {
+        if !(w >= 0.0 && w.is_finite()) {
+            return Err(
+                BadInput(format!("--latent-weight {w} must be a non-negative number")).into()
+            );
+        }
+        cfg.weights.latent = w;
+    }
+    if let Some(lr) = args.lr {
+        if !(lr > 0.0 && lr.is_finite()) {
+            return Err(BadInput(format!("--lr {lr} must be a positive number")).into());
+        }
+        cfg.lr = lr;
+    }
     if args.category == Category::Bowl {
         // REFERENCE: deformation smoothness 4 for bowls, 5 otherwise.
         cfg.weights.deform_smooth = 4.0;
     }
     if args.evaluate_only {
-        if args.eval == 0 {
-            return Err(BadInput("--evaluate-only needs --eval N (N held-out shapes)".into()).into());
+        if args.eval == 0 && args.meshes.is_none() {
+            return Err(BadInput(
+                "--evaluate-only needs --eval N (N held-out shapes) or --meshes DIR".into(),
+            )
+            .into());
         }
         let name = args.category.name();
         let model = ShapeModel::load(&args.out, name)
@@ -115,6 +174,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let seed = model.config.train.as_ref().map_or(args.seed, |t| t.seed);
         if n_train == 0 {
             return Err(BadInput(format!("{name}.json records no training-set size")).into());
+        }
+        if let Some(dir) = &args.meshes {
+            run_mesh_eval(&model, dir, &args)?;
+        }
+        if args.eval == 0 {
+            return Ok(());
         }
         return run_eval(&model, &spec(args.category, n_train, args.eval, seed), &args);
     }
@@ -157,8 +222,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let mut model = train_model(name, &default_model_config(name), &samples, &views, &cfg, &mut progress)
-        .with_context(|| format!("training the {name} model"))?;
+    let mut model =
+        train_model(name, &default_model_config(name), &samples, &views, &cfg, &mut progress)
+            .with_context(|| format!("training the {name} model"))?;
     dec_bar.finish();
     enc_bar.finish();
     if let Some(r) = model.config.report.as_mut() {

@@ -30,14 +30,24 @@ pub struct SampledShape {
 /// Points kept per rendered view.
 pub const VIEW_POINTS: usize = 1024;
 
-/// `n` rendered partial views of `shape` (object-frame `mesh`) in shape space, seeded.
-pub fn render_views(mesh: &crate::mesh::TriMesh, shape: &GeneratedShape, n: usize, seed: u64) -> Result<Vec<Vec<[f32; 3]>>> {
+/// `n` rendered partial views of the object-frame `mesh` of bounding-box diagonal `size`
+/// (metres), in shape space, seeded.
+pub fn render_views(
+    mesh: &crate::mesh::TriMesh,
+    size: f32,
+    n: usize,
+    seed: u64,
+) -> Result<Vec<Vec<[f32; 3]>>> {
     if n == 0 {
         return Ok(Vec::new());
     }
-    let size = shape.size();
-    let options = RenderOptions { intrinsics: Intrinsics::paper(), camera_name: "paper".into(), ..RenderOptions::default() };
-    let renderer = Renderer::new(mesh, size, options).map_err(|e| NnError::Data(format!("rendering: {e}")))?;
+    let options = RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        ..RenderOptions::default()
+    };
+    let renderer =
+        Renderer::new(mesh, size, options).map_err(|e| NnError::Data(format!("rendering: {e}")))?;
     Ok((0..n)
         .map(|i| {
             let v = renderer.render_view(i, seed);
@@ -47,7 +57,10 @@ pub fn render_views(mesh: &crate::mesh::TriMesh, shape: &GeneratedShape, n: usiz
                 .cloud
                 .points
                 .iter()
-                .map(|p| pose.direction_to_object([p[0] - t[0], p[1] - t[1], p[2] - t[2]]).map(|c| c / size))
+                .map(|p| {
+                    pose.direction_to_object([p[0] - t[0], p[1] - t[1], p[2] - t[2]])
+                        .map(|c| c / size)
+                })
                 .collect();
             subsample(&pts, VIEW_POINTS.min(pts.len()), seed ^ i as u64)
         })
@@ -93,9 +106,58 @@ pub fn sample_split(
             let samples =
                 sample_shape(&mesh, &shape, shape.size(), counts, p.base_seed ^ p.index as u64)
                     .map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
-            let views = render_views(&mesh, &shape, n_views, p.base_seed ^ p.index as u64 ^ 0x7669_6577)?;
+            let views = render_views(
+                &mesh,
+                shape.size(),
+                n_views,
+                p.base_seed ^ p.index as u64 ^ 0x7669_6577,
+            )?;
             progress();
             Ok(SampledShape { planned: *p, shape, samples, views })
+        })
+        .collect()
+}
+
+/// A mesh that is not one of the generators' shapes (a scan), sampled for the reconstruction
+/// measurements: no part labels, so no correspondence figures.
+#[derive(Debug, Clone)]
+pub struct MeshShape {
+    /// File stem.
+    pub name: String,
+    /// Samples in shape space (ground truth from the mesh's signed distance).
+    pub samples: ShapeSamples,
+    /// Rendered partial views in shape space.
+    pub views: Vec<Vec<[f32; 3]>>,
+}
+
+/// Imports every mesh under `dir` (OBJ / STL / PLY, z up: welded, cleaned, moved into the object
+/// frame centred on its bounding box), samples it and renders `n_views` views, seeded.
+pub fn sample_mesh_folder(
+    dir: &std::path::Path,
+    counts: &SampleCounts,
+    n_views: usize,
+    seed: u64,
+) -> Result<Vec<MeshShape>> {
+    let files = crate::cli::import::collect_mesh_files(&[dir.to_path_buf()])
+        .map_err(|e| NnError::Data(format!("{}: {e:#}", dir.display())))?;
+    if files.is_empty() {
+        return Err(NnError::Data(format!("{} holds no .obj, .stl or .ply mesh", dir.display())));
+    }
+    files
+        .iter()
+        .enumerate()
+        .map(|(k, f)| {
+            let (object, frame, _, _) =
+                crate::cli::import::import_one(f, crate::mesh::UpAxis::Z)
+                    .map_err(|e| NnError::Data(format!("{}: {e:#}", f.display())))?;
+            let sdf = crate::mesh::MeshSdf::new(&object)
+                .map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?;
+            let s = seed ^ (k as u64).wrapping_mul(0x9e37_79b9);
+            let samples = sample_shape(&object, &sdf, frame.size, counts, s)
+                .map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?;
+            let views = render_views(&object, frame.size, n_views, s ^ 0x7669_6577)?;
+            let name = f.file_stem().unwrap_or_default().to_string_lossy().into_owned();
+            Ok(MeshShape { name, samples, views })
         })
         .collect()
 }

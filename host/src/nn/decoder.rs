@@ -106,14 +106,23 @@ impl FloatMlp {
     }
 
     fn kernel(&self) -> KernelMlp {
-        KernelMlp { layers: self.layers.iter().map(FloatLayer::kernel).collect(), activation: self.activation }
+        KernelMlp {
+            layers: self.layers.iter().map(FloatLayer::kernel).collect(),
+            activation: self.activation,
+        }
     }
 }
 
 impl KernelMlp {
     /// Output (`[n, out]`) at `n` rows of `input` (`[n, in]`), and, when `tangents` is given,
     /// the derivatives with respect to the first 3 input columns as `[3][n, out]` blocks.
-    fn eval(&self, input: &[f32], n: usize, mut tangents: Option<&mut Vec<f32>>, s: &mut Scratch) -> Vec<f32> {
+    fn eval(
+        &self,
+        input: &[f32],
+        n: usize,
+        mut tangents: Option<&mut Vec<f32>>,
+        s: &mut Scratch,
+    ) -> Vec<f32> {
         let last = self.layers.len() - 1;
         s.a.clear();
         s.a.extend_from_slice(input);

@@ -2,10 +2,10 @@
 //! cloud in shape space to the latent code z of the DIF-Decoder.
 //!
 //! REFERENCE: per point 3 -> 64 -> 128 -> 1024, max-pool, 1024 -> 512 -> 256 -> 128 -> latent,
-//! 1024 input points, no transform nets. Here, by default, 3 -> 64 -> 128 -> 128, max-pool,
-//! 128 -> 128 -> L over 512 points (42k parameters, 170 kB): the code is 32-d, not 128, and a
-//! pooled feature 4x wider than the code is enough for it; that keeps encoder training at
-//! ~0.1 s per step of 16 clouds on this 2-core machine and inference near a millisecond.
+//! 1024 input points, no transform nets. Here, by default, 3 -> 64 -> 128 -> 256, max-pool,
+//! 256 -> 256 -> 128 -> L over 512 points (144k parameters, 578 kB): the code is 32-d, not 128,
+//! and a pooled feature 8x wider than the code is enough for it; that keeps encoder training at
+//! ~0.2 s per step of 16 clouds on this shared 2-core machine.
 //! ReLU everywhere but the last layer.
 
 use burn::module::Module;

@@ -15,7 +15,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use transgrasp_onboard::Vec3;
 
-use super::data::SampledShape;
+use super::data::{MeshShape, SampledShape};
 use super::decoder::Decoder;
 use super::fit::{FitConfig, FitTarget, FrozenDecoder};
 use super::io::ShapeModel;
@@ -23,7 +23,7 @@ use super::train::random_view;
 use super::{NnError, Result};
 use crate::mesh::TriMesh;
 use crate::mesh::marching::{Grid, march};
-use crate::samples::SurfaceSampler;
+use crate::samples::{ShapeSamples, SurfaceSampler};
 
 /// Points per surface in the Chamfer and normal-consistency measures.
 pub const CHAMFER_POINTS: usize = 4000;
@@ -37,8 +37,164 @@ pub const DECODER_LIPSCHITZ: f32 = 2.0;
 pub fn extract_surface(decoder: &Decoder, resolution: usize) -> Result<TriMesh> {
     let grid = Grid::new([-0.5; 3], [0.5; 3], resolution)
         .map_err(|e| NnError::Data(format!("surface grid: {e}")))?;
-    march(|pts: &[[f32; 3]]| decoder.sdf_many(pts), &grid, Some(DECODER_LIPSCHITZ))
-        .map_err(|e| NnError::Data(format!("surface extraction: {e}")))
+    let values = sparse_values(|pts: &[[f32; 3]]| decoder.sdf_many(pts), &grid, DECODER_LIPSCHITZ);
+    march_values(&grid, &values)
+}
+
+/// Coarsest level of [`sparse_values`]: cells of this many grid cells a side.
+const COARSE_FACTOR: usize = 8;
+
+/// The field at every vertex of `grid` (x fastest), evaluated coarse to fine: cells of 8, 4, 2
+/// and 1 grid cells a side are refined only where a corner is within `lipschitz` times the cell
+/// diagonal of zero (only there can the surface pass); elsewhere the value is interpolated
+/// trilinearly from the enclosing refined cell, whose corners then all share one sign, so the
+/// sign (all marching needs away from the surface) is right. With an L-Lipschitz field the
+/// result classifies every vertex as a full evaluation does and is exact near the surface.
+pub fn sparse_values<F>(mut field: F, grid: &Grid, lipschitz: f32) -> Vec<f32>
+where
+    F: FnMut(&[[f32; 3]]) -> Vec<f32>,
+{
+    let n = grid.cells;
+    let dims = [n[0] + 1, n[1] + 1, n[2] + 1];
+    let id = |i: usize, j: usize, k: usize| (k * dims[1] + j) * dims[0] + i;
+    let pos = |i: usize, j: usize, k: usize| {
+        [
+            grid.origin[0] + i as f32 * grid.cell,
+            grid.origin[1] + j as f32 * grid.cell,
+            grid.origin[2] + k as f32 * grid.cell,
+        ]
+    };
+    let mut values = vec![f32::NAN; dims[0] * dims[1] * dims[2]];
+    let mut evaluate = |ids: &mut Vec<[usize; 3]>, values: &mut Vec<f32>| {
+        ids.retain(|&[i, j, k]| values[id(i, j, k)].is_nan());
+        ids.sort_unstable();
+        ids.dedup();
+        let pts: Vec<[f32; 3]> = ids.iter().map(|&[i, j, k]| pos(i, j, k)).collect();
+        let v = field(&pts);
+        for (&[i, j, k], x) in ids.iter().zip(v) {
+            // A NaN would be evaluated again; keep it as "outside" instead.
+            values[id(i, j, k)] = if x.is_nan() { f32::MAX } else { x };
+        }
+    };
+    // Cells of the coarsest level: (lo corner, side in grid cells).
+    let mut f = COARSE_FACTOR;
+    let mut cells: Vec<[usize; 3]> = Vec::new();
+    for k in (0..n[2]).step_by(f) {
+        for j in (0..n[1]).step_by(f) {
+            for i in (0..n[0]).step_by(f) {
+                cells.push([i, j, k]);
+            }
+        }
+    }
+    // Refined cells whose vertices get interpolated values: (lo, hi).
+    let mut far: Vec<([usize; 3], [usize; 3])> = Vec::new();
+    loop {
+        let hi = |c: [usize; 3]| [(c[0] + f).min(n[0]), (c[1] + f).min(n[1]), (c[2] + f).min(n[2])];
+        let mut ids = Vec::with_capacity(cells.len() * 8);
+        for &c in &cells {
+            let h = hi(c);
+            for corner in 0..8 {
+                ids.push([
+                    if corner & 1 == 0 { c[0] } else { h[0] },
+                    if corner & 2 == 0 { c[1] } else { h[1] },
+                    if corner & 4 == 0 { c[2] } else { h[2] },
+                ]);
+            }
+        }
+        evaluate(&mut ids, &mut values);
+        if f == 1 {
+            break;
+        }
+        let mut next = Vec::new();
+        for &c in &cells {
+            let h = hi(c);
+            let ext = [(h[0] - c[0]) as f32, (h[1] - c[1]) as f32, (h[2] - c[2]) as f32];
+            let diag = grid.cell * (ext[0] * ext[0] + ext[1] * ext[1] + ext[2] * ext[2]).sqrt();
+            let near = (0..8).any(|corner| {
+                let v = values[id(
+                    if corner & 1 == 0 { c[0] } else { h[0] },
+                    if corner & 2 == 0 { c[1] } else { h[1] },
+                    if corner & 4 == 0 { c[2] } else { h[2] },
+                )];
+                v.abs() <= lipschitz * diag * 1.001 + 1.0e-6
+            });
+            if near {
+                let g = f / 2;
+                for dk in [0, g] {
+                    for dj in [0, g] {
+                        for di in [0, g] {
+                            let q = [c[0] + di, c[1] + dj, c[2] + dk];
+                            if q[0] < h[0] && q[1] < h[1] && q[2] < h[2] {
+                                next.push(q);
+                            }
+                        }
+                    }
+                }
+            } else {
+                far.push((c, h));
+            }
+        }
+        cells = next;
+        f /= 2;
+    }
+    // Interpolate the rest, coarsest cells first (finer cells never overlap a far cell).
+    for (lo, hi) in far {
+        let corner = |a: usize, b: usize, c: usize| {
+            values[id(
+                if a == 0 { lo[0] } else { hi[0] },
+                if b == 0 { lo[1] } else { hi[1] },
+                if c == 0 { lo[2] } else { hi[2] },
+            )]
+        };
+        let cv = [
+            corner(0, 0, 0),
+            corner(1, 0, 0),
+            corner(0, 1, 0),
+            corner(1, 1, 0),
+            corner(0, 0, 1),
+            corner(1, 0, 1),
+            corner(0, 1, 1),
+            corner(1, 1, 1),
+        ];
+        let span = |a: usize, b: usize| (b - a).max(1) as f32;
+        for k in lo[2]..=hi[2] {
+            let tz = (k - lo[2]) as f32 / span(lo[2], hi[2]);
+            for j in lo[1]..=hi[1] {
+                let ty = (j - lo[1]) as f32 / span(lo[1], hi[1]);
+                for i in lo[0]..=hi[0] {
+                    let v = &mut values[id(i, j, k)];
+                    if !v.is_nan() {
+                        continue;
+                    }
+                    let tx = (i - lo[0]) as f32 / span(lo[0], hi[0]);
+                    let lerp = |a: f32, b: f32, t: f32| a + (b - a) * t;
+                    let x00 = lerp(cv[0], cv[1], tx);
+                    let x10 = lerp(cv[2], cv[3], tx);
+                    let x01 = lerp(cv[4], cv[5], tx);
+                    let x11 = lerp(cv[6], cv[7], tx);
+                    *v = lerp(lerp(x00, x10, ty), lerp(x01, x11, ty), tz);
+                }
+            }
+        }
+    }
+    values
+}
+
+/// Marches precomputed vertex `values` of `grid` (x fastest, as [`sparse_values`] returns them).
+pub fn march_values(grid: &Grid, values: &[f32]) -> Result<TriMesh> {
+    let dims = [grid.cells[0] + 1, grid.cells[1] + 1, grid.cells[2] + 1];
+    let lookup = |pts: &[[f32; 3]]| -> Vec<f32> {
+        pts.iter()
+            .map(|p| {
+                let idx = |a: usize| {
+                    (((p[a] - grid.origin[a]) / grid.cell).round().max(0.0) as usize)
+                        .min(dims[a] - 1)
+                };
+                values[(idx(2) * dims[1] + idx(1)) * dims[0] + idx(0)]
+            })
+            .collect()
+    };
+    march(lookup, grid, None).map_err(|e| NnError::Data(format!("surface extraction: {e}")))
 }
 
 /// Nearest neighbour of every point of `a` among `b`: `(index, distance)`.
@@ -146,7 +302,7 @@ fn oriented_samples(mesh: &TriMesh, seed: u64) -> Option<(Vec<[f32; 3]>, Vec<[f3
 
 fn quality(
     decoder: &Decoder,
-    truth: &SampledShape,
+    truth: &ShapeSamples,
     resolution: usize,
     seed: u64,
 ) -> Result<Option<(f32, f32)>> {
@@ -154,13 +310,8 @@ fn quality(
     let Some((pa, na)) = oriented_samples(&mesh, seed) else {
         return Ok(None);
     };
-    let n = CHAMFER_POINTS.min(truth.samples.surface.len());
-    Ok(Some(chamfer_and_normals(
-        &pa,
-        &na,
-        &truth.samples.surface[..n],
-        &truth.samples.normals[..n],
-    )))
+    let n = CHAMFER_POINTS.min(truth.surface.len());
+    Ok(Some(chamfer_and_normals(&pa, &na, &truth.surface[..n], &truth.normals[..n])))
 }
 
 fn push(r: &mut (Vec<f32>, Vec<f32>, usize), q: Option<(f32, f32)>) {
@@ -202,7 +353,7 @@ pub fn evaluate(
         let (z, _) = frozen.fit(FitTarget::Dense(&s.samples), fit)?;
         t_fit.push(t0.elapsed().as_secs_f32() * 1e3);
         let dec = model.dif.decoder(&z)?;
-        push(&mut fitted, quality(&dec, s, resolution, seed ^ k as u64)?);
+        push(&mut fitted, quality(&dec, &s.samples, resolution, seed ^ k as u64)?);
         let n_points = encoder.map_or(1024, |e| e.n_points);
         let view = match s.views.first() {
             Some(v) => v.clone(),
@@ -224,7 +375,10 @@ pub fn evaluate(
             push(&mut enc, q);
         }
         let (zp, _) = frozen.fit(FitTarget::Surface(&view), fit)?;
-        push(&mut partial, quality(&model.dif.decoder(&zp)?, s, resolution, seed ^ k as u64)?);
+        push(
+            &mut partial,
+            quality(&model.dif.decoder(&zp)?, &s.samples, resolution, seed ^ k as u64)?,
+        );
         codes.push(z);
         progress();
     }
@@ -291,4 +445,119 @@ pub fn evaluate(
         queries_per_second_one_thread: qps1,
         resolution,
     })
+}
+
+/// Reconstruction of one mesh that is not a generator shape (a scan).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MeshRow {
+    /// File stem.
+    pub name: String,
+    /// Chamfer-L1 and normal consistency from latent fitting on dense samples (None: no surface).
+    pub fitted: Option<(f32, f32)>,
+    /// The same from the encoder on the first rendered view.
+    pub encoder: Option<(f32, f32)>,
+    /// The same from latent fitting on that view's points only.
+    pub fitted_partial: Option<(f32, f32)>,
+}
+
+/// What [`evaluate_meshes`] measures.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MeshEvalReport {
+    /// Per mesh.
+    pub meshes: Vec<MeshRow>,
+    /// From latent fitting on dense samples.
+    pub fitted: ReconstructionReport,
+    /// From the encoder on one rendered partial view.
+    pub encoder: ReconstructionReport,
+    /// From latent fitting on that view's points only.
+    pub fitted_partial: ReconstructionReport,
+    /// Surface-extraction resolution.
+    pub resolution: usize,
+}
+
+/// Reconstruction quality of `model` on meshes that are not generator shapes (see
+/// [`super::data::sample_mesh_folder`]); `progress` is called per mesh.
+pub fn evaluate_meshes(
+    model: &ShapeModel,
+    shapes: &[MeshShape],
+    fit: &FitConfig,
+    resolution: usize,
+    seed: u64,
+    progress: &mut dyn FnMut(),
+) -> Result<MeshEvalReport> {
+    let frozen = FrozenDecoder::new(model);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut fitted, mut enc, mut partial) =
+        ((vec![], vec![], 0), (vec![], vec![], 0), (vec![], vec![], 0));
+    let mut rows = Vec::new();
+    for (k, s) in shapes.iter().enumerate() {
+        let seed_k = seed ^ k as u64;
+        let (z, _) = frozen.fit(FitTarget::Dense(&s.samples), fit)?;
+        let qf = quality(&model.dif.decoder(&z)?, &s.samples, resolution, seed_k)?;
+        let n_points = model.encoder.as_ref().map_or(1024, |e| e.n_points);
+        let view = match s.views.first() {
+            Some(v) => v.clone(),
+            None => random_view(&s.samples, n_points, false, &mut rng),
+        };
+        let qe = match &model.encoder {
+            Some(e) => {
+                quality(&model.dif.decoder(&e.encode(&view)?)?, &s.samples, resolution, seed_k)?
+            }
+            None => None,
+        };
+        let (zp, _) = frozen.fit(FitTarget::Surface(&view), fit)?;
+        let qp = quality(&model.dif.decoder(&zp)?, &s.samples, resolution, seed_k)?;
+        push(&mut fitted, qf);
+        if model.encoder.is_some() {
+            push(&mut enc, qe);
+        }
+        push(&mut partial, qp);
+        rows.push(MeshRow { name: s.name.clone(), fitted: qf, encoder: qe, fitted_partial: qp });
+        progress();
+    }
+    Ok(MeshEvalReport {
+        meshes: rows,
+        fitted: report(&fitted),
+        encoder: report(&enc),
+        fitted_partial: report(&partial),
+        resolution,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A thin spherical shell (radius 0.3, half-thickness 0.01) plus a small ball: a 1-Lipschitz
+    /// field with thin walls and a separate component, the cases a sparse evaluation could miss.
+    fn shell(p: &[f32; 3]) -> f32 {
+        let r = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        let s = (r - 0.3).abs() - 0.01;
+        let q = [p[0] - 0.05, p[1] + 0.02, p[2] - 0.04];
+        let b = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt() - 0.04;
+        s.min(b)
+    }
+
+    #[test]
+    fn sparse_evaluation_gives_the_full_mesh_with_fewer_queries() {
+        for resolution in [50, 64] {
+            let grid = Grid::new([-0.5; 3], [0.5; 3], resolution).unwrap();
+            let full =
+                march(|pts: &[[f32; 3]]| pts.iter().map(shell).collect(), &grid, None).unwrap();
+            let mut queries = 0usize;
+            let values = sparse_values(
+                |pts: &[[f32; 3]]| {
+                    queries += pts.len();
+                    pts.iter().map(shell).collect()
+                },
+                &grid,
+                1.0,
+            );
+            let sparse = march_values(&grid, &values).unwrap();
+            assert_eq!(sparse.triangles.len(), full.triangles.len(), "resolution {resolution}");
+            assert_eq!(sparse.vertices, full.vertices, "resolution {resolution}");
+            let all = (resolution + 1).pow(3);
+            assert!(queries < all / 2, "{queries} queries of {all} vertices");
+        }
+    }
 }

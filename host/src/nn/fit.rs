@@ -54,10 +54,24 @@ impl Default for FitConfig {
             lr: 5e-3,
             points_per_step: 1024,
             sdf_weight: 3000.0,
-            latent_weight: 2.5e5,
+            latent_weight: 1e4,
             clamp: 0.5,
             seed: 0,
         }
+    }
+}
+
+impl FitConfig {
+    /// The defaults with the SDF clamp and the SDF and latent weights `model` was trained with
+    /// (so the code sees the same balance between data and prior as in training).
+    pub fn for_model(model: &ShapeModel) -> Self {
+        let mut cfg = Self::default();
+        if let Some(t) = &model.config.train {
+            cfg.sdf_weight = t.weights.sdf;
+            cfg.latent_weight = t.weights.latent;
+            cfg.clamp = t.clamp;
+        }
+        cfg
     }
 }
 

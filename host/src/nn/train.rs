@@ -17,10 +17,11 @@
 //!   gradient with respect to x (DIF-Net's form), on all points. Exact, tangents through
 //!   Deform-Net.
 //! - latent: mean(z^2) over the codes of the step (codes start at N(0, 0.01^2), DIF-Net's
-//!   initialisation). REFERENCE weighs it x1e6 for a 128-d code; the balance between a shape's
-//!   SDF gradient and its code's penalty is 3000 L / (2 w) whatever the batch, so a 32-d code
-//!   takes w = 1e6 x 32 / 128 = 2.5e5 for REFERENCE's balance (with 1e6 the codes collapsed to
-//!   ~0.003 rms in a 400-step run and carried little shape).
+//!   initialisation), x1e4. REFERENCE weighs it x1e6 for a 128-d code behind a hypernetwork;
+//!   with the concatenated latent and CPU-sized runs that prior wins: at 2.5e5 (REFERENCE's
+//!   balance rescaled to 32-d) the codes of a 300-step mug run shrank to 0.003 rms, below their
+//!   initialisation, and carried no shape; at 1e4 (with the latent learning-rate scale 10 and
+//!   Adam 5e-4) they grow to ~0.03 rms and the 300-step SDF error fell from 0.036 to 0.008.
 //!
 //! With [`GradientMethod::FiniteDifference`] the normal and eikonal terms use central differences
 //! of the full decoder instead (six more forward passes), for the comparison in MEASUREMENTS.md.
@@ -76,7 +77,7 @@ impl Default for LossWeights {
             off_surface: 500.0,
             normal: 100.0,
             eikonal: 50.0,
-            latent: 2.5e5,
+            latent: 1e4,
             template_normal: 100.0,
             deform_smooth: 5.0,
         }
@@ -143,7 +144,7 @@ impl Default for TrainConfig {
             surface_per_shape: 192,
             near_per_shape: 96,
             uniform_per_shape: 96,
-            lr: 1e-4,
+            lr: 5e-4,
             latent_lr_scale: 10.0,
             lr_halve_at: vec![0.6, 0.85],
             clamp: 0.5,
@@ -427,12 +428,19 @@ fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [
 }
 
 /// A fresh model for `n_shapes` training shapes.
-pub fn init_model(cfg: &ModelConfig, n_shapes: usize, seed: u64, latent_scale: f32, device: &Device) -> DifModel {
+pub fn init_model(
+    cfg: &ModelConfig,
+    n_shapes: usize,
+    seed: u64,
+    latent_scale: f32,
+    device: &Device,
+) -> DifModel {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let template = TemplateNet::new(&cfg.template, &mut rng, device);
     let deform = DeformNet::new(&cfg.deform, cfg.latent_dim, &mut rng, device);
-    let codes: Vec<f32> =
-        (0..n_shapes * cfg.latent_dim).map(|_| gaussian(&mut rng, LATENT_INIT_STD) / latent_scale).collect();
+    let codes: Vec<f32> = (0..n_shapes * cfg.latent_dim)
+        .map(|_| gaussian(&mut rng, LATENT_INIT_STD) / latent_scale)
+        .collect();
     let latents = Param::from_tensor(tensor2(codes, n_shapes, cfg.latent_dim, device));
     DifModel { template, deform, latents, latent_scale }
 }
@@ -453,7 +461,13 @@ pub fn train_decoder(
     progress: &mut dyn FnMut(Progress),
 ) -> Result<(DifModel, Vec<LossPoint>)> {
     validate(data)?;
-    let mut model = init_model(model_cfg, data.len(), cfg.seed, cfg.latent_lr_scale.max(f32::MIN_POSITIVE), device);
+    let mut model = init_model(
+        model_cfg,
+        data.len(),
+        cfg.seed,
+        cfg.latent_lr_scale.max(f32::MIN_POSITIVE),
+        device,
+    );
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0001);
     let mut order: Vec<usize> = Vec::new();
@@ -638,7 +652,11 @@ pub fn train_encoder(
             let i = rng.random_range(0..data.len());
             let cloud = match views.get(i).filter(|v| !v.is_empty()) {
                 Some(v) => {
-                    let mut c = subsample(&v[rng.random_range(0..v.len())], p, rng.random_range(0..u64::MAX));
+                    let mut c = subsample(
+                        &v[rng.random_range(0..v.len())],
+                        p,
+                        rng.random_range(0..u64::MAX),
+                    );
                     augment(&mut c, &mut rng);
                     c
                 }
@@ -949,7 +967,8 @@ mod tests {
     fn latent_fitting_recovers_a_training_shape_better_than_the_mean_code() {
         let cfg = small_config();
         let data = data(4, 512);
-        let model = train_model("toy", &cfg, &data, &[], &small_train(150, 3), &mut |_| {}).unwrap();
+        let model =
+            train_model("toy", &cfg, &data, &[], &small_train(150, 3), &mut |_| {}).unwrap();
         let frozen = FrozenDecoder::new(&model);
         let target = &data[3];
         let err = |z: &[f32]| {
