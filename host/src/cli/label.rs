@@ -1,0 +1,293 @@
+//! `transgrasp label --category C [--source MESH] --gripper G --count N --seed S --out FILE
+//! [--verify-seeds K] [--resolution R]`: verified grasps on one source instance (see
+//! [`crate::label`]).
+//!
+//! Without `--source` the source is the category's typical generated instance (every generator
+//! parameter in the middle of its range, no augmentation), meshed at `--resolution`; its mesh is
+//! written beside the labels as `<dir>/<category>-source.obj` and its generator parameters as
+//! `<dir>/<category>-source.json`, so that anyone can regenerate it. The labels are computed on
+//! the mesh as read back from that file, exactly what `transgrasp trial --mesh` loads. The output
+//! is a grasps file (object frame, both representations per grasp, the source's identity and the
+//! SHA-256 of its mesh file), one grasp per line.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use sha2::{Digest, Sha256};
+use transgrasp_sim::decompose::default_cache_dir;
+use transgrasp_sim::{DecompositionCache, PreparedObject, VhacdSettings};
+
+use super::BadInput;
+use crate::grasps_file::{Frame, GraspRecord, GraspsFile, GraspsHeader, ObjectIdentity};
+use crate::label::{LabelSettings, Surface, label, load_object_mesh};
+use crate::mesh::UpAxis;
+use crate::shapes::{
+    Augmentation, BottleParams, BowlParams, Category, GeneratedShape, MugParams, ShapeParams,
+};
+
+/// Arguments of `transgrasp label`.
+#[derive(Debug, clap::Args)]
+pub struct Args {
+    /// Category of the source instance: mug, bottle or bowl.
+    #[arg(long)]
+    pub category: String,
+    /// The source mesh (closed; z up); default: the category's typical generated instance.
+    #[arg(long)]
+    pub source: Option<PathBuf>,
+    /// Gripper preset (franka, jaco2-2f) or TOML file.
+    #[arg(long, default_value = "franka")]
+    pub gripper: String,
+    /// Verified grasps wanted.
+    #[arg(long, default_value_t = 1000)]
+    pub count: usize,
+    /// Seed of the sampling and of the verification trials.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output grasps file.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Physics trials (each with its own pose jitter) a grasp must hold to be kept.
+    #[arg(long, default_value_t = 2)]
+    pub verify_seeds: u32,
+    /// Meshing resolution of the generated source (cells along its longest side).
+    #[arg(long, default_value_t = 96)]
+    pub resolution: usize,
+}
+
+/// How the generated source instance is made, written to `<category>-source.json`.
+#[derive(Debug, Serialize)]
+struct SourceRecord {
+    category: Category,
+    how: &'static str,
+    params: ShapeParams,
+    augmentation: Augmentation,
+    resolution: usize,
+    mesh: String,
+    mesh_sha256: String,
+    triangles: usize,
+}
+
+fn typical(category: Category) -> ShapeParams {
+    match category {
+        Category::Mug => ShapeParams::Mug(MugParams::typical()),
+        Category::Bottle => ShapeParams::Bottle(BottleParams::typical()),
+        Category::Bowl => ShapeParams::Bowl(BowlParams::typical()),
+    }
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes).iter().fold(String::new(), |mut s, b| {
+        let _ = write!(s, "{b:02x}");
+        s
+    })
+}
+
+/// Writes the typical instance of `category` as `<dir>/<category>-source.obj` (+ `.json`).
+fn write_generated_source(
+    category: Category,
+    dir: &Path,
+    resolution: usize,
+) -> anyhow::Result<(PathBuf, String)> {
+    let params = typical(category);
+    let shape = GeneratedShape::new(params.clone(), Augmentation::IDENTITY)
+        .with_context(|| format!("cannot build the typical {category}"))?;
+    let mesh = shape.mesh(resolution).with_context(|| {
+        format!("cannot mesh the typical {category} at resolution {resolution}")
+    })?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let obj = dir.join(format!("{category}-source.obj"));
+    let mut bytes = Vec::new();
+    crate::shapes::dataset::write_obj(
+        &mut bytes,
+        &mesh,
+        &format!(
+            "typical {category} (every generator parameter mid-range), resolution {resolution}; \
+             parameters in {category}-source.json"
+        ),
+    )?;
+    std::fs::write(&obj, &bytes).with_context(|| format!("cannot write {}", obj.display()))?;
+    let sha = sha256_hex(&bytes);
+    let record = SourceRecord {
+        category,
+        how: "GeneratedShape::new(<category>Params::typical(), Augmentation::IDENTITY).mesh(resolution)",
+        params,
+        augmentation: Augmentation::IDENTITY,
+        resolution,
+        mesh: obj.display().to_string(),
+        mesh_sha256: sha.clone(),
+        triangles: mesh.triangles.len(),
+    };
+    let json = dir.join(format!("{category}-source.json"));
+    std::fs::write(&json, serde_json::to_string_pretty(&record)? + "\n")
+        .with_context(|| format!("cannot write {}", json.display()))?;
+    Ok((obj, sha))
+}
+
+/// Rounds to 1e-7 (0.1 um, well inside the file's 1e-4 rotation and 1e-3 form tolerances), so
+/// the file prints short numbers.
+fn round7(x: f64) -> f64 {
+    (x * 1e7).round() / 1e7
+}
+
+fn rounded(mut r: GraspRecord) -> GraspRecord {
+    for row in &mut r.rotation {
+        row.iter_mut().for_each(|v| *v = round7(*v));
+    }
+    for a in [&mut r.translation, &mut r.p1, &mut r.p2, &mut r.approach] {
+        a.iter_mut().for_each(|v| *v = round7(*v));
+    }
+    r.width = round7(r.width);
+    r.depth = round7(r.depth);
+    r
+}
+
+/// The grasps file as text: pretty header, one grasp per line (a few hundred bytes each).
+fn compact_json(file: &GraspsFile) -> anyhow::Result<String> {
+    let mut s = String::new();
+    let _ = writeln!(s, "{{");
+    let _ = writeln!(s, "  \"format\": {},", serde_json::to_string(&file.format)?);
+    let _ = writeln!(s, "  \"version\": {},", file.version);
+    let header = serde_json::to_string_pretty(&file.header)?.replace('\n', "\n  ");
+    let _ = writeln!(s, "  \"header\": {header},");
+    let _ = writeln!(s, "  \"grasps\": [");
+    for (i, g) in file.grasps.iter().enumerate() {
+        let comma = if i + 1 < file.grasps.len() { "," } else { "" };
+        let _ = writeln!(s, "    {}{comma}", serde_json::to_string(g)?);
+    }
+    let _ = writeln!(s, "  ]");
+    let _ = writeln!(s, "}}");
+    Ok(s)
+}
+
+/// Runs `transgrasp label`.
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let category: Category = args
+        .category
+        .parse()
+        .map_err(|e: crate::shapes::UnknownCategory| BadInput(e.to_string()))?;
+    if args.count == 0 {
+        return Err(BadInput("--count must be at least 1".into()).into());
+    }
+    if args.verify_seeds == 0 {
+        return Err(BadInput("--verify-seeds must be at least 1".into()).into());
+    }
+    if !(16..=512).contains(&args.resolution) {
+        return Err(
+            BadInput(format!("--resolution {} is outside 16..=512", args.resolution)).into()
+        );
+    }
+    let gripper = crate::gripper::load(&args.gripper).map_err(|e| BadInput(e.to_string()))?;
+    let dir = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let started = Instant::now();
+    let (mesh_path, mesh_sha, name) = match &args.source {
+        Some(path) => {
+            let bytes = std::fs::read(path)
+                .map_err(|e| BadInput(format!("cannot read --source {}: {e}", path.display())))?;
+            let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned());
+            (path.clone(), sha256_hex(&bytes), stem.unwrap_or_else(|| category.to_string()))
+        }
+        None => {
+            let (path, sha) = write_generated_source(category, dir, args.resolution)?;
+            (path, sha, format!("{category}-typical"))
+        }
+    };
+    let (mesh, _) = load_object_mesh(&mesh_path, UpAxis::Z).map_err(BadInput)?;
+    let triangles = mesh.triangles.len();
+    let surface =
+        Surface::new(&mesh).map_err(|e| BadInput(format!("{}: {e}", mesh_path.display())))?;
+    let cache = match default_cache_dir() {
+        Some(d) => DecompositionCache::with_dir(d),
+        None => DecompositionCache::in_memory(),
+    };
+    let object = PreparedObject::new(mesh, &VhacdSettings::default(), &cache)
+        .map_err(|e| BadInput(format!("{}: {e}", mesh_path.display())))?;
+    let prepared_s = started.elapsed().as_secs_f64();
+
+    let mut settings = LabelSettings::new(args.count, args.seed);
+    settings.verify_seeds = args.verify_seeds;
+    let bar = ProgressBar::new(args.count as u64);
+    if let Ok(style) =
+        ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} verified ({elapsed}, eta {eta})")
+    {
+        bar.set_style(style.progress_chars("=> "));
+    }
+    bar.set_message(format!("labelling {category}"));
+    let (grasps, stats) = label(&object, &surface, &gripper.geometry, &settings, &|verified, _| {
+        bar.set_position(verified as u64)
+    })
+    .map_err(|e| BadInput(e.to_string()))?;
+    bar.finish_and_clear();
+    if grasps.len() < args.count {
+        eprintln!(
+            "warning: only {} of {} grasps verified after {} candidates",
+            grasps.len(),
+            args.count,
+            stats.candidates
+        );
+    }
+    if grasps.is_empty() {
+        anyhow::bail!("no grasp on {} held in the physics trials", mesh_path.display());
+    }
+
+    let mut header = GraspsHeader::new(Frame::Object, &gripper.name);
+    header.object = Some(ObjectIdentity {
+        category: Some(category.to_string()),
+        name: Some(name),
+        mesh: Some(mesh_path.display().to_string()),
+        mesh_sha256: Some(mesh_sha),
+    });
+    header.source = Some(format!(
+        "transgrasp label --category {category}{} --gripper {} --count {} --seed {} \
+         --verify-seeds {} (antipodal, cone friction {}, reference protocol)",
+        args.source.as_ref().map(|p| format!(" --source {}", p.display())).unwrap_or_default(),
+        args.gripper,
+        args.count,
+        args.seed,
+        args.verify_seeds,
+        settings.cone_friction
+    ));
+    header.seed = Some(args.seed);
+    let records = grasps
+        .iter()
+        .map(|g| {
+            let mut r = rounded(GraspRecord::from_pose_and_points(&g.pose, &g.points));
+            r.score = Some(f64::from(g.score));
+            r
+        })
+        .collect();
+    let file = GraspsFile::new(header, records);
+    file.validate(&args.out.display().to_string()).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let text = compact_json(&file)?;
+    // What we wrote must read back.
+    GraspsFile::from_json_str(&text, &args.out.display().to_string())
+        .map_err(|e| anyhow::anyhow!("internal error, the written file does not read back: {e}"))?;
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    std::fs::write(&args.out, text)
+        .with_context(|| format!("cannot write {}", args.out.display()))?;
+    let total = started.elapsed().as_secs_f64();
+    println!(
+        "labelled {} grasps of {} ({} triangles) into {} in {:.1} s (prepare {:.1} s, sampling \
+         {:.1} s, physics {:.1} s): {} candidates, {} not antipodal, {} bad width, {} in \
+         collision, {} simulated, {} trials ({:.1} trials/s)",
+        grasps.len(),
+        mesh_path.display(),
+        triangles,
+        args.out.display(),
+        total,
+        prepared_s,
+        stats.sampling_s,
+        stats.physics_s,
+        stats.candidates,
+        stats.not_antipodal,
+        stats.bad_width,
+        stats.in_collision,
+        stats.simulated,
+        stats.trials,
+        stats.trials as f64 / stats.physics_s.max(1e-9)
+    );
+    Ok(())
+}

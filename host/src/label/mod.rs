@@ -1,0 +1,519 @@
+//! Labelling one source instance: antipodal grasp sampling, gripper collision rejection and
+//! physics verification (what `transgrasp label` runs).
+//!
+//! 1. **Antipodal sampling.** A surface point `p` is drawn area-weighted from the mesh
+//!    triangles, with its outward normal `n_p`. A direction `d` is drawn uniformly in the
+//!    friction cone around `-n_p` (half-angle `atan(mu_cone)`, [`LabelSettings::cone_friction`]).
+//!    A ray from just inside `p` along `d` (parry) finds where it leaves the material: `q`, with
+//!    normal `n_q`. The pair is antipodal when `d` is also inside the friction cone at `q`
+//!    (`d . n_q >= cos atan(mu_cone)`) and the width `|q - p|` fits the stroke. `p1 = p` (the
+//!    `-y` finger), `p2 = q`.
+//! 2. **Approach.** The approach `v` is drawn uniformly around the grasp axis (the angle about
+//!    `p2 - p1`), and the depth `d` (gripper origin to the contact line along `v`) uniformly in
+//!    the middle of the finger ([`LabelSettings::depth_range`]). Algorithm 2 turns
+//!    `(p1, p2, d, v)` into the pose, so both representations agree by construction.
+//! 3. **Collision rejection.** The gripper's palm and finger boxes, opened as the trial opens
+//!    them, are tested against the mesh and its convex decomposition with parry
+//!    ([`transgrasp_sim::trial::gripper_overlaps`]); overlapping candidates are dropped.
+//! 4. **Physics verification.** Each remaining candidate runs [`LabelSettings::verify_seeds`]
+//!    trials of the reference protocol (each with its own seeded pose jitter), in parallel
+//!    (rayon); only candidates that hold in every trial are kept.
+//!
+//! Candidate `i` draws from its own generator seeded by `trial_seed(seed, i)`; candidates are
+//! processed in chunks in index order and the first `count` verified ones are kept, so the
+//! result depends on the seed only, not on the number of threads.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use parry3d::math::Vector;
+use parry3d::query::{Ray, RayCast};
+use parry3d::shape::TriMesh as ParryMesh;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::Serialize;
+use transgrasp_onboard::Vec3;
+use transgrasp_onboard::grasp::{GraspPoints, GraspPose as OnboardPose};
+use transgrasp_protocol::gripper::GripperGeometry;
+use transgrasp_sim::trial::trial_seed;
+use transgrasp_sim::{
+    GraspPose as SimPose, ObjectMesh, PreparedObject, Protocol, SimError, TrialSettings, run_trial,
+};
+
+use crate::mesh::{ObjectFrame, TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
+
+/// How far inside the surface the ray to the opposite contact starts (m).
+const RAY_START_OFFSET: f32 = 1e-5;
+/// Nearest opposite contact accepted along the ray (m): closer hits are the start triangle's
+/// neighbours at a sharp edge.
+const MIN_RAY_HIT: f32 = 1e-4;
+/// Largest ray length (m).
+const MAX_RAY_LENGTH: f32 = 1.0;
+/// Salt separating the verification trials' seeds from the candidates' seeds.
+const VERIFY_SALT: u64 = 0xC0FF_EE00_0000_0001;
+
+/// Parameters of the labelling.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LabelSettings {
+    /// Verified grasps wanted.
+    pub count: usize,
+    /// Seed of every random choice (candidates and trial jitter).
+    pub seed: u64,
+    /// Friction coefficient of the antipodal cone test (half-angle `atan(mu)`). Default 0.5,
+    /// below the fingers' 1.0 so that kept grasps have a margin.
+    pub cone_friction: f32,
+    /// Narrowest grasp (m). Default 2 mm.
+    pub min_width: f32,
+    /// Room left in the stroke (m): the widest grasp is `stroke - stroke_margin`. Default 4 mm.
+    pub stroke_margin: f32,
+    /// The contact line's position along the fingers, as fractions of the finger length from
+    /// its base: the depth is drawn uniformly in `[base + a L, base + b L]`. Default (0.2, 0.8).
+    pub depth_range: (f32, f32),
+    /// Physics trials each candidate must hold (each with its own jitter seed). Default 2.
+    pub verify_seeds: u32,
+    /// Largest number of candidates drawn before giving up. Default 200 x `count`.
+    pub max_candidates: usize,
+    /// Candidates per chunk (drawn, filtered and verified together). Default 512.
+    pub chunk: usize,
+    /// The verification protocol. Default: the reference protocol.
+    #[serde(skip)]
+    pub protocol: Protocol,
+    /// Trial settings. Default: [`TrialSettings::default`] (with pose jitter).
+    #[serde(skip)]
+    pub trial: TrialSettings,
+}
+
+impl LabelSettings {
+    /// Defaults for `count` grasps with `seed`.
+    pub fn new(count: usize, seed: u64) -> Self {
+        Self {
+            count,
+            seed,
+            cone_friction: 0.5,
+            min_width: 0.002,
+            stroke_margin: 0.004,
+            depth_range: (0.2, 0.8),
+            verify_seeds: 2,
+            max_candidates: count.saturating_mul(200).max(1000),
+            chunk: 512,
+            protocol: Protocol::reference(),
+            trial: TrialSettings::default(),
+        }
+    }
+
+    fn validate(&self, gripper: &GripperGeometry) -> Result<(), LabelError> {
+        let bad = |m: String| Err(LabelError::Settings(m));
+        if self.count == 0 {
+            return bad("count must be at least 1".into());
+        }
+        if !(self.cone_friction.is_finite() && self.cone_friction > 0.0) {
+            return bad(format!("cone friction {} must be positive", self.cone_friction));
+        }
+        let widest = gripper.stroke - self.stroke_margin;
+        if !(self.min_width > 0.0 && self.min_width < widest) {
+            return bad(format!(
+                "min width {} must be positive and below the stroke minus its margin ({widest})",
+                self.min_width
+            ));
+        }
+        let (a, b) = self.depth_range;
+        if !(0.0..=1.0).contains(&a) || !(0.0..=1.0).contains(&b) || a > b {
+            return bad(format!("depth range ({a}, {b}) must satisfy 0 <= a <= b <= 1"));
+        }
+        if self.verify_seeds == 0 || self.chunk == 0 || self.max_candidates == 0 {
+            return bad("verify_seeds, chunk and max_candidates must be at least 1".into());
+        }
+        Ok(())
+    }
+}
+
+/// Why labelling could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum LabelError {
+    /// A setting is out of range.
+    #[error("invalid labelling settings: {0}")]
+    Settings(String),
+    /// The mesh has no triangle with an area.
+    #[error("the source mesh has no triangle with an area")]
+    EmptySurface,
+    /// The simulator rejected the object, gripper or a grasp.
+    #[error(transparent)]
+    Sim(#[from] SimError),
+}
+
+/// The surface of the source mesh for sampling: area-weighted triangles and a ray-cast BVH.
+pub struct Surface {
+    vertices: Vec<[f32; 3]>,
+    triangles: Vec<[u32; 3]>,
+    normals: Vec<[f32; 3]>,
+    cumulative_area: Vec<f64>,
+    parry: ParryMesh,
+}
+
+impl std::fmt::Debug for Surface {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Surface").field("triangles", &self.triangles.len()).finish()
+    }
+}
+
+fn sub(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
+}
+
+fn cross(a: [f32; 3], b: [f32; 3]) -> [f32; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+fn v3(a: [f32; 3]) -> Vec3 {
+    Vec3::new(a[0], a[1], a[2])
+}
+
+impl Surface {
+    /// The surface of `mesh` (closed, outward-oriented).
+    pub fn new(mesh: &ObjectMesh) -> Result<Self, LabelError> {
+        let mut normals = Vec::with_capacity(mesh.triangles.len());
+        let mut cumulative_area = Vec::with_capacity(mesh.triangles.len());
+        let mut total = 0.0f64;
+        for t in &mesh.triangles {
+            let [a, b, c] = t.map(|k| mesh.vertices[k as usize]);
+            let n = cross(sub(b, a), sub(c, a));
+            let len = (n[0] * n[0] + n[1] * n[1] + n[2] * n[2]).sqrt();
+            total += 0.5 * f64::from(len);
+            cumulative_area.push(total);
+            normals.push(if len > 0.0 { n.map(|x| x / len) } else { [0.0; 3] });
+        }
+        if total <= 0.0 {
+            return Err(LabelError::EmptySurface);
+        }
+        let parry = ParryMesh::new(mesh.parry_vertices(), mesh.triangles.clone())
+            .map_err(|e| SimError::InvalidMesh(format!("parry rejected the mesh: {e}")))?;
+        Ok(Self {
+            vertices: mesh.vertices.clone(),
+            triangles: mesh.triangles.clone(),
+            normals,
+            cumulative_area,
+            parry,
+        })
+    }
+
+    /// An area-weighted random surface point and its outward normal.
+    fn sample_point(&self, rng: &mut ChaCha8Rng) -> (Vec3, Vec3) {
+        let total = self.cumulative_area.last().copied().unwrap_or(0.0);
+        let u = rng.random::<f64>() * total;
+        let t = self.cumulative_area.partition_point(|&c| c <= u).min(self.triangles.len() - 1);
+        let [a, b, c] = self.triangles[t].map(|k| v3(self.vertices[k as usize]));
+        let (mut r1, mut r2) = (rng.random::<f32>(), rng.random::<f32>());
+        if r1 + r2 > 1.0 {
+            (r1, r2) = (1.0 - r1, 1.0 - r2);
+        }
+        (a + (b - a) * r1 + (c - a) * r2, v3(self.normals[t]))
+    }
+
+    /// Where a ray from `origin` along the unit `dir` first crosses the surface, and the
+    /// surface normal there (oriented along the ray: the ray leaves the material).
+    fn cast(&self, origin: &Vec3, dir: &Vec3) -> Option<(f32, Vec3)> {
+        let ray =
+            Ray::new(Vector::new(origin.x, origin.y, origin.z), Vector::new(dir.x, dir.y, dir.z));
+        let hit = self.parry.cast_local_ray_and_get_normal(&ray, MAX_RAY_LENGTH, false)?;
+        let n = Vec3::new(hit.normal.x, hit.normal.y, hit.normal.z);
+        let n = if n.dot(dir) < 0.0 { -n } else { n };
+        Some((hit.time_of_impact, n))
+    }
+}
+
+/// A mesh file as the simulator sees it: read, welded and cleaned ([`clean_mesh`]) and rotated
+/// so that `up` becomes +z, but not re-centred: the file's (rotated) coordinates are the object
+/// frame of its grasps, so a label file and the mesh it was made on agree exactly. Also returns
+/// the frame `transgrasp render` uses for the same file ([`to_object_frame`]: bounding box
+/// centred), whose translation maps a render pose's object frame onto this one
+/// (`p_here = p_render - frame.translation`). Errors name the file and the fix.
+pub fn load_object_mesh(path: &Path, up: UpAxis) -> Result<(ObjectMesh, ObjectFrame), String> {
+    let raw = load_mesh(path).map_err(|e| e.to_string())?;
+    let (clean, _) = clean_mesh(&raw, path).map_err(|e| e.to_string())?;
+    let (_, frame) = to_object_frame(&clean, up, path).map_err(|e| e.to_string())?;
+    let r = frame.rotation;
+    let rotated: TriMesh =
+        clean.map_vertices(|p| [0, 1, 2].map(|i| r[i][0] * p[0] + r[i][1] * p[1] + r[i][2] * p[2]));
+    let mesh = ObjectMesh { vertices: rotated.vertices, triangles: rotated.triangles };
+    mesh.validate().map_err(|e| {
+        format!(
+            "{}: {e}; the simulator needs a closed (watertight) mesh: repair it or pass another",
+            path.display()
+        )
+    })?;
+    Ok((mesh, frame))
+}
+
+/// Two unit vectors completing the unit `a` to an orthonormal basis.
+fn basis(a: &Vec3) -> (Vec3, Vec3) {
+    let helper = if a.x.abs() < 0.6 { Vec3::x() } else { Vec3::y() };
+    let e1 = a.cross(&helper).normalize();
+    let e2 = a.cross(&e1);
+    (e1, e2)
+}
+
+/// Why a candidate was dropped before physics (for the statistics).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Rejection {
+    /// The ray found no opposite surface, or the opposite normal is outside the cone.
+    NotAntipodal,
+    /// The width is outside `[min_width, stroke - margin]`.
+    Width,
+    /// The opened gripper overlaps the object.
+    Collision,
+}
+
+/// One antipodal candidate drawn for index `index`.
+fn sample_candidate(
+    surface: &Surface,
+    gripper: &GripperGeometry,
+    settings: &LabelSettings,
+    index: u64,
+) -> Result<GraspPoints, Rejection> {
+    let mut rng = ChaCha8Rng::seed_from_u64(trial_seed(settings.seed, index));
+    let (p, n) = surface.sample_point(&mut rng);
+    // A direction uniform in the cone of half-angle atan(mu) around -n.
+    let cos_max = 1.0 / (1.0 + settings.cone_friction * settings.cone_friction).sqrt();
+    let cos_t = 1.0 - rng.random::<f32>() * (1.0 - cos_max);
+    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+    let phi = std::f32::consts::TAU * rng.random::<f32>();
+    let inward = -n;
+    let (e1, e2) = basis(&inward);
+    let d = (inward * cos_t + (e1 * phi.cos() + e2 * phi.sin()) * sin_t).normalize();
+    let origin = p + d * RAY_START_OFFSET;
+    let (toi, nq) = surface.cast(&origin, &d).ok_or(Rejection::NotAntipodal)?;
+    if toi < MIN_RAY_HIT || d.dot(&nq) < cos_max {
+        return Err(Rejection::NotAntipodal);
+    }
+    let q = origin + d * toi;
+    let width = (q - p).norm();
+    if width < settings.min_width || width > gripper.stroke - settings.stroke_margin {
+        return Err(Rejection::Width);
+    }
+    // Approach around the grasp axis, depth along the fingers.
+    let (a1, a2) = basis(&d);
+    let theta = std::f32::consts::TAU * rng.random::<f32>();
+    let approach = a1 * theta.cos() + a2 * theta.sin();
+    let (lo, hi) = settings.depth_range;
+    let frac = lo + (hi - lo) * rng.random::<f32>();
+    let depth = gripper.finger_base_z + frac * gripper.finger_length();
+    Ok(GraspPoints { p1: p, p2: q, depth, approach })
+}
+
+/// The simulator's grasp of an onboard pose (both: columns of R are the gripper axes).
+pub fn to_sim_pose(pose: &OnboardPose) -> SimPose {
+    let r = &pose.rotation;
+    let t = &pose.translation;
+    SimPose {
+        rotation: [0, 1, 2].map(|i| [r[(i, 0)], r[(i, 1)], r[(i, 2)]]),
+        translation: [t.x, t.y, t.z],
+        width: pose.width,
+    }
+}
+
+/// One verified grasp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LabelledGrasp {
+    /// Index of the candidate it came from.
+    pub candidate: u64,
+    /// The contacts form.
+    pub points: GraspPoints,
+    /// Its pose (Algorithm 2 of `points`).
+    pub pose: OnboardPose,
+    /// Fraction of the verification trials that held (1.0 for a kept grasp).
+    pub score: f32,
+}
+
+/// Counts and timings of a labelling run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize)]
+pub struct LabelStats {
+    /// Candidates drawn.
+    pub candidates: usize,
+    /// Dropped: no antipodal opposite contact within the friction cone.
+    pub not_antipodal: usize,
+    /// Dropped: width outside the gripper's range.
+    pub bad_width: usize,
+    /// Dropped: the opened gripper overlaps the object.
+    pub in_collision: usize,
+    /// Candidates that went to physics.
+    pub simulated: usize,
+    /// Physics trials run.
+    pub trials: usize,
+    /// Candidates that held in every trial.
+    pub verified: usize,
+    /// Wall time of sampling and collision checks (s).
+    pub sampling_s: f64,
+    /// Wall time of the physics trials (s).
+    pub physics_s: f64,
+}
+
+/// Labels the object: the first `settings.count` verified grasps (fewer if
+/// `settings.max_candidates` runs out). `progress(verified, candidates)` is called after each
+/// chunk.
+pub fn label(
+    object: &PreparedObject,
+    surface: &Surface,
+    gripper: &GripperGeometry,
+    settings: &LabelSettings,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> Result<(Vec<LabelledGrasp>, LabelStats), LabelError> {
+    settings.validate(gripper)?;
+    transgrasp_sim::trial::validate_gripper(gripper)?;
+    let mut stats = LabelStats::default();
+    let mut kept: Vec<LabelledGrasp> = Vec::with_capacity(settings.count);
+    let mut next = 0usize;
+    while kept.len() < settings.count && next < settings.max_candidates {
+        let end = (next + settings.chunk).min(settings.max_candidates);
+        let started = Instant::now();
+        let drawn: Vec<(u64, Result<(GraspPoints, OnboardPose), Rejection>)> = (next..end)
+            .into_par_iter()
+            .map(|i| {
+                let i = i as u64;
+                let result = sample_candidate(surface, gripper, settings, i).and_then(|g| {
+                    let pose = g.to_pose().map_err(|_| Rejection::NotAntipodal)?;
+                    match transgrasp_sim::trial::gripper_overlaps(
+                        object,
+                        gripper,
+                        &to_sim_pose(&pose),
+                    ) {
+                        Ok(false) => Ok((g, pose)),
+                        _ => Err(Rejection::Collision),
+                    }
+                });
+                (i, result)
+            })
+            .collect();
+        stats.sampling_s += started.elapsed().as_secs_f64();
+        stats.candidates += drawn.len();
+        let mut free = Vec::new();
+        for (i, r) in drawn {
+            match r {
+                Ok(c) => free.push((i, c)),
+                Err(Rejection::NotAntipodal) => stats.not_antipodal += 1,
+                Err(Rejection::Width) => stats.bad_width += 1,
+                Err(Rejection::Collision) => stats.in_collision += 1,
+            }
+        }
+        let started = Instant::now();
+        let seeds = settings.verify_seeds as usize;
+        let jobs: Vec<(usize, u64)> =
+            (0..free.len()).flat_map(|k| (0..seeds as u64).map(move |s| (k, s))).collect();
+        let outcomes: Vec<Result<bool, SimError>> = jobs
+            .par_iter()
+            .map(|&(k, s)| {
+                let (i, (_, pose)) = &free[k];
+                let seed = trial_seed(settings.seed ^ VERIFY_SALT.wrapping_add(s), *i);
+                run_trial(
+                    object,
+                    gripper,
+                    &to_sim_pose(pose),
+                    &settings.protocol,
+                    &settings.trial,
+                    seed,
+                )
+                .map(|o| o.success)
+            })
+            .collect();
+        stats.physics_s += started.elapsed().as_secs_f64();
+        stats.simulated += free.len();
+        stats.trials += jobs.len();
+        for (k, (i, (points, pose))) in free.iter().enumerate() {
+            let mut held = 0;
+            for s in 0..seeds {
+                if outcomes[k * seeds + s].as_ref().map_err(clone_sim_error)? == &true {
+                    held += 1;
+                }
+            }
+            if held == seeds && kept.len() < settings.count {
+                kept.push(LabelledGrasp {
+                    candidate: *i,
+                    points: *points,
+                    pose: *pose,
+                    score: held as f32 / seeds as f32,
+                });
+            }
+        }
+        stats.verified = kept.len();
+        next = end;
+        progress(kept.len(), stats.candidates);
+    }
+    Ok((kept, stats))
+}
+
+fn clone_sim_error(e: &SimError) -> LabelError {
+    LabelError::Sim(SimError::InvalidSettings(e.to_string()))
+}
+
+/// Time per verified grasp, for the report.
+pub fn per_grasp(d: Duration, n: usize) -> Duration {
+    if n == 0 { d } else { d / n as u32 }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use transgrasp_sim::{DecompositionCache, VhacdSettings};
+
+    fn box_object() -> (PreparedObject, Surface) {
+        let mesh = ObjectMesh::cuboid([0.025, 0.025, 0.04]);
+        let surface = Surface::new(&mesh).unwrap();
+        let object =
+            PreparedObject::new(mesh, &VhacdSettings::default(), &DecompositionCache::in_memory())
+                .unwrap();
+        (object, surface)
+    }
+
+    #[test]
+    fn candidates_are_antipodal_and_consistent() {
+        let (_, surface) = box_object();
+        let gripper = GripperGeometry::FRANKA;
+        let settings = LabelSettings::new(10, 3);
+        let cos_max = 1.0 / (1.0f32 + 0.25).sqrt();
+        let mut found = 0;
+        for i in 0..200 {
+            let Ok(g) = sample_candidate(&surface, &gripper, &settings, i) else { continue };
+            found += 1;
+            // On a box, the contacts lie on opposite faces 50 mm apart (or 80 mm, too wide).
+            let w = g.width();
+            assert!(w <= gripper.stroke - settings.stroke_margin, "{w}");
+            let pose = g.to_pose().unwrap();
+            assert!(pose.is_rigid(1e-4));
+            // The closing line is within the cone of the faces' normals (axis-aligned).
+            let y = pose.closing_axis();
+            let best = y.x.abs().max(y.y.abs()).max(y.z.abs());
+            assert!(best >= cos_max - 1e-4, "{y:?}");
+            // The approach is perpendicular to the closing axis.
+            assert!(pose.approach().dot(&y).abs() < 1e-4);
+        }
+        assert!(found > 50, "{found}");
+        // Same seed, same candidate.
+        let a = sample_candidate(&surface, &gripper, &settings, 7);
+        let b = sample_candidate(&surface, &gripper, &settings, 7);
+        assert_eq!(a, b);
+    }
+
+    #[test]
+    fn labelling_a_box_keeps_only_verified_grasps() {
+        let (object, surface) = box_object();
+        let gripper = GripperGeometry::FRANKA;
+        let mut settings = LabelSettings::new(6, 11);
+        settings.chunk = 64;
+        settings.verify_seeds = 1;
+        let (kept, stats) = label(&object, &surface, &gripper, &settings, &|_, _| {}).unwrap();
+        assert_eq!(kept.len(), 6, "{stats:?}");
+        assert!(stats.in_collision + stats.not_antipodal + stats.bad_width > 0, "{stats:?}");
+        for g in &kept {
+            let out = run_trial(
+                &object,
+                &gripper,
+                &to_sim_pose(&g.pose),
+                &settings.protocol,
+                &TrialSettings::exact(),
+                1,
+            )
+            .unwrap();
+            assert!(out.success, "{out:?}");
+        }
+    }
+}
