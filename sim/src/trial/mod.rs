@@ -358,6 +358,26 @@ pub fn validate_gripper(gripper: &GripperGeometry) -> Result<(), SimError> {
     gripper.validate().map_err(|e| SimError::InvalidGripper(e.to_string()))
 }
 
+/// The opening a trial of a `width` grasp starts from: twice the width where the stroke
+/// allows, else the full stroke.
+pub fn trial_opening(gripper: &GripperGeometry, width: f32) -> f32 {
+    (2.0 * width).min(gripper.stroke)
+}
+
+/// Whether the gripper at `grasp`, opened as its trial opens it ([`trial_opening`]), overlaps
+/// the object: parry tests of the palm and finger boxes against the convex decomposition and
+/// the mesh (the check that ends a trial with [`TrialReason::InitialCollision`]).
+pub fn gripper_overlaps(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasp: &GraspPose,
+) -> Result<bool, SimError> {
+    validate_gripper(gripper)?;
+    grasp.validate()?;
+    let opening = trial_opening(gripper, grasp.width);
+    collision::gripper_overlaps(&object.compound, &object.trimesh, gripper, &grasp.pose(), opening)
+}
+
 /// The seed of trial `index` of a batch seeded with `seed` (SplitMix64 of both).
 pub fn trial_seed(seed: u64, index: u64) -> u64 {
     splitmix64(seed ^ splitmix64(index.wrapping_add(0x5851_F42D_4C95_7F2D)))
@@ -415,7 +435,7 @@ pub fn run_trial(
     if grasp.width > gripper.stroke {
         return Ok(TrialOutcome::not_simulated(TrialReason::TooWide, gripper.stroke));
     }
-    let opening = (2.0 * grasp.width).min(gripper.stroke);
+    let opening = trial_opening(gripper, grasp.width);
     if collision::gripper_overlaps(&object.compound, &object.trimesh, gripper, &pose, opening)? {
         return Ok(TrialOutcome::not_simulated(TrialReason::InitialCollision, opening));
     }
@@ -536,11 +556,6 @@ fn reference(
             return run.finish(scene, TrialReason::Unstable, f32::MAX, false);
         }
         displacement = (scene.object_com() - com0).length();
-        if std::env::var("TG_DEBUG").is_ok() && i % 60 == 0 {
-            let palm = scene.palm_pose();
-            let ys: Vec<f32> = scene.fingers.iter().map(|f| palm.inverse_transform_point(scene.world.bodies[*f].translation()).y).collect();
-            eprintln!("t={:.2} d={:?} fingers_y={:?} f={:?}", i as f32 * dt, scene.object_com() - com0, ys, scene.finger_contacts().1);
-        }
         if displacement >= p.max_displacement_m {
             let touching = scene.finger_contacts().0;
             let reason = if touching[0] || touching[1] {

@@ -1,5 +1,5 @@
 //! The rapier scene of one trial: the free object, a kinematic palm and two fingers on
-//! prismatic joints driven by velocity motors limited to the gripper's force.
+//! prismatic joints driven by position motors limited to the gripper's force.
 //!
 //! Bodies: the object is dynamic, at the identity pose (the world frame is the object frame),
 //! with the mass properties the protocol gives it and the convex decomposition as its
@@ -8,14 +8,16 @@
 //! mass, no gravity: the arm carries it) on a prismatic joint to the palm along `+-y` whose
 //! coordinate is half the opening between the inner faces, limited to `[0, stroke / 2]`.
 //!
-//! The fingers are mirrored, as in a real parallel gripper (one motor, a rack or linkage
-//! moving both): the `+y` finger is the driver, its velocity motor closes it at a constant
-//! speed with at most `max_force`, so once blocked by the object it squeezes with exactly
-//! `max_force`; the `-y` finger follows it, a stiff position motor (updated before every step
-//! with the driver's coordinate and speed) holding it at the mirror position with up to
-//! [`FOLLOWER_FORCE_FACTOR`] x `max_force`. (Two independent force-limited motors leave the
-//! held object free to drift along `y`, both motors saturated: measured 4.4 mm/s.) A finger
-//! that touches first therefore pushes the object towards the centre, as a real one does.
+//! The fingers act as one mirrored mechanism, as in a real parallel gripper (one motor, a rack
+//! or linkage moving both): both joints have force-based position motors with one common
+//! target coordinate, which closes at [`PhysicsSettings::close_speed_mps`] but never runs more
+//! than [`GRIP_LEAD`] ahead of the fingers' mean coordinate. The motor spring's stiffness is
+//! `max_force / GRIP_LEAD`, so once the fingers are blocked each squeezes with `max_force`, and
+//! an object off the middle by `e` is pushed back by `2 max_force e / GRIP_LEAD` (the coupling
+//! of the mirrored fingers). Measured before this design: a driver velocity motor with a
+//! position-tracking follower oscillated (the follower lags the driver by a step) and shook the
+//! object out of the hand; two independent force-limited motors let the held object drift
+//! along `y`, both saturated.
 //! Gripper colliders collide only with the object.
 //! Friction: the fingers' and palm's coefficient is the gripper's, combined with the object's
 //! by `Min`, so the object's coefficient (1.0 here) never raises it.
@@ -30,18 +32,14 @@ const GRIPPER_GROUP: Group = Group::GROUP_1;
 const OBJECT_GROUP: Group = Group::GROUP_2;
 /// Friction coefficient of the object's surface (the finger's, lower, one applies).
 const OBJECT_FRICTION: f32 = 1.0;
-/// Velocity-motor gain (1/s, acceleration based: the motor's force is
-/// `finger mass x gain x speed error`, clamped to `max_force`). Large, so that a stalled finger
-/// (speed error = the closing speed) always saturates at `max_force`: with 15 g fingers closing
-/// at 0.25 m/s, 1e6 asks 3750 N. (At 1e4 the same finger squeezed with only 37.5 N of 70.)
-const MOTOR_DAMPING: f32 = 1.0e6;
-/// The follower's position gain (1/s^2) and damping (1/s): nearly a hard constraint at 240 Hz
-/// (it corrects ~95% of its error per step), critically damped.
-const FOLLOWER_STIFFNESS: f32 = 1.0e8;
-const FOLLOWER_DAMPING: f32 = 2.0e4;
-/// The follower's force limit as a multiple of `max_force`: above 1, so that holding the
-/// object it stays unsaturated and pins the mirror position.
-pub(crate) const FOLLOWER_FORCE_FACTOR: f32 = 2.0;
+/// How far (m) the finger motors' common target runs ahead of the fingers once they are
+/// blocked: the motor spring's stiffness is `max_force / GRIP_LEAD`, so a blocked finger
+/// squeezes with `max_force`, and an object off-centre by `e` feels `2 max_force e / GRIP_LEAD`
+/// back towards the middle (the two fingers act as one mirrored mechanism).
+const GRIP_LEAD: f32 = 0.002;
+/// The motors' force limit as a multiple of `max_force` (transients only: at rest each finger
+/// squeezes with exactly `max_force`, below the limit, so the centring spring stays active).
+pub(crate) const MOTOR_FORCE_FACTOR: f32 = 1.5;
 
 pub(crate) struct Scene {
     pub world: PhysicsWorld,
@@ -51,8 +49,13 @@ pub(crate) struct Scene {
     pub fingers: [RigidBodyHandle; 2],
     pub finger_colliders: [ColliderHandle; 2],
     pub half_thickness: f32,
-    follower: ImpulseJointHandle,
-    driver_previous: f32,
+    joints: [ImpulseJointHandle; 2],
+    /// The motors' common target coordinate (half opening, m).
+    target: f32,
+    stiffness: f32,
+    damping: f32,
+    lead: f32,
+    close_speed: f32,
     dt: f32,
 }
 
@@ -106,6 +109,9 @@ impl Scene {
         );
 
         let [fhx, fhy, fhz] = gripper.finger_half_extents;
+        let stiffness = gripper.max_force / GRIP_LEAD;
+        // Critically damped for the finger's mass.
+        let damping = 2.0 * (stiffness * gripper.finger_mass).sqrt();
         let finger_z = 0.5 * (gripper.finger_base_z + gripper.finger_tip_z);
         let mut fingers = [palm; 2];
         let mut joints = Vec::with_capacity(2);
@@ -130,15 +136,10 @@ impl Scene {
                 .local_anchor2(Vector::ZERO)
                 .limits([0.0, 0.5 * gripper.stroke])
                 .contacts_enabled(false);
-            let joint = if side == 1 {
-                joint
-                    .motor_velocity(-physics.close_speed_mps, MOTOR_DAMPING)
-                    .motor_max_force(gripper.max_force)
-            } else {
-                joint
-                    .set_motor(0.5 * opening, 0.0, FOLLOWER_STIFFNESS, FOLLOWER_DAMPING)
-                    .motor_max_force(FOLLOWER_FORCE_FACTOR * gripper.max_force)
-            };
+            let joint = joint
+                .motor_model(MotorModel::ForceBased)
+                .set_motor(0.5 * opening, -physics.close_speed_mps, stiffness, damping)
+                .motor_max_force(MOTOR_FORCE_FACTOR * gripper.max_force);
             joints.push(world.impulse_joints.insert(palm, finger, joint, true));
             fingers[side] = finger;
         }
@@ -150,8 +151,12 @@ impl Scene {
             fingers,
             finger_colliders,
             half_thickness: fhy,
-            follower: joints[0],
-            driver_previous: 0.5 * opening,
+            joints: [joints[0], joints[1]],
+            target: 0.5 * opening,
+            stiffness,
+            damping,
+            lead: GRIP_LEAD,
+            close_speed: physics.close_speed_mps,
             dt: physics.dt,
         }
     }
@@ -162,16 +167,32 @@ impl Scene {
         self.world
             .bodies
             .get(self.fingers[side])
-            .map(|b| side_sign(side) * palm.inverse_transform_point(b.translation()).y - self.half_thickness)
+            .map(|b| {
+                side_sign(side) * palm.inverse_transform_point(b.translation()).y
+                    - self.half_thickness
+            })
             .unwrap_or(0.0)
     }
 
+    /// One step: the common target closes at the closing speed but never runs more than the
+    /// grip lead ahead of the fingers' mean coordinate.
     pub fn step(&mut self) {
-        let driver = self.finger_coordinate(1);
-        let speed = (driver - self.driver_previous) / self.dt;
-        self.driver_previous = driver;
-        if let Some(joint) = self.world.impulse_joints.get_mut(self.follower, true) {
-            joint.data.set_motor(JointAxis::LinX, driver, speed, FOLLOWER_STIFFNESS, FOLLOWER_DAMPING);
+        let mean = 0.5 * (self.finger_coordinate(0) + self.finger_coordinate(1));
+        let free = self.target - self.close_speed * self.dt;
+        let floor = mean - self.lead;
+        let (target, velocity) =
+            if free >= floor { (free, -self.close_speed) } else { (floor, 0.0) };
+        self.target = target;
+        for handle in self.joints {
+            if let Some(joint) = self.world.impulse_joints.get_mut(handle, true) {
+                joint.data.set_motor(
+                    JointAxis::LinX,
+                    target,
+                    velocity,
+                    self.stiffness,
+                    self.damping,
+                );
+            }
         }
         self.world.step();
     }
