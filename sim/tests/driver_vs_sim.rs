@@ -49,9 +49,7 @@ fn bring_up_close_on_object_and_open() {
         let now = bench.now();
         bench.driver.close_to_width(GRASP_WIDTH, now).unwrap();
         assert_eq!(bench.driver.state(), State::Closing);
-        let took = bench
-            .run_until(2_000_000, |s| s != State::Closing)
-            .expect("closing must end");
+        let took = bench.run_until(2_000_000, |s| s != State::Closing).expect("closing must end");
         let status = bench.driver.status();
         assert_eq!(status.state, State::ObjectDetected, "{transport:?}: {status:?}");
         assert!(status.object_detected);
@@ -61,7 +59,10 @@ fn bring_up_close_on_object_and_open() {
         let travel_us = (contact_units() / 5_000.0 * 1e6) as u64;
         assert!(took > travel_us, "{transport:?}: {took} µs");
         for f in status.fingers() {
-            assert!((f.position.units() - contact_units()).abs() < CONTACT_TOLERANCE_UNITS, "{f:?}");
+            assert!(
+                (f.position.units() - contact_units()).abs() < CONTACT_TOLERANCE_UNITS,
+                "{f:?}"
+            );
             assert!((f.width_m - OBJECT_WIDTH).abs() < 1e-3, "{f:?}");
             assert!(f.fresh);
         }
@@ -125,7 +126,8 @@ fn commands_are_refused_before_bring_up_and_after_a_stop() {
 
 fn check_safe(case: FaultCase, transport: Transport, o: &Outcome) {
     let t = o.time_to_safe_us.unwrap_or_else(|| panic!("{case:?} on {transport:?} hung: {o:?}"));
-    let limit = if case == FaultCase::HeartbeatLoss { SAFE_WITHIN_US + TICK_US } else { SAFE_WITHIN_US };
+    let limit =
+        if case == FaultCase::HeartbeatLoss { SAFE_WITHIN_US + TICK_US } else { SAFE_WITHIN_US };
     assert!(t <= limit, "{case:?} on {transport:?}: {t} µs: {o:?}");
     assert!(o.stable, "{case:?} on {transport:?} not stable: {o:?}");
     match o.state {
@@ -268,7 +270,8 @@ fn garbage_only(transport: Transport, garbage: &[Vec<u8>]) {
                             id.first().copied().unwrap_or(0),
                             id.get(1).copied().unwrap_or(0) & 0x07,
                         ]));
-                        if let Some(f) = CanFrame::from_raw(raw, false, &data[..data.len().min(8)]) {
+                        if let Some(f) = CanFrame::from_raw(raw, false, &data[..data.len().min(8)])
+                        {
                             l.inject(Direction::ToController, f);
                         }
                     }
@@ -326,5 +329,101 @@ proptest! {
             }
         }
         let _ = FingerPosition::OPEN;
+    }
+}
+
+fn outcome_text(o: &Outcome) -> String {
+    let fault = o.fault.map_or_else(|| "no fault".to_string(), |f| format!("{:?}", f.kind));
+    let grip = if o.object_detected { ", object held" } else { "" };
+    let servo = if o.servos_on { "" } else { ", servos off" };
+    format!("{:?} ({fault}{grip}{servo})", o.state)
+}
+
+/// The fault matrix of docs/MEASUREMENTS.md: every injected fault on both transports, the state
+/// it ends in and the time from its onset to that safe state (simulated clock, deterministic).
+/// Print it with `cargo test -p transgrasp-sim --test driver_vs_sim fault_matrix -- --nocapture`.
+#[test]
+fn fault_matrix() {
+    let mut table = String::from(
+        "| fault | transport | observed outcome | time to safe state (ms) | retries / time-outs / clears | frames dropped / corrupted / duplicated / delayed |\n\
+         | --- | --- | --- | --- | --- | --- |\n",
+    );
+    for case in FaultCase::MATRIX {
+        for transport in Transport::ALL {
+            let o = run_scenario(transport, case, SEED);
+            check_safe(case, transport, &o);
+            let [a, b] = o.injected;
+            table.push_str(&format!(
+                "| {} | {} | {} | {:.2} | {} / {} / {} | {} / {} / {} / {} |\n",
+                case.describe(),
+                transport.name(),
+                outcome_text(&o),
+                o.time_to_safe_us.unwrap_or(u64::MAX) as f64 / 1000.0,
+                o.counters.retries,
+                o.counters.timeouts,
+                o.counters.fault_clears,
+                a.dropped + b.dropped,
+                a.corrupted + b.corrupted,
+                a.duplicated + b.duplicated,
+                a.delayed + b.delayed,
+            ));
+        }
+    }
+    println!("{table}");
+}
+
+/// The fingers driven by the driver stop where the physics trial's fingers stopped on a cup,
+/// the current rises, and the driver reports the object.
+#[test]
+fn physics_backed_fingers_stop_on_a_cup() {
+    use transgrasp_protocol::gripper::GripperGeometry;
+    use transgrasp_sim::bus::PhysicsContact;
+    use transgrasp_sim::{
+        DecompositionCache, GraspPose, ObjectMesh, PreparedObject, Protocol, TrialSettings,
+        VhacdSettings,
+    };
+    let cup = PreparedObject::new(
+        ObjectMesh::cup(0.03, 0.05, 0.004, 0.006, 32),
+        &VhacdSettings::default(),
+        &DecompositionCache::in_memory(),
+    )
+    .unwrap();
+    let g = GripperGeometry::JACO2_2F;
+    // From the side (approach -x), closing along y, the pads' middle on the cup's axis.
+    let depth = 0.5 * (g.finger_base_z + g.finger_tip_z);
+    let grasp = GraspPose::from_axes(
+        [0.0, 0.0, 1.0],
+        [0.0, 1.0, 0.0],
+        [-1.0, 0.0, 0.0],
+        [depth, 0.0, 0.0],
+        0.06,
+    );
+    let physics = PhysicsContact::from_trial(
+        &cup,
+        &g,
+        &grasp,
+        &Protocol::reference(),
+        &TrialSettings::exact(),
+        5,
+    )
+    .unwrap();
+    let contact = physics.contact_units().expect("the fingers touch the cup");
+    let gap = physics.outcome().contact.closed_opening_m;
+    assert!((gap - 0.06).abs() < 3e-3, "{:?}", physics.outcome());
+    for transport in Transport::ALL {
+        let mut bench = Bench::new(transport, Box::new(physics.clone()), 4);
+        bench.bring_up().expect("bring-up");
+        let now = bench.now();
+        bench.driver.close_to_width(GRASP_WIDTH, now).unwrap();
+        bench.run_until(2_000_000, |s| s != State::Closing).expect("closing must end");
+        let status = bench.driver.status();
+        assert_eq!(status.state, State::ObjectDetected, "{status:?}");
+        for f in status.fingers() {
+            assert!((f.position.units() - contact).abs() < CONTACT_TOLERANCE_UNITS, "{f:?}");
+            assert!(f.current_a >= bench.driver.config().contact_current_a, "{f:?}");
+        }
+        for a in bench.sim.arm().actuators().filter(|a| a.address.finger_index().is_some()) {
+            assert!(a.blocked && a.current > 0.5, "{a:?}");
+        }
     }
 }

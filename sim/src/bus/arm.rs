@@ -20,7 +20,9 @@
 
 use std::collections::BTreeMap;
 
-use transgrasp_protocol::jaco::{ActuatorRepr, ActuatorState, Address, Command, ErrorCode, Payload};
+use transgrasp_protocol::jaco::{
+    ActuatorRepr, ActuatorState, Address, Command, ErrorCode, Payload,
+};
 
 use super::contact::{FINGER_CLOSED_UNITS, FingerContact};
 
@@ -290,7 +292,9 @@ impl SimArm {
         // A persistent injected error comes back at the next command after a clear.
         let moving = matches!(
             message.payload,
-            Payload::PositionCommand { .. } | Payload::PositionCommandAll { .. } | Payload::StartServo
+            Payload::PositionCommand { .. }
+                | Payload::PositionCommandAll { .. }
+                | Payload::StartServo
         );
         if moving && a.fault.is_none() {
             if let Some(e) = a.injected.filter(|e| e.persistent) {
@@ -347,8 +351,9 @@ impl SimArm {
                 let s = a.state(&config);
                 if command == Command::PositionCommandAll {
                     let words = [s.current, s.position, s.speed, s.torque];
-                    for (i, c) in
-                        [Command::AllValues1, Command::AllValues2, Command::AllValues3].into_iter().enumerate()
+                    for (i, c) in [Command::AllValues1, Command::AllValues2, Command::AllValues3]
+                        .into_iter()
+                        .enumerate()
                     {
                         let mut data = [0u8; 16];
                         data[..4].copy_from_slice(&words[i].to_le_bytes());
@@ -412,7 +417,8 @@ impl SimArm {
         }
         let mut reached = drive.clone();
         self.contact.step(f64::from(dt), &from, &drive, &effort, &mut reached);
-        let fingers = self.actuators.values_mut().filter(|a| matches!(a.kind, ActuatorKind::Finger { .. }));
+        let fingers =
+            self.actuators.values_mut().filter(|a| matches!(a.kind, ActuatorKind::Finger { .. }));
         for (((a, &f), &d), &r) in fingers.zip(&from).zip(&drive).zip(&reached) {
             let powered = a.servo && a.fault.is_none();
             let r = if a.stuck || !r.is_finite() { f } else { r.clamp(0.0, FINGER_CLOSED_UNITS) };
@@ -430,7 +436,8 @@ impl SimArm {
                 config.idle_current
             };
             // Loads build up at the slew rate; they drop five times faster.
-            let slew = if set > a.current { config.current_slew } else { 5.0 * config.current_slew };
+            let slew =
+                if set > a.current { config.current_slew } else { 5.0 * config.current_slew };
             a.current = approach(a.current, set, slew * dt);
         }
     }
@@ -453,26 +460,32 @@ mod tests {
 
     fn send(arm: &mut SimArm, to: Address, payload: Payload) -> Vec<ActuatorRepr> {
         let mut out = Vec::new();
-        arm.handle(&ActuatorRepr { source: Address::CONTROLLER, destination: to, payload }, &mut out);
+        arm.handle(
+            &ActuatorRepr { source: Address::CONTROLLER, destination: to, payload },
+            &mut out,
+        );
         out
     }
 
     fn bring_up(arm: &mut SimArm, to: Address) {
-        assert_eq!(send(arm, to, Payload::SetAddress { address: to })[0].payload, Payload::Ack {
-            command: Command::SetAddress
-        });
-        assert_eq!(send(arm, to, Payload::StartServo)[0].payload, Payload::Ack {
-            command: Command::StartServo
-        });
+        assert_eq!(
+            send(arm, to, Payload::SetAddress { address: to })[0].payload,
+            Payload::Ack { command: Command::SetAddress }
+        );
+        assert_eq!(
+            send(arm, to, Payload::StartServo)[0].payload,
+            Payload::Ack { command: Command::StartServo }
+        );
     }
 
     #[test]
     fn finger_moves_at_finite_speed_and_stalls_on_object() {
         let mut arm = SimArm::new(ArmConfig::KG2, Box::new(ObjectBetweenFingers::new(0.06)));
         let contact = ObjectBetweenFingers::new(0.06).contact_units;
-        assert_eq!(send(&mut arm, FINGER, Payload::GetActualPosition)[0].payload, Payload::Nack {
-            command: Command::GetActualPosition
-        });
+        assert_eq!(
+            send(&mut arm, FINGER, Payload::GetActualPosition)[0].payload,
+            Payload::Nack { command: Command::GetActualPosition }
+        );
         bring_up(&mut arm, FINGER);
         send(&mut arm, FINGER, Payload::PositionCommand { target: 6800.0 });
         arm.step_to(100_000);
@@ -515,7 +528,8 @@ mod tests {
         arm.step_to(100_000);
         let a = arm.actuator(j2).unwrap();
         assert!((a.position - (180.0 + 3.598)).abs() < 0.01, "{}", a.position);
-        let r = send(&mut arm, j2, Payload::Other { command: Command::Unknown(0x99), data: [0; 16] });
+        let r =
+            send(&mut arm, j2, Payload::Other { command: Command::Unknown(0x99), data: [0; 16] });
         assert_eq!(r[0].payload, Payload::Nack { command: Command::Unknown(0x99) });
     }
 }

@@ -95,10 +95,17 @@ fn lock(shared: &Mutex<Shared>) -> MutexGuard<'_, Shared> {
 }
 
 /// A CAN link: `(controller end, arm end, handle)`. `seed` seeds both directions' injectors.
-pub fn can_link(clock: SimClock, faults: LinkFaults, seed: u64) -> (CanEndpoint, CanEndpoint, CanLinkHandle) {
+pub fn can_link(
+    clock: SimClock,
+    faults: LinkFaults,
+    seed: u64,
+) -> (CanEndpoint, CanEndpoint, CanLinkHandle) {
     let shared = Arc::new(Mutex::new(Shared {
         queues: [VecDeque::new(), VecDeque::new()],
-        injectors: [Injector::new(faults, seed), Injector::new(faults, seed ^ 0x9E37_79B9_7F4A_7C15)],
+        injectors: [
+            Injector::new(faults, seed),
+            Injector::new(faults, seed ^ 0x9E37_79B9_7F4A_7C15),
+        ],
         seq: 0,
     }));
     let end = |tx, rx| CanEndpoint { shared: shared.clone(), tx, rx, clock: clock.clone() };

@@ -50,7 +50,9 @@ impl LinkFaults {
 
     /// `true` when every probability is in `0..=1`.
     pub fn is_valid(&self) -> bool {
-        [self.drop, self.corrupt, self.duplicate, self.delay].iter().all(|p| (0.0..=1.0).contains(p))
+        [self.drop, self.corrupt, self.duplicate, self.delay]
+            .iter()
+            .all(|p| (0.0..=1.0).contains(p))
     }
 }
 

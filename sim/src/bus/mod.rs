@@ -25,10 +25,17 @@
 
 pub mod arm;
 pub mod can;
+pub mod cli;
 pub mod contact;
 pub mod faults;
+pub mod faulty;
+pub mod physics;
 pub mod port;
+pub mod pty;
 pub mod serial;
+pub mod server;
+pub mod socket_can;
+pub mod timing;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -37,8 +44,13 @@ pub use arm::{Actuator, ActuatorKind, ArmConfig, InjectedError, SimArm};
 pub use can::{CanEndpoint, CanLinkHandle, SimCanError, can_link};
 pub use contact::{FingerContact, FreeFingers, ObjectBetweenFingers, width_to_finger_units};
 pub use faults::{Direction, InjectionStats, LinkFaults};
+pub use faulty::{FaultHandle, FaultySerial};
+pub use physics::PhysicsContact;
 pub use port::{ArmPort, CanArmPort, SerialArmPort};
+pub use pty::{PtyPort, WaitInput};
 pub use serial::{SerialEndpoint, SerialLinkHandle, serial_link};
+pub use server::{Endpoint, FaultPlan, Onset, Server};
+pub use socket_can::SocketCanPort;
 
 use transgrasp_protocol::jaco::ActuatorRepr;
 
@@ -112,7 +124,14 @@ impl std::fmt::Debug for JacoSim {
 impl JacoSim {
     /// The arm behind `port`, timed by `clock`.
     pub fn new(arm: SimArm, port: Box<dyn ArmPort>, clock: SimClock) -> Self {
-        JacoSim { arm, port, clock, stats: SimStats::default(), inbox: Vec::new(), outbox: Vec::new() }
+        JacoSim {
+            arm,
+            port,
+            clock,
+            stats: SimStats::default(),
+            inbox: Vec::new(),
+            outbox: Vec::new(),
+        }
     }
 
     /// An arm on an in-process CAN bus: returns it with the controller's endpoint and the link's
@@ -125,7 +144,8 @@ impl JacoSim {
         seed: u64,
     ) -> SimSetup<CanEndpoint, CanLinkHandle> {
         let (controller, arm_end, link) = can_link(clock.clone(), faults, seed);
-        let sim = JacoSim::new(SimArm::new(config, contact), Box::new(CanArmPort::new(arm_end)), clock);
+        let sim =
+            JacoSim::new(SimArm::new(config, contact), Box::new(CanArmPort::new(arm_end)), clock);
         SimSetup { sim, controller, link }
     }
 
@@ -138,8 +158,11 @@ impl JacoSim {
         seed: u64,
     ) -> SimSetup<SerialEndpoint, SerialLinkHandle> {
         let (controller, arm_end, link) = serial_link(clock.clone(), faults, seed);
-        let sim =
-            JacoSim::new(SimArm::new(config, contact), Box::new(SerialArmPort::new(arm_end)), clock);
+        let sim = JacoSim::new(
+            SimArm::new(config, contact),
+            Box::new(SerialArmPort::new(arm_end)),
+            clock,
+        );
         SimSetup { sim, controller, link }
     }
 
@@ -156,6 +179,11 @@ impl JacoSim {
     /// Traffic counters.
     pub fn stats(&self) -> SimStats {
         self.stats
+    }
+
+    /// Waits for input on the port, at most `timeout` (a real-time serving loop's idle wait).
+    pub fn wait_input(&mut self, timeout: std::time::Duration) {
+        self.port.wait_input(timeout);
     }
 
     /// Advances the arm to the clock's time, answers every message that has arrived, and sends

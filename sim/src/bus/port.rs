@@ -1,6 +1,7 @@
 //! The arm's side of a transport: receives actuator messages and sends replies.
 
 use std::collections::HashMap;
+use std::time::Duration;
 
 use embedded_can::nb::Can;
 use embedded_can::{Frame, Id};
@@ -10,6 +11,8 @@ use transgrasp_protocol::can::{
 };
 use transgrasp_protocol::jaco::ActuatorRepr;
 use transgrasp_protocol::jaco::serial::{SerialDecoder, encode_serial};
+
+use super::pty::WaitInput;
 
 /// Most items (frames or reads) an arm port takes per call.
 const MAX_ITEMS_PER_RECEIVE: usize = 4096;
@@ -22,6 +25,12 @@ pub trait ArmPort: Send {
 
     /// Sends one reply; `false` when the transport refused it.
     fn send(&mut self, message: &ActuatorRepr) -> bool;
+
+    /// Waits until input may be there or `timeout` passed (a serving loop's idle wait; the
+    /// default sleeps).
+    fn wait_input(&mut self, timeout: Duration) {
+        std::thread::sleep(timeout);
+    }
 }
 
 /// The arm on a CAN bus. Like the driver's `CanBus`, it drops a frame that repeats the previous
@@ -60,7 +69,10 @@ impl<C: Can<Frame = CanFrame> + Send> ArmPort for CanArmPort<C> {
                 continue;
             }
             match self.rx.push(&frame, now_us) {
-                Ok(Some(CanEvent::Message { channel: channel @ Channel::Request { .. }, bytes })) => {
+                Ok(Some(CanEvent::Message {
+                    channel: channel @ Channel::Request { .. },
+                    bytes,
+                })) => {
                     out.push(
                         ActuatorRepr::parse_bytes(&bytes)
                             .ok()
@@ -92,9 +104,18 @@ impl<T: Read + Write + ReadReady> SerialArmPort<T> {
     pub fn new(port: T) -> Self {
         SerialArmPort { port, decoder: SerialDecoder::new() }
     }
+
+    /// The port.
+    pub fn port_mut(&mut self) -> &mut T {
+        &mut self.port
+    }
 }
 
-impl<T: Read + Write + ReadReady + Send> ArmPort for SerialArmPort<T> {
+impl<T: Read + Write + ReadReady + WaitInput + Send> ArmPort for SerialArmPort<T> {
+    fn wait_input(&mut self, timeout: Duration) {
+        self.port.wait_input(timeout);
+    }
+
     fn receive(&mut self, _now_us: u64, out: &mut Vec<Result<ActuatorRepr, ()>>) {
         let mut buf = [0u8; 256];
         for _ in 0..MAX_ITEMS_PER_RECEIVE {

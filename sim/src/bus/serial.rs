@@ -74,7 +74,10 @@ pub fn serial_link(
     let shared = Arc::new(Mutex::new(Shared {
         queues: [VecDeque::new(), VecDeque::new()],
         partial: [Vec::new(), Vec::new()],
-        injectors: [Injector::new(faults, seed), Injector::new(faults, seed ^ 0x9E37_79B9_7F4A_7C15)],
+        injectors: [
+            Injector::new(faults, seed),
+            Injector::new(faults, seed ^ 0x9E37_79B9_7F4A_7C15),
+        ],
     }));
     let end = |tx, rx| SerialEndpoint { shared: shared.clone(), tx, rx, clock: clock.clone() };
     (
@@ -140,7 +143,10 @@ impl embedded_io::ReadReady for SerialEndpoint {
     fn read_ready(&mut self) -> Result<bool, Infallible> {
         let now = self.clock.now_us();
         let s = lock(&self.shared);
-        Ok(s.queues.get(self.rx.index()).and_then(VecDeque::front).is_some_and(|&(at, _)| at <= now))
+        Ok(s.queues
+            .get(self.rx.index())
+            .and_then(VecDeque::front)
+            .is_some_and(|&(at, _)| at <= now))
     }
 }
 
