@@ -173,10 +173,6 @@ fn objects_of(
     Ok(out)
 }
 
-fn rate_of(t: (usize, usize)) -> f64 {
-    if t.1 == 0 { 0.0 } else { t.0 as f64 / t.1 as f64 }
-}
-
 #[allow(clippy::too_many_arguments)]
 fn eval_object(
     k: usize,
