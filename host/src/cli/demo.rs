@@ -198,7 +198,7 @@ fn training_split(assets: Option<&CategoryAssets>) -> (u64, usize, &'static str)
                 (seed, 240, "assumed")
             }
         }
-        None => (default_train.seed, 240, "assumed (no model)"),
+        None => (default_train.seed, 240, "assumed: the category's assets did not load"),
     }
 }
 
@@ -455,6 +455,8 @@ fn pipeline(
         let truth = view.meta.object_to_camera;
         let r = Matrix3::from_fn(|i, j| truth.rotation[i][j]);
         let t = Vector3::new(truth.translation[0], truth.translation[1], truth.translation[2]);
+        // The object's points: above the table (the object's bottom) by 3 mm.
+        let floor = object.mesh.bounding_box().map_or(f32::NEG_INFINITY, |b| b.0[2]) + 0.003;
         let seen: Vec<[f32; 3]> = view
             .cloud
             .points
@@ -463,12 +465,21 @@ fn pipeline(
                 let q = r.transpose() * (Vector3::new(p[0], p[1], p[2]) - t);
                 [q.x, q.y, q.z]
             })
+            .filter(|q| q[2] > floor)
             .collect();
         let e = r.transpose() * (-t);
         let dir = ViewDir::orbit(e.y.atan2(e.x).to_degrees() + 25.0, 30.0);
         let title = format!("{} and its partial view (seed {seed})", object.name);
-        let pic =
-            viz::scene_figure(Some(&object.mesh), &seen, &[], gripper, &dir, &title, 900, 700)?;
+        let pic = viz::scene_figure(
+            Some((&object.mesh, "true object")),
+            &seen,
+            &[],
+            gripper,
+            &dir,
+            &title,
+            900,
+            700,
+        )?;
         let path = args.out.join("view.png");
         viz::save_png(&pic, &path)?;
         report.files.push(path);
@@ -717,7 +728,7 @@ fn pipeline(
         top_poses.len()
     );
     let scene = viz::scene_figure(
-        recon.as_ref(),
+        recon.as_ref().map(|m| (m, "reconstruction")),
         &cloud_obj,
         &top_poses,
         gripper,

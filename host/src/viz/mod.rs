@@ -434,11 +434,11 @@ fn swatch(p: &mut Pixmap, x: f32, y: f32, colour: [u8; 3]) {
     }
 }
 
-/// The demo's main picture: the partial `cloud`, the reconstruction `mesh` and the `ranked`
-/// grasps (best first) coloured by rank, with a `title` and a legend, `width` x `height` pixels.
+/// The demo's main picture: the partial `cloud`, a `mesh` with its legend label (the
+/// reconstruction) and the `ranked` grasps (best first) coloured by rank, with a `title` and a legend, `width` x `height` pixels.
 #[allow(clippy::too_many_arguments)]
 pub fn scene_figure(
-    mesh: Option<&TriMesh>,
+    mesh: Option<(&TriMesh, &str)>,
     cloud: &[[f32; 3]],
     ranked: &[GraspPose],
     gripper: &GripperGeometry,
@@ -462,7 +462,7 @@ pub fn scene_figure(
             line_width: if i == 0 { 3.0 } else { 1.6 },
         })
         .collect();
-    let layers = Layers { mesh, clouds: vec![(cloud, CLOUD_COLOUR)], grasps };
+    let layers = Layers { mesh: mesh.map(|m| m.0), clouds: vec![(cloud, CLOUD_COLOUR)], grasps };
     let panel = render_panel(&layers, gripper, view, width, height - CAPTION_H, None);
     out.draw_pixmap(
         0,
@@ -476,8 +476,8 @@ pub fn scene_figure(
     // Legend, bottom left: cloud, reconstruction, ranks.
     let mut y = height as f32 - 22.0;
     let mut entries: Vec<(String, [u8; 3])> = Vec::new();
-    if mesh.is_some() {
-        entries.push(("reconstruction".into(), MESH_COLOUR));
+    if let Some((_, label)) = mesh {
+        entries.push((label.to_string(), MESH_COLOUR));
     }
     entries.push(("partial cloud".into(), CLOUD_COLOUR));
     for i in (0..n.min(10)).rev() {
@@ -685,7 +685,8 @@ mod tests {
         };
         let g = GripperGeometry::FRANKA;
         let view = ViewDir::orbit(30.0, 20.0);
-        let f = scene_figure(Some(&cube), &[], &[pose, pose], &g, &view, "t", 320, 240).unwrap();
+        let f = scene_figure(Some((&cube, "cube")), &[], &[pose, pose], &g, &view, "t", 320, 240)
+            .unwrap();
         assert_eq!((f.width(), f.height()), (320, 240));
         let r = refinement_figure(Some(&cube), &[], &[pose], &[pose], &g, &view, "t", 400, 200)
             .unwrap();
