@@ -196,7 +196,7 @@ fn serve(args: ServeArgs) -> Result<(), String> {
     if !link.is_valid() {
         return Err("--drop, --corrupt, --duplicate and --delay are probabilities in 0..=1".into());
     }
-    let has_link = link != LinkFaults::clean(0);
+    let has_link = [link.drop, link.corrupt, link.duplicate, link.delay].iter().any(|&p| p > 0.0);
     let plan = FaultPlan {
         link: has_link.then_some(link),
         error: args
