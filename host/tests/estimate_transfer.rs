@@ -8,8 +8,8 @@ use transgrasp::shapes::{Augmentation, Category, GeneratedShape, ShapeParams};
 use transgrasp::transfer::{
     TargetSurface, TemplateMap, TransferOptions, direct_mapping, source_to_template, transfer,
 };
-use transgrasp_onboard::Vec3;
 use transgrasp_onboard::grasp::GraspPoints;
+use transgrasp_onboard::{Sdf, Vec3};
 
 /// Share of transferred contacts that must land on the source contact's part.
 const MIN_SAME_PART: f32 = 0.9;
