@@ -6,6 +6,7 @@ pub mod config;
 pub mod export;
 pub mod grasps_file;
 pub mod gripper;
+pub mod label;
 pub mod link;
 pub mod mesh;
 pub mod nn;

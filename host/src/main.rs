@@ -32,6 +32,10 @@ enum Command {
     Eval(cli::eval::Args),
     /// The whole system on an unseen object: view, pose, transfer, refinement, execution, verdict.
     Demo(cli::demo::Args),
+    /// Label grasps on one source instance of a category (antipodal sampling + physics).
+    Label(cli::label::Args),
+    /// Run physics grasp trials of a grasps file on a mesh.
+    Trial(cli::trial::Args),
 }
 
 fn init_tracing(verbose: u8) {
@@ -58,6 +62,8 @@ fn main() -> std::process::ExitCode {
         Command::Estimate(a) => cli::estimate::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Demo(a) => cli::demo::run(a),
+        Command::Label(a) => cli::label::run(a),
+        Command::Trial(a) => cli::trial::run(a),
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

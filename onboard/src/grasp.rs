@@ -520,12 +520,14 @@ pub fn grasp_across<S: Sdf + ?Sized>(
     reach: f32,
 ) -> Result<GraspPoints, ContactError> {
     let len = axis.norm();
-    if !(len > 0.0 && len.is_finite())
-        || !finite_vec(center)
-        || !finite_vec(approach)
-        || !depth.is_finite()
-        || !(reach.is_finite() && reach > 0.0)
-    {
+    let valid = len > 0.0
+        && len.is_finite()
+        && finite_vec(center)
+        && finite_vec(approach)
+        && depth.is_finite()
+        && reach.is_finite()
+        && reach > 0.0;
+    if !valid {
         return Err(ContactError::InvalidPose);
     }
     let dir = axis / len;

@@ -50,7 +50,7 @@ impl ObjectMesh {
             )));
         }
         let volume = self.volume();
-        if !(volume > 0.0) {
+        if volume.is_nan() || volume <= 0.0 {
             return Err(SimError::InvalidMesh(
                 "the mesh encloses no volume (is it closed?)".to_string(),
             ));
@@ -184,7 +184,8 @@ impl ObjectMesh {
         let inner = (radius - wall).max(radius * 0.05);
         let floor_z = -half_height + floor.min(2.0 * half_height * 0.95);
         // Profile in (r, z), walked so that the material's outside is on the right.
-        let rings = [(radius, -half_height), (radius, half_height), (inner, half_height), (inner, floor_z)];
+        let rings =
+            [(radius, -half_height), (radius, half_height), (inner, half_height), (inner, floor_z)];
         let mut vertices = Vec::with_capacity(4 * n as usize + 2);
         for (r, z) in rings {
             for i in 0..n {

@@ -309,11 +309,10 @@ proptest! {
         let mut chunks = garbage.iter();
         let mut settled = false;
         for i in 0..(2_000_000 / TICK_US) {
-            if i % 8 == 0 {
-                if let (Some(chunk), common::harness::AnyLink::Serial(l)) = (chunks.next(), &bench.link) {
+            if i % 8 == 0
+                && let (Some(chunk), common::harness::AnyLink::Serial(l)) = (chunks.next(), &bench.link) {
                     l.inject(Direction::ToController, chunk);
                 }
-            }
             let state = bench.tick();
             if common::harness::is_settled(state) {
                 settled = true;

@@ -905,7 +905,7 @@ fn print_report(
         args.seed,
         cfg.link.mode
     );
-    println!("  {:<12} {:>10}  {}", "stage", "time (ms)", "result");
+    println!("  {:<12} {:>10}  result", "stage", "time (ms)");
     for r in &report.rows {
         let ms = r.ms.map_or("-".to_string(), |m| format!("{m:.1}"));
         let text = match &r.status {

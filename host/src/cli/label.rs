@@ -230,7 +230,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     if grasps.is_empty() {
-        anyhow::bail!("no grasp on {} held in the physics trials", mesh_path.display());
+        anyhow::bail!(
+            "no grasp on {} held in the physics trials ({} candidates: {} not antipodal, {} of \
+             a width outside the stroke, {} in collision, {} simulated in {} trials)",
+            mesh_path.display(),
+            stats.candidates,
+            stats.not_antipodal,
+            stats.bad_width,
+            stats.in_collision,
+            stats.simulated,
+            stats.trials
+        );
     }
 
     let mut header = GraspsHeader::new(Frame::Object, &gripper.name);

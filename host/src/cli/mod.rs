@@ -6,11 +6,13 @@ pub mod demo;
 pub mod estimate;
 pub mod eval;
 pub mod export_onboard;
-pub mod reconstruct;
 pub mod import;
+pub mod label;
+pub mod reconstruct;
 pub mod render;
 pub mod shapes;
 pub mod train;
+pub mod trial;
 
 /// Exit codes shared by every subcommand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -91,7 +91,7 @@ pub enum LinkError {
 /// What the reader thread passes on.
 #[derive(Debug)]
 enum Event {
-    Message(Message),
+    Message(Box<Message>),
     BadFrame(DecodeError),
     Closed,
 }
@@ -136,7 +136,7 @@ fn reader_loop(mut reader: Box<dyn Read + Send>, events: Sender<Event>, stop: Ar
             Ok(n) => {
                 for r in decoder.feed(&buf[..n]) {
                     let event = match r {
-                        Ok(m) => Event::Message(m),
+                        Ok(m) => Event::Message(Box::new(m)),
                         Err(e) => Event::BadFrame(e),
                     };
                     if events.send(event).is_err() {
@@ -262,8 +262,9 @@ impl LinkClient {
                 Err(RecvTimeoutError::Disconnected) => return Err(LinkError::Closed),
             };
             let m = match event {
-                Event::Message(m) => m,
-                Event::BadFrame(_) => {
+                Event::Message(m) => *m,
+                Event::BadFrame(e) => {
+                    tracing::debug!("dropped a bad frame on the host link: {e:?}");
                     self.bad_frames = self.bad_frames.wrapping_add(1);
                     continue;
                 }

@@ -54,13 +54,12 @@ pub fn weld(mesh: &TriMesh, tolerance: f32) -> (TriMesh, usize) {
             'search: for dx in -1..=1 {
                 for dy in -1..=1 {
                     for dz in -1..=1 {
-                        if let Some(list) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz]) {
-                            if let Some(&k) =
+                        if let Some(list) = grid.get(&[c[0] + dx, c[1] + dy, c[2] + dz])
+                            && let Some(&k) =
                                 list.iter().find(|&&k| norm(sub(kept[k as usize], v)) <= tolerance)
-                            {
-                                found = Some(k);
-                                break 'search;
-                            }
+                        {
+                            found = Some(k);
+                            break 'search;
                         }
                     }
                 }

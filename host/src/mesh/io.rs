@@ -73,7 +73,6 @@ fn parse_obj(bytes: &[u8], path: &Path) -> Result<TriMesh, MeshError> {
         single_index: false,
         ignore_points: true,
         ignore_lines: true,
-        ..tobj::LoadOptions::default()
     };
     // Materials are never needed: answer every material request with "not found", so a missing
     // .mtl (the usual case for scans) is no error and no file beside the mesh is opened.

@@ -467,6 +467,7 @@ pub fn write_ply<W: Write>(
 mod tests {
     use super::*;
 
+    #[allow(clippy::type_complexity)] // a test fixture: positions, normals, faces
     fn sample() -> (Vec<[f32; 3]>, Vec<[f32; 3]>, Vec<[u32; 3]>) {
         let p = vec![[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1e-7], [0.1234567, -2.5e-3, 3.0]];
         let n = vec![[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.6, 0.8, 0.0]];

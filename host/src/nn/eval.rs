@@ -295,7 +295,10 @@ pub struct EvalReport {
     pub resolution: usize,
 }
 
-fn oriented_samples(mesh: &TriMesh, seed: u64) -> Option<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+/// Surface points and their normals.
+type PointsNormals = (Vec<[f32; 3]>, Vec<[f32; 3]>);
+
+fn oriented_samples(mesh: &TriMesh, seed: u64) -> Option<PointsNormals> {
     let sampler = SurfaceSampler::new(mesh).ok()?;
     Some(sampler.sample_n(CHAMFER_POINTS, &mut ChaCha8Rng::seed_from_u64(seed)))
 }

@@ -124,11 +124,11 @@ impl Scene {
                         && (v0 as usize..v1 as usize).contains(&v);
                     if in_window {
                         let ray = Ray::new(origin, Vector::new(d[0], d[1], d[2]));
-                        if let Some(t) = self.mesh.cast_local_ray(&ray, best, false) {
-                            if t < best {
-                                best = t;
-                                what = PixelLabel::Object;
-                            }
+                        if let Some(t) = self.mesh.cast_local_ray(&ray, best, false)
+                            && t < best
+                        {
+                            best = t;
+                            what = PixelLabel::Object;
                         }
                     }
                     if what != PixelLabel::Empty {

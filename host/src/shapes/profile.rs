@@ -170,7 +170,7 @@ impl Shell<'_> {
             inner.push(intersect(lines[k - 1], lines[k])?);
         }
         inner.push(intersect(lines[n - 2], horizontal(z_top))?);
-        if inner.iter().any(|p| !(p[0] > 0.0)) || inner[0][1] >= z_top {
+        if inner.iter().any(|p| p[0].is_nan() || p[0] <= 0.0) || inner[0][1] >= z_top {
             return None;
         }
         let mut corners = vec![Corner::new(0.0, z0, 0.0, self.underside)];

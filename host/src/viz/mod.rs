@@ -301,8 +301,8 @@ impl Raster {
     }
 
     fn into_pixmap(self) -> Pixmap {
-        let mut pixmap = Pixmap::new(self.width as u32, self.height as u32)
-            .unwrap_or_else(|| unreachable_pixmap());
+        let mut pixmap =
+            Pixmap::new(self.width as u32, self.height as u32).unwrap_or_else(unreachable_pixmap);
         for (px, c) in pixmap.data_mut().chunks_exact_mut(4).zip(&self.colour) {
             px.copy_from_slice(&[c[0], c[1], c[2], 255]);
         }

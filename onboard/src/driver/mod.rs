@@ -812,7 +812,8 @@ impl<B: ActuatorBus> Driver<B> {
     pub fn poll(&mut self, now_us: u64) -> State {
         self.now_us = now_us;
         let heartbeat = *self.last_heartbeat_us.get_or_insert(now_us);
-        if self.state.accepts_motion() && now_us.saturating_sub(heartbeat) >= self.config.watchdog_us
+        if self.state.accepts_motion()
+            && now_us.saturating_sub(heartbeat) >= self.config.watchdog_us
         {
             self.raise(FaultKind::HostWatchdog, Address::CONTROLLER, now_us);
             self.hold(State::Stopped, now_us);

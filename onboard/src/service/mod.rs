@@ -806,7 +806,8 @@ impl<'m, B: ActuatorBus> Service<'m, B> {
         let t = r_obj * pose.translation + t_obj;
         let mut rotation = [0.0f32; 9];
         for (k, slot) in rotation.iter_mut().enumerate() {
-            *slot = rot[(k / 3, k % 3)];
+            // Row-major; `get` keeps the no-panic contract (k < 9 always holds).
+            *slot = rot.get((k / 3, k % 3)).copied().unwrap_or(0.0);
         }
         Some(RefinedGrasp {
             source_index: u16::try_from(i).unwrap_or(u16::MAX),

@@ -180,7 +180,7 @@ impl<'m> Rig<'m> {
     fn run(&mut self, ms: u64, heartbeats: bool) {
         for _ in 0..ms {
             self.now_us += TICK_US;
-            if heartbeats && self.now_us % 50_000 == 0 {
+            if heartbeats && self.now_us.is_multiple_of(50_000) {
                 self.heartbeat_seq += 1;
                 let hb = Message::Heartbeat(Heartbeat { seq: self.heartbeat_seq });
                 self.send(&hb);
@@ -338,7 +338,7 @@ fn batch_is_refined_ranked_and_executed() {
             (g.collision, if g.collision { g.losses.total } else { q })
         };
         let (a, b) = (key(&w[0]), key(&w[1]));
-        assert!(a.0 < b.0 || (a.0 == b.0 && a.1 <= b.1), "{a:?} before {b:?}");
+        assert!(!a.0 & b.0 || (a.0 == b.0 && a.1 <= b.1), "{a:?} before {b:?}");
     }
     // The pose is in the base frame: the object pose rotates by +90 degrees about z and
     // translates; the grasp width is preserved.

@@ -296,10 +296,11 @@ impl SimArm {
                 | Payload::PositionCommandAll { .. }
                 | Payload::StartServo
         );
-        if moving && a.fault.is_none() {
-            if let Some(e) = a.injected.filter(|e| e.persistent) {
-                a.fault = Some(e.code);
-            }
+        if moving
+            && a.fault.is_none()
+            && let Some(e) = a.injected.filter(|e| e.persistent)
+        {
+            a.fault = Some(e.code);
         }
         match message.payload {
             Payload::GetActualPosition => {

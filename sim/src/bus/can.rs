@@ -160,10 +160,10 @@ impl embedded_can::nb::Can for CanEndpoint {
             Fate::Deliver { at_us, corrupt, copies } => {
                 let item = if corrupt { Item::Garbled } else { Item::Frame(*frame) };
                 for _ in 0..copies {
-                    if !s.enqueue(self.tx, at_us, item) {
-                        if let Some(i) = s.injectors.get_mut(self.tx.index()) {
-                            i.stats.overflowed += 1;
-                        }
+                    if !s.enqueue(self.tx, at_us, item)
+                        && let Some(i) = s.injectors.get_mut(self.tx.index())
+                    {
+                        i.stats.overflowed += 1;
                     }
                 }
             }

@@ -31,7 +31,7 @@ pub struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Serve the arm: prints `serving on <path>` first, then one line per event.
-    Serve(ServeArgs),
+    Serve(Box<ServeArgs>),
     /// Measure finger command round trips and the sustained status rate over a pty.
     Timing(TimingArgs),
 }
@@ -274,7 +274,7 @@ fn timing(args: TimingArgs) -> Result<(), String> {
 pub fn main() -> i32 {
     let cli = Cli::parse();
     let result = match cli.command {
-        Command::Serve(a) => serve(a),
+        Command::Serve(a) => serve(*a),
         Command::Timing(a) => timing(a),
     };
     match result {

@@ -251,19 +251,19 @@ impl Server {
                 link.drop, link.corrupt, link.duplicate, link.delay, link.delay_us
             ));
         }
-        if let Some((address, error)) = self.plan.error {
-            if self.sim.arm_mut().inject_error(address, error) {
-                self.log(format_args!(
-                    "fault onset: actuator {address} error {} ({})",
-                    u32::from(error.code),
-                    if error.persistent { "persistent" } else { "clears" }
-                ));
-            }
+        if let Some((address, error)) = self.plan.error
+            && self.sim.arm_mut().inject_error(address, error)
+        {
+            self.log(format_args!(
+                "fault onset: actuator {address} error {} ({})",
+                u32::from(error.code),
+                if error.persistent { "persistent" } else { "clears" }
+            ));
         }
-        if let Some(address) = self.plan.stuck {
-            if self.sim.arm_mut().set_stuck(address, true) {
-                self.log(format_args!("fault onset: finger {address} stuck"));
-            }
+        if let Some(address) = self.plan.stuck
+            && self.sim.arm_mut().set_stuck(address, true)
+        {
+            self.log(format_args!("fault onset: finger {address} stuck"));
         }
     }
 
@@ -334,11 +334,11 @@ impl Server {
             self.apply_onset();
         }
         self.report_changes();
-        if let Some(every) = self.report_every {
-            if now >= self.next_report_us {
-                self.next_report_us = now + every.as_micros() as u64;
-                self.status_line();
-            }
+        if let Some(every) = self.report_every
+            && now >= self.next_report_us
+        {
+            self.next_report_us = now + every.as_micros() as u64;
+            self.status_line();
         }
     }
 

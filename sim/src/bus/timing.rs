@@ -81,16 +81,13 @@ impl Client {
     fn next(&mut self, deadline: Instant) -> Option<ActuatorRepr> {
         let mut byte = [0u8; 1];
         loop {
-            match self.port.read(&mut byte) {
-                Ok(1) => {
-                    if let Some(Ok(bytes)) = self.decoder.push(byte[0]) {
-                        if let Ok(m) = ActuatorRepr::parse_bytes(&bytes) {
-                            return Some(m);
-                        }
-                    }
-                    continue;
+            if let Ok(1) = self.port.read(&mut byte) {
+                if let Some(Ok(bytes)) = self.decoder.push(byte[0])
+                    && let Ok(m) = ActuatorRepr::parse_bytes(&bytes)
+                {
+                    return Some(m);
                 }
-                Ok(_) | Err(_) => {}
+                continue;
             }
             let now = Instant::now();
             if now >= deadline {
@@ -182,15 +179,13 @@ fn run_client(
                 requests += 1;
             }
         }
-        if let Some(m) = c.next(Instant::now() + Duration::from_millis(5)) {
-            if let (Payload::ActualPosition(_), Some(i)) =
+        if let Some(m) = c.next(Instant::now() + Duration::from_millis(5))
+            && let (Payload::ActualPosition(_), Some(i)) =
                 (m.payload, fingers.iter().position(|&f| f == m.source))
-            {
-                if let Some(slot) = outstanding.get_mut(i) {
-                    *slot = None;
-                    replies += 1;
-                }
-            }
+            && let Some(slot) = outstanding.get_mut(i)
+        {
+            *slot = None;
+            replies += 1;
         }
     }
     Ok(TimingReport {

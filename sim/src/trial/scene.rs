@@ -271,10 +271,9 @@ impl Scene {
                 .world
                 .narrow_phase
                 .contact_pair(self.finger_colliders[side], self.object_collider)
+                && let Some((_, contact)) = pair.find_deepest_contact()
             {
-                if let Some((_, contact)) = pair.find_deepest_contact() {
-                    deepest = deepest.max(-contact.dist);
-                }
+                deepest = deepest.max(-contact.dist);
             }
         }
         deepest

@@ -39,6 +39,7 @@ impl Transport {
 
 /// Either bus, so one bench drives both.
 #[derive(Debug)]
+#[allow(clippy::large_enum_variant)] // one per test, on the stack: boxing buys nothing
 pub enum AnyBus {
     /// CAN.
     Can(CanBus<CanEndpoint>),
@@ -352,10 +353,10 @@ pub fn run_scenario(transport: Transport, case: FaultCase, seed: u64) -> Outcome
     }
     match case {
         FaultCase::ActuatorError { persistent } => {
-            bench.sim.arm_mut().inject_error(
-                finger,
-                InjectedError { code: ErrorCode::Current, persistent },
-            );
+            bench
+                .sim
+                .arm_mut()
+                .inject_error(finger, InjectedError { code: ErrorCode::Current, persistent });
         }
         FaultCase::StuckFinger => {
             bench.sim.arm_mut().set_stuck(finger, true);
