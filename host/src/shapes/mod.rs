@@ -428,12 +428,17 @@ impl GeneratedShape {
         }
     }
 
-    /// The smallest resolution whose cells are at most 2/3 of [`GeneratedShape::min_feature`],
-    /// and at least `floor`.
+    /// The smallest resolution whose cells are at most 2/3 of [`GeneratedShape::min_feature`]
+    /// (1/2 for bowls: their wide, thin rounded rim needs the finer cells to stay within 0.5% of
+    /// the size near the surface, measured in MEASUREMENTS.md), and at least `floor`.
     pub fn recommended_resolution(&self, floor: usize) -> usize {
         let (lo, hi) = self.bounds();
         let longest = (0..3).map(|k| hi[k] - lo[k]).fold(0.0f32, f32::max);
-        let needed = (longest / (self.min_feature() * 2.0 / 3.0)).ceil() as usize;
+        let cell_per_feature = match self.params {
+            ShapeParams::Bowl(_) => 0.5,
+            _ => 2.0 / 3.0,
+        };
+        let needed = (longest / (self.min_feature() * cell_per_feature)).ceil() as usize;
         needed.max(floor)
     }
 
