@@ -517,15 +517,7 @@ fn pipeline(
     let (object_points, up, table) = if cfg.camera.table {
         match find_table(&prepared.points, &RansacOptions { seed, ..RansacOptions::default() }) {
             Some(f) => {
-                let keep: Vec<[f32; 3]> = prepared
-                    .points
-                    .iter()
-                    .zip(&f.inlier)
-                    .filter(|(p, inl)| {
-                        !**inl && f.plane.distance(&Vector3::new(p[0], p[1], p[2])) > 0.004
-                    })
-                    .map(|(p, _)| *p)
-                    .collect();
+                let keep = f.points_above(&prepared.points);
                 let detail = format!(
                     "table plane from {} points; {} object points above it",
                     f.inliers,

@@ -15,7 +15,7 @@ use anyhow::Context;
 use nalgebra::Vector3;
 use transgrasp_onboard::grasp::GraspPoints;
 
-use super::BadInput;
+use super::{AssetArgs, BadInput};
 use crate::cloud::load_cloud;
 use crate::grasps_file::{Frame, GraspRecord, GraspsFile, GraspsHeader, ObjectIdentity};
 use crate::shapes::Category;
@@ -45,18 +45,9 @@ pub struct Args {
     /// Source grasps transferred and refined.
     #[arg(long, default_value_t = 100)]
     pub candidates: usize,
-    /// Folder of the model files.
-    #[arg(long, default_value = "assets/models")]
-    pub models: PathBuf,
-    /// Folder of the source labels (`<category>.json`).
-    #[arg(long, default_value = "assets/labels")]
-    pub labels: PathBuf,
-    /// Folder of the quantized decoders (`<category>.tgq`); without one the float decoder refines.
-    #[arg(long, default_value = "assets/onboard")]
-    pub onboard: PathBuf,
-    /// Gripper preset or TOML file.
-    #[arg(long, default_value = "franka")]
-    pub gripper: String,
+    /// Where the models, labels, quantized decoders and gripper come from.
+    #[command(flatten)]
+    pub assets: AssetArgs,
     /// Surface-extraction resolution for the transfer.
     #[arg(long, default_value_t = 40)]
     pub resolution: usize,
@@ -145,12 +136,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let cloud = load_cloud(&args.cloud).map_err(|e| BadInput(format!("{e}")))?;
     // The cloud is checked before any model is loaded: a bad cloud fails fast.
     prepare_cloud(&cloud.points, args.seed).map_err(bad)?;
-    let spec = crate::gripper::load(&args.gripper).map_err(|e| BadInput(e.to_string()))?;
+    let spec = crate::gripper::load(&args.assets.gripper).map_err(|e| BadInput(e.to_string()))?;
     let assets = CategoryAssets::load(
         args.category,
-        &args.models,
-        &args.labels,
-        &args.onboard,
+        &args.assets.models,
+        &args.assets.labels,
+        &args.assets.onboard,
         spec.geometry,
     )
     .map_err(bad)?;

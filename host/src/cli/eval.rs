@@ -68,18 +68,9 @@ pub struct Args {
     /// Source grasps per object (Table 1 tries each, Table 2 selects one of them).
     #[arg(long, default_value_t = 100)]
     pub candidates: usize,
-    /// Folder of the model files.
-    #[arg(long, default_value = "assets/models")]
-    pub models: PathBuf,
-    /// Folder of the source labels.
-    #[arg(long, default_value = "assets/labels")]
-    pub labels: PathBuf,
-    /// Folder of the quantized decoders.
-    #[arg(long, default_value = "assets/onboard")]
-    pub onboard: PathBuf,
-    /// Gripper preset or TOML file.
-    #[arg(long, default_value = "franka")]
-    pub gripper: String,
+    /// Where the models, labels, quantized decoders and gripper come from.
+    #[command(flatten)]
+    pub assets: super::AssetArgs,
     /// Physics protocol: reference or lift-shake.
     #[arg(long, default_value = "reference")]
     pub protocol: String,
@@ -362,7 +353,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Err(BadInput("--objects and --candidates must be at least 1".into()).into());
     }
     let protocol = Protocol::from_name(&args.protocol).map_err(|e| BadInput(e.to_string()))?;
-    let spec_g = crate::gripper::load(&args.gripper).map_err(|e| BadInput(e.to_string()))?;
+    let spec_g = crate::gripper::load(&args.assets.gripper).map_err(|e| BadInput(e.to_string()))?;
     let cache = match transgrasp_sim::decompose::default_cache_dir() {
         Some(d) => DecompositionCache::with_dir(d),
         None => DecompositionCache::in_memory(),
@@ -370,13 +361,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut assets_all = Vec::new();
     for &c in &categories {
         let t = Instant::now();
-        let a = CategoryAssets::load(c, &args.models, &args.labels, &args.onboard, spec_g.geometry)
-            .map_err(|e| match e {
-                PipelineError::Asset(m) | PipelineError::Cloud(m) => {
-                    anyhow::Error::from(BadInput(m))
-                }
-                other => other.into(),
-            })?;
+        let a = CategoryAssets::load(
+            c,
+            &args.assets.models,
+            &args.assets.labels,
+            &args.assets.onboard,
+            spec_g.geometry,
+        )
+        .map_err(|e| match e {
+            PipelineError::Asset(m) | PipelineError::Cloud(m) => anyhow::Error::from(BadInput(m)),
+            other => other.into(),
+        })?;
         eprintln!(
             "{}: assets loaded in {:.1} s ({})",
             c.name(),

@@ -41,3 +41,20 @@ pub fn exit_code_for(err: &anyhow::Error) -> ExitCode {
         ExitCode::Failure
     }
 }
+
+/// The shipped assets a pipeline command reads (`estimate`, `eval`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct AssetArgs {
+    /// Folder of the model files (`<category>.safetensors` + `.json`).
+    #[arg(long, default_value = "assets/models")]
+    pub models: std::path::PathBuf,
+    /// Folder of the source labels (`<category>.json`).
+    #[arg(long, default_value = "assets/labels")]
+    pub labels: std::path::PathBuf,
+    /// Folder of the quantized decoders (`<category>.tgq`); without one the float decoder refines.
+    #[arg(long, default_value = "assets/onboard")]
+    pub onboard: std::path::PathBuf,
+    /// Gripper preset (franka, jaco2-2f) or TOML file.
+    #[arg(long, default_value = "franka")]
+    pub gripper: String,
+}

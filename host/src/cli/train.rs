@@ -84,11 +84,7 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
         &mut || pb.inc(1),
     )?;
     pb.finish();
-    let path = args.out.join(format!("{name}.eval.json"));
-    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
-        .with_context(|| format!("writing {}", path.display()))?;
-    println!("{}", serde_json::to_string_pretty(&report)?);
-    Ok(())
+    write_report(&args.out.join(format!("{name}.eval.json")), &report)
 }
 
 /// Measures `model`'s reconstruction on the meshes in `dir`, writes `<out>/<name>.real.json`.
@@ -109,10 +105,15 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
         &mut || pb.inc(1),
     )?;
     pb.finish();
-    let path = args.out.join(format!("{name}.real.json"));
-    std::fs::write(&path, serde_json::to_string_pretty(&report)? + "\n")
+    write_report(&args.out.join(format!("{name}.real.json")), &report)
+}
+
+/// Writes a measurement report as pretty JSON to `path` and prints it.
+fn write_report(path: &std::path::Path, report: &impl serde::Serialize) -> anyhow::Result<()> {
+    let json = serde_json::to_string_pretty(report)?;
+    std::fs::write(path, json.clone() + "\n")
         .with_context(|| format!("writing {}", path.display()))?;
-    println!("{}", serde_json::to_string_pretty(&report)?);
+    println!("{json}");
     Ok(())
 }
 

@@ -59,6 +59,25 @@ pub struct TableFit {
     pub inliers: usize,
 }
 
+/// How far above the table plane a point must be to count as the object's (m): the depth
+/// noise of the table's own points near the object.
+pub const ABOVE_TABLE_M: f32 = 0.004;
+
+impl TableFit {
+    /// The points of `points` (the cloud the fit was made on) that are not on the table and lie
+    /// more than [`ABOVE_TABLE_M`] above it.
+    pub fn points_above(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        points
+            .iter()
+            .zip(&self.inlier)
+            .filter(|(p, inl)| {
+                !**inl && self.plane.distance(&Vector3::new(p[0], p[1], p[2])) > ABOVE_TABLE_M
+            })
+            .map(|(p, _)| *p)
+            .collect()
+    }
+}
+
 /// Finds the dominant plane of `points` (camera frame) that looks like a table: enough inliers
 /// and a normal within `max_tilt_deg` of the camera's up. `None` when there is none.
 pub fn find_table(points: &[[f32; 3]], opts: &RansacOptions) -> Option<TableFit> {

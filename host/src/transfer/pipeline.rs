@@ -543,15 +543,7 @@ pub fn estimate(
             );
             match fit {
                 Some(f) => {
-                    let keep: Vec<[f32; 3]> = prepared
-                        .points
-                        .iter()
-                        .zip(&f.inlier)
-                        .filter(|(p, inl)| {
-                            !**inl && f.plane.distance(&Vector3::new(p[0], p[1], p[2])) > 0.004
-                        })
-                        .map(|(p, _)| *p)
-                        .collect();
+                    let keep = f.points_above(&prepared.points);
                     notes.push(format!(
                         "table plane: {} inliers, {} object points",
                         f.inliers,
