@@ -175,7 +175,6 @@ fn short_lift_shake(density: f32) -> Protocol {
 }
 
 #[test]
-#[ignore = "issue 3: the 0.68 kg cylinder is pushed out of the hand while the fingers close (NoContact); not diagnosed yet; run with --ignored"]
 fn lift_shake_holds_a_ceramic_cylinder_and_drops_it_with_a_weak_grip() {
     let object = cylinder_object();
     // 2400 kg/m^3 x 0.28 L = 0.68 kg: 6.7 N. The Franka's 2 x 1.0 x 70 N holds it.

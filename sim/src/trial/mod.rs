@@ -46,7 +46,7 @@ use serde::{Deserialize, Serialize};
 
 use transgrasp_protocol::gripper::GripperGeometry;
 
-pub use outcome::{ContactInfo, TrialOutcome, TrialReason};
+pub use outcome::{ContactInfo, TraceSample, TrialOutcome, TrialPhase, TrialReason};
 pub use protocol::{LiftShakeProtocol, Protocol, ReferenceProtocol, ShakeKind, ShakeMotion};
 
 use crate::SimError;
@@ -203,6 +203,19 @@ pub struct PhysicsSettings {
     pub close_speed_mps: f32,
     /// Longest closing phase (s). Default 1.0.
     pub close_timeout_s: f32,
+    /// Mass added to each finger body for its drive (kg): the reflected inertia of the motor
+    /// and gearing that move it, which a real finger drags along. Default 0.05. Measured with
+    /// the trace example (`cargo run --release -p transgrasp-sim --example trace -- 1000 7`,
+    /// 199 simulated antipodal grasps on a box): with the 15 g Franka finger alone the fingers
+    /// and the 0.1 kg object chattered against the 1000 Hz contacts at up to 2 m/s: 54 grasps
+    /// dropped and 47 were pushed out while closing; with 30-100 g added all 199 held, and the
+    /// trials ran 4x faster (the object comes to rest, so early exit fires).
+    #[serde(default = "default_drive_mass")]
+    pub drive_mass_kg: f32,
+}
+
+fn default_drive_mass() -> f32 {
+    0.05
 }
 
 impl Default for PhysicsSettings {
@@ -214,6 +227,7 @@ impl Default for PhysicsSettings {
             contact_natural_frequency_hz: 1000.0,
             close_speed_mps: 0.25,
             close_timeout_s: 1.0,
+            drive_mass_kg: default_drive_mass(),
         }
     }
 }
@@ -262,6 +276,7 @@ impl TrialSettings {
             ),
             ("close_speed_mps", p.close_speed_mps, p.close_speed_mps > 0.0),
             ("close_timeout_s", p.close_timeout_s, p.close_timeout_s > 0.0),
+            ("drive_mass_kg", p.drive_mass_kg, p.drive_mass_kg >= 0.0),
             ("jitter translation_m", self.jitter.translation_m, self.jitter.translation_m >= 0.0),
             ("jitter rotation_rad", self.jitter.rotation_rad, self.jitter.rotation_rad >= 0.0),
         ];
@@ -418,6 +433,20 @@ pub fn run_trial(
     settings: &TrialSettings,
     seed: u64,
 ) -> Result<TrialOutcome, SimError> {
+    run_trial_traced(object, gripper, grasp, protocol, settings, seed, &mut |_| {})
+}
+
+/// [`run_trial`], calling `trace` after every physics step with the state of the scene (for
+/// diagnosing a grasp: `transgrasp trial --trace`). The outcome is the same as `run_trial`'s.
+pub fn run_trial_traced(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasp: &GraspPose,
+    protocol: &Protocol,
+    settings: &TrialSettings,
+    seed: u64,
+    trace: &mut dyn FnMut(&TraceSample),
+) -> Result<TrialOutcome, SimError> {
     validate_gripper(gripper)?;
     grasp.validate()?;
     protocol.validate()?;
@@ -452,7 +481,7 @@ pub fn run_trial(
         opening,
         &settings.physics,
     );
-    let mut run = Run::new(&scene, settings, opening);
+    let mut run = Run::new(&scene, settings, opening, trace);
 
     // Close.
     let dt = settings.physics.dt;
@@ -489,20 +518,29 @@ pub fn run_trial(
 }
 
 /// Book-keeping of a running trial.
-struct Run {
+struct Run<'t> {
     com_start: Vector,
     steps: u32,
     dt: f32,
     contact: ContactInfo,
+    phase: TrialPhase,
+    trace: &'t mut dyn FnMut(&TraceSample),
 }
 
-impl Run {
-    fn new(scene: &Scene, settings: &TrialSettings, opening: f32) -> Self {
+impl<'t> Run<'t> {
+    fn new(
+        scene: &Scene,
+        settings: &TrialSettings,
+        opening: f32,
+        trace: &'t mut dyn FnMut(&TraceSample),
+    ) -> Self {
         Self {
             com_start: scene.object_com(),
             steps: 0,
             dt: settings.physics.dt,
             contact: ContactInfo { initial_opening_m: opening, ..ContactInfo::default() },
+            phase: TrialPhase::Closing,
+            trace,
         }
     }
 
@@ -512,6 +550,18 @@ impl Run {
         self.steps += 1;
         self.contact.max_penetration_m =
             self.contact.max_penetration_m.max(scene.max_penetration());
+        let (touching, finger_force_n) = scene.finger_contacts();
+        let com = scene.object_com();
+        let velocity = scene.object_velocity();
+        (self.trace)(&TraceSample {
+            time_s: self.steps as f32 * self.dt,
+            phase: self.phase,
+            object_com: [com.x, com.y, com.z],
+            object_velocity: [velocity.x, velocity.y, velocity.z],
+            opening_m: scene.opening(),
+            touching,
+            finger_force_n,
+        });
         scene.object_is_finite()
     }
 
@@ -539,11 +589,12 @@ impl Run {
 
 fn reference(
     scene: &mut Scene,
-    mut run: Run,
+    mut run: Run<'_>,
     p: &ReferenceProtocol,
     settings: &TrialSettings,
 ) -> TrialOutcome {
     let dt = settings.physics.dt;
+    run.phase = TrialPhase::Load;
     let com0 = scene.object_com();
     scene.add_object_force(Vector::new(0.0, 0.0, -p.load_n));
     let load_steps = (p.load_duration_s / dt).round() as u32;
@@ -621,7 +672,7 @@ fn lift_shake_palm_pose(base: &Pose, p: &LiftShakeProtocol, signs: &[f32], t: f3
 
 fn lift_shake(
     scene: &mut Scene,
-    mut run: Run,
+    mut run: Run<'_>,
     p: &LiftShakeProtocol,
     settings: &TrialSettings,
     signs: &[f32],
@@ -629,6 +680,7 @@ fn lift_shake(
     let dt = settings.physics.dt;
     let base = scene.palm_pose();
     let rel0 = base.inverse_transform_point(scene.object_com());
+    run.phase = TrialPhase::LiftShake;
     scene.world.gravity = Vector::new(0.0, 0.0, -p.gravity_mps2);
     scene.set_object_gravity_scale(1.0);
     let total = p.settle_s

@@ -102,3 +102,34 @@ impl TrialOutcome {
         }
     }
 }
+
+/// The phase of a trial a [`TraceSample`] was taken in.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrialPhase {
+    /// The fingers are closing on the object.
+    Closing,
+    /// The reference protocol's load acts on the object.
+    Load,
+    /// Lift-shake: gravity on, the palm settles, lifts and shakes.
+    LiftShake,
+}
+
+/// The state of a trial after one physics step (see [`crate::trial::run_trial_traced`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TraceSample {
+    /// Simulated time since the trial started (s).
+    pub time_s: f32,
+    /// The phase the step belongs to.
+    pub phase: TrialPhase,
+    /// The object's centre of mass in the object frame (m).
+    pub object_com: [f32; 3],
+    /// The object's linear velocity (m/s).
+    pub object_velocity: [f32; 3],
+    /// Opening between the fingers' inner faces (m).
+    pub opening_m: f32,
+    /// Whether each finger (`-y`, `+y`) touches the object.
+    pub touching: [bool; 2],
+    /// Normal force of each finger on the object (N).
+    pub finger_force_n: [f32; 2],
+}

@@ -110,8 +110,10 @@ impl Scene {
 
         let [fhx, fhy, fhz] = gripper.finger_half_extents;
         let stiffness = gripper.max_force / GRIP_LEAD;
-        // Critically damped for the finger's mass.
-        let damping = 2.0 * (stiffness * gripper.finger_mass).sqrt();
+        // The moving mass of a finger: its own and its drive's reflected inertia.
+        let finger_mass = gripper.finger_mass + physics.drive_mass_kg;
+        // Critically damped for that mass.
+        let damping = 2.0 * (stiffness * finger_mass).sqrt();
         let finger_z = 0.5 * (gripper.finger_base_z + gripper.finger_tip_z);
         let mut fingers = [palm; 2];
         let mut joints = Vec::with_capacity(2);
@@ -125,7 +127,7 @@ impl Scene {
             );
             finger_colliders[side] = world.insert_collider(
                 ColliderBuilder::cuboid(fhx, fhy, fhz)
-                    .mass(gripper.finger_mass)
+                    .mass(finger_mass)
                     .friction(gripper.friction)
                     .friction_combine_rule(CoefficientCombineRule::Min)
                     .collision_groups(gripper_groups),
@@ -230,8 +232,12 @@ impl Scene {
         })
     }
 
+    pub fn object_velocity(&self) -> Vector {
+        self.world.bodies.get(self.object).map(|b| b.linvel()).unwrap_or(Vector::ZERO)
+    }
+
     pub fn object_speed(&self) -> f32 {
-        self.world.bodies.get(self.object).map(|b| b.linvel().length()).unwrap_or(0.0)
+        self.object_velocity().length()
     }
 
     pub fn set_object_gravity_scale(&mut self, scale: f32) {
