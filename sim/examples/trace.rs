@@ -19,8 +19,14 @@ fn main() -> Result<(), transgrasp_sim::SimError> {
     let args: Vec<String> = std::env::args().collect();
     let n: usize = args.get(1).and_then(|a| a.parse().ok()).unwrap_or(20);
     let seed: u64 = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(1);
+    let half: Vec<f32> = std::env::var("BOX")
+        .unwrap_or_else(|_| "0.025,0.025,0.04".into())
+        .split(',')
+        .filter_map(|v| v.parse().ok())
+        .collect();
+    let half = [half[0], half[1], half[2]];
     let object = PreparedObject::new(
-        ObjectMesh::cuboid([0.025, 0.025, 0.04]),
+        ObjectMesh::cuboid(half),
         &VhacdSettings::default(),
         &DecompositionCache::in_memory(),
     )?;
@@ -46,8 +52,8 @@ fn main() -> Result<(), transgrasp_sim::SimError> {
     let mut failure = None;
     for i in 0..n {
         // Contacts on x = -0.025 and x = +0.025 at (y, z); closing axis +x.
-        let y0 = rng.random_range(-0.02f32..0.02);
-        let z0 = rng.random_range(-0.035f32..0.035);
+        let y0 = rng.random_range(-0.8 * half[1]..0.8 * half[1]);
+        let z0 = rng.random_range(-0.8 * half[2]..0.8 * half[2]);
         let theta = rng.random_range(0.0f32..std::f32::consts::TAU);
         let frac = rng.random_range(0.2f32..0.8);
         let depth = gripper.finger_base_z + frac * gripper.finger_length();
@@ -61,7 +67,7 @@ fn main() -> Result<(), transgrasp_sim::SimError> {
         ];
         let centre = [0.0, y0, z0];
         let t = [0, 1, 2].map(|k| centre[k] - depth * approach[k]);
-        let grasp = GraspPose::from_axes(x, closing, approach, t, 0.05);
+        let grasp = GraspPose::from_axes(x, closing, approach, t, 2.0 * half[0]);
         let o = run_trial(&object, &gripper, &grasp, &protocol, &settings, 1)?;
         *tally.entry(format!("{:?}", o.reason)).or_insert(0) += 1;
         if !quiet {

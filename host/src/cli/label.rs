@@ -53,6 +53,14 @@ pub struct Args {
     /// Physics trials (each with its own pose jitter) a grasp must hold to be kept.
     #[arg(long, default_value_t = 2)]
     pub verify_seeds: u32,
+    /// Approach directions tried around each antipodal pair's axis (the first collision-free
+    /// one is kept).
+    #[arg(long, default_value_t = 16)]
+    pub approach_tries: u32,
+    /// Largest number of candidates drawn before giving up (default: 200 x --count, at least
+    /// 1000).
+    #[arg(long)]
+    pub max_candidates: Option<usize>,
     /// Meshing resolution of the generated source (cells along its longest side).
     #[arg(long, default_value_t = 96)]
     pub resolution: usize,
@@ -172,6 +180,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.count == 0 {
         return Err(BadInput("--count must be at least 1".into()).into());
     }
+    if args.approach_tries == 0 {
+        return Err(BadInput("--approach-tries must be at least 1".into()).into());
+    }
     if args.verify_seeds == 0 {
         return Err(BadInput("--verify-seeds must be at least 1".into()).into());
     }
@@ -209,6 +220,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     let mut settings = LabelSettings::new(args.count, args.seed);
     settings.verify_seeds = args.verify_seeds;
+    settings.approach_tries = args.approach_tries;
+    if let Some(n) = args.max_candidates {
+        if n == 0 {
+            return Err(BadInput("--max-candidates must be at least 1".into()).into());
+        }
+        settings.max_candidates = n;
+    }
     let bar = ProgressBar::new(args.count as u64);
     if let Ok(style) =
         ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} verified ({elapsed}, eta {eta})")

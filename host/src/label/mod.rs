@@ -2,19 +2,22 @@
 //! physics verification (what `transgrasp label` runs).
 //!
 //! 1. **Antipodal sampling.** A surface point `p` is drawn area-weighted from the mesh
-//!    triangles, with its outward normal `n_p`. A direction `d` is drawn uniformly in the
-//!    friction cone around `-n_p` (half-angle `atan(mu_cone)`, [`LabelSettings::cone_friction`]).
+//!    triangles, with its outward normal `n_p`. A direction `d` is drawn in the friction cone
+//!    around `-n_p` (half-angle `atan(mu_cone)`, [`LabelSettings::cone_friction`]): uniform in
+//!    azimuth, its tilt from the normal `atan(mu_cone) u^2` for uniform `u` (most near the normal).
 //!    A ray from just inside `p` along `d` (parry) finds where it leaves the material: `q`, with
 //!    normal `n_q`. The pair is antipodal when `d` is also inside the friction cone at `q`
 //!    (`d . n_q >= cos atan(mu_cone)`) and the width `|q - p|` fits the stroke. `p1 = p` (the
 //!    `-y` finger), `p2 = q`.
-//! 2. **Approach.** The approach `v` is drawn uniformly around the grasp axis (the angle about
-//!    `p2 - p1`), and the depth `d` (gripper origin to the contact line along `v`) uniformly in
-//!    the middle of the finger ([`LabelSettings::depth_range`]). Algorithm 2 turns
-//!    `(p1, p2, d, v)` into the pose, so both representations agree by construction.
-//! 3. **Collision rejection.** The gripper's palm and finger boxes, opened as the trial opens
-//!    them, are tested against the mesh and its convex decomposition with parry
-//!    ([`transgrasp_sim::trial::gripper_overlaps`]); overlapping candidates are dropped.
+//! 2. **Approach and collision rejection.** [`LabelSettings::approach_tries`] approaches `v`
+//!    evenly spaced around the grasp axis (the angle about `p2 - p1`) from a random phase are
+//!    tried in turn, each with a depth `d` (gripper origin to the contact line along `v`) drawn
+//!    uniformly in the middle of the finger ([`LabelSettings::depth_range`]). Algorithm 2 turns
+//!    `(p1, p2, d, v)` into the pose, so both representations agree by construction. The
+//!    gripper's palm and finger boxes, opened as the trial opens them, are tested against the
+//!    mesh and its convex decomposition with parry
+//!    ([`transgrasp_sim::trial::gripper_overlaps`]); the first free approach is the candidate,
+//!    and a pair with none is dropped.
 //! 4. **Physics verification.** Each remaining candidate runs [`LabelSettings::verify_seeds`]
 //!    trials of the reference protocol (each with its own seeded pose jitter), in parallel
 //!    (rayon); only candidates that hold in every trial are kept.
@@ -70,6 +73,11 @@ pub struct LabelSettings {
     /// The contact line's position along the fingers, as fractions of the finger length from
     /// its base: the depth is drawn uniformly in `[base + a L, base + b L]`. Default (0.2, 0.8).
     pub depth_range: (f32, f32),
+    /// Approach directions tried per antipodal pair (evenly spaced around the grasp axis from a
+    /// random phase, each at its own random depth); the first collision-free one is kept.
+    /// Default 16: on thin-walled mugs and bowls only approaches near the wall's plane clear the
+    /// rim, and a single random approach wasted 85-89% of the pairs.
+    pub approach_tries: u32,
     /// Physics trials each candidate must hold (each with its own jitter seed). Default 2.
     pub verify_seeds: u32,
     /// Largest number of candidates drawn before giving up. Default 200 x `count`.
@@ -94,6 +102,7 @@ impl LabelSettings {
             min_width: 0.002,
             stroke_margin: 0.004,
             depth_range: (0.2, 0.8),
+            approach_tries: 16,
             verify_seeds: 2,
             max_candidates: count.saturating_mul(200).max(1000),
             chunk: 512,
@@ -264,19 +273,25 @@ enum Rejection {
     Collision,
 }
 
-/// One antipodal candidate drawn for index `index`.
+/// One antipodal candidate drawn for index `index`, with the first of
+/// [`LabelSettings::approach_tries`] approaches for which `collides` is false.
 fn sample_candidate(
     surface: &Surface,
     gripper: &GripperGeometry,
     settings: &LabelSettings,
     index: u64,
-) -> Result<GraspPoints, Rejection> {
+    collides: &dyn Fn(&OnboardPose) -> bool,
+) -> Candidate {
     let mut rng = ChaCha8Rng::seed_from_u64(trial_seed(settings.seed, index));
     let (p, n) = surface.sample_point(&mut rng);
-    // A direction uniform in the cone of half-angle atan(mu) around -n.
+    // A direction in the cone of half-angle atan(mu) around -n.
     let cos_max = 1.0 / (1.0 + settings.cone_friction * settings.cone_friction).sqrt();
-    let cos_t = 1.0 - rng.random::<f32>() * (1.0 - cos_max);
-    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+    // The tilt from the normal is drawn as `atan(mu) u^2`, concentrated near the normal: across
+    // a thin wall (a mug's or a bowl's, 4-5 mm), fingers opened to twice the width clear the
+    // wall only when they close almost along its normal.
+    let u = rng.random::<f32>();
+    let tilt = settings.cone_friction.atan() * u * u;
+    let (sin_t, cos_t) = tilt.sin_cos();
     let phi = std::f32::consts::TAU * rng.random::<f32>();
     let inward = -n;
     let (e1, e2) = basis(&inward);
@@ -291,14 +306,24 @@ fn sample_candidate(
     if width < settings.min_width || width > gripper.stroke - settings.stroke_margin {
         return Err(Rejection::Width);
     }
-    // Approach around the grasp axis, depth along the fingers.
+    // Approaches around the grasp axis, evenly spaced from a random phase, each with its own
+    // random depth along the fingers; the first one whose gripper is free is the candidate.
     let (a1, a2) = basis(&d);
-    let theta = std::f32::consts::TAU * rng.random::<f32>();
-    let approach = a1 * theta.cos() + a2 * theta.sin();
+    let phase = std::f32::consts::TAU * rng.random::<f32>();
     let (lo, hi) = settings.depth_range;
-    let frac = lo + (hi - lo) * rng.random::<f32>();
-    let depth = gripper.finger_base_z + frac * gripper.finger_length();
-    Ok(GraspPoints { p1: p, p2: q, depth, approach })
+    let tries = settings.approach_tries.max(1);
+    for k in 0..tries {
+        let theta = phase + std::f32::consts::TAU * k as f32 / tries as f32;
+        let approach = a1 * theta.cos() + a2 * theta.sin();
+        let frac = lo + (hi - lo) * rng.random::<f32>();
+        let depth = gripper.finger_base_z + frac * gripper.finger_length();
+        let points = GraspPoints { p1: p, p2: q, depth, approach };
+        let Ok(pose) = points.to_pose() else { continue };
+        if !collides(&pose) {
+            return Ok((points, pose));
+        }
+    }
+    Err(Rejection::Collision)
 }
 
 /// The simulator's grasp of an onboard pose (both: columns of R are the gripper axes).
@@ -373,17 +398,17 @@ pub fn label(
             .into_par_iter()
             .map(|i| {
                 let i = i as u64;
-                let result = sample_candidate(surface, gripper, settings, i).and_then(|g| {
-                    let pose = g.to_pose().map_err(|_| Rejection::NotAntipodal)?;
-                    match transgrasp_sim::trial::gripper_overlaps(
-                        object,
-                        gripper,
-                        &to_sim_pose(&pose),
-                    ) {
-                        Ok(false) => Ok((g, pose)),
-                        _ => Err(Rejection::Collision),
-                    }
-                });
+                let collides = |pose: &OnboardPose| {
+                    !matches!(
+                        transgrasp_sim::trial::gripper_overlaps(
+                            object,
+                            gripper,
+                            &to_sim_pose(pose)
+                        ),
+                        Ok(false)
+                    )
+                };
+                let result = sample_candidate(surface, gripper, settings, i, &collides);
                 (i, result)
             })
             .collect();
@@ -475,7 +500,9 @@ mod tests {
         let cos_max = 1.0 / (1.0f32 + 0.25).sqrt();
         let mut found = 0;
         for i in 0..200 {
-            let Ok(g) = sample_candidate(&surface, &gripper, &settings, i) else { continue };
+            let Ok((g, _)) = sample_candidate(&surface, &gripper, &settings, i, &|_| false) else {
+                continue;
+            };
             found += 1;
             // On a box, the contacts lie on opposite faces 50 mm apart (or 80 mm, too wide).
             let w = g.width();
@@ -491,13 +518,12 @@ mod tests {
         }
         assert!(found > 50, "{found}");
         // Same seed, same candidate.
-        let a = sample_candidate(&surface, &gripper, &settings, 7);
-        let b = sample_candidate(&surface, &gripper, &settings, 7);
+        let a = sample_candidate(&surface, &gripper, &settings, 7, &|_| false);
+        let b = sample_candidate(&surface, &gripper, &settings, 7, &|_| false);
         assert_eq!(a, b);
     }
 
     #[test]
-    #[ignore = "issue 3: a grasp verified under pose jitter can drop when replayed exactly (the trial is not yet robust); run with --ignored"]
     fn labelling_a_box_keeps_only_verified_grasps() {
         let (object, surface) = box_object();
         let gripper = GripperGeometry::FRANKA;

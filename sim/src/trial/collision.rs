@@ -1,17 +1,22 @@
 //! The initial-collision check: does the opened gripper already overlap the object?
 //!
-//! The palm box and both finger boxes, at the trial's opening and pose, are tested with parry
-//! against the object's convex decomposition (what the physics collides with; it also
-//! catches a box wholly inside the object) and against its mesh (whose exact surface the
-//! decomposition approximates).
+//! The palm box and both finger boxes, at the trial's opening and pose, are tested against the
+//! object's convex parts (what the physics collides with; a box wholly inside a part counts)
+//! and against the triangles of its mesh (whose exact surface the parts approximate), with an
+//! exact separating-axis test written here rather than parry's queries: parry 0.31's GJK
+//! between a cuboid and a small shape depends on the argument order and reports false
+//! overlaps (measured with a 1 mm triangle, and a 1.5 mm prism on it, 3.3 mm outside a
+//! Franka finger box: `distance(triangle, box)` is 0 and `intersection_test(prism, box)` is
+//! true, while the other order is right; composite queries hit thousands of such triangles
+//! around a thin wall), which rejected nearly every rim grasp on mugs and bowls.
 
 use rapier3d::math::{Pose, Vector};
-use rapier3d::parry::query::intersection_test;
-use rapier3d::parry::shape::{Cuboid, Shape, SharedShape};
+use rapier3d::parry::shape::{Cuboid, SharedShape, TriMesh};
 
 use transgrasp_protocol::gripper::GripperGeometry;
 
 use crate::SimError;
+use crate::decompose::ConvexHull;
 
 /// The gripper's boxes (palm, finger `-y`, finger `+y`) at `opening`, as poses in the object
 /// frame and shapes.
@@ -32,23 +37,167 @@ pub(crate) fn gripper_boxes(
     ]
 }
 
-/// Whether any gripper box at `opening` and `pose` overlaps the object.
+/// A convex part prepared for exact box tests: its bounding box, triangles and face planes.
+#[derive(Debug, Clone)]
+pub(crate) struct HullTest {
+    min: Vector,
+    max: Vector,
+    triangles: Vec<[Vector; 3]>,
+    /// Outward face planes `(n, d)`: inside is `n . p <= d` for all.
+    planes: Vec<(Vector, f32)>,
+}
+
+impl HullTest {
+    pub(crate) fn new(hull: &ConvexHull) -> Option<Self> {
+        let points: Vec<Vector> =
+            hull.vertices.iter().map(|v| Vector::new(v[0], v[1], v[2])).collect();
+        let first = *points.first()?;
+        let (min, max) = points.iter().fold((first, first), |(lo, hi), p| (lo.min(*p), hi.max(*p)));
+        let centre = points.iter().copied().sum::<Vector>() / points.len() as f32;
+        let mut triangles = Vec::with_capacity(hull.triangles.len());
+        let mut planes = Vec::with_capacity(hull.triangles.len());
+        for t in &hull.triangles {
+            let [a, b, c] = t.map(|k| points.get(k as usize).copied().unwrap_or(first));
+            triangles.push([a, b, c]);
+            let n = (b - a).cross(c - a);
+            let len = n.length();
+            if len > 0.0 {
+                // Orient outwards, away from the centre of the vertices.
+                let n = if n.dot(a - centre) < 0.0 { -n / len } else { n / len };
+                planes.push((n, n.dot(a)));
+            }
+        }
+        Some(Self { min, max, triangles, planes })
+    }
+
+    /// Whether the box of half extents `h` at `box_pose` overlaps the part: one of its
+    /// triangles cuts the box, or the box's centre is inside it (box wholly inside).
+    fn overlaps_box(&self, box_pose: &Pose, h: Vector, aabb_min: Vector, aabb_max: Vector) -> bool {
+        if self.max.cmplt(aabb_min).any() || self.min.cmpgt(aabb_max).any() {
+            return false;
+        }
+        let centre = box_pose.translation;
+        if self.planes.iter().all(|(n, d)| n.dot(centre) <= *d) {
+            return true;
+        }
+        self.triangles
+            .iter()
+            .any(|t| box_overlaps_triangle(h, t.map(|v| box_pose.inverse_transform_point(v))))
+    }
+}
+
+/// Whether any gripper box at `opening` and `pose` overlaps the object: its convex parts (the
+/// physics' collider) or its mesh.
 pub(crate) fn gripper_overlaps(
-    compound: &SharedShape,
+    parts: &[HullTest],
     trimesh: &SharedShape,
     gripper: &GripperGeometry,
     pose: &Pose,
     opening: f32,
 ) -> Result<bool, SimError> {
+    let mesh = trimesh
+        .as_trimesh()
+        .ok_or(SimError::Unsupported("the object's mesh shape is not a triangle mesh"))?;
     for (box_pose, cuboid) in gripper_boxes(gripper, pose, opening) {
-        for object in [compound, trimesh] {
-            let shape: &dyn Shape = &**object;
-            let hit = intersection_test(&box_pose, &cuboid, &Pose::IDENTITY, shape)
-                .map_err(|_| SimError::Unsupported("parry cannot test a box against this shape"))?;
-            if hit.intersecting {
-                return Ok(true);
-            }
+        let aabb = cuboid.aabb(&box_pose);
+        let (lo, hi) = (aabb.mins, aabb.maxs);
+        if parts.iter().any(|p| p.overlaps_box(&box_pose, cuboid.half_extents, lo, hi))
+            || box_overlaps_mesh(mesh, &box_pose, &cuboid)
+        {
+            return Ok(true);
         }
     }
     Ok(false)
+}
+
+/// Whether the box `cuboid` at `box_pose` overlaps a triangle of `mesh` (separating axes).
+fn box_overlaps_mesh(mesh: &TriMesh, box_pose: &Pose, cuboid: &Cuboid) -> bool {
+    let aabb = cuboid.aabb(box_pose);
+    mesh.bvh().intersect_aabb(&aabb).any(|i| {
+        let t = mesh.triangle(i);
+        let local = [t.a, t.b, t.c].map(|v| box_pose.inverse_transform_point(v));
+        box_overlaps_triangle(cuboid.half_extents, local)
+    })
+}
+
+/// Whether the triangle `v` (in the box's frame) overlaps the box of half extents `h` centred
+/// at the origin, with some positive depth: the 13 separating axes of Akenine-Moller (the box's
+/// 3 face normals, the triangle's normal, and the 9 cross products of their edges). Touching
+/// (zero depth along some axis) is not an overlap.
+pub(crate) fn box_overlaps_triangle(h: Vector, v: [Vector; 3]) -> bool {
+    let separated = |axis: Vector| {
+        let r = h.x * axis.x.abs() + h.y * axis.y.abs() + h.z * axis.z.abs();
+        let p = [v[0].dot(axis), v[1].dot(axis), v[2].dot(axis)];
+        let lo = p[0].min(p[1]).min(p[2]);
+        let hi = p[0].max(p[1]).max(p[2]);
+        lo >= r || hi <= -r
+    };
+    let edges = [v[1] - v[0], v[2] - v[1], v[0] - v[2]];
+    let axes = [Vector::X, Vector::Y, Vector::Z];
+    if axes.iter().any(|&a| separated(a)) {
+        return false;
+    }
+    let normal = edges[0].cross(edges[1]);
+    if normal.length_squared() > 0.0 && separated(normal) {
+        return false;
+    }
+    for a in axes {
+        for e in edges {
+            let axis = a.cross(e);
+            // A zero cross product (edge along a box axis) is no axis: the face tests cover it.
+            if axis.length_squared() > 1e-20 && separated(axis) {
+                return false;
+            }
+        }
+    }
+    true
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn v(x: f32, y: f32, z: f32) -> Vector {
+        Vector::new(x, y, z)
+    }
+
+    #[test]
+    fn a_small_triangle_beside_a_finger_box_does_not_overlap_it() {
+        // The case parry's GJK gets wrong: a 1 mm triangle 3.3 mm outside a finger box.
+        let h = v(0.011, 0.01, 0.023);
+        let t = [
+            v(0.008697168, 0.013122473, 0.015021565),
+            v(0.008213658, 0.013264106, 0.016173402),
+            v(0.008219676, 0.013065971, 0.015047154),
+        ];
+        assert!(!box_overlaps_triangle(h, t));
+        // Moved 3.2 mm towards the box, it cuts the face.
+        let moved = t.map(|p| p - v(0.0, 0.0032, 0.0));
+        assert!(box_overlaps_triangle(h, moved));
+    }
+
+    #[test]
+    fn separating_axes_cover_faces_edges_and_the_triangle_plane() {
+        let h = v(1.0, 1.0, 1.0);
+        // Wholly inside.
+        assert!(box_overlaps_triangle(h, [v(0.1, 0.0, 0.0), v(0.0, 0.1, 0.0), v(0.0, 0.0, 0.1)]));
+        // A large triangle whose plane cuts the box though no vertex is inside.
+        assert!(box_overlaps_triangle(
+            h,
+            [v(-5.0, -5.0, 0.5), v(5.0, -5.0, 0.5), v(0.0, 5.0, 0.5)]
+        ));
+        // Its plane beyond the top face.
+        assert!(!box_overlaps_triangle(
+            h,
+            [v(-5.0, -5.0, 1.5), v(5.0, -5.0, 1.5), v(0.0, 5.0, 1.5)]
+        ));
+        // Beside a vertical edge of the box: every face slab overlaps the triangle's extent, and
+        // its plane x + y = 2.2 separates it.
+        let t = [v(2.2, 0.0, -3.0), v(0.0, 2.2, -3.0), v(1.1, 1.1, 3.0)];
+        assert!(!box_overlaps_triangle(h, t));
+        let closer = t.map(|p| p - v(0.3, 0.3, 0.0));
+        assert!(box_overlaps_triangle(h, closer));
+        // Touching a face is not an overlap.
+        assert!(!box_overlaps_triangle(h, [v(1.0, 0.0, 0.0), v(2.0, 0.5, 0.0), v(2.0, -0.5, 0.0)]));
+    }
 }

@@ -204,18 +204,20 @@ pub struct PhysicsSettings {
     /// Longest closing phase (s). Default 1.0.
     pub close_timeout_s: f32,
     /// Mass added to each finger body for its drive (kg): the reflected inertia of the motor
-    /// and gearing that move it, which a real finger drags along. Default 0.05. Measured with
-    /// the trace example (`cargo run --release -p transgrasp-sim --example trace -- 1000 7`,
-    /// 199 simulated antipodal grasps on a box): with the 15 g Franka finger alone the fingers
-    /// and the 0.1 kg object chattered against the 1000 Hz contacts at up to 2 m/s: 54 grasps
-    /// dropped and 47 were pushed out while closing; with 30-100 g added all 199 held, and the
-    /// trials ran 4x faster (the object comes to rest, so early exit fires).
+    /// and gearing that move it, which a real finger drags along (a geared drive reflects far
+    /// more than this). Default 0.5. Measured with the trace example (`cargo run --release -p
+    /// transgrasp-sim --example trace -- 1000 11`, antipodal Franka grasps across the x faces
+    /// of boxes, `BOX=hx,hy,hz`): with the 15 g finger alone the fingers and the 0.1 kg object
+    /// chattered against the 1000 Hz contacts at up to 2 m/s; on a 4 mm plate 97 of 125
+    /// simulated grasps dropped and 19 more were pushed out while closing, on a 10 mm plate 51
+    /// and 29 of 111, on a 50 mm box none of 186. With 0.05 kg added the box held, not the
+    /// plates; with 0.3-0.5 kg all held (125/125, 111/111, 186/186) at the same cost.
     #[serde(default = "default_drive_mass")]
     pub drive_mass_kg: f32,
 }
 
 fn default_drive_mass() -> f32 {
-    0.05
+    0.5
 }
 
 impl Default for PhysicsSettings {
@@ -298,6 +300,7 @@ pub struct PreparedObject {
     mesh: Arc<ObjectMesh>,
     decomposition: Arc<ConvexDecomposition>,
     compound: SharedShape,
+    parts: Arc<Vec<collision::HullTest>>,
     trimesh: SharedShape,
     unit_density: MassProperties,
     volume: f32,
@@ -326,6 +329,8 @@ impl PreparedObject {
         mesh.validate()?;
         let (decomposition, source) = cache.get_or_compute(&mesh, vhacd)?;
         let compound = decomposition.compound()?;
+        let parts =
+            Arc::new(decomposition.hulls.iter().filter_map(collision::HullTest::new).collect());
         let trimesh = SharedShape::trimesh(mesh.parry_vertices(), mesh.triangles.clone())
             .map_err(|e| SimError::InvalidMesh(format!("parry rejected the mesh: {e}")))?;
         let unit_density = mesh.mass_properties(1.0);
@@ -334,6 +339,7 @@ impl PreparedObject {
             mesh: Arc::new(mesh),
             decomposition,
             compound,
+            parts,
             trimesh,
             unit_density,
             volume,
@@ -390,7 +396,7 @@ pub fn gripper_overlaps(
     validate_gripper(gripper)?;
     grasp.validate()?;
     let opening = trial_opening(gripper, grasp.width);
-    collision::gripper_overlaps(&object.compound, &object.trimesh, gripper, &grasp.pose(), opening)
+    collision::gripper_overlaps(&object.parts, &object.trimesh, gripper, &grasp.pose(), opening)
 }
 
 /// The seed of trial `index` of a batch seeded with `seed` (SplitMix64 of both).
@@ -465,7 +471,7 @@ pub fn run_trial_traced(
         return Ok(TrialOutcome::not_simulated(TrialReason::TooWide, gripper.stroke));
     }
     let opening = trial_opening(gripper, grasp.width);
-    if collision::gripper_overlaps(&object.compound, &object.trimesh, gripper, &pose, opening)? {
+    if collision::gripper_overlaps(&object.parts, &object.trimesh, gripper, &pose, opening)? {
         return Ok(TrialOutcome::not_simulated(TrialReason::InitialCollision, opening));
     }
 

@@ -1,0 +1,152 @@
+//! Does the physics trial discriminate? On one source mesh and its labels file, runs the
+//! reference protocol (with the default pose jitter) on:
+//!
+//! 1. `N` grasps of uniformly random orientation aimed at the object's centre: the contact
+//!    line's midpoint starts at the mesh's bounding-box centre, at mid-finger depth, and the
+//!    gripper backs off along its approach in 1 mm steps until it no longer overlaps the
+//!    object (width half the stroke);
+//! 2. the labelled grasps pushed 10 mm along their approach into the object, those of them
+//!    that then overlap the object (start in collision), replayed exactly (no jitter, which
+//!    could move a grasp out of the overlap);
+//! 3. the labelled grasps on the same object made 500 times heavier, under a load (490 N)
+//!    above what friction x grip force can hold (2 fingers x 1.0 x 70 N = 140 N);
+//! 4. the labelled grasps as they are.
+//!
+//! Run: `cargo run --release -p transgrasp --example discrimination -- MESH LABELS [N] [SEED]`.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use transgrasp::grasps_file::GraspsFile;
+use transgrasp::label::{load_object_mesh, to_sim_pose};
+use transgrasp::mesh::UpAxis;
+use transgrasp_sim::trial::{ReferenceProtocol, gripper_overlaps};
+use transgrasp_sim::{
+    DecompositionCache, GraspPose, PreparedObject, Protocol, TrialSettings, VhacdSettings,
+    run_batch,
+};
+
+fn rate(
+    name: &str,
+    outcomes: &[Result<transgrasp_sim::TrialOutcome, transgrasp_sim::SimError>],
+    started: Instant,
+) {
+    let ok = outcomes.iter().filter(|o| o.as_ref().is_ok_and(|o| o.success)).count();
+    let mut reasons = std::collections::BTreeMap::new();
+    for o in outcomes.iter().flatten() {
+        *reasons.entry(o.reason.name()).or_insert(0) += 1;
+    }
+    println!(
+        "{name}: {ok} / {} held ({:.1}%) in {:.1} s; {reasons:?}",
+        outcomes.len(),
+        100.0 * ok as f64 / outcomes.len().max(1) as f64,
+        started.elapsed().as_secs_f64()
+    );
+}
+
+fn main() -> anyhow::Result<()> {
+    let args: Vec<String> = std::env::args().collect();
+    anyhow::ensure!(args.len() >= 3, "usage: discrimination MESH LABELS [N] [SEED]");
+    let (mesh, _) =
+        load_object_mesh(&PathBuf::from(&args[1]), UpAxis::Z).map_err(anyhow::Error::msg)?;
+    let file = GraspsFile::read(&PathBuf::from(&args[2]))?;
+    let n: usize = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(1000);
+    let seed: u64 = args.get(4).and_then(|a| a.parse().ok()).unwrap_or(3);
+    let gripper = transgrasp::gripper::load(&file.header.gripper)?.geometry;
+    let (lo, hi) = mesh.vertices.iter().fold(([f32::MAX; 3], [f32::MIN; 3]), |(lo, hi), v| {
+        ([0, 1, 2].map(|i| lo[i].min(v[i])), [0, 1, 2].map(|i| hi[i].max(v[i])))
+    });
+    let centre = [0, 1, 2].map(|i| 0.5 * (lo[i] + hi[i]));
+    let object =
+        PreparedObject::new(mesh, &VhacdSettings::default(), &DecompositionCache::in_memory())?;
+    let protocol = Protocol::reference();
+    let settings = TrialSettings::default();
+
+    // 1. Random orientations aimed at the centre.
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let depth = 0.5 * (gripper.finger_base_z + gripper.finger_tip_z);
+    let random: Vec<GraspPose> = (0..n)
+        .map(|_| {
+            // A uniformly random rotation from a unit quaternion (Shoemake).
+            let (u1, u2, u3): (f32, f32, f32) = (rng.random(), rng.random(), rng.random());
+            let tau = std::f32::consts::TAU;
+            let (a, b) = ((1.0 - u1).sqrt(), u1.sqrt());
+            let q = [
+                a * (tau * u2).sin(),
+                a * (tau * u2).cos(),
+                b * (tau * u3).sin(),
+                b * (tau * u3).cos(),
+            ];
+            let [x, y, z, w] = q;
+            let r = [
+                [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+                [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
+                [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
+            ];
+            let mut g = GraspPose {
+                rotation: r,
+                translation: [0, 1, 2].map(|i| centre[i] - depth * r[i][2]),
+                width: 0.5 * gripper.stroke,
+            };
+            for _ in 0..500 {
+                if !gripper_overlaps(&object, &gripper, &g).unwrap_or(true) {
+                    break;
+                }
+                for i in 0..3 {
+                    g.translation[i] -= 0.001 * r[i][2];
+                }
+            }
+            g
+        })
+        .collect();
+    let started = Instant::now();
+    rate(
+        "random orientation at the centre",
+        &run_batch(&object, &gripper, &random, &protocol, &settings, seed),
+        started,
+    );
+
+    let labels: Vec<GraspPose> = file.grasps.iter().map(|g| to_sim_pose(&g.to_pose())).collect();
+    // 2. Pushed into the object.
+    let pushed: Vec<GraspPose> = labels
+        .iter()
+        .map(|g| {
+            let mut g = *g;
+            for i in 0..3 {
+                g.translation[i] += 0.01 * g.rotation[i][2];
+            }
+            g
+        })
+        .filter(|g| gripper_overlaps(&object, &gripper, g).unwrap_or(false))
+        .collect();
+    let started = Instant::now();
+    rate(
+        "labels pushed 10 mm in (start in collision)",
+        &run_batch(&object, &gripper, &pushed, &protocol, &TrialSettings::exact(), seed),
+        started,
+    );
+
+    // 3. Heavier than the grip can hold.
+    let heavy = Protocol::Reference(ReferenceProtocol {
+        load_n: 490.0,
+        object_mass_kg: 50.0,
+        ..Default::default()
+    });
+    let started = Instant::now();
+    rate(
+        "labels, 50 kg object under 490 N",
+        &run_batch(&object, &gripper, &labels, &heavy, &settings, seed),
+        started,
+    );
+
+    // 4. As labelled.
+    let started = Instant::now();
+    rate(
+        "labels as they are",
+        &run_batch(&object, &gripper, &labels, &protocol, &settings, seed),
+        started,
+    );
+    Ok(())
+}
