@@ -64,18 +64,78 @@ pub struct TableFit {
 pub const ABOVE_TABLE_M: f32 = 0.004;
 
 impl TableFit {
-    /// The points of `points` (the cloud the fit was made on) that are not on the table and lie
-    /// more than [`ABOVE_TABLE_M`] above it.
+    /// The object's points: of `points` (the cloud the fit was made on), those that are not on
+    /// the table and lie more than [`ABOVE_TABLE_M`] above it, then of those the largest
+    /// connected cluster ([`largest_cluster`] at [`CLUSTER_LINK_M`]), which drops the table's
+    /// stray edge and noise points (measured in the demo scene: 527 points above the plane, of
+    /// which the scattered ones made a 0.18 m mug look 2.08 m wide to the pose search).
     pub fn points_above(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
-        points
+        let above: Vec<[f32; 3]> = points
             .iter()
             .zip(&self.inlier)
             .filter(|(p, inl)| {
                 !**inl && self.plane.distance(&Vector3::new(p[0], p[1], p[2])) > ABOVE_TABLE_M
             })
             .map(|(p, _)| *p)
-            .collect()
+            .collect();
+        largest_cluster(&above, CLUSTER_LINK_M)
     }
+}
+
+/// Link distance of the object cluster (m): points in touching cells of this size are
+/// connected. 15 mm joins a subsampled object view (~5-10 mm spacing) and keeps objects a few
+/// centimetres apart separate.
+pub const CLUSTER_LINK_M: f32 = 0.015;
+
+/// The largest connected cluster of `points`: points are binned in cubic cells of side `link`
+/// and cells that touch (26-neighbourhood) are connected. Ties go to the cluster met first; the
+/// order of the points is kept.
+pub fn largest_cluster(points: &[[f32; 3]], link: f32) -> Vec<[f32; 3]> {
+    use std::collections::HashMap;
+    if points.is_empty() || !(link > 0.0) {
+        return points.to_vec();
+    }
+    let cell = |p: &[f32; 3]| p.map(|c| (c / link).floor() as i64);
+    let mut index: HashMap<[i64; 3], usize> = HashMap::new();
+    let cells: Vec<usize> = points
+        .iter()
+        .map(|p| {
+            let n = index.len();
+            *index.entry(cell(p)).or_insert(n)
+        })
+        .collect();
+    // Union-find over the occupied cells.
+    let mut parent: Vec<usize> = (0..index.len()).collect();
+    fn root(parent: &mut [usize], mut i: usize) -> usize {
+        while parent[i] != i {
+            parent[i] = parent[parent[i]];
+            i = parent[i];
+        }
+        i
+    }
+    let occupied: Vec<([i64; 3], usize)> = index.iter().map(|(k, v)| (*k, *v)).collect();
+    for (key, id) in &occupied {
+        for dx in -1..=1 {
+            for dy in -1..=1 {
+                for dz in -1..=1 {
+                    let nb = [key[0] + dx, key[1] + dy, key[2] + dz];
+                    if let Some(&other) = index.get(&nb) {
+                        let (a, b) = (root(&mut parent, *id), root(&mut parent, other));
+                        if a != b {
+                            parent[a.max(b)] = a.min(b);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let mut size = vec![0usize; parent.len()];
+    let roots: Vec<usize> = cells.iter().map(|&c| root(&mut parent, c)).collect();
+    for &r in &roots {
+        size[r] += 1;
+    }
+    let best = roots.iter().copied().max_by_key(|&r| (size[r], std::cmp::Reverse(r)));
+    points.iter().zip(&roots).filter(|(_, r)| Some(**r) == best).map(|(p, _)| *p).collect()
 }
 
 /// Finds the dominant plane of `points` (camera frame) that looks like a table: enough inliers
@@ -167,5 +227,21 @@ mod tests {
         let only_box: Vec<[f32; 3]> = pts[3000..].to_vec();
         let r = find_table(&only_box, &RansacOptions::default());
         assert!(r.is_none_or(|f| f.plane.normal.y.abs() < 0.9));
+    }
+
+    #[test]
+    fn largest_cluster_drops_scattered_points() {
+        let mut points = Vec::new();
+        for i in 0..10 {
+            for j in 0..10 {
+                points.push([0.005 * i as f32, 0.005 * j as f32, 0.5]);
+            }
+        }
+        let object = points.clone();
+        for k in 0..20 {
+            points.push([1.0 + 0.1 * k as f32, -0.5, 1.5]);
+        }
+        assert_eq!(largest_cluster(&points, CLUSTER_LINK_M), object);
+        assert!(largest_cluster(&[], CLUSTER_LINK_M).is_empty());
     }
 }
