@@ -92,7 +92,7 @@ pub const CLUSTER_LINK_M: f32 = 0.015;
 /// order of the points is kept.
 pub fn largest_cluster(points: &[[f32; 3]], link: f32) -> Vec<[f32; 3]> {
     use std::collections::HashMap;
-    if points.is_empty() || !(link > 0.0) {
+    if points.is_empty() || link.is_nan() || link <= 0.0 {
         return points.to_vec();
     }
     let cell = |p: &[f32; 3]| p.map(|c| (c / link).floor() as i64);
