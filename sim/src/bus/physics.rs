@@ -28,6 +28,10 @@ use crate::trial::{
     GraspPose, PreparedObject, Protocol, TrialOutcome, TrialReason, TrialSettings, run_trial,
 };
 
+/// How far below zero a closed opening may come out of the solver and still count as
+/// closed (m).
+const CLOSED_TOLERANCE_M: f32 = 1e-4;
+
 /// Fingers that stop where the physics trial's fingers stopped on the object.
 #[derive(Debug, Clone)]
 pub struct PhysicsContact {
@@ -77,11 +81,14 @@ impl PhysicsContact {
             }
             _ => {
                 let gap = outcome.contact.closed_opening_m;
-                if !gap.is_finite() || gap < 0.0 {
+                // Fingers closed on each other stop at the joint limit, give or take the
+                // solver's tolerance (measured: -1.2e-7 m): that is a closed gripper.
+                if !gap.is_finite() || gap < -CLOSED_TOLERANCE_M {
                     return Err(SimError::InvalidSettings(format!(
                         "the physics trial reports a closed opening of {gap} m"
                     )));
                 }
+                let gap = gap.max(0.0);
                 Some(width_to_finger_units(gap))
             }
         };
