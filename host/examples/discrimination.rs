@@ -80,11 +80,10 @@ fn main() -> anyhow::Result<()> {
                 b * (tau * u3).cos(),
             ];
             let [x, y, z, w] = q;
-            let r = [
-                [1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
-                [2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)],
-                [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)],
-            ];
+            let m =
+                nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, x, y, z))
+                    .to_rotation_matrix();
+            let r = [0, 1, 2].map(|i| [0, 1, 2].map(|j| m[(i, j)]));
             let mut g = GraspPose {
                 rotation: r,
                 translation: [0, 1, 2].map(|i| centre[i] - depth * r[i][2]),

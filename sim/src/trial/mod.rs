@@ -208,10 +208,10 @@ pub struct PhysicsSettings {
     /// more than this). Default 0.5. Measured with the trace example (`cargo run --release -p
     /// transgrasp-sim --example trace -- 1000 11`, antipodal Franka grasps across the x faces
     /// of boxes, `BOX=hx,hy,hz`): with the 15 g finger alone the fingers and the 0.1 kg object
-    /// chattered against the 1000 Hz contacts at up to 2 m/s; on a 4 mm plate 97 of 125
-    /// simulated grasps dropped and 19 more were pushed out while closing, on a 10 mm plate 51
-    /// and 29 of 111, on a 50 mm box none of 186. With 0.05 kg added the box held, not the
-    /// plates; with 0.3-0.5 kg all held (125/125, 111/111, 186/186) at the same cost.
+    /// chattered against the 1000 Hz contacts at up to 2 m/s: of the simulated grasps 0 of 125
+    /// held on a 4 mm plate, 0 of 111 on a 10 mm plate and 83 of 186 on a 50 mm box (most of
+    /// the rest pushed out while closing). With 0.05 kg added, 6, 21 and 186 held; with 0.5 kg
+    /// all (125, 111, 186) at the same cost.
     #[serde(default = "default_drive_mass")]
     pub drive_mass_kg: f32,
 }
@@ -439,11 +439,11 @@ pub fn run_trial(
     settings: &TrialSettings,
     seed: u64,
 ) -> Result<TrialOutcome, SimError> {
-    run_trial_traced(object, gripper, grasp, protocol, settings, seed, &mut |_| {})
+    trial(object, gripper, grasp, protocol, settings, seed, None)
 }
 
 /// [`run_trial`], calling `trace` after every physics step with the state of the scene (for
-/// diagnosing a grasp: `transgrasp trial --trace`). The outcome is the same as `run_trial`'s.
+/// diagnosing a grasp; see the `trace` example). The outcome is the same as `run_trial`'s.
 pub fn run_trial_traced(
     object: &PreparedObject,
     gripper: &GripperGeometry,
@@ -452,6 +452,19 @@ pub fn run_trial_traced(
     settings: &TrialSettings,
     seed: u64,
     trace: &mut dyn FnMut(&TraceSample),
+) -> Result<TrialOutcome, SimError> {
+    trial(object, gripper, grasp, protocol, settings, seed, Some(trace))
+}
+
+/// One trial; the scene's state is sampled only when there is a `trace` to take it.
+fn trial(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasp: &GraspPose,
+    protocol: &Protocol,
+    settings: &TrialSettings,
+    seed: u64,
+    trace: Option<&mut dyn FnMut(&TraceSample)>,
 ) -> Result<TrialOutcome, SimError> {
     validate_gripper(gripper)?;
     grasp.validate()?;
@@ -530,7 +543,7 @@ struct Run<'t> {
     dt: f32,
     contact: ContactInfo,
     phase: TrialPhase,
-    trace: &'t mut dyn FnMut(&TraceSample),
+    trace: Option<&'t mut dyn FnMut(&TraceSample)>,
 }
 
 impl<'t> Run<'t> {
@@ -538,7 +551,7 @@ impl<'t> Run<'t> {
         scene: &Scene,
         settings: &TrialSettings,
         opening: f32,
-        trace: &'t mut dyn FnMut(&TraceSample),
+        trace: Option<&'t mut dyn FnMut(&TraceSample)>,
     ) -> Self {
         Self {
             com_start: scene.object_com(),
@@ -556,18 +569,20 @@ impl<'t> Run<'t> {
         self.steps += 1;
         self.contact.max_penetration_m =
             self.contact.max_penetration_m.max(scene.max_penetration());
-        let (touching, finger_force_n) = scene.finger_contacts();
-        let com = scene.object_com();
-        let velocity = scene.object_velocity();
-        (self.trace)(&TraceSample {
-            time_s: self.steps as f32 * self.dt,
-            phase: self.phase,
-            object_com: [com.x, com.y, com.z],
-            object_velocity: [velocity.x, velocity.y, velocity.z],
-            opening_m: scene.opening(),
-            touching,
-            finger_force_n,
-        });
+        if let Some(trace) = self.trace.as_mut() {
+            let (touching, finger_force_n) = scene.finger_contacts();
+            let com = scene.object_com();
+            let velocity = scene.object_velocity();
+            trace(&TraceSample {
+                time_s: self.steps as f32 * self.dt,
+                phase: self.phase,
+                object_com: [com.x, com.y, com.z],
+                object_velocity: [velocity.x, velocity.y, velocity.z],
+                opening_m: scene.opening(),
+                touching,
+                finger_force_n,
+            });
+        }
         scene.object_is_finite()
     }
 
