@@ -26,7 +26,6 @@ fn truth(meta: &transgrasp::render::ViewMeta) -> ObjectPose {
 }
 
 #[test]
-#[ignore = "issue 6: yaw of the mug is off by ~10 deg (limit 5) on view 0; the yaw hypotheses are not tuned yet; run with --ignored"]
 fn recovers_a_known_mug_pose_with_gravity() {
     let shape = GeneratedShape::sample(Category::Mug, 5).unwrap();
     let mesh = shape.mesh(64).unwrap();

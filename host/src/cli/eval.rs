@@ -86,6 +86,10 @@ pub struct Args {
     /// Cells along the longest side of generated meshes for physics.
     #[arg(long, default_value_t = 64)]
     pub mesh_resolution: usize,
+    /// Only the pose metrics and timings of the estimate: no physics trials (no Table 1, and
+    /// Table 2 is not tried). Seconds per object instead of minutes.
+    #[arg(long)]
+    pub pose_only: bool,
 }
 
 /// One evaluated object.
@@ -177,12 +181,17 @@ fn eval_object(
 ) -> anyhow::Result<ObjectResult> {
     let seed = args.seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
     let mut notes = Vec::new();
-    let t = Instant::now();
-    let sim_mesh = ObjectMesh::new(obj.mesh.vertices.clone(), obj.mesh.triangles.clone())
-        .map_err(|e| anyhow::anyhow!("{}: {e}", obj.name))?;
-    let prepared = PreparedObject::new(sim_mesh, &VhacdSettings::default(), cache)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", obj.name))?;
-    timing.entry("physics setup").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+    let prepared = if args.pose_only {
+        None
+    } else {
+        let t = Instant::now();
+        let sim_mesh = ObjectMesh::new(obj.mesh.vertices.clone(), obj.mesh.triangles.clone())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", obj.name))?;
+        let prepared = PreparedObject::new(sim_mesh, &VhacdSettings::default(), cache)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", obj.name))?;
+        timing.entry("physics setup").or_default().push(t.elapsed().as_secs_f64() * 1e3);
+        Some(prepared)
+    };
 
     let noise = if args.noise == "realsense" {
         NoiseModel::RealSense(RealSenseNoise::default())
@@ -225,10 +234,13 @@ fn eval_object(
     let mut table1 = BTreeMap::new();
     let gripper = assets.gripper;
     let trial = |grasps: &[GraspPoints], s: u64| -> (usize, usize) {
+        let Some(prepared) = &prepared else {
+            return (0, 0);
+        };
         let poses: Vec<SimGrasp> = grasps.iter().filter_map(sim_grasp).collect();
         let n_bad = grasps.len() - poses.len();
         let outcomes =
-            run_batch(&prepared, &gripper, &poses, protocol, &TrialSettings::default(), s);
+            run_batch(prepared, &gripper, &poses, protocol, &TrialSettings::default(), s);
         let ok = outcomes.iter().filter(|o| o.as_ref().is_ok_and(|o| o.success)).count();
         (ok, poses.len() + n_bad)
     };
@@ -242,7 +254,9 @@ fn eval_object(
             [q.x, q.y, q.z]
         })
         .collect();
-    if canonical.len() >= 30 {
+    if args.pose_only {
+        // Table 1 needs physics trials.
+    } else if canonical.len() >= 30 {
         let t = Instant::now();
         let z = encoder.encode(&canonical).map_err(|e| anyhow::anyhow!("{e}"))?;
         timing.entry("t1 encoder").or_default().push(t.elapsed().as_secs_f64() * 1e3);
@@ -294,19 +308,23 @@ fn eval_object(
                 timing.entry(*k).or_default().push(*v);
             }
             let perr = pose_errors(&out.pose.pose, &gt, symmetric_about_z(category));
-            let chosen = out.grasps.first().filter(|g| g.refined.is_valid());
-            let ok = match chosen.map(|g| grasp_to_object(&g.camera, &gt)) {
-                Some(g) => trial(&[g], seed ^ 0x7432).0 == 1,
-                None => {
-                    notes.push("no valid grasp selected".into());
-                    false
-                }
-            };
-            (Some(ok), Some(perr))
+            if args.pose_only {
+                (None, Some(perr))
+            } else {
+                let chosen = out.grasps.first().filter(|g| g.refined.is_valid());
+                let ok = match chosen.map(|g| grasp_to_object(&g.camera, &gt)) {
+                    Some(g) => trial(&[g], seed ^ 0x7432).0 == 1,
+                    None => {
+                        notes.push("no valid grasp selected".into());
+                        false
+                    }
+                };
+                (Some(ok), Some(perr))
+            }
         }
         Err(PipelineError::Cloud(m)) | Err(PipelineError::Stage { message: m, .. }) => {
             notes.push(format!("estimate failed: {m}"));
-            (Some(false), None)
+            (if args.pose_only { None } else { Some(false) }, None)
         }
         Err(e) => return Err(e.into()),
     };
@@ -400,12 +418,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut table1 = serde_json::Map::new();
     let mut table2 = serde_json::Map::new();
     let mut pose_json = serde_json::Map::new();
-    println!("Table 1: transfer success rate, ground-truth pose (% , Eq. 6 over objects)");
-    println!(
-        "{:<18} {}",
-        "method",
-        categories.iter().map(|c| format!("{:>8}", c.name())).collect::<String>() + "     mean"
-    );
     let mut rates: BTreeMap<(&str, Category), f64> = BTreeMap::new();
     for (c, assets, _) in &assets_all {
         let rs: Vec<&ObjectResult> = results.iter().filter(|r| r.category == c.name()).collect();
@@ -439,31 +451,44 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let errs: Vec<PoseErrors> = rs.iter().filter_map(|r| r.pose).collect();
         pose_json.insert(c.name().into(), serde_json::to_value(PoseSummary::of(&errs))?);
     }
-    for meth in methods {
-        let vals: Vec<f64> = categories.iter().map(|c| rates[&(meth, *c)]).collect();
-        let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+    if !args.pose_only {
+        println!("Table 1: transfer success rate, ground-truth pose (% , Eq. 6 over objects)");
+        println!(
+            "{:<18} {}",
+            "method",
+            categories.iter().map(|c| format!("{:>8}", c.name())).collect::<String>() + "     mean"
+        );
+        for meth in methods {
+            let vals: Vec<f64> = categories.iter().map(|c| rates[&(meth, *c)]).collect();
+            let mean = vals.iter().sum::<f64>() / vals.len() as f64;
+            println!(
+                "{:<18} {}  {:>7.1}",
+                meth,
+                vals.iter().map(|v| format!("{:>8.1}", 100.0 * v)).collect::<String>(),
+                100.0 * mean
+            );
+        }
+        println!(
+            "\nTable 2: success of the selected grasp, estimated pose (%, prior: {})",
+            args.prior
+        );
+        let t2v: Vec<f64> =
+            categories.iter().map(|c| table2[c.name()].as_f64().unwrap_or(0.0)).collect();
         println!(
             "{:<18} {}  {:>7.1}",
-            meth,
-            vals.iter().map(|v| format!("{:>8.1}", 100.0 * v)).collect::<String>(),
-            100.0 * mean
+            "transgrasp-rs",
+            t2v.iter().map(|v| format!("{:>8.1}", 100.0 * v)).collect::<String>(),
+            100.0 * t2v.iter().sum::<f64>() / t2v.len() as f64
         );
+        println!();
     }
-    println!("\nTable 2: success of the selected grasp, estimated pose (%, prior: {})", args.prior);
-    let t2v: Vec<f64> =
-        categories.iter().map(|c| table2[c.name()].as_f64().unwrap_or(0.0)).collect();
-    println!(
-        "{:<18} {}  {:>7.1}",
-        "transgrasp-rs",
-        t2v.iter().map(|v| format!("{:>8.1}", 100.0 * v)).collect::<String>(),
-        100.0 * t2v.iter().sum::<f64>() / t2v.len() as f64
-    );
-    println!("\nPose (NOCS style; rotation about the axis only for bottle and bowl)");
+    println!("Pose (NOCS style; rotation about the axis only for bottle and bowl)");
     for c in &categories {
         let s: PoseSummary =
             serde_json::from_value(pose_json[c.name()].clone()).unwrap_or_default();
+        let failed = results.iter().filter(|r| r.category == c.name() && r.pose.is_none()).count();
         println!(
-            "{:<8} n={:<3} 5deg5cm {:>5.1}%  10deg5cm {:>5.1}%  median rot {:>6.2} deg  trans {:>6.1} mm  scale {:>5.1}%",
+            "{:<8} n={:<3} failed {failed}  5deg5cm {:>5.1}%  10deg5cm {:>5.1}%  median rot {:>6.2} deg  trans {:>6.1} mm  scale {:>5.1}%",
             c.name(),
             s.n,
             100.0 * s.within_5deg_5cm,

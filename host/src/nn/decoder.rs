@@ -9,7 +9,7 @@
 use rayon::prelude::*;
 use transgrasp_onboard::sdf::{Sdf, Vec3};
 
-use super::{Activation, NnError, Result};
+use super::{Activation, ActivationKind, NnError, Result, fastmath};
 
 /// One affine layer in model-file form: `weight` is `[n_out, n_in]` row-major.
 #[derive(Debug, Clone, PartialEq)]
@@ -55,21 +55,32 @@ struct KernelLayer {
 
 impl KernelLayer {
     /// `out[p] = a[p] W^T (+ b)` for `n` rows of `a`.
-    #[inline]
+    #[inline(always)]
     fn apply(&self, a: &[f32], n: usize, with_bias: bool, out: &mut Vec<f32>) {
         let (ni, no) = (self.n_in, self.n_out);
         out.clear();
         out.resize(n * no, 0.0);
-        for (row, dst) in a.chunks_exact(ni).zip(out.chunks_exact_mut(no)).take(n) {
-            if with_bias {
+        if with_bias {
+            for dst in out.chunks_exact_mut(no) {
                 dst.copy_from_slice(&self.bias);
             }
-            for (&x, w) in row.iter().zip(self.wt.chunks_exact(no)) {
-                for (d, &wv) in dst.iter_mut().zip(w) {
-                    *d += x * wv;
-                }
-            }
         }
+        if n == 0 || ni == 0 || no == 0 {
+            return;
+        }
+        // faer's blocked, register-tiled GEMM (with its own run-time SIMD dispatch): the
+        // plain accumulate loop was bound by loading and storing the outputs per input.
+        let lhs = faer::MatRef::from_row_major_slice(&a[..n * ni], n, ni);
+        let rhs = faer::MatRef::from_row_major_slice(&self.wt, ni, no);
+        let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, no);
+        faer::linalg::matmul::matmul(
+            dst,
+            if with_bias { faer::Accum::Add } else { faer::Accum::Replace },
+            lhs,
+            rhs,
+            1.0f32,
+            faer::Par::Seq,
+        );
     }
 }
 
@@ -116,6 +127,7 @@ impl FloatMlp {
 impl KernelMlp {
     /// Output (`[n, out]`) at `n` rows of `input` (`[n, in]`), and, when `tangents` is given,
     /// the derivatives with respect to the first 3 input columns as `[3][n, out]` blocks.
+    #[inline(always)]
     fn eval(
         &self,
         input: &[f32],
@@ -156,10 +168,14 @@ impl KernelMlp {
             if want_t {
                 s.d.clear();
                 s.d.resize(n * no, 0.0);
-                for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
-                    let (h, d) = act.eval_folded(*zv);
-                    *zv = h;
-                    *dv = d;
+                if act.kind == ActivationKind::Sine {
+                    for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
+                        (*zv, *dv) = fastmath::sin_cos(*zv);
+                    }
+                } else {
+                    for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
+                        (*zv, *dv) = act.eval_folded(*zv);
+                    }
                 }
                 for j in 0..3 {
                     for (t, d) in s.tz[j * n * no..(j + 1) * n * no].iter_mut().zip(&s.d) {
@@ -168,8 +184,14 @@ impl KernelMlp {
                 }
                 std::mem::swap(&mut s.t, &mut s.tz);
             } else {
-                for zv in s.z.iter_mut() {
-                    *zv = act.value_folded(*zv);
+                if act.kind == ActivationKind::Sine {
+                    for zv in s.z.iter_mut() {
+                        *zv = fastmath::sin(*zv);
+                    }
+                } else {
+                    for zv in s.z.iter_mut() {
+                        *zv = act.value_folded(*zv);
+                    }
                 }
             }
             std::mem::swap(&mut s.a, &mut s.z);
@@ -243,7 +265,13 @@ impl Decoder {
         &self.code
     }
 
+    /// One block, on the widest vector unit the CPU has (see [`eval_block_dispatch`]).
     fn eval_block(&self, pts: &[[f32; 3]], want_grad: bool, s: &mut Scratch) -> BlockOut {
+        eval_block_dispatch(self, pts, want_grad, s)
+    }
+
+    #[inline(always)]
+    fn eval_block_impl(&self, pts: &[[f32; 3]], want_grad: bool, s: &mut Scratch) -> BlockOut {
         let n = pts.len();
         let x: Vec<f32> = pts.iter().flat_map(|p| p.iter().copied()).collect();
         let mut jac = Vec::new();
@@ -303,6 +331,19 @@ impl Decoder {
             self.run(points, false).into_iter().flat_map(|b| b.offset).collect();
         points.iter().zip(offs).map(|(p, d)| [p[0] + d[0], p[1] + d[1], p[2] + d[2]]).collect()
     }
+}
+
+/// [`Decoder::eval_block`] compiled once per target and chosen at run time (`multiversion`):
+/// with AVX2 and FMA the layer products and the sine run 8 lanes wide, about 2x the baseline
+/// x86-64 build (SSE2) on this machine's decoder.
+#[multiversion::multiversion(targets("x86_64+avx2+fma", "aarch64+neon"))]
+fn eval_block_dispatch(
+    dec: &Decoder,
+    pts: &[[f32; 3]],
+    want_grad: bool,
+    s: &mut Scratch,
+) -> BlockOut {
+    dec.eval_block_impl(pts, want_grad, s)
 }
 
 impl Sdf for Decoder {

@@ -73,6 +73,19 @@ fn push_layers(out: &mut Vec<(String, Vec<usize>, Vec<u8>)>, prefix: &str, layer
 }
 
 impl ShapeModel {
+    /// The mean of the fitted training codes (zeros without any): the category's "average
+    /// shape", where searches start.
+    pub fn mean_code(&self) -> Vec<f32> {
+        let l = self.dif.latent_dim;
+        let mut mean = vec![0.0f32; l];
+        for z in &self.latents {
+            for (m, v) in mean.iter_mut().zip(z) {
+                *m += v / self.latents.len() as f32;
+            }
+        }
+        mean
+    }
+
     /// Writes `<dir>/<category>.safetensors` and `<dir>/<category>.json`.
     pub fn save(&self, dir: &Path) -> Result<()> {
         let (st_path, json_path) = model_paths(dir, &self.config.category);

@@ -33,6 +33,7 @@ pub mod decoder;
 pub mod deform_net;
 pub mod encoder;
 pub mod eval;
+pub mod fastmath;
 pub mod fit;
 pub mod io;
 pub mod tangent;

@@ -13,10 +13,16 @@
 //!    handle makes the yaw matter), each with an initial translation (the visible surface's
 //!    centre pushed back along the view ray) and scale (the cloud's extent along and across
 //!    the up axis). Each is scored by the robust mean |SDF| of a subsample at the prior's mean
-//!    code.
-//! 3. **Pose refinement** of the best few: Levenberg-Marquardt over (yaw or a rotation
-//!    increment, translation, log scale) on the residuals `r_i = s sdf(x_i)` (metres, Huber
-//!    weights), the code fixed at the encoder's code of the canonicalised cloud.
+//!    code; the best [`PoseOptions::prealign_hypotheses`] get a short pose fit on that
+//!    subsample, the encoder's code of their own canonicalised cloud, and are ranked again by
+//!    the SDF cost at that code plus the free-space cost ([`freespace`]: the model's
+//!    camera-facing surface must fall inside the observed silhouette, which is what tells a
+//!    hidden handle's side from the other).
+//! 3. **Pose refinement** of the best few, at least [`PoseOptions::min_yaw_separation`]
+//!    apart: Levenberg-Marquardt over (yaw or a rotation increment, translation, log scale) on
+//!    the residuals `r_i = s sdf(x_i)` (metres, Huber weights), the code fixed at the
+//!    encoder's code of the canonicalised cloud; the winner has the least SDF + free-space
+//!    cost.
 //! 4. **Joint refinement** of the best: the same with the latent code added (a latent prior
 //!    pulls it towards the encoder's code). The normal equations are dense ((7 + L)^2) and
 //!    solved by `faer`'s Cholesky; 3x3 algebra is `nalgebra`'s.
@@ -24,6 +30,7 @@
 //! Metrics ([`metrics`]) are NOCS-style: rotation error (about the symmetry axis only for
 //! rotationally symmetric categories), translation error, relative scale error.
 
+pub mod freespace;
 pub mod metrics;
 pub mod plane;
 pub mod prior;
@@ -34,6 +41,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 
+use freespace::{SurfaceSample, ViewMap};
 pub use prior::{DifPrior, ExactPrior, ShapePrior};
 
 /// Errors of the pose estimation.
@@ -98,6 +106,17 @@ pub struct PoseOptions {
     pub score_points: usize,
     /// Points used in the refinements.
     pub fit_points: usize,
+    /// Hypotheses (best by the raw score) given a short pose fit at the mean code on the
+    /// score points before they are ranked: the raw score of a hypothesis is dominated by
+    /// its initial translation and scale, not by its yaw.
+    pub prealign_hypotheses: usize,
+    /// Levenberg-Marquardt iterations of that short fit.
+    pub prealign_iterations: usize,
+    /// Score the pre-aligned hypotheses at the encoder's code of their own canonicalised cloud
+    /// (the mean shape is a poor judge of where a particular mug's handle is).
+    pub prealign_encode: bool,
+    /// Rank the pre-aligned hypotheses with the free-space term too.
+    pub prealign_free_space: bool,
     /// Hypotheses refined in pose.
     pub refine_hypotheses: usize,
     /// Levenberg-Marquardt iterations of the pose refinement.
@@ -108,6 +127,18 @@ pub struct PoseOptions {
     pub huber: f32,
     /// Weight of the latent prior per point: `w |z - z_0|^2 * n_points`.
     pub latent_prior: f32,
+    /// Weight of the free-space term ([`freespace`]) in the scores that choose among yaw
+    /// hypotheses (0: observed points only).
+    pub free_space_weight: f32,
+    /// Depth margin of the free-space term (m), when its depth test is on: a model point this
+    /// much in front of the observed surface is not yet a contradiction. `None`: silhouette
+    /// only (the default; see [`freespace`]).
+    pub free_space_margin: Option<f32>,
+    /// Model surface points of the free-space term.
+    pub surface_samples: usize,
+    /// Smallest yaw difference between two hypotheses refined (radians; neighbours of a good
+    /// yaw are the same basin).
+    pub min_yaw_separation: f32,
     /// Seed of the point subsampling.
     pub seed: u64,
 }
@@ -119,11 +150,19 @@ impl Default for PoseOptions {
             up_hypotheses: 30,
             score_points: 64,
             fit_points: 160,
+            prealign_hypotheses: 12,
+            prealign_iterations: 3,
+            prealign_encode: true,
+            prealign_free_space: true,
             refine_hypotheses: 3,
             pose_iterations: 8,
             joint_iterations: 4,
             huber: 0.004,
             latent_prior: 2e-3,
+            free_space_weight: 1.0,
+            free_space_margin: None,
+            surface_samples: 250,
+            min_yaw_separation: 0.8,
             seed: 0,
         }
     }
@@ -261,6 +300,59 @@ impl State {
         let d = prior.sdf(&self.latent, &x);
         let c: f32 = d.iter().map(|v| huber_cost(s * v, huber)).sum::<f32>() / pts.len() as f32;
         if c.is_finite() { c } else { f32::INFINITY }
+    }
+
+    /// Mean Huber cost of the free-space residuals of the model's camera-facing surface
+    /// points (0 without a map or facing points).
+    fn free_space_cost(
+        &self,
+        view: Option<&ViewMap>,
+        model: &[SurfaceSample],
+        margin: Option<f32>,
+        huber: f32,
+    ) -> f32 {
+        let Some(view) = view else {
+            return 0.0;
+        };
+        let s = self.scale();
+        let (mut sum, mut n) = (0.0f32, 0usize);
+        for m in model {
+            let p = self.rotation * v3(&m.point) * s + self.translation;
+            let nrm = self.rotation * v3(&m.normal);
+            if let Some(r) = view.residual(&p, &nrm, margin) {
+                sum += huber_cost(r, huber);
+                n += 1;
+            }
+        }
+        if n == 0 { 0.0 } else { sum / n as f32 }
+    }
+}
+
+/// What the free-space term needs: the view and the model's surface.
+struct FreeSpace<'a> {
+    view: Option<ViewMap>,
+    model: Vec<SurfaceSample>,
+    opts: &'a PoseOptions,
+}
+
+impl FreeSpace<'_> {
+    /// SDF cost of `pts` plus the weighted free-space cost of the model's surface at the
+    /// state's own code (the mean shape's samples projected onto it: the mean shape is too
+    /// far from a particular mug to say where its handle may be).
+    fn score(&self, st: &State, prior: &dyn ShapePrior, pts: &[Vector3<f32>]) -> f32 {
+        let c = st.cost(prior, pts, self.opts.huber);
+        if self.opts.free_space_weight > 0.0 && self.view.is_some() && !self.model.is_empty() {
+            let model = prior.project_samples(&st.latent, &self.model);
+            c + self.opts.free_space_weight
+                * st.free_space_cost(
+                    self.view.as_ref(),
+                    &model,
+                    self.opts.free_space_margin,
+                    self.opts.huber,
+                )
+        } else {
+            c
+        }
     }
 }
 
@@ -401,6 +493,32 @@ fn subsample(pts: &[Vector3<f32>], n: usize, rng: &mut ChaCha8Rng) -> Vec<Vector
     idx.into_iter().map(|i| pts[i]).collect()
 }
 
+/// The two costs the estimator compares hypotheses by, for `pose` and code `z` on `cloud`
+/// (camera frame): the mean Huber SDF cost of the observed points, and the free-space cost of
+/// the model's surface at `z` against the view ([`freespace`]). For diagnosis and tests.
+pub fn pose_costs(
+    prior: &dyn ShapePrior,
+    z: &[f32],
+    cloud: &[[f32; 3]],
+    pose: &ObjectPose,
+    opts: &PoseOptions,
+) -> (f32, f32) {
+    let pts: Vec<Vector3<f32>> =
+        cloud.iter().filter(|p| p.iter().all(|c| c.is_finite())).map(v3).collect();
+    let st = State {
+        rotation: pose.rotation,
+        translation: pose.translation,
+        log_scale: pose.scale.max(1e-6).ln(),
+        latent: z.to_vec(),
+    };
+    let view = ViewMap::new(&pts);
+    let model = prior.surface_samples(z, opts.surface_samples);
+    (
+        st.cost(prior, &pts, opts.huber),
+        st.free_space_cost(view.as_ref(), &model, opts.free_space_margin, opts.huber),
+    )
+}
+
 /// Minimum number of points for a pose.
 pub const MIN_POINTS: usize = 30;
 
@@ -439,6 +557,15 @@ pub fn estimate_pose(
         None => fibonacci(opts.up_hypotheses.max(1)),
     };
     let yaws = opts.yaw_hypotheses.max(1);
+    let free = FreeSpace {
+        view: if opts.free_space_weight > 0.0 { ViewMap::new(&pts) } else { None },
+        model: if opts.free_space_weight > 0.0 {
+            prior.surface_samples(mean_code, opts.surface_samples)
+        } else {
+            Vec::new()
+        },
+        opts,
+    };
     let mut hyps: Vec<(f32, State)> = Vec::new();
     for u in &ups {
         let base = upright_frame(u, &centroid);
@@ -458,7 +585,58 @@ pub fn estimate_pose(
         return Err(PoseError::NoHypothesis);
     }
     hyps.sort_by(|a, b| a.0.total_cmp(&b.0));
-    hyps.truncate(opts.refine_hypotheses.max(1));
+    if opts.prealign_hypotheses > 0 {
+        let k = opts.prealign_hypotheses.min(hyps.len());
+        for h in &mut hyps[..k] {
+            let (st, _) = refine(
+                prior,
+                &score_pts,
+                h.1.clone(),
+                up.is_some(),
+                false,
+                &[],
+                opts.prealign_iterations,
+                opts,
+            );
+            let mut st = st;
+            if opts.prealign_encode {
+                let z = init.code(&st.canonical(&pts));
+                if z.len() == prior.latent_dim() {
+                    st.latent = z;
+                }
+            }
+            let c = if opts.prealign_free_space {
+                free.score(&st, prior, &score_pts)
+            } else {
+                st.cost(prior, &score_pts, opts.huber)
+            };
+            if c.is_finite() {
+                *h = (c, st);
+            }
+        }
+        hyps.sort_by(|a, b| a.0.total_cmp(&b.0));
+    }
+    // The best few, each at least `min_yaw_separation` from those already taken.
+    let mut chosen: Vec<(f32, State)> = Vec::new();
+    for h in hyps {
+        if chosen.len() >= opts.refine_hypotheses.max(1) {
+            break;
+        }
+        let apart = chosen.iter().all(|(_, c)| {
+            let r = c.rotation.transpose() * h.1.rotation;
+            let angle = ((r.trace() - 1.0) * 0.5).clamp(-1.0, 1.0).acos();
+            angle >= opts.min_yaw_separation
+        });
+        if apart {
+            tracing::debug!(
+                score = h.0,
+                yaw_deg = h.1.rotation[(1, 0)].atan2(h.1.rotation[(0, 0)]).to_degrees(),
+                "pose hypothesis chosen for refinement"
+            );
+            chosen.push(h);
+        }
+    }
+    let hyps = chosen;
     let upright = up.is_some();
     let mut best: Option<(f32, State, Vec<f32>)> = None;
     for (_, mut st) in hyps {
@@ -479,7 +657,7 @@ pub fn estimate_pose(
         if z.len() == prior.latent_dim() {
             st.latent = z;
         }
-        let (s2, c) = refine(
+        let (s2, _) = refine(
             prior,
             &fit_pts,
             st,
@@ -488,6 +666,13 @@ pub fn estimate_pose(
             &[],
             opts.pose_iterations - opts.pose_iterations / 2,
             opts,
+        );
+        let c = free.score(&s2, prior, &fit_pts);
+        tracing::debug!(
+            sdf = s2.cost(prior, &fit_pts, opts.huber),
+            total = c,
+            yaw_deg = s2.rotation[(1, 0)].atan2(s2.rotation[(0, 0)]).to_degrees(),
+            "pose hypothesis refined"
         );
         if best.as_ref().is_none_or(|(b, _, _)| c < *b) {
             let z0 = s2.latent.clone();

@@ -10,8 +10,15 @@
 
 use transgrasp_onboard::{Sdf, Vec3};
 
+use super::freespace::SurfaceSample;
+use crate::mesh::marching::Grid;
 use crate::nn::decoder::{DifWeights, FloatMlp};
+use crate::nn::eval::{DECODER_LIPSCHITZ, march_values, sparse_values};
 use crate::shapes::GeneratedShape;
+
+/// Cells a side of the shape-space box in which [`ShapePrior::surface_samples`] extracts the
+/// surface (a 32-cell grid resolves a mug's handle; a few thousand SDF evaluations).
+pub const SURFACE_SAMPLE_RESOLUTION: usize = 32;
 
 /// A category (or instance) shape model in shape space.
 pub trait ShapePrior: Sync {
@@ -31,18 +38,88 @@ pub trait ShapePrior: Sync {
         z: &[f32],
         points: &[[f32; 3]],
     ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>);
+
+    /// At most `n` points of the zero level set at code `z` with outward normals, spread over
+    /// the surface (vertices of a coarse marching-cubes extraction, evenly thinned;
+    /// deterministic). Empty when the surface does not cross the shape-space box.
+    fn surface_samples(&self, z: &[f32], n: usize) -> Vec<SurfaceSample> {
+        extract_samples(self, z, n)
+    }
+
+    /// `samples` (of another code's surface) moved onto the zero level set at code `z` by
+    /// [`PROJECTION_STEPS`] Newton steps along the gradient, with the normals at the result:
+    /// the surface of a nearby shape for a fraction of an extraction.
+    fn project_samples(&self, z: &[f32], samples: &[SurfaceSample]) -> Vec<SurfaceSample> {
+        let mut pts: Vec<[f32; 3]> = samples.iter().map(|s| s.point).collect();
+        let mut grads = Vec::new();
+        for step in 0..=PROJECTION_STEPS {
+            let (d, g) = self.sdf_grad(z, &pts);
+            if step == PROJECTION_STEPS {
+                grads = g;
+                break;
+            }
+            for ((p, d), g) in pts.iter_mut().zip(&d).zip(&g) {
+                let g2 = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+                if d.is_finite() && g2 > 1e-8 {
+                    let k = (d / g2).clamp(-0.1, 0.1);
+                    for a in 0..3 {
+                        p[a] -= k * g[a];
+                    }
+                }
+            }
+        }
+        with_normals(pts, grads)
+    }
 }
+
+/// Newton steps of [`ShapePrior::project_samples`].
+pub const PROJECTION_STEPS: usize = 2;
+
+fn with_normals(points: Vec<[f32; 3]>, grads: Vec<[f32; 3]>) -> Vec<SurfaceSample> {
+    points
+        .into_iter()
+        .zip(grads)
+        .filter_map(|(point, g)| {
+            let norm = (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt();
+            (norm.is_finite() && norm > 1e-6 && point.iter().all(|c| c.is_finite()))
+                .then(|| SurfaceSample { point, normal: [g[0] / norm, g[1] / norm, g[2] / norm] })
+        })
+        .collect()
+}
+
+/// The default [`ShapePrior::surface_samples`]: a coarse extraction, thinned.
+fn extract_samples<P: ShapePrior + ?Sized>(prior: &P, z: &[f32], n: usize) -> Vec<SurfaceSample> {
+    {
+        let Ok(grid) = Grid::new([-0.5; 3], [0.5; 3], SURFACE_SAMPLE_RESOLUTION) else {
+            return Vec::new();
+        };
+        let values = sparse_values(|p: &[[f32; 3]]| prior.sdf(z, p), &grid, DECODER_LIPSCHITZ);
+        let Ok(mesh) = march_values(&grid, &values) else {
+            return Vec::new();
+        };
+        let step = mesh.vertices.len().div_ceil(n.max(1)).max(1);
+        let points: Vec<[f32; 3]> = mesh.vertices.iter().step_by(step).copied().collect();
+        let (_, grads) = prior.sdf_grad(z, &points);
+        with_normals(points, grads)
+    }
+}
+
+/// One cached surface extraction: the code, the sample count asked for, the samples.
+type SurfaceCache = (Vec<f32>, usize, Vec<SurfaceSample>);
 
 /// The trained DIF-Decoder as a prior.
 #[derive(Debug, Clone)]
 pub struct DifPrior {
     dif: DifWeights,
+    /// The last [`ShapePrior::surface_samples`] result (an extraction costs ~0.1 s; the
+    /// estimator asks for the mean code's surface on every cloud). Shared by clones.
+    surface: std::sync::Arc<std::sync::Mutex<Option<SurfaceCache>>>,
 }
 
 impl DifPrior {
     /// The prior of a model's decoder.
     pub fn new(dif: &DifWeights) -> Self {
-        Self { dif: dif.clone() }
+        Self { dif: dif.clone(), surface: Default::default() }
     }
 
     fn decoder(&self, z: &[f32]) -> Option<crate::nn::decoder::Decoder> {
@@ -146,6 +223,22 @@ impl ShapePrior for DifPrior {
             gz.extend_from_slice(&gin[3..]);
         }
         (sdf, gx, gz)
+    }
+
+    fn surface_samples(&self, z: &[f32], n: usize) -> Vec<SurfaceSample> {
+        let hit = |c: &Option<SurfaceCache>| {
+            c.as_ref().filter(|(cz, cn, _)| cz.as_slice() == z && *cn == n).map(|c| c.2.clone())
+        };
+        if let Ok(cache) = self.surface.lock()
+            && let Some(s) = hit(&cache)
+        {
+            return s;
+        }
+        let samples = extract_samples(self, z, n);
+        if let Ok(mut cache) = self.surface.lock() {
+            *cache = Some((z.to_vec(), n, samples.clone()));
+        }
+        samples
     }
 }
 

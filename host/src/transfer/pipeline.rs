@@ -299,12 +299,7 @@ impl CategoryAssets {
         let template = source_to_template(&decoder, &grasps, size)
             .map_err(|e| PipelineError::Asset(e.to_string()))?;
         let l = model.dif.latent_dim;
-        let mut mean_code = vec![0.0f32; l];
-        for z in &model.latents {
-            for (m, v) in mean_code.iter_mut().zip(z) {
-                *m += v / model.latents.len() as f32;
-            }
-        }
+        let mean_code = model.mean_code();
         let tgq = onboard.join(format!("{}.tgq", category.name()));
         let mut notes = vec![format!("source: {what}, {} labels", grasps.len())];
         let quantized = match std::fs::read(&tgq) {

@@ -1,0 +1,229 @@
+//! Diagnosis of the pose search on one generated test view (the view `transgrasp eval --seed
+//! SEED` renders for its object INDEX; object points by the renderer's labels, the true up):
+//! the estimate's errors (and its signed yaw error), the decoder's and encoder's timings, and
+//! the SDF and free-space costs of STEPS yaws about the true pose.
+//!
+//! `cargo run --release -p transgrasp --example pose_debug -- CATEGORY INDEX SEED`
+//!
+//! Environment: STEPS (yaws swept, 12), DUMP (free-space residuals at the truth, and
+//! /tmp/view.pgm), RUST_LOG=transgrasp=debug (every hypothesis), and PoseOptions overrides:
+//! JOINT, POSE_IT, HUBER, FIT, MARGIN (turns the depth test on), FREE_W, PRE_IT, PRE_H,
+//! REFINE_H, YAWS, SEP, PRE_FREE, PRIOR.
+use nalgebra::{Matrix3, Rotation3, Vector3};
+use transgrasp::nn::data::spec;
+use transgrasp::nn::io::ShapeModel;
+use transgrasp::pose::metrics::pose_errors;
+use transgrasp::pose::{DifPrior, ObjectPose, PoseOptions, pose_costs};
+use transgrasp::render::{Intrinsics, PixelLabel, RenderOptions, Renderer};
+use transgrasp::shapes::Category;
+use transgrasp::shapes::dataset::{Split, build, plan};
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    let category: Category =
+        a.get(1).map_or("mug", |s| s.as_str()).parse().map_err(anyhow::Error::msg)?;
+    let index: usize = a.get(2).map_or(Ok(0), |s| s.parse())?;
+    let seed: u64 = a.get(3).map_or(Ok(0), |s| s.parse())?;
+    let model = ShapeModel::load(std::path::Path::new("assets/models"), category.name())?;
+    let cfg = &model.config;
+    let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
+    let tseed = cfg.train.as_ref().map_or(0, |t| t.seed);
+    let p = plan(&spec(category, n_train, index + 1, tseed))
+        .into_iter()
+        .filter(|p| p.split == Split::Test)
+        .nth(index)
+        .ok_or_else(|| anyhow::anyhow!("no test shape {index}"))?;
+    let shape = build(category, &p)?;
+    let mesh = shape.mesh(shape.recommended_resolution(64))?;
+    let options = RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        table: true,
+        keep_table: true,
+        ..RenderOptions::default()
+    };
+    // The view `transgrasp eval --seed SEED` renders for its object `index`.
+    let seed = seed ^ (index as u64).wrapping_mul(0x9E37_79B9);
+    let view = Renderer::new(&mesh, shape.size(), options)?.render_view(0, seed);
+    let mut pts = Vec::new();
+    let mut it = view.cloud.points.iter();
+    for l in &view.image.label {
+        match l {
+            PixelLabel::Object => pts.extend(it.next().copied()),
+            PixelLabel::Table => {
+                it.next();
+            }
+            PixelLabel::Empty => {}
+        }
+    }
+    let pose = view.meta.object_to_camera;
+    let gt = ObjectPose {
+        rotation: Matrix3::from_fn(|i, j| pose.rotation[i][j]),
+        translation: Vector3::from(pose.translation),
+        scale: shape.size(),
+    };
+    let encoder = model.encoder.as_ref().ok_or_else(|| anyhow::anyhow!("no encoder"))?;
+    let canonical: Vec<[f32; 3]> = pts
+        .iter()
+        .map(|p| {
+            let q = gt.to_shape(&Vector3::from(*p));
+            [q.x, q.y, q.z]
+        })
+        .collect();
+    let z = encoder.encode(&canonical)?;
+    let prior = DifPrior::new(&model.dif);
+    let env = |k: &str| std::env::var(k).ok().and_then(|s| s.parse::<f32>().ok());
+    let mut opts = PoseOptions::default();
+    if let Some(v) = env("JOINT") {
+        opts.joint_iterations = v as usize;
+    }
+    if let Some(v) = env("POSE_IT") {
+        opts.pose_iterations = v as usize;
+    }
+    if let Some(v) = env("HUBER") {
+        opts.huber = v;
+    }
+    if let Some(v) = env("FIT") {
+        opts.fit_points = v as usize;
+    }
+    if let Some(v) = env("MARGIN") {
+        opts.free_space_margin = Some(v);
+    }
+    if let Some(v) = env("FREE_W") {
+        opts.free_space_weight = v;
+    }
+    if let Some(v) = env("PRE_IT") {
+        opts.prealign_iterations = v as usize;
+    }
+    if let Some(v) = env("REFINE_H") {
+        opts.refine_hypotheses = v as usize;
+    }
+    if let Some(v) = env("YAWS") {
+        opts.yaw_hypotheses = v as usize;
+        opts.prealign_hypotheses = v as usize;
+    }
+    if let Some(v) = env("PRE_H") {
+        opts.prealign_hypotheses = v as usize;
+    }
+    if let Some(v) = env("SEP") {
+        opts.min_yaw_separation = v;
+    }
+    if let Some(v) = env("PRE_FREE") {
+        opts.prealign_free_space = v > 0.0;
+    }
+    if let Some(v) = env("PRIOR") {
+        opts.latent_prior = v;
+    }
+    let handle = pts
+        .iter()
+        .filter(|p| {
+            let o = gt.camera_to_object(&Vector3::from(**p));
+            shape.semantics(&transgrasp_onboard::Vec3::new(o.x, o.y, o.z)).0
+                == transgrasp::shapes::Part::Handle
+        })
+        .count();
+    println!("{} points ({handle} on the handle); test shape {}", pts.len(), p.index);
+    let mean = model.mean_code();
+    tracing_subscriber::fmt()
+        .with_env_filter(tracing_subscriber::EnvFilter::from_default_env())
+        .init();
+    let up = gt.rotation.column(2).into_owned();
+    {
+        use transgrasp::pose::ShapePrior;
+        let t = std::time::Instant::now();
+        let n = prior.surface_samples(&z, 400).len();
+        println!("surface samples: {n} in {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let enc_pts: Vec<[f32; 3]> = canonical.clone();
+        let t = std::time::Instant::now();
+        let _ = encoder.encode(&enc_pts)?;
+        println!("encoder: {:.1} ms", t.elapsed().as_secs_f64() * 1e3);
+        let t = std::time::Instant::now();
+        let _ = prior.sdf_grad(&z, &enc_pts[..160]);
+        println!("sdf_grad 160: {:.2} ms", t.elapsed().as_secs_f64() * 1e3);
+        let t = std::time::Instant::now();
+        let _ = prior.sdf(&z, &enc_pts[..160]);
+        println!("sdf 160: {:.2} ms", t.elapsed().as_secs_f64() * 1e3);
+        let many: Vec<[f32; 3]> =
+            (0..20).flat_map(|_| enc_pts.iter().copied()).take(50_000).collect();
+        let t = std::time::Instant::now();
+        let _ = prior.sdf(&z, &many);
+        println!("sdf {}: {:.2} ms", many.len(), t.elapsed().as_secs_f64() * 1e3);
+        let t = std::time::Instant::now();
+        let _ = prior.sdf_grad(&z, &many);
+        println!("sdf_grad {}: {:.2} ms", many.len(), t.elapsed().as_secs_f64() * 1e3);
+    }
+    println!("truth yaw_deg {:.1}", gt.rotation[(1, 0)].atan2(gt.rotation[(0, 0)]).to_degrees());
+    let est = transgrasp::pose::estimate_pose(
+        &prior,
+        &transgrasp::transfer::pipeline::EncoderInit(encoder),
+        &mean,
+        &pts,
+        Some(up),
+        &opts,
+    )?;
+    let rel = gt.rotation.transpose() * est.pose.rotation;
+    println!(
+        "estimate: {:?} signed yaw {:+.1} deg",
+        pose_errors(&est.pose, &gt, false),
+        rel[(1, 0)].atan2(rel[(0, 0)]).to_degrees()
+    );
+    if std::env::var("DUMP").is_ok() {
+        use transgrasp::pose::ShapePrior;
+        use transgrasp::pose::freespace::ViewMap;
+        let view =
+            ViewMap::new(&pts.iter().map(|p| Vector3::from(*p)).collect::<Vec<_>>()).unwrap();
+        for m in prior.surface_samples(&z, 400) {
+            let x = Vector3::from(m.point);
+            let p = gt.rotation * x * gt.scale + gt.translation;
+            let n = gt.rotation * Vector3::from(m.normal);
+            if let Some(r) = view.residual(&p, &n, opts.free_space_margin)
+                && r > 0.0
+            {
+                {
+                    let o = x * gt.scale;
+                    println!(
+                        "r {:.4} at object ({:+.3}, {:+.3}, {:+.3}) radius {:.3} normal ({:+.2}, {:+.2}, {:+.2})",
+                        r,
+                        o.x,
+                        o.y,
+                        o.z,
+                        (o.x * o.x + o.y * o.y).sqrt(),
+                        m.normal[0],
+                        m.normal[1],
+                        m.normal[2]
+                    );
+                }
+            }
+        }
+        println!("true bounds {:?}", mesh.bounding_box());
+        let marks: Vec<Vector3<f32>> = prior
+            .surface_samples(&z, 400)
+            .iter()
+            .filter_map(|m| {
+                let p = gt.rotation * Vector3::from(m.point) * gt.scale + gt.translation;
+                let n = gt.rotation * Vector3::from(m.normal);
+                view.residual(&p, &n, opts.free_space_margin).map(|_| p)
+            })
+            .collect();
+        std::fs::write("/tmp/view.pgm", view.to_pgm(&marks))?;
+    }
+    let steps: usize = std::env::var("STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(12);
+    for k in 0..steps {
+        let yaw = std::f32::consts::TAU * k as f32 / steps as f32;
+        let r = gt.rotation * Rotation3::from_axis_angle(&Vector3::z_axis(), yaw).into_inner();
+        let hyp = ObjectPose { rotation: r, ..gt };
+        let (c, f) = pose_costs(&prior, &z, &pts, &hyp, &opts);
+        let (cm, fm) = pose_costs(&prior, &mean, &pts, &hyp, &opts);
+        println!(
+            "yaw {:>5.0} deg: sdf {:.3e}  free {:.3e}  sum {:.3e} | mean code: sdf {:.3e} free {:.3e} ({:.1} deg)",
+            yaw.to_degrees(),
+            c,
+            f,
+            c + opts.free_space_weight * f,
+            cm,
+            fm,
+            pose_errors(&hyp, &gt, false).rotation_deg
+        );
+    }
+    Ok(())
+}
