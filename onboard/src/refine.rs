@@ -16,7 +16,8 @@
 //! - `L_collision = mean_k max(0, -sdf(q_k))` (the paper's Eq. (5); the sum, as in the
 //!   reference, is an option: [`CollisionReduction`]) over the gripper's surface points `q_k`, posed by
 //!   Algorithm 2 from the current `g`, with the fingers opened to the *initial* width plus
-//!   [`RefineConfig::opening_margin`] (held fixed while refining). The points are sampled once per
+//!   [`RefineConfig::opening_margin`], or to the gripper's approach opening (twice the width,
+//!   `GripperGeometry::approach_opening`) when that is wider (held fixed while refining). The points are sampled once per
 //!   grasp from [`RefineConfig::seed`] by default ([`PointSchedule::Fixed`]: the loss is then one
 //!   deterministic function, so the best evaluated state is chosen on a consistent scale);
 //!   [`PointSchedule::ResampleEveryStep`] reproduces the reference's resampling.
@@ -216,7 +217,7 @@ pub struct RefineConfig {
     /// Step of the central finite differences of the Hessian (units of the frame).
     pub hessian_step: f32,
     /// Finger opening of the collision points: initial grasp width + this margin (clamped to
-    /// the stroke).
+    /// the stroke), or the approach opening when that is wider.
     pub opening_margin: f32,
     /// Gripper points on the palm and on each finger.
     pub point_counts: PointCounts,
@@ -549,7 +550,9 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     fn opening(gripper: &GripperGeometry, initial: &GraspPoints, config: &RefineConfig) -> f32 {
         let width = initial.width();
         let width = if width.is_finite() { width } else { gripper.stroke };
-        gripper.clamp_opening(width + config.opening_margin)
+        // At least the opening the gripper approaches with (the execution's), so that
+        // refinement clears the fingers where they will be, not where they close to.
+        gripper.clamp_opening(width + config.opening_margin).max(gripper.approach_opening(width))
     }
 
     /// Resamples the gripper points from `seed` (same opening), and their anchors.

@@ -355,6 +355,14 @@ impl GripperGeometry {
         if opening.is_nan() { 0.0 } else { opening.clamp(0.0, self.stroke.max(0.0)) }
     }
 
+    /// The opening the gripper approaches a grasp of contact `width` with: twice the width
+    /// where the stroke allows, else the full stroke (NaN: the full stroke). One rule for every
+    /// crate: the physics trial opens to it, the driver commands it before the approach, and
+    /// refinement, the scene check and the selection test collisions at it (or wider).
+    pub fn approach_opening(&self, width: f32) -> f32 {
+        if width.is_nan() { self.stroke.max(0.0) } else { self.clamp_opening(2.0 * width) }
+    }
+
     /// z of the palm's top face (where the fingers are mounted).
     pub fn palm_top_z(&self) -> f32 {
         self.palm.center[2] + self.palm.half_extents[2]
@@ -374,6 +382,15 @@ mod tests {
     fn presets_are_valid() {
         assert_eq!(GripperGeometry::FRANKA.validate(), Ok(()));
         assert_eq!(GripperGeometry::JACO2_2F.validate(), Ok(()));
+    }
+
+    #[test]
+    fn the_approach_opening_is_twice_the_width_within_the_stroke() {
+        let g = GripperGeometry::FRANKA;
+        assert_eq!(g.approach_opening(0.02), 0.04);
+        assert_eq!(g.approach_opening(0.05), g.stroke);
+        assert_eq!(g.approach_opening(f32::NAN), g.stroke);
+        assert_eq!(g.approach_opening(-1.0), 0.0);
     }
 
     #[test]

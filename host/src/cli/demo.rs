@@ -54,7 +54,7 @@ use crate::render::{CameraPose, Renderer};
 use crate::shapes::dataset::{AUTO_RESOLUTION_FLOOR, base_seed};
 use crate::shapes::{Augmentation, Category, GeneratedShape};
 use crate::transfer::pipeline::{
-    CategoryAssets, EncoderInit, MIN_CLOUD_POINTS, RankedGrasp, prepare_cloud, rank,
+    CategoryAssets, EncoderInit, MIN_CLOUD_POINTS, RankedGrasp, open_clearance, prepare_cloud, rank,
 };
 use crate::viz::{self, ViewDir, gltf::GltfScene};
 
@@ -652,7 +652,12 @@ fn pipeline(
                 Ok(p) if r.is_valid() => check.check(&p, gripper),
                 _ => SceneVerdict::Clear,
             };
-            RankedGrasp { object: r.grasp, camera, refined: *r, scene, source_index: si }
+            let clearance = if r.is_valid() {
+                open_clearance(&decoder, est.scale, gripper, &r.grasp)
+            } else {
+                f32::NEG_INFINITY
+            };
+            RankedGrasp { object: r.grasp, camera, refined: *r, scene, clearance, source_index: si }
         })
         .collect();
     rank(&mut ranked, &refine_cfg);

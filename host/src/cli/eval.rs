@@ -86,6 +86,10 @@ pub struct Args {
     /// Cells along the longest side of generated meshes for physics.
     #[arg(long, default_value_t = 64)]
     pub mesh_resolution: usize,
+    /// Refinement settings from this file's `[refine]` section (the demo's config format, e.g.
+    /// `collision = "sum"`); default: the paper's (the onboard defaults).
+    #[arg(long)]
+    pub refine_config: Option<PathBuf>,
     /// Only the pose metrics and timings of the estimate: no physics trials (no Table 1, and
     /// Table 2 is not tried). Seconds per object instead of minutes.
     #[arg(long)]
@@ -98,6 +102,8 @@ struct ObjectResult {
     category: String,
     name: String,
     table1: BTreeMap<&'static str, (usize, usize)>,
+    /// Trial outcomes of Table 1 per method, by reason (held, dropped, initial-collision...).
+    table1_reasons: BTreeMap<&'static str, BTreeMap<&'static str, usize>>,
     table2_success: Option<bool>,
     pose: Option<PoseErrors>,
     notes: Vec<String>,
@@ -181,6 +187,7 @@ fn eval_object(
 ) -> anyhow::Result<ObjectResult> {
     let seed = args.seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
     let mut notes = Vec::new();
+    let refine_cfg = eval_refine_config(args)?;
     let prepared = if args.pose_only {
         None
     } else {
@@ -233,16 +240,33 @@ fn eval_object(
     let size = obj.size;
     let mut table1 = BTreeMap::new();
     let gripper = assets.gripper;
-    let trial = |grasps: &[GraspPoints], s: u64| -> (usize, usize) {
+    let reasons = std::cell::RefCell::new(BTreeMap::new());
+    let trial = |grasps: &[GraspPoints], s: u64| -> (usize, usize, BTreeMap<&'static str, usize>) {
+        let mut why = BTreeMap::new();
         let Some(prepared) = &prepared else {
-            return (0, 0);
+            return (0, 0, why);
         };
         let poses: Vec<SimGrasp> = grasps.iter().filter_map(sim_grasp).collect();
         let n_bad = grasps.len() - poses.len();
+        if n_bad > 0 {
+            why.insert("no-pose", n_bad);
+        }
         let outcomes =
             run_batch(prepared, &gripper, &poses, protocol, &TrialSettings::default(), s);
+        for o in &outcomes {
+            let name = match o {
+                Ok(o) => o.reason.name(),
+                Err(_) => "error",
+            };
+            *why.entry(name).or_default() += 1;
+        }
         let ok = outcomes.iter().filter(|o| o.as_ref().is_ok_and(|o| o.success)).count();
-        (ok, poses.len() + n_bad)
+        (ok, poses.len() + n_bad, why)
+    };
+    let tried = |method: &'static str, grasps: &[GraspPoints]| -> (usize, usize) {
+        let (ok, n, why) = trial(grasps, seed);
+        reasons.borrow_mut().insert(method, why);
+        (ok, n)
     };
 
     // Table 1: ground-truth pose.
@@ -267,19 +291,17 @@ fn eval_object(
             assets.transfer(&idx, &z, size, args.resolution).map_err(|e| anyhow::anyhow!("{e}"))?;
         let t = Instant::now();
         let refine = |g: &[GraspPoints]| -> anyhow::Result<Vec<GraspPoints>> {
-            let r = assets
-                .refine(g, &z, size, &eval_refine_config())
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let r = assets.refine(g, &z, size, &refine_cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
             Ok(r.iter().zip(g).map(|(r, g0)| if r.is_valid() { r.grasp } else { *g0 }).collect())
         };
         let direct_r = refine(&direct.grasps)?;
         let transfer_r = refine(&transferred.grasps)?;
         timing.entry("t1 refine (2 sets)").or_default().push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
-        table1.insert("direct", trial(&direct.grasps, seed));
-        table1.insert("direct+refine", trial(&direct_r, seed));
-        table1.insert("transfer", trial(&transferred.grasps, seed));
-        table1.insert("transfer+refine", trial(&transfer_r, seed));
+        table1.insert("direct", tried("direct", &direct.grasps));
+        table1.insert("direct+refine", tried("direct+refine", &direct_r));
+        table1.insert("transfer", tried("transfer", &transferred.grasps));
+        table1.insert("transfer+refine", tried("transfer+refine", &transfer_r));
         timing.entry("t1 trials").or_default().push(t.elapsed().as_secs_f64() * 1e3);
     } else {
         notes.push(format!("only {} object points in view: Table 1 skipped", canonical.len()));
@@ -297,6 +319,7 @@ fn eval_object(
         up,
         candidates: args.candidates,
         resolution: args.resolution,
+        refine: refine_cfg,
         seed,
         ..EstimateOptions::default()
     };
@@ -332,16 +355,22 @@ fn eval_object(
         category: category.name().into(),
         name: obj.name.clone(),
         table1,
+        table1_reasons: reasons.into_inner(),
         table2_success: t2,
         pose: perr,
         notes,
     })
 }
 
-/// The refinement settings of the evaluation (the onboard defaults: the paper's weights and
-/// steps).
-fn eval_refine_config() -> transgrasp_onboard::refine::RefineConfig {
-    transgrasp_onboard::refine::RefineConfig::default()
+/// The refinement settings of the evaluation: the onboard defaults (the paper's weights and
+/// steps), or the `[refine]` section of `--refine-config`.
+fn eval_refine_config(args: &Args) -> anyhow::Result<transgrasp_onboard::refine::RefineConfig> {
+    match &args.refine_config {
+        Some(p) => Ok(crate::config::PipelineConfig::load_file(p)
+            .map_err(|e| BadInput(e.to_string()))?
+            .refine_config(transgrasp_onboard::refine::RefineConfig::default().seed)),
+        None => Ok(transgrasp_onboard::refine::RefineConfig::default()),
+    }
 }
 
 fn bar(len: usize) -> ProgressBar {
@@ -467,6 +496,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 vals.iter().map(|v| format!("{:>8.1}", 100.0 * v)).collect::<String>(),
                 100.0 * mean
             );
+        }
+        println!("\nTable 1 outcomes by reason (share of the grasps tried, all objects)");
+        for c in &categories {
+            for meth in methods {
+                let mut sum: BTreeMap<&str, usize> = BTreeMap::new();
+                for r in results.iter().filter(|r| r.category == c.name()) {
+                    for (k, v) in r.table1_reasons.get(meth).into_iter().flatten() {
+                        *sum.entry(k).or_default() += v;
+                    }
+                }
+                let total: usize = sum.values().sum();
+                let parts: Vec<String> = sum
+                    .iter()
+                    .map(|(k, v)| format!("{k} {:.1}%", 100.0 * *v as f64 / total.max(1) as f64))
+                    .collect();
+                println!("  {:<8} {:<16} {}", c.name(), meth, parts.join(", "));
+            }
         }
         println!(
             "\nTable 2: success of the selected grasp, estimated pose (%, prior: {})",

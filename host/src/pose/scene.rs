@@ -75,7 +75,9 @@ impl SceneCheck {
         if self.is_empty() {
             return SceneVerdict::Clear;
         }
-        let opening = gripper.clamp_opening(pose.width + self.opening_margin);
+        let opening = gripper
+            .clamp_opening(pose.width + self.opening_margin)
+            .max(gripper.approach_opening(pose.width));
         let Ok(points) =
             GripperPoints::<MAX_GRIPPER_POINTS>::sample(gripper, opening, self.counts, 0)
         else {

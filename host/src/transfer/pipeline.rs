@@ -15,6 +15,7 @@ use rand::SeedableRng;
 use rand::seq::SliceRandom;
 use rand_chacha::ChaCha8Rng;
 use transgrasp_onboard::grasp::GraspPoints;
+use transgrasp_onboard::gripper_points::{GripperPoints, PointCounts};
 use transgrasp_onboard::refine::{RefineConfig, RefinedGrasp, refine_batch};
 use transgrasp_onboard::{Sdf, Vec3};
 use transgrasp_protocol::gripper::GripperGeometry;
@@ -483,8 +484,43 @@ pub struct RankedGrasp {
     pub refined: RefinedGrasp,
     /// Scene verdict.
     pub scene: SceneVerdict,
+    /// Smallest distance (m) from the open gripper (at the opening the execution starts from)
+    /// to the reconstructed surface, [`open_clearance`]; negative inside.
+    pub clearance: f32,
     /// Index of the source label.
     pub source_index: usize,
+}
+
+/// Smallest clearance the selection asks of the open gripper against the reconstructed
+/// surface (m): the reconstruction is a few millimetres off the real object (the mug's
+/// Chamfer error and the pose's translation error are both 2-5 mm), and a grasp whose open
+/// finger grazes the reconstruction starts inside the real object as often as not.
+pub const MIN_OPEN_CLEARANCE_M: f32 = 0.002;
+
+/// Gripper surface points of the clearance check (denser than refinement's 150).
+const CLEARANCE_POINTS: PointCounts = PointCounts { palm: 96, per_finger: 160 };
+
+/// The smallest signed distance (m) from the gripper, opened as the physics trial and the
+/// driver open it ([`transgrasp_sim::trial::trial_opening`]: twice the grasp width where the
+/// stroke allows), at `grasp` (object frame, m) to the surface of `decoder` scaled by `size`.
+/// `NEG_INFINITY` for a grasp without a pose.
+pub fn open_clearance<S: Sdf + ?Sized>(
+    decoder: &S,
+    size: f32,
+    gripper: &GripperGeometry,
+    grasp: &GraspPoints,
+) -> f32 {
+    let Ok(pose) = grasp.to_pose() else {
+        return f32::NEG_INFINITY;
+    };
+    let opening = transgrasp_sim::trial::trial_opening(gripper, pose.width);
+    let Ok(points) = GripperPoints::<512>::sample(gripper, opening, CLEARANCE_POINTS, 0) else {
+        return f32::NEG_INFINITY;
+    };
+    let x: Vec<Vec3> = points.points().iter().map(|q| pose.transform_point(q) / size).collect();
+    let mut d = vec![0.0f32; x.len()];
+    decoder.distance_batch(&x, &mut d);
+    d.into_iter().fold(f32::INFINITY, f32::min) * size
 }
 
 /// The output of [`estimate`].
@@ -615,6 +651,7 @@ pub fn estimate(
     } else {
         SceneCheck::new(None, &[])
     };
+    let decoder = assets.decoder(&pose.latent)?;
     let mut grasps: Vec<RankedGrasp> = refined
         .iter()
         .zip(&transferred.source_index)
@@ -624,7 +661,12 @@ pub fn estimate(
                 Ok(p) if r.is_valid() => check.check(&p, &assets.gripper),
                 _ => SceneVerdict::Clear,
             };
-            RankedGrasp { object: r.grasp, camera, refined: *r, scene, source_index: si }
+            let clearance = if r.is_valid() {
+                open_clearance(&decoder, est.scale, &assets.gripper, &r.grasp)
+            } else {
+                f32::NEG_INFINITY
+            };
+            RankedGrasp { object: r.grasp, camera, refined: *r, scene, clearance, source_index: si }
         })
         .collect();
     let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
@@ -645,21 +687,28 @@ pub fn estimate(
 }
 
 /// Orders grasps: the onboard selection rule (`select_grasp`: collision-free by anti + touch,
-/// then by total) as a sort, over the valid scene-clear grasps, then the scene-rejected, then the invalid.
+/// then by total) as a sort over the valid, scene-clear grasps whose open gripper clears the
+/// reconstruction by [`MIN_OPEN_CLEARANCE_M`]; then the valid scene-clear ones that do not (most
+/// clearance first), then the scene-rejected, then the invalid.
 pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig) {
     let class = |g: &RankedGrasp| {
         if !g.refined.is_valid() {
-            2
+            3
         } else if g.scene != SceneVerdict::Clear {
+            2
+        } else if g.clearance.is_nan() || g.clearance < MIN_OPEN_CLEARANCE_M {
             1
         } else {
             0
         }
     };
     let mut pool: Vec<RankedGrasp> = std::mem::take(grasps);
-    for c in 0..3 {
+    for c in 0..4 {
         let mut group: Vec<RankedGrasp> = pool.iter().filter(|g| class(g) == c).cloned().collect();
-        if c < 2 {
+        if c == 1 {
+            // Too close to the reconstruction: the most clearance first.
+            group.sort_by(|a, b| b.clearance.total_cmp(&a.clearance));
+        } else if c < 3 {
             // Collision-free first by anti + touch, then by total: select_grasp's rule as a sort.
             let w = cfg.weights;
             group.sort_by(|a, b| {
@@ -677,4 +726,39 @@ pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig) {
         grasps.extend(group);
     }
     pool.clear();
+}
+
+#[cfg(test)]
+mod tests {
+    use transgrasp_onboard::shapes::Cylinder;
+
+    use super::*;
+
+    /// A grasp across a 4 cm vertical cylinder at mid height, approaching along +x, the
+    /// contact line `depth` from the gripper origin.
+    fn across(depth: f32) -> GraspPoints {
+        GraspPoints {
+            p1: Vec3::new(0.0, -0.02, 0.0),
+            p2: Vec3::new(0.0, 0.02, 0.0),
+            depth,
+            approach: Vec3::new(1.0, 0.0, 0.0),
+        }
+    }
+
+    #[test]
+    fn the_open_gripper_clears_a_cylinder_by_the_opening_beyond_its_radius() {
+        let cyl =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.02, half_height: 0.05 };
+        let franka = GripperGeometry::FRANKA;
+        // Opened to 8 cm (twice 4 cm, the stroke): the inner faces 2 cm from the surface.
+        let c = open_clearance(&cyl, 1.0, &franka, &across(franka.tcp_z));
+        assert!((0.015..=0.0205).contains(&c), "{c}");
+        // The palm driven 7 cm past the contact line is inside the cylinder.
+        let deep = open_clearance(&cyl, 1.0, &franka, &across(franka.tcp_z - 0.07));
+        assert!(deep < 0.0, "{deep}");
+        // The same object in shape units (size 0.1 m): the same clearance in metres.
+        let scaled = Cylinder { radius: 0.2, half_height: 0.5, ..cyl };
+        let s = open_clearance(&scaled, 0.1, &franka, &across(franka.tcp_z));
+        assert!((s - c).abs() < 1e-4, "{s} vs {c}");
+    }
 }

@@ -379,10 +379,11 @@ pub fn validate_gripper(gripper: &GripperGeometry) -> Result<(), SimError> {
     gripper.validate().map_err(|e| SimError::InvalidGripper(e.to_string()))
 }
 
-/// The opening a trial of a `width` grasp starts from: twice the width where the stroke
-/// allows, else the full stroke.
+/// The opening a trial of a `width` grasp starts from: the gripper's
+/// [`GripperGeometry::approach_opening`] (twice the width where the stroke allows, else the
+/// full stroke).
 pub fn trial_opening(gripper: &GripperGeometry, width: f32) -> f32 {
-    (2.0 * width).min(gripper.stroke)
+    gripper.approach_opening(width)
 }
 
 /// Whether the gripper at `grasp`, opened as its trial opens it ([`trial_opening`]), overlaps
