@@ -40,6 +40,8 @@ usage: transgrasp-onboard --link <PORT|pty> (--bus-serial <PORT> | --bus-can <IF
 /// A command-line or start-up error: printed, exit status 2 (usage) or 1.
 #[derive(Debug)]
 enum RunError {
+    /// `--help`: the usage on stdout, exit status 0.
+    Help,
     Usage(String),
     Start(String),
 }
@@ -47,6 +49,7 @@ enum RunError {
 impl fmt::Display for RunError {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
+            RunError::Help => f.write_str(USAGE),
             RunError::Usage(m) => write!(f, "{m}\n\n{USAGE}"),
             RunError::Start(m) => f.write_str(m),
         }
@@ -115,7 +118,7 @@ fn parse_args(args: &[String]) -> Result<Args, RunError> {
             continue;
         }
         if flag == "--help" || flag == "-h" {
-            return Err(RunError::Usage("transgrasp-onboard: the onboard runner".into()));
+            return Err(RunError::Help);
         }
         let value =
             it.next().ok_or_else(|| RunError::Usage(format!("{flag} needs a value")))?.as_str();
@@ -405,6 +408,10 @@ fn main_inner() -> Result<(), RunError> {
 fn main() -> ExitCode {
     match main_inner() {
         Ok(()) => ExitCode::SUCCESS,
+        Err(RunError::Help) => {
+            println!("transgrasp-onboard: the onboard runner\n\n{USAGE}");
+            ExitCode::SUCCESS
+        }
         Err(e @ RunError::Usage(_)) => {
             eprintln!("transgrasp-onboard: {e}");
             ExitCode::from(2)
