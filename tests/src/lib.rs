@@ -1,8 +1,9 @@
 //! End-to-end and hardware-in-the-loop tests live in `tests/tests/`; this library holds the
 //! helpers they share:
 //!
-//! - [`SimProcess`]: the simulated JACO arm (`hil-jaco-sim`, i.e. `jaco-sim serve`) as a child
-//!   process serving on a pseudo-terminal, its event log collected line by line.
+//! - [`SimProcess`]: the simulated JACO arm (`hil-jaco-sim`, i.e. `jaco-sim serve`), or the
+//!   onboard runner (`hil-onboard`, i.e. `transgrasp-onboard`), as a child process serving on a
+//!   pseudo-terminal, its stdout collected line by line.
 //! - [`PtyDriver`]: the onboard gripper driver on the pty's other side, on the wall clock.
 
 use std::io::{BufRead, BufReader};
@@ -30,8 +31,15 @@ pub struct SimProcess {
 impl SimProcess {
     /// Starts `exe serve <args>` and waits for its `serving on <path>` line.
     pub fn start(exe: &Path, args: &[&str]) -> Result<SimProcess, String> {
+        let mut all = vec!["serve"];
+        all.extend_from_slice(args);
+        Self::start_ready(exe, &all, "serving on ")
+    }
+
+    /// Starts `exe <args>` and waits for the stdout line that starts with `ready`; what follows
+    /// it is [`SimProcess::path`] (the onboard runner prints `link: <pty>`).
+    pub fn start_ready(exe: &Path, args: &[&str], ready: &str) -> Result<SimProcess, String> {
         let mut child = Command::new(exe)
-            .arg("serve")
             .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -51,7 +59,7 @@ impl SimProcess {
         let start = Instant::now();
         let mut sim = SimProcess { child, path: String::new(), lines };
         while start.elapsed() < START_TIMEOUT {
-            if let Some(path) = sim.lines().iter().find_map(|l| l.strip_prefix("serving on ")) {
+            if let Some(path) = sim.lines().iter().find_map(|l| l.strip_prefix(ready)) {
                 sim.path = path.trim().to_string();
                 return Ok(sim);
             }
@@ -60,11 +68,11 @@ impl SimProcess {
                 if let Some(mut e) = sim.child.stderr.take() {
                     let _ = std::io::Read::read_to_string(&mut e, &mut err);
                 }
-                return Err(format!("the simulator exited ({status}): {err}"));
+                return Err(format!("{} exited ({status}): {err}", exe.display()));
             }
             std::thread::sleep(Duration::from_millis(10));
         }
-        Err("the simulator did not print its pty".to_string())
+        Err(format!("{} did not print `{ready}<path>`", exe.display()))
     }
 
     /// The log lines so far.
