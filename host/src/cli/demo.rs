@@ -633,9 +633,11 @@ fn pipeline(
             report.unavailable(
                 "refine",
                 format!(
-                    "link.mode = \"{}\" needs the host link client to the transgrasp-onboard \
-                     runner, which this build does not have yet; run with --in-process (the \
-                     same onboard refinement core, called in this process)",
+                    "link.mode = \"{}\": the demo does not drive the transgrasp-onboard runner \
+                     over the link yet (the link client, `transgrasp::link::LinkClient`, and the \
+                     runner are tested end to end in tests/tests/hil_host_runner_sim.rs); run \
+                     with --in-process (the same onboard refinement core, called in this \
+                     process)",
                     if cfg.link.mode == LinkMode::Pty { "pty" } else { "serial" }
                 ),
             );
