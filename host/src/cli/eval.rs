@@ -50,7 +50,8 @@ use crate::transfer::{TransferOptions, direct_mapping};
 /// Arguments of `transgrasp eval`.
 #[derive(Debug, clap::Args)]
 pub struct Args {
-    /// mug, bottle, bowl or all.
+    /// mug, bottle, bowl or all (all skips, and names, a category whose model or labels are
+    /// missing).
     #[arg(long, default_value = "all")]
     pub category: String,
     /// Objects per category (generated test shapes; with --meshes, at most this many meshes).
@@ -406,19 +407,30 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => DecompositionCache::in_memory(),
     };
     let mut assets_all = Vec::new();
+    // With `--category all`, a category without its assets is skipped (and said so); a
+    // category named on its own must have them.
+    let mut skipped: Vec<(Category, String)> = Vec::new();
     for &c in &categories {
         let t = Instant::now();
-        let a = CategoryAssets::load(
+        let loaded = CategoryAssets::load(
             c,
             &args.assets.models,
             &args.assets.labels,
             &args.assets.onboard,
             spec_g.geometry,
-        )
-        .map_err(|e| match e {
-            PipelineError::Asset(m) | PipelineError::Cloud(m) => anyhow::Error::from(BadInput(m)),
-            other => other.into(),
-        })?;
+        );
+        let a = match loaded {
+            Ok(a) => a,
+            Err(PipelineError::Asset(m)) if args.category == "all" => {
+                eprintln!("{}: skipped: {m}", c.name());
+                skipped.push((c, m));
+                continue;
+            }
+            Err(PipelineError::Asset(m) | PipelineError::Cloud(m)) => {
+                return Err(BadInput(m).into());
+            }
+            Err(other) => return Err(other.into()),
+        };
         eprintln!(
             "{}: assets loaded in {:.1} s ({})",
             c.name(),
@@ -428,6 +440,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let objs = objects_of(c, &args, &a)?;
         assets_all.push((c, a, objs));
     }
+    if assets_all.is_empty() {
+        return Err(BadInput(format!(
+            "no category has its assets: {}",
+            skipped
+                .iter()
+                .map(|(c, m)| format!("{}: {m}", c.name()))
+                .collect::<Vec<_>>()
+                .join("; ")
+        ))
+        .into());
+    }
+    let categories: Vec<Category> = assets_all.iter().map(|(c, _, _)| *c).collect();
     let total: usize = assets_all.iter().map(|(_, _, o)| o.len()).sum();
     let pb = bar(total);
     let mut results = Vec::new();
@@ -576,6 +600,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "pose": pose_json,
             "timing_ms": timing_json,
             "objects": results,
+            "skipped": skipped
+                .iter()
+                .map(|(c, m)| (c.name().to_string(), serde_json::json!(m)))
+                .collect::<serde_json::Map<_, _>>(),
             "command": std::env::args().collect::<Vec<_>>().join(" "),
             "wall_s": wall,
         });
