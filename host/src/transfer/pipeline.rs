@@ -284,6 +284,19 @@ impl CategoryAssets {
                 labels_path.display()
             )));
         }
+        // The labels hold only for the hand they were verified with.
+        if let Ok(spec) = crate::gripper::load(&file.header.gripper)
+            && spec.geometry != gripper
+        {
+            return Err(PipelineError::Asset(format!(
+                "{}: the labels were made for the gripper `{}`, not the one configured: pass \
+                 --gripper {} (or label the source for your gripper with `transgrasp label \
+                 --gripper ...` and pass --labels DIR)",
+                labels_path.display(),
+                file.header.gripper,
+                file.header.gripper
+            )));
+        }
         let grasps: Vec<GraspPoints> = file.grasps.iter().map(|g| g.to_points()).collect();
         if grasps.is_empty() {
             return Err(PipelineError::Asset(format!("{}: no grasp", labels_path.display())));
