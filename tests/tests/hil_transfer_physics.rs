@@ -29,8 +29,8 @@ use transgrasp_protocol::gripper::GripperGeometry;
 use transgrasp_protocol::link::{DriverState, SetObject};
 use transgrasp_protocol::types::{CategoryId, GraspPoints as WireGrasp, Pose};
 use transgrasp_sim::{
-    DecompositionCache, GraspPose as SimGrasp, ObjectMesh, PreparedObject, Protocol,
-    TrialSettings, VhacdSettings, run_trial,
+    DecompositionCache, GraspPose as SimGrasp, ObjectMesh, PreparedObject, Protocol, TrialSettings,
+    VhacdSettings, run_trial,
 };
 use transgrasp_tests::SimProcess;
 
