@@ -662,7 +662,7 @@ fn pipeline(
             RankedGrasp { object: r.grasp, camera, refined: *r, scene, clearance, source_index: si }
         })
         .collect();
-    rank(&mut ranked, &refine_cfg);
+    rank(&mut ranked, &refine_cfg, crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M);
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
     let improved =

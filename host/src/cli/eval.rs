@@ -91,6 +91,12 @@ pub struct Args {
     /// `collision = "sum"`); default: the paper's (the onboard defaults).
     #[arg(long)]
     pub refine_config: Option<PathBuf>,
+    /// Clearance (m) the selection asks of the open gripper against the reconstruction.
+    #[arg(long, default_value_t = crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M)]
+    pub min_clearance: f32,
+    /// Skip Table 1 (its trials are most of the time): pose metrics, timings and Table 2 only.
+    #[arg(long)]
+    pub skip_table1: bool,
     /// Only the pose metrics and timings of the estimate: no physics trials (no Table 1, and
     /// Table 2 is not tried). Seconds per object instead of minutes.
     #[arg(long)]
@@ -279,8 +285,8 @@ fn eval_object(
             [q.x, q.y, q.z]
         })
         .collect();
-    if args.pose_only {
-        // Table 1 needs physics trials.
+    if args.pose_only || args.skip_table1 {
+        // Not asked for, or no physics (Table 1 is all trials).
     } else if canonical.len() >= 30 {
         let t = Instant::now();
         let z = encoder.encode(&canonical).map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -321,6 +327,7 @@ fn eval_object(
         candidates: args.candidates,
         resolution: args.resolution,
         refine: refine_cfg,
+        min_clearance: args.min_clearance,
         seed,
         ..EstimateOptions::default()
     };
@@ -504,7 +511,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let errs: Vec<PoseErrors> = rs.iter().filter_map(|r| r.pose).collect();
         pose_json.insert(c.name().into(), serde_json::to_value(PoseSummary::of(&errs))?);
     }
-    if !args.pose_only {
+    if !args.pose_only && !args.skip_table1 {
         println!("Table 1: transfer success rate, ground-truth pose (% , Eq. 6 over objects)");
         println!(
             "{:<18} {}",
@@ -538,8 +545,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 println!("  {:<8} {:<16} {}", c.name(), meth, parts.join(", "));
             }
         }
+        println!();
+    }
+    if !args.pose_only {
         println!(
-            "\nTable 2: success of the selected grasp, estimated pose (%, prior: {})",
+            "Table 2: success of the selected grasp, estimated pose (%, prior: {})",
             args.prior
         );
         let t2v: Vec<f64> =

@@ -468,6 +468,9 @@ pub struct EstimateOptions {
     pub refine: RefineConfig,
     /// Reject grasps that collide with the table or clutter.
     pub scene_checks: bool,
+    /// Clearance (m) the open gripper must keep from the reconstruction to rank first
+    /// ([`MIN_OPEN_CLEARANCE_M`] by default).
+    pub min_clearance: f32,
     /// Seed of every random choice.
     pub seed: u64,
 }
@@ -481,6 +484,7 @@ impl Default for EstimateOptions {
             pose: PoseOptions::default(),
             refine: RefineConfig::default(),
             scene_checks: true,
+            min_clearance: MIN_OPEN_CLEARANCE_M,
             seed: 0,
         }
     }
@@ -505,10 +509,12 @@ pub struct RankedGrasp {
 }
 
 /// Smallest clearance the selection asks of the open gripper against the reconstructed
-/// surface (m): the reconstruction is a few millimetres off the real object (the mug's
-/// Chamfer error and the pose's translation error are both 2-5 mm), and a grasp whose open
-/// finger grazes the reconstruction starts inside the real object as often as not.
-pub const MIN_OPEN_CLEARANCE_M: f32 = 0.002;
+/// surface (m): the reconstruction and the pose are each a few millimetres off the real object,
+/// and a grasp whose open finger grazes the reconstruction starts inside the real object as
+/// often as not. Measured with `transgrasp eval --skip-table1 --min-clearance M` (Table 2):
+/// chosen on seed 0 (10 objects a category), checked on seed 1 (20 objects): 2 / 10 / 20 mm
+/// gave JACO2 mugs 60 / 80 / 70%, Franka bottles 75 / 85 / 85%, Franka mugs 40 / 40 / 35%.
+pub const MIN_OPEN_CLEARANCE_M: f32 = 0.01;
 
 /// Gripper surface points of the clearance check (denser than refinement's 150).
 const CLEARANCE_POINTS: PointCounts = PointCounts { palm: 96, per_finger: 160 };
@@ -686,7 +692,7 @@ pub fn estimate(
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
 
     let t = Instant::now();
-    rank(&mut grasps, &opts.refine);
+    rank(&mut grasps, &opts.refine, opts.min_clearance);
     timings.push(("select", t.elapsed().as_secs_f64() * 1e3));
     Ok(EstimateOutput {
         notes,
@@ -701,15 +707,15 @@ pub fn estimate(
 
 /// Orders grasps: the onboard selection rule (`select_grasp`: collision-free by anti + touch,
 /// then by total) as a sort over the valid, scene-clear grasps whose open gripper clears the
-/// reconstruction by [`MIN_OPEN_CLEARANCE_M`]; then the valid scene-clear ones that do not (most
+/// reconstruction by `min_clearance` (default [`MIN_OPEN_CLEARANCE_M`]); then the valid scene-clear ones that do not (most
 /// clearance first), then the scene-rejected, then the invalid.
-pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig) {
+pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig, min_clearance: f32) {
     let class = |g: &RankedGrasp| {
         if !g.refined.is_valid() {
             3
         } else if g.scene != SceneVerdict::Clear {
             2
-        } else if g.clearance.is_nan() || g.clearance < MIN_OPEN_CLEARANCE_M {
+        } else if g.clearance.is_nan() || g.clearance < min_clearance {
             1
         } else {
             0
