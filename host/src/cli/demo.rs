@@ -662,7 +662,12 @@ fn pipeline(
             RankedGrasp { object: r.grasp, camera, refined: *r, scene, clearance, source_index: si }
         })
         .collect();
-    rank(&mut ranked, &refine_cfg, crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M);
+    rank(
+        &mut ranked,
+        &refine_cfg,
+        crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M,
+        crate::transfer::pipeline::SelectionOrder::Onboard,
+    );
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
     let improved =

@@ -94,6 +94,10 @@ pub struct Args {
     /// Clearance (m) the selection asks of the open gripper against the reconstruction.
     #[arg(long, default_value_t = crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M)]
     pub min_clearance: f32,
+    /// Order of the clear grasps in Table 2's selection: onboard (the onboard rule) or
+    /// clearance (the most clearance from the reconstruction first).
+    #[arg(long, default_value = "onboard", value_parser = ["onboard", "clearance"])]
+    pub select: String,
     /// Skip Table 1 (its trials are most of the time): pose metrics, timings and Table 2 only.
     #[arg(long)]
     pub skip_table1: bool,
@@ -328,6 +332,11 @@ fn eval_object(
         resolution: args.resolution,
         refine: refine_cfg,
         min_clearance: args.min_clearance,
+        order: if args.select == "clearance" {
+            crate::transfer::pipeline::SelectionOrder::Clearance
+        } else {
+            crate::transfer::pipeline::SelectionOrder::Onboard
+        },
         seed,
         ..EstimateOptions::default()
     };

@@ -471,6 +471,8 @@ pub struct EstimateOptions {
     /// Clearance (m) the open gripper must keep from the reconstruction to rank first
     /// ([`MIN_OPEN_CLEARANCE_M`] by default).
     pub min_clearance: f32,
+    /// How the clear grasps are ordered.
+    pub order: SelectionOrder,
     /// Seed of every random choice.
     pub seed: u64,
 }
@@ -485,9 +487,20 @@ impl Default for EstimateOptions {
             refine: RefineConfig::default(),
             scene_checks: true,
             min_clearance: MIN_OPEN_CLEARANCE_M,
+            order: SelectionOrder::Onboard,
             seed: 0,
         }
     }
+}
+
+/// How [`rank`] orders the valid, scene-clear grasps that keep the clearance.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum SelectionOrder {
+    /// The onboard selection rule (`select_grasp`): collision-free by anti + touch, then total.
+    #[default]
+    Onboard,
+    /// The most open-gripper clearance from the reconstruction first.
+    Clearance,
 }
 
 /// One output grasp.
@@ -692,7 +705,7 @@ pub fn estimate(
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
 
     let t = Instant::now();
-    rank(&mut grasps, &opts.refine, opts.min_clearance);
+    rank(&mut grasps, &opts.refine, opts.min_clearance, opts.order);
     timings.push(("select", t.elapsed().as_secs_f64() * 1e3));
     Ok(EstimateOutput {
         notes,
@@ -709,7 +722,12 @@ pub fn estimate(
 /// then by total) as a sort over the valid, scene-clear grasps whose open gripper clears the
 /// reconstruction by `min_clearance` (default [`MIN_OPEN_CLEARANCE_M`]); then the valid scene-clear ones that do not (most
 /// clearance first), then the scene-rejected, then the invalid.
-pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig, min_clearance: f32) {
+pub fn rank(
+    grasps: &mut Vec<RankedGrasp>,
+    cfg: &RefineConfig,
+    min_clearance: f32,
+    order: SelectionOrder,
+) {
     let class = |g: &RankedGrasp| {
         if !g.refined.is_valid() {
             3
@@ -724,8 +742,8 @@ pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig, min_clearance: f3
     let mut pool: Vec<RankedGrasp> = std::mem::take(grasps);
     for c in 0..4 {
         let mut group: Vec<RankedGrasp> = pool.iter().filter(|g| class(g) == c).cloned().collect();
-        if c == 1 {
-            // Too close to the reconstruction: the most clearance first.
+        if c == 1 || (c == 0 && order == SelectionOrder::Clearance) {
+            // Too close to the reconstruction, or asked for: the most clearance first.
             group.sort_by(|a, b| b.clearance.total_cmp(&a.clearance));
         } else if c < 3 {
             // Collision-free first by anti + touch, then by total: select_grasp's rule as a sort.
