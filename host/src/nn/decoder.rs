@@ -7,9 +7,10 @@
 //! [`transgrasp_onboard::Sdf`] in shape space; batched calls run in blocks on rayon's pool.
 
 use rayon::prelude::*;
+use transgrasp_onboard::quant::kernels::sincos;
 use transgrasp_onboard::sdf::{Sdf, Vec3};
 
-use super::{Activation, ActivationKind, NnError, Result, fastmath};
+use super::{Activation, ActivationKind, NnError, Result};
 
 /// One affine layer in model-file form: `weight` is `[n_out, n_in]` row-major.
 #[derive(Debug, Clone, PartialEq)]
@@ -170,7 +171,7 @@ impl KernelMlp {
                 s.d.resize(n * no, 0.0);
                 if act.kind == ActivationKind::Sine {
                     for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
-                        (*zv, *dv) = fastmath::sin_cos(*zv);
+                        (*zv, *dv) = sincos(*zv);
                     }
                 } else {
                     for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
@@ -186,7 +187,7 @@ impl KernelMlp {
             } else {
                 if act.kind == ActivationKind::Sine {
                     for zv in s.z.iter_mut() {
-                        *zv = fastmath::sin(*zv);
+                        *zv = sincos(*zv).0;
                     }
                 } else {
                     for zv in s.z.iter_mut() {

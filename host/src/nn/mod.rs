@@ -33,7 +33,6 @@ pub mod decoder;
 pub mod deform_net;
 pub mod encoder;
 pub mod eval;
-pub mod fastmath;
 pub mod fit;
 pub mod io;
 pub mod tangent;
