@@ -31,7 +31,13 @@ impl FloatLayer {
         self.weight.len() + self.bias.len()
     }
 
-    /// The layer with its weight transposed to `[n_in, n_out]`, for the vectorised kernel.
+    /// `out = a W^T + b` for the `n` rows of `a` (`[n, n_in]` row-major): one GEMM
+    /// ([`KernelLayer::apply`]; the transpose is a copy of the weights, for batches).
+    pub(crate) fn forward_rows(&self, a: &[f32], n: usize, out: &mut Vec<f32>) {
+        self.kernel().apply(a, n, true, out);
+    }
+
+    /// The layer with its weight transposed to `[n_in, n_out]`.
     fn kernel(&self) -> KernelLayer {
         let mut wt = vec![0.0; self.n_in * self.n_out];
         for o in 0..self.n_out {
@@ -43,9 +49,8 @@ impl FloatLayer {
     }
 }
 
-/// A layer in kernel form: `wt` is `[n_in, n_out]`, so a point's outputs accumulate as
-/// `out += a_i * wt[i]`, independent lanes the compiler vectorises (a dot product over the
-/// inputs would be a strict-order float reduction, which it does not).
+/// A layer in kernel form: `wt` is `W^T`, `[n_in, n_out]` row-major (the decoder's basis
+/// tangents are its rows).
 #[derive(Debug, Clone, PartialEq)]
 struct KernelLayer {
     wt: Vec<f32>,

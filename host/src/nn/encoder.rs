@@ -166,44 +166,20 @@ impl EncoderWeights {
             return Err(NnError::Cloud("the partial cloud holds a non-finite coordinate".into()));
         }
         let pts = subsample(cloud, self.n_points, 0);
-        let c = self.point.last().map_or(3, |l| l.n_out);
-        // Per-point layers in the transposed (`[in, out]`) form: a point's outputs accumulate
-        // as `out += a_i * w_i`, independent lanes the compiler vectorises (a dot product
-        // per output is a strict-order reduction it does not).
-        let transposed: Vec<Vec<f32>> = self
-            .point
-            .iter()
-            .map(|l| {
-                let mut wt = vec![0.0f32; l.n_in * l.n_out];
-                for o in 0..l.n_out {
-                    for i in 0..l.n_in {
-                        wt[i * l.n_out + o] = l.weight[o * l.n_in + i];
-                    }
-                }
-                wt
-            })
-            .collect();
-        let width = self.point.iter().map(|l| l.n_out).max().unwrap_or(3).max(3);
-        let (mut a, mut b) = (vec![0.0f32; width], vec![0.0f32; width]);
-        let mut pooled = vec![f32::NEG_INFINITY; c];
-        for p in &pts {
-            a[..3].copy_from_slice(p);
-            let mut n_in = 3;
-            for (layer, wt) in self.point.iter().zip(&transposed) {
-                let out = &mut b[..layer.n_out];
-                out.copy_from_slice(&layer.bias);
-                for (&x, w) in a[..n_in].iter().zip(wt.chunks_exact(layer.n_out)) {
-                    for (d, &wv) in out.iter_mut().zip(w) {
-                        *d += x * wv;
-                    }
-                }
-                for d in out.iter_mut() {
-                    *d = d.max(0.0);
-                }
-                n_in = layer.n_out;
-                std::mem::swap(&mut a, &mut b);
+        // The per-point layers on all points at once (one GEMM each), then the max-pool.
+        let mut a: Vec<f32> = pts.iter().flatten().copied().collect();
+        let mut b = Vec::new();
+        for layer in &self.point {
+            layer.forward_rows(&a, pts.len(), &mut b);
+            for v in &mut b {
+                *v = v.max(0.0);
             }
-            for (m, v) in pooled.iter_mut().zip(&a[..c]) {
+            std::mem::swap(&mut a, &mut b);
+        }
+        let c = self.point.last().map_or(3, |l| l.n_out);
+        let mut pooled = vec![f32::NEG_INFINITY; c];
+        for row in a.chunks_exact(c) {
+            for (m, v) in pooled.iter_mut().zip(row) {
                 *m = m.max(*v);
             }
         }
