@@ -9,12 +9,12 @@
 //! /tmp/view.pgm), RUST_LOG=transgrasp=debug (every hypothesis), and PoseOptions overrides:
 //! JOINT, POSE_IT, HUBER, FIT, MARGIN (turns the depth test on), FREE_W, PRE_IT, PRE_H,
 //! REFINE_H, YAWS, SEP, PRE_FREE, PRIOR.
-use nalgebra::{Matrix3, Rotation3, Vector3};
+use nalgebra::{Rotation3, Vector3};
 use transgrasp::nn::data::spec;
 use transgrasp::nn::io::ShapeModel;
 use transgrasp::pose::metrics::pose_errors;
 use transgrasp::pose::{DifPrior, ObjectPose, PoseOptions, pose_costs};
-use transgrasp::render::{Intrinsics, PixelLabel, RenderOptions, Renderer};
+use transgrasp::render::{Intrinsics, RenderOptions, Renderer};
 use transgrasp::shapes::Category;
 use transgrasp::shapes::dataset::{Split, build, plan};
 
@@ -45,23 +45,8 @@ fn main() -> anyhow::Result<()> {
     // The view `transgrasp eval --seed SEED` renders for its object `index`.
     let seed = seed ^ (index as u64).wrapping_mul(0x9E37_79B9);
     let view = Renderer::new(&mesh, shape.size(), options)?.render_view(0, seed);
-    let mut pts = Vec::new();
-    let mut it = view.cloud.points.iter();
-    for l in &view.image.label {
-        match l {
-            PixelLabel::Object => pts.extend(it.next().copied()),
-            PixelLabel::Table => {
-                it.next();
-            }
-            PixelLabel::Empty => {}
-        }
-    }
-    let pose = view.meta.object_to_camera;
-    let gt = ObjectPose {
-        rotation: Matrix3::from_fn(|i, j| pose.rotation[i][j]),
-        translation: Vector3::from(pose.translation),
-        scale: shape.size(),
-    };
+    let pts = view.object_points();
+    let gt = ObjectPose::of_view(&view.meta);
     let encoder = model.encoder.as_ref().ok_or_else(|| anyhow::anyhow!("no encoder"))?;
     let canonical: Vec<[f32; 3]> = pts
         .iter()

@@ -2,7 +2,6 @@
 //! against its own exact SDF (no latent), with the upright prior from gravity and from the
 //! table plane.
 
-use nalgebra::{Matrix3, Vector3};
 use transgrasp::pose::metrics::pose_errors;
 use transgrasp::pose::{ExactPrior, FixedCode, ObjectPose, PoseOptions, estimate_pose};
 use transgrasp::render::{Intrinsics, PixelLabel, RenderOptions, Renderer};
@@ -15,15 +14,6 @@ const MAX_ROTATION_DEG: f32 = 5.0;
 const MAX_TRANSLATION_M: f32 = 0.01;
 /// Largest relative scale error accepted.
 const MAX_SCALE_REL: f32 = 0.05;
-
-fn truth(meta: &transgrasp::render::ViewMeta) -> ObjectPose {
-    let p = meta.object_to_camera;
-    ObjectPose {
-        rotation: Matrix3::from_fn(|i, j| p.rotation[i][j]),
-        translation: Vector3::from(p.translation),
-        scale: meta.size,
-    }
-}
 
 #[test]
 fn recovers_a_known_mug_pose_with_gravity() {
@@ -38,7 +28,7 @@ fn recovers_a_known_mug_pose_with_gravity() {
     let prior = ExactPrior::new(shape);
     for view in 0..2 {
         let v = renderer.render_view(view, 3);
-        let gt = truth(&v.meta);
+        let gt = ObjectPose::of_view(&v.meta);
         let up = gt.rotation.column(2).into_owned();
         let est = estimate_pose(
             &prior,
@@ -68,7 +58,7 @@ fn the_table_plane_gives_the_up_direction() {
         ..RenderOptions::default()
     };
     let v = Renderer::new(&mesh, shape.size(), options).unwrap().render_view(1, 9);
-    let gt = truth(&v.meta);
+    let gt = ObjectPose::of_view(&v.meta);
     let fit = transgrasp::pose::plane::find_table(
         &v.cloud.points,
         &transgrasp::pose::plane::RansacOptions::default(),

@@ -25,7 +25,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use serde::Serialize;
 use transgrasp_onboard::grasp::GraspPoints;
 use transgrasp_sim::{
@@ -39,7 +39,7 @@ use crate::nn::data::spec;
 use crate::pose::ObjectPose;
 use crate::pose::metrics::{PoseErrors, PoseSummary, pose_errors, symmetric_about_z};
 use crate::pose::scene::grasp_to_object;
-use crate::render::{Intrinsics, NoiseModel, PixelLabel, RealSenseNoise, RenderOptions, Renderer};
+use crate::render::{Intrinsics, NoiseModel, RealSenseNoise, RenderOptions, Renderer};
 use crate::shapes::Category;
 use crate::shapes::dataset::{Split, build, plan};
 use crate::transfer::pipeline::{
@@ -193,12 +193,12 @@ fn eval_object(
     assets: &CategoryAssets,
     args: &Args,
     protocol: &Protocol,
+    refine_cfg: &transgrasp_onboard::refine::RefineConfig,
     cache: &DecompositionCache,
     timing: &mut BTreeMap<&'static str, Vec<f64>>,
 ) -> anyhow::Result<ObjectResult> {
     let seed = args.seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
     let mut notes = Vec::new();
-    let refine_cfg = eval_refine_config(args)?;
     let prepared = if args.pose_only {
         None
     } else {
@@ -227,27 +227,8 @@ fn eval_object(
     let renderer =
         Renderer::new(&obj.mesh, obj.size, options).map_err(|e| anyhow::anyhow!("{e}"))?;
     let view = renderer.render_view(0, seed);
-    let mut object_pts = Vec::new();
-    let mut it = view.cloud.points.iter();
-    for l in &view.image.label {
-        match l {
-            PixelLabel::Object => {
-                if let Some(p) = it.next() {
-                    object_pts.push(*p);
-                }
-            }
-            PixelLabel::Table => {
-                it.next();
-            }
-            PixelLabel::Empty => {}
-        }
-    }
-    let pose = view.meta.object_to_camera;
-    let gt = ObjectPose {
-        rotation: Matrix3::from_fn(|i, j| pose.rotation[i][j]),
-        translation: Vector3::from(pose.translation),
-        scale: obj.size,
-    };
+    let object_pts = view.object_points();
+    let gt = ObjectPose::of_view(&view.meta);
     let size = obj.size;
     let mut table1 = BTreeMap::new();
     let gripper = assets.gripper;
@@ -302,7 +283,7 @@ fn eval_object(
             assets.transfer(&idx, &z, size, args.resolution).map_err(|e| anyhow::anyhow!("{e}"))?;
         let t = Instant::now();
         let refine = |g: &[GraspPoints]| -> anyhow::Result<Vec<GraspPoints>> {
-            let r = assets.refine(g, &z, size, &refine_cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let r = assets.refine(g, &z, size, refine_cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
             Ok(r.iter().zip(g).map(|(r, g0)| if r.is_valid() { r.grasp } else { *g0 }).collect())
         };
         let direct_r = refine(&direct.grasps)?;
@@ -330,7 +311,7 @@ fn eval_object(
         up,
         candidates: args.candidates,
         resolution: args.resolution,
-        refine: refine_cfg,
+        refine: *refine_cfg,
         min_clearance: args.min_clearance,
         order: if args.select == "clearance" {
             crate::transfer::pipeline::SelectionOrder::Clearance
@@ -417,6 +398,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return Err(BadInput("--objects and --candidates must be at least 1".into()).into());
     }
     let protocol = Protocol::from_name(&args.protocol).map_err(|e| BadInput(e.to_string()))?;
+    let refine_cfg = eval_refine_config(&args)?;
     let spec_g = crate::gripper::load(&args.assets.gripper).map_err(|e| BadInput(e.to_string()))?;
     let cache = match transgrasp_sim::decompose::default_cache_dir() {
         Some(d) => DecompositionCache::with_dir(d),
@@ -476,7 +458,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     for (c, assets, objs) in &assets_all {
         for (k, o) in objs.iter().enumerate() {
             pb.set_message(o.name.clone());
-            let r = eval_object(k, o, *c, assets, &args, &protocol, &cache, &mut timing)?;
+            let r =
+                eval_object(k, o, *c, assets, &args, &protocol, &refine_cfg, &cache, &mut timing)?;
             results.push(r);
             pb.inc(1);
         }

@@ -79,6 +79,16 @@ pub struct ObjectPose {
 }
 
 impl ObjectPose {
+    /// The true pose and size of a rendered view.
+    pub fn of_view(meta: &crate::render::ViewMeta) -> Self {
+        let p = meta.object_to_camera;
+        Self {
+            rotation: Matrix3::from_fn(|i, j| p.rotation[i][j]),
+            translation: Vector3::from(p.translation),
+            scale: meta.size,
+        }
+    }
+
     /// Camera-frame point -> shape space.
     pub fn to_shape(&self, p: &Vector3<f32>) -> Vector3<f32> {
         self.rotation.transpose() * (p - self.translation) / self.scale

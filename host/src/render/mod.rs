@@ -99,6 +99,21 @@ pub struct RenderedView {
     pub image: DepthImage,
 }
 
+impl RenderedView {
+    /// The cloud's points on the object (the table's, when the cloud keeps them, left out).
+    pub fn object_points(&self) -> Vec<[f32; 3]> {
+        let kept = self.image.label.iter().filter(|l| match l {
+            PixelLabel::Object => true,
+            PixelLabel::Table => self.meta.table_in_cloud,
+            PixelLabel::Empty => false,
+        });
+        kept.zip(&self.cloud.points)
+            .filter(|(l, _)| **l == PixelLabel::Object)
+            .map(|(_, p)| *p)
+            .collect()
+    }
+}
+
 /// Renders views of one object.
 pub struct Renderer {
     scene: Scene,

@@ -533,7 +533,7 @@ pub const MIN_OPEN_CLEARANCE_M: f32 = 0.01;
 const CLEARANCE_POINTS: PointCounts = PointCounts { palm: 96, per_finger: 160 };
 
 /// The smallest signed distance (m) from the gripper, opened as the physics trial and the
-/// driver open it ([`transgrasp_sim::trial::trial_opening`]: twice the grasp width where the
+/// driver open it ([`GripperGeometry::approach_opening`]: twice the grasp width where the
 /// stroke allows), at `grasp` (object frame, m) to the surface of `decoder` scaled by `size`.
 /// `NEG_INFINITY` for a grasp without a pose.
 pub fn open_clearance<S: Sdf + ?Sized>(
@@ -545,7 +545,7 @@ pub fn open_clearance<S: Sdf + ?Sized>(
     let Ok(pose) = grasp.to_pose() else {
         return f32::NEG_INFINITY;
     };
-    let opening = transgrasp_sim::trial::trial_opening(gripper, pose.width);
+    let opening = gripper.approach_opening(pose.width);
     let Ok(points) = GripperPoints::<512>::sample(gripper, opening, CLEARANCE_POINTS, 0) else {
         return f32::NEG_INFINITY;
     };
@@ -663,6 +663,7 @@ pub fn estimate(
 
     let t = Instant::now();
     let est: ObjectPose = pose.pose;
+    let decoder = assets.decoder(&pose.latent)?;
     let check = if opts.scene_checks {
         // Clutter: observed points off the table and far from the fitted surface.
         let x: Vec<[f32; 3]> = object_points
@@ -672,7 +673,7 @@ pub fn estimate(
                 [q.x, q.y, q.z]
             })
             .collect();
-        let d = assets.decoder(&pose.latent)?.sdf_many(&x);
+        let d = decoder.sdf_many(&x);
         let clutter: Vec<[f32; 3]> = object_points
             .iter()
             .zip(&d)
@@ -683,7 +684,6 @@ pub fn estimate(
     } else {
         SceneCheck::new(None, &[])
     };
-    let decoder = assets.decoder(&pose.latent)?;
     let mut grasps: Vec<RankedGrasp> = refined
         .iter()
         .zip(&transferred.source_index)

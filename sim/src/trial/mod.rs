@@ -379,14 +379,8 @@ pub fn validate_gripper(gripper: &GripperGeometry) -> Result<(), SimError> {
     gripper.validate().map_err(|e| SimError::InvalidGripper(e.to_string()))
 }
 
-/// The opening a trial of a `width` grasp starts from: the gripper's
-/// [`GripperGeometry::approach_opening`] (twice the width where the stroke allows, else the
-/// full stroke).
-pub fn trial_opening(gripper: &GripperGeometry, width: f32) -> f32 {
-    gripper.approach_opening(width)
-}
-
-/// Whether the gripper at `grasp`, opened as its trial opens it ([`trial_opening`]), overlaps
+/// Whether the gripper at `grasp`, opened as its trial opens it
+/// ([`GripperGeometry::approach_opening`]), overlaps
 /// the object: parry tests of the palm and finger boxes against the convex decomposition and
 /// the mesh (the check that ends a trial with [`TrialReason::InitialCollision`]).
 pub fn gripper_overlaps(
@@ -396,7 +390,7 @@ pub fn gripper_overlaps(
 ) -> Result<bool, SimError> {
     validate_gripper(gripper)?;
     grasp.validate()?;
-    let opening = trial_opening(gripper, grasp.width);
+    let opening = gripper.approach_opening(grasp.width);
     collision::gripper_overlaps(&object.parts, &object.trimesh, gripper, &grasp.pose(), opening)
 }
 
@@ -484,7 +478,7 @@ fn trial(
     if grasp.width > gripper.stroke {
         return Ok(TrialOutcome::not_simulated(TrialReason::TooWide, gripper.stroke));
     }
-    let opening = trial_opening(gripper, grasp.width);
+    let opening = gripper.approach_opening(grasp.width);
     if collision::gripper_overlaps(&object.parts, &object.trimesh, gripper, &pose, opening)? {
         return Ok(TrialOutcome::not_simulated(TrialReason::InitialCollision, opening));
     }
