@@ -145,6 +145,26 @@ impl Algorithm2 {
 }
 
 impl GraspPoints {
+    /// From its host-link form.
+    pub fn from_wire(g: &transgrasp_protocol::types::GraspPoints) -> Self {
+        Self {
+            p1: Vec3::from(g.p1),
+            p2: Vec3::from(g.p2),
+            depth: g.depth,
+            approach: Vec3::from(g.approach),
+        }
+    }
+
+    /// Its host-link form.
+    pub fn to_wire(&self) -> transgrasp_protocol::types::GraspPoints {
+        transgrasp_protocol::types::GraspPoints {
+            p1: [self.p1.x, self.p1.y, self.p1.z],
+            p2: [self.p2.x, self.p2.y, self.p2.z],
+            depth: self.depth,
+            approach: [self.approach.x, self.approach.y, self.approach.z],
+        }
+    }
+
     /// Algorithm 2 of the supplementary: the gripper pose of this grasp.
     pub fn to_pose(&self) -> Result<GraspPose, GraspError> {
         Algorithm2::new(self).map(|parts| parts.pose(self.depth))

@@ -75,6 +75,31 @@ impl SimProcess {
         Err(format!("{} did not print `{ready}<path>`", exe.display()))
     }
 
+    /// Starts the onboard runner (`exe`: `hil-onboard`) on a new host-link pty, with its
+    /// actuator bus on `bus` (the simulator's pty) and the quantized mug decoder `model`,
+    /// serving for `lifetime_s` seconds; [`SimProcess::path`] is the host-link pty.
+    pub fn start_runner(
+        exe: &Path,
+        bus: &str,
+        model: &Path,
+        lifetime_s: &str,
+    ) -> Result<SimProcess, String> {
+        let model = model.to_str().ok_or("the model path is not UTF-8")?;
+        let args = [
+            "--link",
+            "pty",
+            "--bus-serial",
+            bus,
+            "--model",
+            model,
+            "--category",
+            "mug",
+            "--duration-s",
+            lifetime_s,
+        ];
+        Self::start_ready(exe, &args, "link: ")
+    }
+
     /// The log lines so far.
     pub fn lines(&self) -> Vec<String> {
         self.lines.lock().map(|l| l.clone()).unwrap_or_default()
@@ -100,6 +125,11 @@ impl Drop for SimProcess {
         let _ = self.child.kill();
         let _ = self.child.wait();
     }
+}
+
+/// The workspace root (assets, models and labels are found from it).
+pub fn workspace_root() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
 /// The onboard driver on a serial port (a pty's client side), on the wall clock (µs since it

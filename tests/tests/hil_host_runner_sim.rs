@@ -5,7 +5,7 @@
 //! code), sends source grasps, gets them back refined and ranked, executes the best, and the
 //! fingers close on the simulated object; then they release it.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
 use transgrasp::grasps_file::GraspsFile;
@@ -13,7 +13,7 @@ use transgrasp::link::LinkClient;
 use transgrasp::nn::io::ShapeModel;
 use transgrasp_protocol::link::{DriverState, SetObject};
 use transgrasp_protocol::types::{CategoryId, GraspPoints, Pose};
-use transgrasp_tests::SimProcess;
+use transgrasp_tests::{SimProcess, workspace_root};
 
 const SIM: &str = env!("CARGO_BIN_EXE_hil-jaco-sim");
 const RUNNER: &str = env!("CARGO_BIN_EXE_hil-onboard");
@@ -26,34 +26,15 @@ const REFINE_TIMEOUT: Duration = Duration::from_secs(45);
 /// Each acknowledged request, and each wait for the fingers (generous: a loaded CI machine).
 const T: Duration = Duration::from_secs(15);
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
 #[test]
 fn host_runner_and_arm_refine_execute_and_release_over_ptys() {
-    let root = workspace();
+    let root = workspace_root();
     let sim =
         SimProcess::start(Path::new(SIM), &["--duration-s", LIFETIME_S, "--object-width", "0.06"])
             .unwrap_or_else(|e| panic!("{e}"));
     let model_path = root.join("assets/onboard/mug.tgq");
-    let runner = SimProcess::start_ready(
-        Path::new(RUNNER),
-        &[
-            "--link",
-            "pty",
-            "--bus-serial",
-            &sim.path,
-            "--model",
-            model_path.to_str().unwrap(),
-            "--category",
-            "mug",
-            "--duration-s",
-            LIFETIME_S,
-        ],
-        "link: ",
-    )
-    .unwrap_or_else(|e| panic!("{e}"));
+    let runner = SimProcess::start_runner(Path::new(RUNNER), &sim.path, &model_path, LIFETIME_S)
+        .unwrap_or_else(|e| panic!("{e}"));
 
     let mut link = LinkClient::open_serial(&runner.path, 921_600).unwrap();
     let hello = link.hello(T).unwrap_or_else(|e| panic!("{e}; runner: {:?}", runner.lines()));
@@ -71,20 +52,8 @@ fn host_runner_and_arm_refine_execute_and_release_over_ptys() {
         pose: Pose::IDENTITY,
     };
     link.set_object(&object, T).unwrap();
-    let grasps: Vec<GraspPoints> = labels
-        .grasps
-        .iter()
-        .take(GRASPS)
-        .map(|g| {
-            let p = g.to_points();
-            GraspPoints {
-                p1: [p.p1.x, p.p1.y, p.p1.z],
-                p2: [p.p2.x, p.p2.y, p.p2.z],
-                depth: p.depth,
-                approach: [p.approach.x, p.approach.y, p.approach.z],
-            }
-        })
-        .collect();
+    let grasps: Vec<GraspPoints> =
+        labels.grasps.iter().take(GRASPS).map(|g| g.to_points().to_wire()).collect();
     let ranked = link.refine(1, object.object_id, &grasps, REFINE_TIMEOUT).unwrap();
     assert_eq!(ranked.len(), GRASPS, "every grasp comes back ranked");
     let mut seen: Vec<u16> = ranked.iter().map(|r| r.source_index).collect();

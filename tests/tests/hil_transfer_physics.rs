@@ -12,14 +12,14 @@
 //! physics. The mug (test shape `MUG` of the model's dataset plan) is one whose selected grasp
 //! holds; the test is about the chain, the success rates are in docs/RESULTS.md.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Duration;
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::Vector3;
 use transgrasp::link::LinkClient;
 use transgrasp::nn::data::spec;
 use transgrasp::pose::ObjectPose;
-use transgrasp::render::{Intrinsics, PixelLabel, RenderOptions, Renderer};
+use transgrasp::render::{Intrinsics, RenderOptions, Renderer};
 use transgrasp::shapes::Category;
 use transgrasp::shapes::dataset::{Split, build, plan};
 use transgrasp::transfer::pipeline::CategoryAssets;
@@ -32,7 +32,7 @@ use transgrasp_sim::{
     DecompositionCache, GraspPose as SimGrasp, ObjectMesh, PreparedObject, Protocol, TrialSettings,
     VhacdSettings, run_trial,
 };
-use transgrasp_tests::SimProcess;
+use transgrasp_tests::{SimProcess, workspace_root};
 
 const SIM: &str = env!("CARGO_BIN_EXE_hil-jaco-sim");
 const RUNNER: &str = env!("CARGO_BIN_EXE_hil-onboard");
@@ -46,13 +46,9 @@ const LIFETIME_S: &str = "90";
 const T: Duration = Duration::from_secs(15);
 const REFINE_TIMEOUT: Duration = Duration::from_secs(60);
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
-}
-
 #[test]
 fn a_transferred_refined_grasp_on_an_unseen_mug_is_held_over_the_whole_chain() {
-    let root = workspace();
+    let root = workspace_root();
     let gripper = GripperGeometry::JACO2_2F;
     let assets = CategoryAssets::load(
         Category::Mug,
@@ -81,24 +77,15 @@ fn a_transferred_refined_grasp_on_an_unseen_mug_is_held_over_the_whole_chain() {
         ..RenderOptions::default()
     };
     let view = Renderer::new(&mesh, size, options).unwrap().render_view(0, SEED);
-    let p = view.meta.object_to_camera;
-    let truth = ObjectPose {
-        rotation: Matrix3::from_fn(|i, j| p.rotation[i][j]),
-        translation: Vector3::from(p.translation),
-        scale: size,
-    };
-    let mut it = view.cloud.points.iter();
-    let mut canonical = Vec::new();
-    for l in &view.image.label {
-        if *l == PixelLabel::Object
-            && let Some(q) = it.next()
-        {
+    let truth = ObjectPose::of_view(&view.meta);
+    let canonical: Vec<[f32; 3]> = view
+        .object_points()
+        .iter()
+        .map(|q| {
             let x = truth.to_shape(&Vector3::from(*q));
-            canonical.push([x.x, x.y, x.z]);
-        } else if *l == PixelLabel::Table {
-            it.next();
-        }
-    }
+            [x.x, x.y, x.z]
+        })
+        .collect();
     let encoder = assets.model.encoder.as_ref().unwrap();
     let z = encoder.encode(&canonical).unwrap();
 
@@ -150,23 +137,8 @@ fn a_transferred_refined_grasp_on_an_unseen_mug_is_held_over_the_whole_chain() {
     )
     .unwrap_or_else(|e| panic!("{e}"));
     let model = root.join("assets/onboard/mug.tgq");
-    let runner = SimProcess::start_ready(
-        Path::new(RUNNER),
-        &[
-            "--link",
-            "pty",
-            "--bus-serial",
-            &sim.path,
-            "--model",
-            model.to_str().unwrap(),
-            "--category",
-            "mug",
-            "--duration-s",
-            LIFETIME_S,
-        ],
-        "link: ",
-    )
-    .unwrap_or_else(|e| panic!("{e}"));
+    let runner = SimProcess::start_runner(Path::new(RUNNER), &sim.path, &model, LIFETIME_S)
+        .unwrap_or_else(|e| panic!("{e}"));
     let mut link = LinkClient::open_serial(&runner.path, 921_600).unwrap();
     link.hello(T).unwrap_or_else(|e| panic!("{e}; runner: {:?}", runner.lines()));
     let set = SetObject {
@@ -177,16 +149,7 @@ fn a_transferred_refined_grasp_on_an_unseen_mug_is_held_over_the_whole_chain() {
         pose: Pose::IDENTITY,
     };
     link.set_object(&set, T).unwrap();
-    let wire: Vec<WireGrasp> = transferred
-        .grasps
-        .iter()
-        .map(|g| WireGrasp {
-            p1: [g.p1.x, g.p1.y, g.p1.z],
-            p2: [g.p2.x, g.p2.y, g.p2.z],
-            depth: g.depth,
-            approach: [g.approach.x, g.approach.y, g.approach.z],
-        })
-        .collect();
+    let wire: Vec<WireGrasp> = transferred.grasps.iter().map(|g| g.to_wire()).collect();
     let ranked = link.refine(1, 1, &wire, REFINE_TIMEOUT).unwrap();
     assert_eq!(
         usize::from(ranked[0].source_index),

@@ -53,8 +53,7 @@ use transgrasp_protocol::link::{
     RefinedGrasps, Role, Status, capability, encode_frame, tag,
 };
 use transgrasp_protocol::types::{
-    CategoryId, GRASPS_PER_FRAME, Grasp, GraspPoints as WireGraspPoints, MAX_GRASPS_PER_BATCH,
-    MAX_LATENT, Pose, RefineLosses,
+    CategoryId, GRASPS_PER_FRAME, Grasp, MAX_GRASPS_PER_BATCH, MAX_LATENT, Pose, RefineLosses,
 };
 
 use crate::driver::{ActuatorBus, Driver, FaultKind, State};
@@ -371,15 +370,6 @@ fn wire_fault(fault: &crate::driver::Fault) -> LinkFault {
     LinkFault { code, address: fault.address.raw(), detail }
 }
 
-fn to_onboard(g: &WireGraspPoints) -> GraspPoints {
-    GraspPoints {
-        p1: Vec3::from(g.p1),
-        p2: Vec3::from(g.p2),
-        depth: g.depth,
-        approach: Vec3::from(g.approach),
-    }
-}
-
 fn rotation(pose: &Pose) -> Mat3 {
     Mat3::from_row_slice(&pose.rotation)
 }
@@ -688,7 +678,7 @@ impl<'m, B: ActuatorBus> Service<'m, B> {
         for (j, g) in m.grasps.iter().enumerate() {
             let i = usize::from(m.first) + j;
             if let Some(slot) = b.grasps.get_mut(i) {
-                *slot = to_onboard(g);
+                *slot = GraspPoints::from_wire(g);
                 received |= 1u64 << (i % 64);
             }
         }

@@ -323,7 +323,7 @@ fn batch_is_refined_ranked_and_executed() {
     let model = Model::parse(&bytes).unwrap();
     let decoder = Decoder::new(model, &random_latent(3, LATENT)).unwrap();
     let sdf = Scaled { inner: &decoder, scale };
-    let initial: Vec<GraspPoints> = all.iter().map(to_onboard).collect();
+    let initial: Vec<GraspPoints> = all.iter().map(GraspPoints::from_wire).collect();
     let mut out = std::vec![refine::RefinedGrasp::default(); initial.len()];
     let c = config();
     refine::refine_batch(&sdf, &c.gripper, &initial, &c.refine, &mut out).unwrap();
