@@ -48,13 +48,13 @@ use crate::grasps_file::{Frame, GraspRecord, GraspsFile, GraspsHeader, ObjectIde
 use crate::mesh::{TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
 use crate::nn::eval::extract_surface;
 use crate::pose::plane::{RansacOptions, find_table};
-use crate::pose::scene::{SceneCheck, SceneVerdict, grasp_to_camera};
+use crate::pose::scene::{SceneCheck, SceneVerdict};
 use crate::pose::{PoseOptions, estimate_pose};
 use crate::render::{CameraPose, Renderer};
 use crate::shapes::dataset::{AUTO_RESOLUTION_FLOOR, base_seed};
 use crate::shapes::{Augmentation, Category, GeneratedShape};
 use crate::transfer::pipeline::{
-    CategoryAssets, EncoderInit, MIN_CLOUD_POINTS, RankedGrasp, open_clearance, prepare_cloud, rank,
+    CategoryAssets, EncoderInit, MIN_CLOUD_POINTS, RankedGrasp, prepare_cloud, rank,
 };
 use crate::viz::{self, ViewDir, gltf::GltfScene};
 
@@ -645,28 +645,13 @@ fn pipeline(
         }
     };
     let check = SceneCheck::new(table, &[]);
-    let mut ranked: Vec<RankedGrasp> = refined
-        .iter()
-        .zip(&transferred.source_index)
-        .map(|(r, &si)| {
-            let camera = grasp_to_camera(&r.grasp, &est);
-            let scene = match camera.to_pose() {
-                Ok(p) if r.is_valid() => check.check(&p, gripper),
-                _ => SceneVerdict::Clear,
-            };
-            let clearance = if r.is_valid() {
-                open_clearance(&decoder, est.scale, gripper, &r.grasp)
-            } else {
-                f32::NEG_INFINITY
-            };
-            RankedGrasp { object: r.grasp, camera, refined: *r, scene, clearance, source_index: si }
-        })
-        .collect();
+    let mut ranked =
+        assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
     rank(
         &mut ranked,
         &refine_cfg,
         crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M,
-        crate::transfer::pipeline::SelectionOrder::Onboard,
+        crate::transfer::pipeline::SelectionOrder::default(),
     );
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);

@@ -94,9 +94,10 @@ pub struct Args {
     /// Clearance (m) the selection asks of the open gripper against the reconstruction.
     #[arg(long, default_value_t = crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M)]
     pub min_clearance: f32,
-    /// Order of the clear grasps in Table 2's selection: onboard (the onboard rule) or
-    /// clearance (the most clearance from the reconstruction first).
-    #[arg(long, default_value = "onboard", value_parser = ["onboard", "clearance"])]
+    /// Order of the clear grasps in Table 2's selection: robust (the source label's robustness
+    /// score, then the onboard rule), onboard (the onboard rule) or clearance (the most
+    /// clearance from the reconstruction first).
+    #[arg(long, default_value = "robust", value_parser = ["robust", "onboard", "clearance"])]
     pub select: String,
     /// Skip Table 1 (its trials are most of the time): pose metrics, timings and Table 2 only.
     #[arg(long)]
@@ -105,6 +106,37 @@ pub struct Args {
     /// Table 2 is not tried). Seconds per object instead of minutes.
     #[arg(long)]
     pub pose_only: bool,
+    /// Table 2 also tries every ranked grasp of the estimate on the true object and writes each
+    /// one's selection features (rank, losses, clearance, geometry) with its outcome into the
+    /// `--json` output (`selection_study`): the data that a selection rule is judged on.
+    #[arg(long)]
+    pub study_selection: bool,
+}
+
+/// One ranked grasp of a Table-2 estimate, tried on the true object (`--study-selection`).
+#[derive(Debug, Clone, Serialize)]
+struct StudyRow {
+    rank: usize,
+    valid: bool,
+    scene_clear: bool,
+    clearance: f32,
+    anti: f32,
+    touch: f32,
+    collision: f32,
+    reg: f32,
+    total: f32,
+    initial_total: f32,
+    source_index: usize,
+    source_score: f32,
+    /// The grasp in the estimated object frame (m): p1, p2, approach, depth.
+    p1: [f32; 3],
+    p2: [f32; 3],
+    approach: [f32; 3],
+    depth: f32,
+    /// The estimated object size (m).
+    size: f32,
+    success: bool,
+    reason: &'static str,
 }
 
 /// One evaluated object.
@@ -116,6 +148,8 @@ struct ObjectResult {
     /// Trial outcomes of Table 1 per method, by reason (held, dropped, initial-collision...).
     table1_reasons: BTreeMap<&'static str, BTreeMap<&'static str, usize>>,
     table2_success: Option<bool>,
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    selection_study: Vec<StudyRow>,
     pose: Option<PoseErrors>,
     notes: Vec<String>,
 }
@@ -199,6 +233,7 @@ fn eval_object(
 ) -> anyhow::Result<ObjectResult> {
     let seed = args.seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
     let mut notes = Vec::new();
+    let mut study = Vec::new();
     let prepared = if args.pose_only {
         None
     } else {
@@ -313,10 +348,10 @@ fn eval_object(
         resolution: args.resolution,
         refine: *refine_cfg,
         min_clearance: args.min_clearance,
-        order: if args.select == "clearance" {
-            crate::transfer::pipeline::SelectionOrder::Clearance
-        } else {
-            crate::transfer::pipeline::SelectionOrder::Onboard
+        order: match args.select.as_str() {
+            "clearance" => crate::transfer::pipeline::SelectionOrder::Clearance,
+            "onboard" => crate::transfer::pipeline::SelectionOrder::Onboard,
+            _ => crate::transfer::pipeline::SelectionOrder::Robust,
         },
         seed,
         ..EstimateOptions::default()
@@ -340,6 +375,13 @@ fn eval_object(
                         false
                     }
                 };
+                if args.study_selection {
+                    study = study_selection(&out.grasps, &gt, out.pose.pose.scale, |poses, s| {
+                        prepared.as_ref().map(|p| {
+                            run_batch(p, &gripper, poses, protocol, &TrialSettings::default(), s)
+                        })
+                    }, seed ^ 0x5713);
+                }
                 (Some(ok), Some(perr))
             }
         }
@@ -355,9 +397,64 @@ fn eval_object(
         table1,
         table1_reasons: reasons.into_inner(),
         table2_success: t2,
+        selection_study: study,
         pose: perr,
         notes,
     })
+}
+
+/// Tries every valid ranked grasp on the true object (`trials` runs a batch of poses in the
+/// true object frame) and records its features with its outcome.
+fn study_selection(
+    grasps: &[crate::transfer::pipeline::RankedGrasp],
+    gt: &ObjectPose,
+    size: f32,
+    trials: impl Fn(&[SimGrasp], u64) -> Option<Vec<Result<transgrasp_sim::TrialOutcome, transgrasp_sim::SimError>>>,
+    seed: u64,
+) -> Vec<StudyRow> {
+    let tried: Vec<(usize, SimGrasp)> = grasps
+        .iter()
+        .enumerate()
+        .filter(|(_, g)| g.refined.is_valid())
+        .filter_map(|(i, g)| sim_grasp(&grasp_to_object(&g.camera, gt)).map(|p| (i, p)))
+        .collect();
+    let poses: Vec<SimGrasp> = tried.iter().map(|(_, p)| p.clone()).collect();
+    let Some(outcomes) = trials(&poses, seed) else {
+        return Vec::new();
+    };
+    tried
+        .iter()
+        .zip(outcomes)
+        .map(|(&(i, _), o)| {
+            let g = &grasps[i];
+            let l = &g.refined.loss;
+            let v = |x: Vector3<f32>| [x.x, x.y, x.z];
+            StudyRow {
+                rank: i,
+                valid: g.refined.is_valid(),
+                scene_clear: g.scene == crate::pose::scene::SceneVerdict::Clear,
+                clearance: g.clearance,
+                anti: l.anti,
+                touch: l.touch,
+                collision: l.collision,
+                reg: l.reg,
+                total: l.total,
+                initial_total: g.refined.initial_loss.total,
+                source_index: g.source_index,
+                source_score: g.source_score,
+                p1: v(g.object.p1),
+                p2: v(g.object.p2),
+                approach: v(g.object.approach),
+                depth: g.object.depth,
+                size,
+                success: o.as_ref().is_ok_and(|o| o.success),
+                reason: match &o {
+                    Ok(o) => o.reason.name(),
+                    Err(_) => "error",
+                },
+            }
+        })
+        .collect()
 }
 
 /// The refinement settings of the evaluation: the onboard defaults (the paper's weights and

@@ -64,6 +64,17 @@ pub struct Args {
     /// Meshing resolution of the generated source (cells along its longest side).
     #[arg(long, default_value_t = 96)]
     pub resolution: usize,
+    /// Label a free-floating source: every approach, also from below (default: the source
+    /// stands on a table through its lowest point and no grasp reaches under it).
+    #[arg(long)]
+    pub free_floating: bool,
+    /// How far above the table (m) the opened gripper must stay.
+    #[arg(long, default_value_t = 0.005)]
+    pub support_clearance: f32,
+    /// Robustness trials per label (lift and shake, 4 mm / 4 degree pose jitter); the fraction
+    /// held is the label's `score`, which the selection prefers. 0 skips them.
+    #[arg(long, default_value_t = 8)]
+    pub score_trials: u32,
 }
 
 /// How the generated source instance is made, written to `<category>-source.json`.
@@ -221,6 +232,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut settings = LabelSettings::new(args.count, args.seed);
     settings.verify_seeds = args.verify_seeds;
     settings.approach_tries = args.approach_tries;
+    settings.score_trials = args.score_trials;
+    settings.support_clearance = if args.free_floating {
+        None
+    } else if args.support_clearance.is_finite() {
+        Some(args.support_clearance)
+    } else {
+        return Err(BadInput(format!(
+            "--support-clearance {} must be a finite distance in metres",
+            args.support_clearance
+        ))
+        .into());
+    };
     if let Some(n) = args.max_candidates {
         if n == 0 {
             return Err(BadInput("--max-candidates must be at least 1".into()).into());
@@ -270,12 +293,18 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     header.source = Some(format!(
         "transgrasp label --category {category}{} --gripper {} --count {} --seed {} \
-         --verify-seeds {} (antipodal, cone friction {}, reference protocol)",
+         --verify-seeds {} --score-trials {}{} (antipodal, cone friction {}, reference \
+         protocol; score: lift-shake, 4 mm / 4 deg jitter)",
         args.source.as_ref().map(|p| format!(" --source {}", p.display())).unwrap_or_default(),
         args.gripper,
         args.count,
         args.seed,
         args.verify_seeds,
+        args.score_trials,
+        match settings.support_clearance {
+            Some(c) => format!(" --support-clearance {c}"),
+            None => " --free-floating".into(),
+        },
         settings.cone_friction
     ));
     header.seed = Some(args.seed);
@@ -300,7 +329,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!(
         "labelled {} grasps of {} ({} triangles) into {} in {:.1} s (prepare {:.1} s, sampling \
          {:.1} s, physics {:.1} s): {} candidates, {} not antipodal, {} bad width, {} in \
-         collision, {} simulated, {} trials ({:.1} trials/s)",
+         collision or below the table, {} simulated, {} trials ({:.1} trials/s); {} \
+         robustness trials in {:.1} s, mean score {:.2}",
         grasps.len(),
         mesh_path.display(),
         triangles,
@@ -315,7 +345,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         stats.in_collision,
         stats.simulated,
         stats.trials,
-        stats.trials as f64 / stats.physics_s.max(1e-9)
+        stats.trials as f64 / stats.physics_s.max(1e-9),
+        stats.score_trials,
+        stats.scoring_s,
+        grasps.iter().map(|g| f64::from(g.score)).sum::<f64>() / grasps.len() as f64
     );
     Ok(())
 }

@@ -6,7 +6,9 @@
 //!    around `-n_p` (half-angle `atan(mu_cone)`, [`LabelSettings::cone_friction`]): uniform in
 //!    azimuth, its tilt from the normal `atan(mu_cone) u^2` for uniform `u` (most near the normal).
 //!    A ray from just inside `p` along `d` (parry) finds where it leaves the material: `q`, with
-//!    normal `n_q`. The pair is antipodal when `d` is also inside the friction cone at `q`
+//!    normal `n_q`; for half of the pairs ([`LabelSettings::outer_fraction`]) `q` is instead the
+//!    line's outermost exit within the stroke, so that hollow bodies are grasped around, not
+//!    only across one wall. The pair is antipodal when `d` is also inside the friction cone at `q`
 //!    (`d . n_q >= cos atan(mu_cone)`) and the width `|q - p|` fits the stroke. `p1 = p` (the
 //!    `-y` finger), `p2 = q`.
 //! 2. **Approach and collision rejection.** [`LabelSettings::approach_tries`] approaches `v`
@@ -18,9 +20,21 @@
 //!    mesh and its convex decomposition with parry
 //!    ([`transgrasp_sim::trial::gripper_overlaps`]); the first free approach is the candidate,
 //!    and a pair with none is dropped.
-//! 4. **Physics verification.** Each remaining candidate runs [`LabelSettings::verify_seeds`]
+//!    With a support ([`LabelSettings::support_clearance`], the default), the source stands
+//!    on a table through its lowest point, as every object of a tabletop category does: an
+//!    approach whose palm or fingers reach below `support + clearance` is not free either, so
+//!    the budget goes to grasps a robot can execute (tilted side grasps instead of grasps
+//!    from below).
+//! 3. **Physics verification.** Each remaining candidate runs [`LabelSettings::verify_seeds`]
 //!    trials of the reference protocol (each with its own seeded pose jitter), in parallel
 //!    (rayon); only candidates that hold in every trial are kept.
+//! 4. **Robustness score.** Each kept grasp runs [`LabelSettings::score_trials`] trials of the
+//!    stricter protocol a real arm sees (lift and shake under gravity, by default) with a pose
+//!    jitter of the size of a transfer's pose and shape error
+//!    ([`LabelSettings::score_jitter`]); the fraction that held is its `score`. Every kept grasp
+//!    is a label; the score is what the selection prefers among transferred grasps (measured:
+//!    the onboard rule alone picks thin rim pinches that hold under the reference load and
+//!    drop under lift-and-shake).
 //!
 //! Candidate `i` draws from its own generator seeded by `trial_seed(seed, i)`; candidates are
 //! processed in chunks in index order and the first `count` verified ones are kept, so the
@@ -40,8 +54,10 @@ use transgrasp_onboard::Vec3;
 use transgrasp_onboard::grasp::{GraspPoints, GraspPose as OnboardPose};
 use transgrasp_protocol::gripper::GripperGeometry;
 use transgrasp_sim::trial::trial_seed;
+use transgrasp_protocol::gripper::Finger;
 use transgrasp_sim::{
-    GraspPose as SimPose, ObjectMesh, PreparedObject, Protocol, SimError, TrialSettings, run_trial,
+    GraspPose as SimPose, ObjectMesh, PoseJitter, PreparedObject, Protocol, SimError,
+    TrialSettings, run_trial,
 };
 
 use crate::mesh::{ObjectFrame, TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
@@ -55,6 +71,8 @@ const MIN_RAY_HIT: f32 = 1e-4;
 const MAX_RAY_LENGTH: f32 = 1.0;
 /// Salt separating the verification trials' seeds from the candidates' seeds.
 const VERIFY_SALT: u64 = 0xC0FF_EE00_0000_0001;
+/// Salt of the robustness-score trials' seeds.
+const SCORE_SALT: u64 = 0x5C0E_0000_0000_0002;
 
 /// Parameters of the labelling.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -80,6 +98,23 @@ pub struct LabelSettings {
     pub approach_tries: u32,
     /// Physics trials each candidate must hold (each with its own jitter seed). Default 2.
     pub verify_seeds: u32,
+    /// Fraction of the antipodal pairs whose second contact is the outermost exit of the
+    /// closing line within the stroke (around a hollow body: the far wall's outer face)
+    /// instead of its first exit (across the near wall). Default 0.5: both kinds of grasp.
+    pub outer_fraction: f32,
+    /// The source stands on a support plane through its lowest vertex (object frame, z up):
+    /// an approach whose opened palm or fingers reach lower than this above it (m) is
+    /// rejected. `None`: a free-floating object (every approach). Default 5 mm.
+    pub support_clearance: Option<f32>,
+    /// Robustness trials per kept grasp (0: no score, every score 1.0). Default 8.
+    pub score_trials: u32,
+    /// The pose jitter of the robustness trials. Default 4 mm and 4 degrees (about the pose
+    /// and shape error of a transfer to an unseen instance).
+    #[serde(skip)]
+    pub score_jitter: PoseJitter,
+    /// The robustness trials' protocol. Default: lift and shake.
+    #[serde(skip)]
+    pub score_protocol: Protocol,
     /// Largest number of candidates drawn before giving up. Default 200 x `count`.
     pub max_candidates: usize,
     /// Candidates per chunk (drawn, filtered and verified together). Default 512.
@@ -104,6 +139,11 @@ impl LabelSettings {
             depth_range: (0.2, 0.8),
             approach_tries: 16,
             verify_seeds: 2,
+            outer_fraction: 0.5,
+            support_clearance: Some(0.005),
+            score_trials: 8,
+            score_jitter: PoseJitter { translation_m: 0.004, rotation_rad: 4f32.to_radians() },
+            score_protocol: Protocol::lift_shake(),
             max_candidates: count.saturating_mul(200).max(1000),
             chunk: 512,
             protocol: Protocol::reference(),
@@ -132,6 +172,14 @@ impl LabelSettings {
         }
         if self.verify_seeds == 0 || self.chunk == 0 || self.max_candidates == 0 {
             return bad("verify_seeds, chunk and max_candidates must be at least 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.outer_fraction) {
+            return bad(format!("outer fraction {} must be in [0, 1]", self.outer_fraction));
+        }
+        if let Some(c) = self.support_clearance
+            && !c.is_finite()
+        {
+            return bad(format!("support clearance {c} must be finite"));
         }
         Ok(())
     }
@@ -301,7 +349,11 @@ fn sample_candidate(
     if toi < MIN_RAY_HIT || d.dot(&nq) < cos_max {
         return Err(Rejection::NotAntipodal);
     }
-    let q = origin + d * toi;
+    let mut q = origin + d * toi;
+    if rng.random::<f32>() < settings.outer_fraction {
+        q = outermost_exit(surface, &p, &q, &d, gripper.stroke - settings.stroke_margin, cos_max)
+            .unwrap_or(q);
+    }
     let width = (q - p).norm();
     if width < settings.min_width || width > gripper.stroke - settings.stroke_margin {
         return Err(Rejection::Width);
@@ -326,6 +378,40 @@ fn sample_candidate(
     Err(Rejection::Collision)
 }
 
+/// The farthest point from `p` along `d`, within `max_width`, where the line leaves the
+/// material through a face the friction cone accepts, beyond the first exit `q`: across a
+/// hollow body (a mug's or a bottle's walls around their cavity), the outer face of the far
+/// wall, where a finger closing from outside touches. `None` when the line never re-enters
+/// within reach.
+fn outermost_exit(
+    surface: &Surface,
+    p: &Vec3,
+    q: &Vec3,
+    d: &Vec3,
+    max_width: f32,
+    cos_max: f32,
+) -> Option<Vec3> {
+    let mut best = None;
+    let mut at = *q;
+    // Crossings alternate: entering the far wall, leaving it; a few walls at most.
+    for _ in 0..4 {
+        let start = at + d * MIN_RAY_HIT;
+        let Some((t_in, _)) = surface.cast(&start, d) else { break };
+        let entry = start + d * t_in;
+        let start = entry + d * MIN_RAY_HIT;
+        let Some((t_out, n_out)) = surface.cast(&start, d) else { break };
+        let exit = start + d * t_out;
+        if (exit - p).norm() > max_width {
+            break;
+        }
+        if d.dot(&n_out) >= cos_max {
+            best = Some(exit);
+        }
+        at = exit;
+    }
+    best
+}
+
 /// The simulator's grasp of an onboard pose (both: columns of R are the gripper axes).
 pub fn to_sim_pose(pose: &OnboardPose) -> SimPose {
     let r = &pose.rotation;
@@ -346,7 +432,8 @@ pub struct LabelledGrasp {
     pub points: GraspPoints,
     /// Its pose (Algorithm 2 of `points`).
     pub pose: OnboardPose,
-    /// Fraction of the verification trials that held (1.0 for a kept grasp).
+    /// Fraction of the robustness trials ([`LabelSettings::score_trials`]) that held; 1.0
+    /// when none ran.
     pub score: f32,
 }
 
@@ -359,7 +446,7 @@ pub struct LabelStats {
     pub not_antipodal: usize,
     /// Dropped: width outside the gripper's range.
     pub bad_width: usize,
-    /// Dropped: the opened gripper overlaps the object.
+    /// Dropped: every approach tried overlaps the object or reaches below the support.
     pub in_collision: usize,
     /// Candidates that went to physics.
     pub simulated: usize,
@@ -371,6 +458,28 @@ pub struct LabelStats {
     pub sampling_s: f64,
     /// Wall time of the physics trials (s).
     pub physics_s: f64,
+    /// Robustness trials run.
+    pub score_trials: usize,
+    /// Wall time of the robustness trials (s).
+    pub scoring_s: f64,
+}
+
+/// The lowest z (m, the frame of `pose`) that the palm and the fingers, opened to `opening`,
+/// reach at `pose`: the exact lowest corner of each box.
+pub fn gripper_lowest_z(gripper: &GripperGeometry, pose: &OnboardPose, opening: f32) -> f32 {
+    let boxes = [
+        gripper.palm,
+        gripper.finger_box(Finger::Negative, opening),
+        gripper.finger_box(Finger::Positive, opening),
+    ];
+    let row = pose.rotation.row(2);
+    boxes
+        .iter()
+        .map(|b| {
+            let c = pose.transform_point(&v3(b.center));
+            c.z - (0..3).map(|i| row[i].abs() * b.half_extents[i]).sum::<f32>()
+        })
+        .fold(f32::INFINITY, f32::min)
 }
 
 /// A sampled candidate: its two forms, or why it was dropped.
@@ -390,6 +499,13 @@ pub fn label(
     transgrasp_sim::trial::validate_gripper(gripper)?;
     let mut stats = LabelStats::default();
     let mut kept: Vec<LabelledGrasp> = Vec::with_capacity(settings.count);
+    let support_z = surface.vertices.iter().map(|v| v[2]).fold(f32::INFINITY, f32::min);
+    let below_support = |pose: &OnboardPose| match settings.support_clearance {
+        Some(c) => {
+            gripper_lowest_z(gripper, pose, gripper.approach_opening(pose.width)) < support_z + c
+        }
+        None => false,
+    };
     let mut next = 0usize;
     while kept.len() < settings.count && next < settings.max_candidates {
         let end = (next + settings.chunk).min(settings.max_candidates);
@@ -399,7 +515,8 @@ pub fn label(
             .map(|i| {
                 let i = i as u64;
                 let collides = |pose: &OnboardPose| {
-                    !matches!(
+                    below_support(pose)
+                        || !matches!(
                         transgrasp_sim::trial::gripper_overlaps(
                             object,
                             gripper,
@@ -466,7 +583,48 @@ pub fn label(
         next = end;
         progress(kept.len(), stats.candidates);
     }
+    score(object, gripper, settings, &mut kept, &mut stats)?;
     Ok((kept, stats))
+}
+
+/// The robustness score of each kept grasp: the fraction of [`LabelSettings::score_trials`]
+/// jittered trials of [`LabelSettings::score_protocol`] that held.
+fn score(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    settings: &LabelSettings,
+    kept: &mut [LabelledGrasp],
+    stats: &mut LabelStats,
+) -> Result<(), LabelError> {
+    let n = settings.score_trials as usize;
+    if n == 0 {
+        return Ok(());
+    }
+    let started = Instant::now();
+    let trial = TrialSettings { jitter: settings.score_jitter, ..settings.trial };
+    let jobs: Vec<(usize, u64)> =
+        (0..kept.len()).flat_map(|k| (0..n as u64).map(move |s| (k, s))).collect();
+    let held: Vec<Result<bool, SimError>> = jobs
+        .par_iter()
+        .map(|&(k, s)| {
+            let g = &kept[k];
+            let seed = trial_seed(settings.seed ^ SCORE_SALT.wrapping_add(s), g.candidate);
+            run_trial(object, gripper, &to_sim_pose(&g.pose), &settings.score_protocol, &trial, seed)
+                .map(|o| o.success)
+        })
+        .collect();
+    for (k, g) in kept.iter_mut().enumerate() {
+        let mut ok = 0;
+        for h in &held[k * n..(k + 1) * n] {
+            if *h.as_ref().map_err(clone_sim_error)? {
+                ok += 1;
+            }
+        }
+        g.score = ok as f32 / n as f32;
+    }
+    stats.score_trials += jobs.len();
+    stats.scoring_s += started.elapsed().as_secs_f64();
+    Ok(())
 }
 
 fn clone_sim_error(e: &SimError) -> LabelError {
@@ -524,14 +682,66 @@ mod tests {
     }
 
     #[test]
+    fn outer_exits_grasp_a_hollow_mug_around_its_body() {
+        let shape = crate::shapes::GeneratedShape::sample(crate::shapes::Category::Mug, 2).unwrap();
+        let mesh = shape.mesh(48).unwrap();
+        let object = ObjectMesh::new(mesh.vertices, mesh.triangles).unwrap();
+        let surface = Surface::new(&object).unwrap();
+        let gripper = GripperGeometry::JACO2_2F;
+        let widths = |outer: f32| {
+            let mut settings = LabelSettings::new(10, 5);
+            settings.outer_fraction = outer;
+            (0..400)
+                .filter_map(|i| sample_candidate(&surface, &gripper, &settings, i, &|_| false).ok())
+                .map(|(g, _)| g.width())
+                .collect::<Vec<f32>>()
+        };
+        // Across one wall only: pinches (the solid base and the handle give a few wide ones).
+        let near = widths(0.0);
+        // Around the body: a good share as wide as the mug.
+        let outer = widths(1.0);
+        let wide = |w: &[f32]| w.iter().filter(|&&w| w > 0.05).count();
+        assert!(wide(&outer) > 3 * wide(&near).max(5), "{} vs {}", wide(&outer), wide(&near));
+        assert!(outer.iter().all(|&w| w <= gripper.stroke), "{outer:?}");
+    }
+
+    #[test]
+    fn the_lowest_gripper_point_is_the_lowest_box_corner() {
+        let gripper = GripperGeometry::FRANKA;
+        let identity = OnboardPose {
+            rotation: transgrasp_onboard::grasp::Mat3::identity(),
+            translation: Vec3::new(0.0, 0.0, 1.0),
+            width: 0.04,
+        };
+        // Approaching along +z (from below): the palm's bottom face is lowest.
+        let low = gripper_lowest_z(&gripper, &identity, 0.08);
+        assert!((low - (1.0 + gripper.palm.min()[2])).abs() < 1e-6, "{low}");
+        // Upside down (approaching along -z, from above): the fingertips are lowest.
+        let flipped = OnboardPose {
+            rotation: transgrasp_onboard::grasp::Mat3::from_diagonal(&Vec3::new(1.0, -1.0, -1.0)),
+            ..identity
+        };
+        let tip = gripper_lowest_z(&gripper, &flipped, 0.08);
+        assert!((tip - (1.0 - gripper.finger_tip_z)).abs() < 1e-6, "{tip}");
+    }
+
+    #[test]
     fn labelling_a_box_keeps_only_verified_grasps() {
         let (object, surface) = box_object();
         let gripper = GripperGeometry::FRANKA;
         let mut settings = LabelSettings::new(6, 11);
         settings.chunk = 64;
         settings.verify_seeds = 1;
+        settings.score_trials = 2;
         let (kept, stats) = label(&object, &surface, &gripper, &settings, &|_, _| {}).unwrap();
         assert_eq!(kept.len(), 6, "{stats:?}");
+        assert_eq!(stats.score_trials, 12, "{stats:?}");
+        for g in &kept {
+            // The box stands on z = -0.04: no grasp reaches under it.
+            let low = gripper_lowest_z(&gripper, &g.pose, gripper.approach_opening(g.pose.width));
+            assert!(low >= -0.04 + 0.005, "{low} {g:?}");
+            assert!(g.score == 0.0 || g.score == 0.5 || g.score == 1.0, "{}", g.score);
+        }
         assert!(stats.in_collision + stats.not_antipodal + stats.bad_width > 0, "{stats:?}");
         for g in &kept {
             let out = run_trial(

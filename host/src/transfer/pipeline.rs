@@ -7,6 +7,7 @@
 //! a grasps file in the source's object frame) with the source's code fitted on dense samples
 //! of its shape, and the quantized decoder (`<onboard>/<category>.tgq`, optional).
 
+use std::cmp::Ordering;
 use std::path::Path;
 use std::time::Instant;
 
@@ -191,6 +192,9 @@ pub struct CategoryAssets {
     pub mean_code: Vec<f32>,
     /// The source labels (source object frame, metres).
     pub labels: Vec<GraspPoints>,
+    /// Each label's robustness score on the source (the labels file's `score`: the fraction of
+    /// jittered lift-and-shake trials it held; 1.0 where the file has none).
+    pub label_scores: Vec<f32>,
     /// The source's size (m).
     pub source_size: f32,
     /// The source's code.
@@ -298,6 +302,8 @@ impl CategoryAssets {
             )));
         }
         let grasps: Vec<GraspPoints> = file.grasps.iter().map(|g| g.to_points()).collect();
+        let label_scores: Vec<f32> =
+            file.grasps.iter().map(|g| g.score.map_or(1.0, |s| s as f32)).collect();
         if grasps.is_empty() {
             return Err(PipelineError::Asset(format!("{}: no grasp", labels_path.display())));
         }
@@ -345,6 +351,7 @@ impl CategoryAssets {
             model,
             mean_code,
             labels: grasps,
+            label_scores,
             source_size: size,
             source_code,
             template,
@@ -378,6 +385,44 @@ impl CategoryAssets {
     /// Whether refinement runs on the quantized decoder.
     pub fn refines_quantized(&self) -> bool {
         self.quantized.is_some()
+    }
+
+    /// The refined grasps (object frame under `est`, m) as selection candidates, in input
+    /// order: their camera-frame form, the scene verdict of `check`, the open gripper's
+    /// clearance from `decoder`'s surface (scaled by `est.scale`) and their source label's score.
+    pub fn candidates<S: Sdf + ?Sized>(
+        &self,
+        refined: &[RefinedGrasp],
+        source_index: &[usize],
+        est: &ObjectPose,
+        decoder: &S,
+        check: &SceneCheck,
+    ) -> Vec<RankedGrasp> {
+        refined
+            .iter()
+            .zip(source_index)
+            .map(|(r, &si)| {
+                let camera = grasp_to_camera(&r.grasp, est);
+                let scene = match camera.to_pose() {
+                    Ok(p) if r.is_valid() => check.check(&p, &self.gripper),
+                    _ => SceneVerdict::Clear,
+                };
+                let clearance = if r.is_valid() {
+                    open_clearance(decoder, est.scale, &self.gripper, &r.grasp)
+                } else {
+                    f32::NEG_INFINITY
+                };
+                RankedGrasp {
+                    object: r.grasp,
+                    camera,
+                    refined: *r,
+                    scene,
+                    clearance,
+                    source_index: si,
+                    source_score: self.label_scores.get(si).copied().unwrap_or(1.0),
+                }
+            })
+            .collect()
     }
 
     /// The float decoder of code `z`.
@@ -496,8 +541,11 @@ impl Default for EstimateOptions {
 /// How [`rank`] orders the valid, scene-clear grasps that keep the clearance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum SelectionOrder {
-    /// The onboard selection rule (`select_grasp`): collision-free by anti + touch, then total.
+    /// The most robust source label first (its score: the fraction of jittered lift-and-shake
+    /// trials it held on the source), ties by the onboard rule.
     #[default]
+    Robust,
+    /// The onboard selection rule (`select_grasp`): collision-free by anti + touch, then total.
     Onboard,
     /// The most open-gripper clearance from the reconstruction first.
     Clearance,
@@ -519,6 +567,8 @@ pub struct RankedGrasp {
     pub clearance: f32,
     /// Index of the source label.
     pub source_index: usize,
+    /// The source label's robustness score ([`CategoryAssets::label_scores`]).
+    pub source_score: f32,
 }
 
 /// Smallest clearance the selection asks of the open gripper against the reconstructed
@@ -684,23 +734,8 @@ pub fn estimate(
     } else {
         SceneCheck::new(None, &[])
     };
-    let mut grasps: Vec<RankedGrasp> = refined
-        .iter()
-        .zip(&transferred.source_index)
-        .map(|(r, &si)| {
-            let camera = grasp_to_camera(&r.grasp, &est);
-            let scene = match camera.to_pose() {
-                Ok(p) if r.is_valid() => check.check(&p, &assets.gripper),
-                _ => SceneVerdict::Clear,
-            };
-            let clearance = if r.is_valid() {
-                open_clearance(&decoder, est.scale, &assets.gripper, &r.grasp)
-            } else {
-                f32::NEG_INFINITY
-            };
-            RankedGrasp { object: r.grasp, camera, refined: *r, scene, clearance, source_index: si }
-        })
-        .collect();
+    let mut grasps =
+        assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
     let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
 
@@ -718,10 +753,11 @@ pub fn estimate(
     })
 }
 
-/// Orders grasps: the onboard selection rule (`select_grasp`: collision-free by anti + touch,
-/// then by total) as a sort over the valid, scene-clear grasps whose open gripper clears the
-/// reconstruction by `min_clearance` (default [`MIN_OPEN_CLEARANCE_M`]); then the valid scene-clear ones that do not (most
-/// clearance first), then the scene-rejected, then the invalid.
+/// Orders grasps. First the valid, scene-clear grasps whose open gripper clears the
+/// reconstruction by `min_clearance` (default [`MIN_OPEN_CLEARANCE_M`]), by `order` (default:
+/// the most robust source label first, then the onboard selection rule `select_grasp`:
+/// collision-free by anti + touch, then by total); then the valid scene-clear ones that do not
+/// (most clearance first); then the scene-rejected and the invalid, by the onboard rule.
 pub fn rank(
     grasps: &mut Vec<RankedGrasp>,
     cfg: &RefineConfig,
@@ -746,8 +782,10 @@ pub fn rank(
             // Too close to the reconstruction, or asked for: the most clearance first.
             group.sort_by(|a, b| b.clearance.total_cmp(&a.clearance));
         } else if c < 3 {
-            // Collision-free first by anti + touch, then by total: select_grasp's rule as a sort.
+            // Collision-free first by anti + touch, then by total: select_grasp's rule as a sort
+            // (after the source score where asked, in the clear class).
             let w = cfg.weights;
+            let by_score = c == 0 && order == SelectionOrder::Robust;
             group.sort_by(|a, b| {
                 let key = |g: &RankedGrasp| {
                     let l = &g.refined.loss;
@@ -757,7 +795,9 @@ pub fn rank(
                     )
                 };
                 let (ka, kb) = (key(a), key(b));
-                ka.0.cmp(&kb.0).then(ka.1.total_cmp(&kb.1))
+                let score =
+                    if by_score { b.source_score.total_cmp(&a.source_score) } else { Ordering::Equal };
+                score.then(ka.0.cmp(&kb.0)).then(ka.1.total_cmp(&kb.1))
             });
         }
         grasps.extend(group);
@@ -797,5 +837,54 @@ mod tests {
         let scaled = Cylinder { radius: 0.2, half_height: 0.5, ..cyl };
         let s = open_clearance(&scaled, 0.1, &franka, &across(franka.tcp_z));
         assert!((s - c).abs() < 1e-4, "{s} vs {c}");
+    }
+
+    fn candidate(id: usize, score: f32, anti: f32, clearance: f32, scene: SceneVerdict) -> RankedGrasp {
+        let g = across(0.1);
+        let loss = transgrasp_onboard::refine::LossTerms {
+            anti,
+            touch: 0.0,
+            collision: 0.0,
+            reg: 0.0,
+            total: anti,
+        };
+        RankedGrasp {
+            object: g,
+            camera: g,
+            refined: RefinedGrasp {
+                grasp: g,
+                pose: g.to_pose().ok(),
+                loss,
+                initial_loss: loss,
+                best_step: 0,
+                status: transgrasp_onboard::refine::GraspStatus::Refined,
+            },
+            scene,
+            clearance,
+            source_index: id,
+            source_score: score,
+        }
+    }
+
+    #[test]
+    fn the_robust_order_puts_the_best_scored_clear_grasp_first_and_the_onboard_rule_breaks_ties() {
+        let cfg = RefineConfig::default();
+        let clear = SceneVerdict::Clear;
+        let pool = vec![
+            candidate(0, 0.5, 0.01, 0.02, clear),
+            candidate(1, 1.0, 0.30, 0.02, clear),
+            candidate(2, 1.0, 0.10, 0.02, clear),
+            // The best score, but too close to the reconstruction: after every clear grasp.
+            candidate(3, 1.0, 0.00, 0.001, clear),
+            // Through the table: last.
+            candidate(4, 1.0, 0.00, 0.05, SceneVerdict::BelowTable(0.01)),
+        ];
+        let order = |o: SelectionOrder| {
+            let mut g = pool.clone();
+            rank(&mut g, &cfg, MIN_OPEN_CLEARANCE_M, o);
+            g.iter().map(|g| g.source_index).collect::<Vec<_>>()
+        };
+        assert_eq!(order(SelectionOrder::Robust), [2, 1, 0, 3, 4]);
+        assert_eq!(order(SelectionOrder::Onboard), [0, 2, 1, 3, 4]);
     }
 }
