@@ -94,7 +94,8 @@ impl Default for PipelineConfig {
 pub struct AssetsConfig {
     /// Trained float models: `<models>/<category>.safetensors` + `.json`.
     pub models: PathBuf,
-    /// Source-instance grasp labels: `<labels>/<category>.json`.
+    /// Source-instance grasp labels: `<labels>/<gripper>/<category>.json` where that file
+    /// exists, else `<labels>/<category>.json`.
     pub labels: PathBuf,
     /// Quantized onboard models: `<onboard>/<category>.tgq`.
     pub onboard: PathBuf,

@@ -402,7 +402,11 @@ fn pipeline(
     let assets = match CategoryAssets::load(
         args.category,
         &cfg.models_dir(),
-        &crate::config::resolve_path(&cfg.assets.labels),
+        &crate::transfer::pipeline::labels_dir_for(
+            &crate::config::resolve_path(&cfg.assets.labels),
+            gripper_name,
+            args.category,
+        ),
         &crate::config::resolve_path(&cfg.assets.onboard),
         *gripper,
     ) {

@@ -140,7 +140,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let assets = CategoryAssets::load(
         args.category,
         &args.assets.models,
-        &args.assets.labels,
+        &crate::transfer::pipeline::labels_dir_for(
+            &args.assets.labels,
+            &spec.name,
+            args.category,
+        ),
         &args.assets.onboard,
         spec.geometry,
     )

@@ -510,7 +510,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         let loaded = CategoryAssets::load(
             c,
             &args.assets.models,
-            &args.assets.labels,
+            &crate::transfer::pipeline::labels_dir_for(&args.assets.labels, &spec_g.name, c),
             &args.assets.onboard,
             spec_g.geometry,
         );

@@ -48,7 +48,8 @@ pub struct AssetArgs {
     /// Folder of the model files (`<category>.safetensors` + `.json`).
     #[arg(long, default_value = "assets/models")]
     pub models: std::path::PathBuf,
-    /// Folder of the source labels (`<category>.json`).
+    /// Folder of the source labels (`<gripper>/<category>.json` where it exists, else
+    /// `<category>.json`).
     #[arg(long, default_value = "assets/labels")]
     pub labels: std::path::PathBuf,
     /// Folder of the quantized decoders (`<category>.tgq`); without one the float decoder refines.

@@ -254,6 +254,18 @@ fn source_geometry(
     )))
 }
 
+/// The labels folder of `category` for the gripper named `gripper` (a preset name or a gripper
+/// file's `name`): `<labels>/<gripper>/` when it holds `<category>.json` (labels are made for
+/// one hand: `assets/labels/jaco2-2f/mug.json`), else `labels` itself.
+pub fn labels_dir_for(labels: &Path, gripper: &str, category: Category) -> std::path::PathBuf {
+    let own = labels.join(gripper);
+    if !gripper.is_empty() && own.join(format!("{}.json", category.name())).is_file() {
+        own
+    } else {
+        labels.to_path_buf()
+    }
+}
+
 impl CategoryAssets {
     /// Loads the assets of `category` from the three folders.
     pub fn load(
@@ -886,5 +898,21 @@ mod tests {
         };
         assert_eq!(order(SelectionOrder::Robust), [2, 1, 0, 3, 4]);
         assert_eq!(order(SelectionOrder::Onboard), [0, 2, 1, 3, 4]);
+    }
+
+    #[test]
+    fn labels_are_looked_up_in_the_grippers_own_folder_first() {
+        let dir =
+            std::env::temp_dir().join(format!("transgrasp-labels-dir-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("jaco2-2f")).unwrap();
+        std::fs::write(dir.join("jaco2-2f/mug.json"), "{}").unwrap();
+        let own = labels_dir_for(&dir, "jaco2-2f", Category::Mug);
+        // No bottle file of its own: the shared folder.
+        let bottle = labels_dir_for(&dir, "jaco2-2f", Category::Bottle);
+        let franka = labels_dir_for(&dir, "franka", Category::Mug);
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert_eq!(own, dir.join("jaco2-2f"));
+        assert_eq!(bottle, dir);
+        assert_eq!(franka, dir);
     }
 }
