@@ -59,6 +59,9 @@ pub struct Args {
     /// No pose jitter: replay every grasp exactly.
     #[arg(long)]
     pub exact: bool,
+    /// rapier's CCD substeps per step (0: no CCD sweeps).
+    #[arg(long)]
+    pub ccd_substeps: Option<usize>,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -173,7 +176,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ))
     })?;
     let protocol = Protocol::from_name(&args.protocol).map_err(|e| BadInput(e.to_string()))?;
-    let settings = if args.exact { TrialSettings::exact() } else { TrialSettings::default() };
+    let mut settings = if args.exact { TrialSettings::exact() } else { TrialSettings::default() };
+    if let Some(n) = args.ccd_substeps {
+        settings.physics.ccd_substeps = n;
+    }
 
     let grasps: Vec<transgrasp_sim::GraspPose> = file
         .grasps

@@ -214,6 +214,15 @@ pub struct PhysicsSettings {
     /// all (125, 111, 186) at the same cost.
     #[serde(default = "default_drive_mass")]
     pub drive_mass_kg: f32,
+    /// rapier's CCD substeps per step (`IntegrationParameters::max_ccd_substeps`): fast
+    /// dynamic bodies sweep fixed colliders, recomputing every convex part's mass properties
+    /// each step. 0 turns it off. Default 1 (rapier's).
+    #[serde(default = "default_ccd_substeps")]
+    pub ccd_substeps: usize,
+}
+
+fn default_ccd_substeps() -> usize {
+    1
 }
 
 fn default_drive_mass() -> f32 {
@@ -230,6 +239,7 @@ impl Default for PhysicsSettings {
             close_speed_mps: 0.25,
             close_timeout_s: 1.0,
             drive_mass_kg: default_drive_mass(),
+            ccd_substeps: default_ccd_substeps(),
         }
     }
 }

@@ -79,6 +79,7 @@ impl Scene {
         params.length_unit = physics.length_unit;
         params.num_solver_iterations = physics.solver_iterations;
         params.contact_softness.natural_frequency = physics.contact_natural_frequency_hz;
+        params.max_ccd_substeps = physics.ccd_substeps;
 
         let gripper_groups =
             InteractionGroups::new(GRIPPER_GROUP, OBJECT_GROUP, InteractionTestMode::And);
