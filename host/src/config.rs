@@ -76,7 +76,7 @@ pub struct PipelineConfig {
 impl Default for PipelineConfig {
     fn default() -> Self {
         PipelineConfig {
-            gripper: "franka".into(),
+            gripper: "jaco2-2f".into(),
             assets: AssetsConfig::default(),
             camera: CameraConfig::default(),
             grasps: GraspsConfig::default(),

@@ -38,8 +38,9 @@ pub struct Args {
     /// The source mesh (closed; z up); default: the category's typical generated instance.
     #[arg(long)]
     pub source: Option<PathBuf>,
-    /// Gripper preset (franka, jaco2-2f) or TOML file.
-    #[arg(long, default_value = "franka")]
+    /// Gripper preset (jaco2-2f, the Kinova KG-2 the system executes on; franka, the paper's
+    /// hand) or TOML file.
+    #[arg(long, default_value = "jaco2-2f")]
     pub gripper: String,
     /// Verified grasps wanted.
     #[arg(long, default_value_t = 1000)]

@@ -55,7 +55,8 @@ pub struct AssetArgs {
     /// Folder of the quantized decoders (`<category>.tgq`); without one the float decoder refines.
     #[arg(long, default_value = "assets/onboard")]
     pub onboard: std::path::PathBuf,
-    /// Gripper preset (franka, jaco2-2f) or TOML file.
-    #[arg(long, default_value = "franka")]
+    /// Gripper preset (jaco2-2f, the Kinova KG-2 the system executes on; franka, the paper's
+    /// hand) or TOML file.
+    #[arg(long, default_value = "jaco2-2f")]
     pub gripper: String,
 }

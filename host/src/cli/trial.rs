@@ -59,7 +59,7 @@ pub struct Args {
     /// No pose jitter: replay every grasp exactly.
     #[arg(long)]
     pub exact: bool,
-    /// rapier's CCD substeps per step (0: no CCD sweeps).
+    /// rapier's CCD substeps per step (default 0: no CCD sweeps; 1 is rapier's default).
     #[arg(long)]
     pub ccd_substeps: Option<usize>,
     /// Print one JSON object instead of text.

@@ -214,15 +214,20 @@ pub struct PhysicsSettings {
     /// all (125, 111, 186) at the same cost.
     #[serde(default = "default_drive_mass")]
     pub drive_mass_kg: f32,
-    /// rapier's CCD substeps per step (`IntegrationParameters::max_ccd_substeps`): fast
-    /// dynamic bodies sweep fixed colliders, recomputing every convex part's mass properties
-    /// each step. 0 turns it off. Default 1 (rapier's).
+    /// rapier's CCD substeps per step (`IntegrationParameters::max_ccd_substeps`). Default 0
+    /// (off): with it on (rapier's default, 1), a fast dynamic body sweeps the other
+    /// colliders, recomputing the mass properties of every convex part of the object's
+    /// decomposition each step; measured with `transgrasp trial --ccd-substeps 1` against 0
+    /// (seed 7, same grasps): the Franka mug's 200 first labels (thin-wall pinches, reference
+    /// protocol) 9.4 -> 62.5 trials/s, the bottle's 150 first under lift-and-shake 1.3 -> 25.0
+    /// trials/s, the JACO2 mug's 500 under lift-and-shake 42.5 -> 36.6 s, and not one of the 850
+    /// outcomes changed (the fingers close at 0.25 m/s, 1 mm a step at 1/240 s, against 4 mm walls).
     #[serde(default = "default_ccd_substeps")]
     pub ccd_substeps: usize,
 }
 
 fn default_ccd_substeps() -> usize {
-    1
+    0
 }
 
 fn default_drive_mass() -> f32 {
