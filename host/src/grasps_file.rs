@@ -133,7 +133,9 @@ pub struct GraspRecord {
     /// Rank after selection (0 = chosen).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub rank: Option<u32>,
-    /// A quality score (trial success rate, classifier score, ...).
+    /// A quality score in [0, 1]. `transgrasp label` writes each label's robustness: the
+    /// fraction of its jittered lift-and-shake trials on the source that held; the selection
+    /// prefers transferred grasps of the best-scored labels (a label without one counts 1.0).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub score: Option<f64>,
 }

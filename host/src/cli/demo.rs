@@ -649,8 +649,7 @@ fn pipeline(
         }
     };
     let check = SceneCheck::new(table, &[]);
-    let mut ranked =
-        assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
+    let mut ranked = assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
     rank(
         &mut ranked,
         &refine_cfg,

@@ -140,11 +140,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let assets = CategoryAssets::load(
         args.category,
         &args.assets.models,
-        &crate::transfer::pipeline::labels_dir_for(
-            &args.assets.labels,
-            &spec.name,
-            args.category,
-        ),
+        &crate::transfer::pipeline::labels_dir_for(&args.assets.labels, &spec.name, args.category),
         &args.assets.onboard,
         spec.geometry,
     )

@@ -376,11 +376,24 @@ fn eval_object(
                     }
                 };
                 if args.study_selection {
-                    study = study_selection(&out.grasps, &gt, out.pose.pose.scale, |poses, s| {
-                        prepared.as_ref().map(|p| {
-                            run_batch(p, &gripper, poses, protocol, &TrialSettings::default(), s)
-                        })
-                    }, seed ^ 0x5713);
+                    study = study_selection(
+                        &out.grasps,
+                        &gt,
+                        out.pose.pose.scale,
+                        |poses, s| {
+                            prepared.as_ref().map(|p| {
+                                run_batch(
+                                    p,
+                                    &gripper,
+                                    poses,
+                                    protocol,
+                                    &TrialSettings::default(),
+                                    s,
+                                )
+                            })
+                        },
+                        seed ^ 0x5713,
+                    );
                 }
                 (Some(ok), Some(perr))
             }
@@ -409,7 +422,10 @@ fn study_selection(
     grasps: &[crate::transfer::pipeline::RankedGrasp],
     gt: &ObjectPose,
     size: f32,
-    trials: impl Fn(&[SimGrasp], u64) -> Option<Vec<Result<transgrasp_sim::TrialOutcome, transgrasp_sim::SimError>>>,
+    trials: impl Fn(
+        &[SimGrasp],
+        u64,
+    ) -> Option<Vec<Result<transgrasp_sim::TrialOutcome, transgrasp_sim::SimError>>>,
     seed: u64,
 ) -> Vec<StudyRow> {
     let tried: Vec<(usize, SimGrasp)> = grasps
@@ -418,7 +434,7 @@ fn study_selection(
         .filter(|(_, g)| g.refined.is_valid())
         .filter_map(|(i, g)| sim_grasp(&grasp_to_object(&g.camera, gt)).map(|p| (i, p)))
         .collect();
-    let poses: Vec<SimGrasp> = tried.iter().map(|(_, p)| p.clone()).collect();
+    let poses: Vec<SimGrasp> = tried.iter().map(|(_, p)| *p).collect();
     let Some(outcomes) = trials(&poses, seed) else {
         return Vec::new();
     };

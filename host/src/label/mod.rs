@@ -52,9 +52,9 @@ use rayon::prelude::*;
 use serde::Serialize;
 use transgrasp_onboard::Vec3;
 use transgrasp_onboard::grasp::{GraspPoints, GraspPose as OnboardPose};
+use transgrasp_protocol::gripper::Finger;
 use transgrasp_protocol::gripper::GripperGeometry;
 use transgrasp_sim::trial::trial_seed;
-use transgrasp_protocol::gripper::Finger;
 use transgrasp_sim::{
     GraspPose as SimPose, ObjectMesh, PoseJitter, PreparedObject, Protocol, SimError,
     TrialSettings, run_trial,
@@ -517,13 +517,13 @@ pub fn label(
                 let collides = |pose: &OnboardPose| {
                     below_support(pose)
                         || !matches!(
-                        transgrasp_sim::trial::gripper_overlaps(
-                            object,
-                            gripper,
-                            &to_sim_pose(pose)
-                        ),
-                        Ok(false)
-                    )
+                            transgrasp_sim::trial::gripper_overlaps(
+                                object,
+                                gripper,
+                                &to_sim_pose(pose)
+                            ),
+                            Ok(false)
+                        )
                 };
                 let result = sample_candidate(surface, gripper, settings, i, &collides);
                 (i, result)
@@ -609,8 +609,15 @@ fn score(
         .map(|&(k, s)| {
             let g = &kept[k];
             let seed = trial_seed(settings.seed ^ SCORE_SALT.wrapping_add(s), g.candidate);
-            run_trial(object, gripper, &to_sim_pose(&g.pose), &settings.score_protocol, &trial, seed)
-                .map(|o| o.success)
+            run_trial(
+                object,
+                gripper,
+                &to_sim_pose(&g.pose),
+                &settings.score_protocol,
+                &trial,
+                seed,
+            )
+            .map(|o| o.success)
         })
         .collect();
     for (k, g) in kept.iter_mut().enumerate() {

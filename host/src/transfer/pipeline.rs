@@ -746,8 +746,7 @@ pub fn estimate(
     } else {
         SceneCheck::new(None, &[])
     };
-    let mut grasps =
-        assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
+    let mut grasps = assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
     let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
 
@@ -807,8 +806,11 @@ pub fn rank(
                     )
                 };
                 let (ka, kb) = (key(a), key(b));
-                let score =
-                    if by_score { b.source_score.total_cmp(&a.source_score) } else { Ordering::Equal };
+                let score = if by_score {
+                    b.source_score.total_cmp(&a.source_score)
+                } else {
+                    Ordering::Equal
+                };
                 score.then(ka.0.cmp(&kb.0)).then(ka.1.total_cmp(&kb.1))
             });
         }
@@ -851,7 +853,13 @@ mod tests {
         assert!((s - c).abs() < 1e-4, "{s} vs {c}");
     }
 
-    fn candidate(id: usize, score: f32, anti: f32, clearance: f32, scene: SceneVerdict) -> RankedGrasp {
+    fn candidate(
+        id: usize,
+        score: f32,
+        anti: f32,
+        clearance: f32,
+        scene: SceneVerdict,
+    ) -> RankedGrasp {
         let g = across(0.1);
         let loss = transgrasp_onboard::refine::LossTerms {
             anti,
