@@ -267,7 +267,13 @@ const TICK_US: u64 = 250;
 const MOTION_LIMIT_US: u64 = 3_000_000;
 /// The fingers are commanded this much narrower than the grasp so that they stall on the
 /// object (m), as the onboard service's close margin.
-const CLOSE_MARGIN_M: f32 = 0.01;
+/// The fingers are commanded this far inside the planned width (m), so that they stall on the
+/// object: the onboard service's margin (one rule for the in-process and the runner's
+/// execution). Measured on the bottle demo seeds 3 and 4: with 10 mm the planned width
+/// (97.8 / 84.8 mm, from the reconstruction) less the margin lay at or above where the fingers
+/// met the real bottle (79.7 / 77.1 mm), and the driver reported "at target" on an object that
+/// physics held.
+const CLOSE_MARGIN_M: f32 = transgrasp_onboard::service::ServiceConfig::DEFAULT.close_margin_m;
 
 /// What the driver did.
 struct Execution {

@@ -69,6 +69,10 @@ pub struct Args {
     /// stands on a table through its lowest point and no grasp reaches under it).
     #[arg(long)]
     pub free_floating: bool,
+    /// Fraction of the antipodal pairs closed around the body (the line's outermost exit)
+    /// rather than across the first wall; the kept share differs (pinches verify less often).
+    #[arg(long, default_value_t = 0.5)]
+    pub outer_fraction: f32,
     /// How far above the table (m) the opened gripper must stay.
     #[arg(long, default_value_t = 0.005)]
     pub support_clearance: f32,
@@ -234,6 +238,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     settings.verify_seeds = args.verify_seeds;
     settings.approach_tries = args.approach_tries;
     settings.score_trials = args.score_trials;
+    if !(0.0..=1.0).contains(&args.outer_fraction) {
+        return Err(BadInput(format!(
+            "--outer-fraction {} must be between 0 and 1",
+            args.outer_fraction
+        ))
+        .into());
+    }
+    settings.outer_fraction = args.outer_fraction;
     settings.support_clearance = if args.free_floating {
         None
     } else if args.support_clearance.is_finite() {
@@ -294,7 +306,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     header.source = Some(format!(
         "transgrasp label --category {category}{} --gripper {} --count {} --seed {} \
-         --verify-seeds {} --score-trials {}{} (antipodal, cone friction {}, reference \
+         --verify-seeds {} --score-trials {} --outer-fraction {}{} (antipodal, cone friction {}, reference \
          protocol; score: lift-shake, 4 mm / 4 deg jitter)",
         args.source.as_ref().map(|p| format!(" --source {}", p.display())).unwrap_or_default(),
         args.gripper,
@@ -302,6 +314,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         args.seed,
         args.verify_seeds,
         args.score_trials,
+        args.outer_fraction,
         match settings.support_clearance {
             Some(c) => format!(" --support-clearance {c}"),
             None => " --free-floating".into(),
