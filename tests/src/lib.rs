@@ -132,6 +132,13 @@ pub fn workspace_root() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
+/// The driver configuration of the pty tests: the KG-2's with a 25 ms reply time-out instead of
+/// 10 ms. The simulated arm is another process on a shared machine, not an actuator on a wire:
+/// with six tests and their simulators on two cores busy with other jobs, replies came more than
+/// 40 ms late (four attempts of 10 ms: spurious `ActuatorTimeout` faults, 2026-12-17); four
+/// attempts of 25 ms still end a dead link well inside the 250 ms the tests ask.
+pub const PTY_DRIVER: DriverConfig = DriverConfig { reply_timeout_us: 25_000, ..DriverConfig::KG2 };
+
 /// The onboard driver on a serial port (a pty's client side), on the wall clock (µs since it
 /// was created).
 #[derive(Debug)]
@@ -144,11 +151,10 @@ pub struct PtyDriver {
 }
 
 impl PtyDriver {
-    /// Opens `path` and puts a KG-2 driver on it.
+    /// Opens `path` and puts a KG-2 driver on it ([`PTY_DRIVER`]).
     pub fn open(path: &str) -> Result<PtyDriver, String> {
         let port = PtyPort::open(path, 1_000_000).map_err(|e| e.to_string())?;
-        let driver =
-            Driver::new(SerialBus::new(port), DriverConfig::KG2).map_err(|e| e.to_string())?;
+        let driver = Driver::new(SerialBus::new(port), PTY_DRIVER).map_err(|e| e.to_string())?;
         Ok(PtyDriver { driver, start: Instant::now(), heartbeat: true })
     }
 
