@@ -132,12 +132,13 @@ pub fn workspace_root() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// The driver configuration of the pty tests: the KG-2's with a 25 ms reply time-out instead of
+/// The driver configuration of the pty tests: the KG-2's with a 20 ms reply time-out instead of
 /// 10 ms. The simulated arm is another process on a shared machine, not an actuator on a wire:
 /// with six tests and their simulators on two cores busy with other jobs, replies came more than
-/// 40 ms late (four attempts of 10 ms: spurious `ActuatorTimeout` faults, 2026-12-17); four
-/// attempts of 25 ms still end a dead link well inside the 250 ms the tests ask.
-pub const PTY_DRIVER: DriverConfig = DriverConfig { reply_timeout_us: 25_000, ..DriverConfig::KG2 };
+/// 40 ms late (four attempts of 10 ms: spurious `ActuatorTimeout` faults, 2026-12-17). Four
+/// attempts of 20 ms (80 ms) still declare a dead link lost before the 100 ms stuck-finger
+/// time-out would call it a stuck finger (25 ms did not), and well inside the 250 ms asked.
+pub const PTY_DRIVER: DriverConfig = DriverConfig { reply_timeout_us: 20_000, ..DriverConfig::KG2 };
 
 /// The onboard driver on a serial port (a pty's client side), on the wall clock (µs since it
 /// was created).
