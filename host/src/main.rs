@@ -36,6 +36,18 @@ enum Command {
     Label(cli::label::Args),
     /// Run physics grasp trials of a grasps file on a mesh.
     Trial(cli::trial::Args),
+    /// The onboard runner (what the `transgrasp-onboard` binary runs, with the same flags; the
+    /// demo starts it as its child): `transgrasp onboard --help`.
+    #[command(disable_help_flag = true)]
+    Onboard(OnboardArgs),
+}
+
+/// The runner's own command line, passed through.
+#[derive(Debug, clap::Args)]
+struct OnboardArgs {
+    /// The runner's flags (`--link`, `--bus-serial`, `--model`, ...; see `--help`).
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true, num_args = 0..)]
+    args: Vec<String>,
 }
 
 fn init_tracing(verbose: u8) {
@@ -64,6 +76,10 @@ fn main() -> std::process::ExitCode {
         Command::Demo(a) => cli::demo::run(a),
         Command::Label(a) => cli::label::run(a),
         Command::Trial(a) => cli::trial::run(a),
+        // The runner reports and sets its exit status itself.
+        Command::Onboard(a) => {
+            return transgrasp_onboard::runner::main("transgrasp onboard", &a.args);
+        }
     };
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -170,6 +170,20 @@ impl GraspPoints {
         Algorithm2::new(self).map(|parts| parts.pose(self.depth))
     }
 
+    /// The inverse of Algorithm 2 for a chosen `depth`: the grasp whose pose ([`Self::to_pose`])
+    /// is `pose`, with its closing line `depth` along the approach axis from the gripper origin
+    /// (`p1, p2 = t + depth z -/+ (width / 2) y`, approach `z`). A pose fixes the closing line
+    /// but not where along the approach the contacts are, so the depth is the caller's: the one
+    /// of the grasp the pose was refined from keeps the points near the object. This is how a
+    /// host turns the onboard core's refined poses (the link sends `(R, t, width)`) back into
+    /// grasp points; exact for a rigid `R` (`to_pose` returns `pose` to rounding).
+    pub fn from_pose(pose: &GraspPose, depth: f32) -> Self {
+        let (y, z) = (pose.closing_axis(), pose.approach());
+        let mid = pose.translation + z * depth;
+        let half = y * (0.5 * pose.width);
+        GraspPoints { p1: mid - half, p2: mid + half, depth, approach: z }
+    }
+
     /// `|p2 - p1|`.
     pub fn width(&self) -> f32 {
         (self.p2 - self.p1).norm()
@@ -641,6 +655,30 @@ mod tests {
         assert_close(&pose.translation, &Vec3::new(0.0, 0.0, 0.1), AXIS_TOLERANCE, "t");
         assert!((pose.width - 0.06).abs() < AXIS_TOLERANCE);
         assert!(pose.is_rigid(AXIS_TOLERANCE));
+    }
+
+    #[test]
+    fn from_pose_inverts_algorithm2_at_any_depth() {
+        // A grasp with a tilted approach (Algorithm 2 orthogonalises it).
+        let g = GraspPoints {
+            p1: Vec3::new(0.01, -0.03, 0.02),
+            p2: Vec3::new(-0.01, 0.035, 0.0),
+            depth: 0.09,
+            approach: Vec3::new(0.3, 0.1, -1.0),
+        };
+        let pose = g.to_pose().unwrap();
+        // At the grasp's own depth the points come back (the approach orthogonalised).
+        let back = GraspPoints::from_pose(&pose, g.depth);
+        assert_close(&back.p1, &g.p1, ROUND_TRIP_TOLERANCE, "p1");
+        assert_close(&back.p2, &g.p2, ROUND_TRIP_TOLERANCE, "p2");
+        assert_close(&back.approach, &pose.approach(), AXIS_TOLERANCE, "approach = z");
+        // At any depth the pose is the same.
+        for depth in [0.0, 0.05, 0.12] {
+            let q = GraspPoints::from_pose(&pose, depth).to_pose().unwrap();
+            assert!((q.rotation - pose.rotation).norm() < AXIS_TOLERANCE, "R at {depth}");
+            assert_close(&q.translation, &pose.translation, ROUND_TRIP_TOLERANCE, "t");
+            assert!((q.width - pose.width).abs() < ROUND_TRIP_TOLERANCE);
+        }
     }
 
     #[test]

@@ -21,6 +21,8 @@ pub mod grasp;
 pub mod gripper_points;
 pub mod quant;
 pub mod refine;
+#[cfg(feature = "std")]
+pub mod runner;
 pub mod sdf;
 pub mod service;
 pub mod shapes;

@@ -9,13 +9,16 @@
 //! 4. **table**, **pose+latent**: the table plane (RANSAC) gives the up direction; pose, size
 //!    and shape code from the Shape Encoder and analysis by synthesis;
 //! 5. **surface**, **transfer**: the reconstruction and the source grasps carried onto it;
-//! 6. **refine**: the onboard core's refinement (the quantized decoder when shipped) and the
-//!    onboard selection rule; with `link.mode = "pty"` this runs on the `transgrasp-onboard`
-//!    runner over a pseudo-terminal, with `--in-process` in this process;
+//! 6. **refine**: the onboard core's refinement (the quantized decoder when shipped), then the
+//!    host's selection; by default (`link.mode = "pty"`) on the onboard runner, a child process
+//!    (`transgrasp onboard`) reached over a pseudo-terminal whose actuator bus is the simulated
+//!    JACO arm on a second pty (see [`link`]); with `--in-process` in this process;
 //! 7. **execute**: the chosen grasp, put back into the true object's frame, is simulated in
-//!    rigid-body physics (the configured protocol) and the onboard gripper driver closes the
-//!    simulated JACO fingers over the in-process serial bus until they stall on the object;
-//!    the verdict is *held* when the driver detects the object and the physics trial holds it.
+//!    rigid-body physics (the configured protocol); the fingers of the simulated JACO meet the
+//!    object where that trial says, and the onboard gripper driver closes them until they stall
+//!    on it: the runner's driver over the ptys when refinement ran there, else an in-process
+//!    driver on an in-process serial bus (simulated time). The verdict is *held* when the
+//!    driver detects the object and the physics trial holds it.
 //!
 //! It prints the time of every stage and writes into `--out`: `scene.png` (partial cloud,
 //! reconstruction, top grasps coloured by rank), `refinement.png` (grasps before refinement in
@@ -33,7 +36,7 @@ use nalgebra::{Matrix3, Vector3};
 use transgrasp_onboard::Vec3;
 use transgrasp_onboard::driver::{Driver, DriverConfig, SerialBus, State};
 use transgrasp_onboard::grasp::{GraspPoints, GraspPose};
-use transgrasp_onboard::refine::select_grasp;
+use transgrasp_onboard::refine::{RefineConfig, select_grasp};
 use transgrasp_protocol::gripper::GripperGeometry;
 use transgrasp_sim::bus::{ArmConfig, JacoSim, LinkFaults, PhysicsContact, SimClock};
 use transgrasp_sim::decompose::default_cache_dir;
@@ -42,6 +45,8 @@ use transgrasp_sim::{
 };
 
 use super::BadInput;
+
+pub mod link;
 use crate::cloud::{CloudFormat, encode_cloud};
 use crate::config::{LinkMode, PipelineConfig};
 use crate::grasps_file::{Frame, GraspRecord, GraspsFile, GraspsHeader, ObjectIdentity};
@@ -265,15 +270,15 @@ fn sim_pose(p: &GraspPose) -> transgrasp_sim::GraspPose {
 const TICK_US: u64 = 250;
 /// Bring-up and closing must end within this simulated time (µs).
 const MOTION_LIMIT_US: u64 = 3_000_000;
-/// The fingers are commanded this much narrower than the grasp so that they stall on the
-/// object (m), as the onboard service's close margin.
-/// The fingers are commanded this far inside the planned width (m), so that they stall on the
-/// object: the onboard service's margin (one rule for the in-process and the runner's
-/// execution). Measured on the bottle demo seeds 3 and 4: with 10 mm the planned width
-/// (97.8 / 84.8 mm, from the reconstruction) less the margin lay at or above where the fingers
-/// met the real bottle (79.7 / 77.1 mm), and the driver reported "at target" on an object that
-/// physics held.
-const CLOSE_MARGIN_M: f32 = transgrasp_onboard::service::ServiceConfig::DEFAULT.close_margin_m;
+/// The fingers are commanded inside the planned width so that they stall on the object: the
+/// onboard service's rule (`ServiceConfig::close_target`), one for the in-process and the
+/// runner's execution. Measured on the bottle demo seeds 3 and 4: with a fixed 10 mm the
+/// planned width (97.8 / 84.8 mm, from the reconstruction) less the margin lay at or above
+/// where the fingers met the real bottle (79.7 / 77.1 mm), and the driver reported "at target"
+/// on an object that physics held.
+fn close_target(width: f32) -> f32 {
+    transgrasp_onboard::service::ServiceConfig::DEFAULT.close_target(width)
+}
 
 /// What the driver did.
 struct Execution {
@@ -319,7 +324,7 @@ fn drive_fingers(contact: PhysicsContact, width: f32, seed: u64) -> anyhow::Resu
     }
     let close_at = clock.now_us();
     driver
-        .close_to_width((width - CLOSE_MARGIN_M).max(0.0), close_at)
+        .close_to_width(close_target(width), close_at)
         .map_err(|e| anyhow::anyhow!("close command refused: {e}"))?;
     loop {
         state = tick(&mut driver);
@@ -629,6 +634,7 @@ fn pipeline(
     // Refinement and selection.
     let t = Instant::now();
     let refine_cfg = cfg.refine_config(seed);
+    let mut session: Option<link::LinkSession> = None;
     let refined = match cfg.link.mode {
         LinkMode::InProcess => {
             match assets.refine(&transferred.grasps, &pose.latent, est.scale, &refine_cfg) {
@@ -639,17 +645,51 @@ fn pipeline(
                 }
             }
         }
-        LinkMode::Pty | LinkMode::Serial => {
+        LinkMode::Pty => {
+            let model = cfg.onboard_model(args.category.name());
+            let started = link::RunnerCommand::this_executable()
+                .and_then(|r| link::LinkSession::start(&r, &model, args.category, seed));
+            let mut s = match started {
+                Ok(s) => s,
+                Err(e) => {
+                    report.failed("refine", Some(t), format!("{e:#}"));
+                    return Ok(());
+                }
+            };
+            let runner = transgrasp_onboard::service::ServiceConfig::DEFAULT.refine;
+            if (RefineConfig { seed: runner.seed, ..refine_cfg }) != runner {
+                report.notes.push(
+                    "the configuration's [refine] settings differ from the runner's built-in \
+                     ones (ServiceConfig::DEFAULT); the runner refined with its own"
+                        .into(),
+                );
+            }
+            let started_ms = t.elapsed().as_secs_f64() * 1e3;
+            match s.refine(args.category, &transferred.grasps, &pose.latent, est.scale) {
+                Ok(r) => {
+                    report.notes.push(format!(
+                        "link: runner `transgrasp onboard` on {} (arm on {}), started and \
+                         answered hello in {started_ms:.0} ms; {} batches refined",
+                        s.link_path(),
+                        s.bus_path(),
+                        r.len().div_ceil(transgrasp_protocol::types::MAX_GRASPS_PER_BATCH)
+                    ));
+                    session = Some(s);
+                    r
+                }
+                Err(e) => {
+                    report.failed("refine", Some(t), format!("{e:#}"));
+                    return Ok(());
+                }
+            }
+        }
+        LinkMode::Serial => {
             report.unavailable(
                 "refine",
-                format!(
-                    "link.mode = \"{}\": the demo does not drive the transgrasp-onboard runner \
-                     over the link yet (the link client, `transgrasp::link::LinkClient`, and the \
-                     runner are tested end to end in tests/tests/hil_host_runner_sim.rs); run \
-                     with --in-process (the same onboard refinement core, called in this \
-                     process)",
-                    if cfg.link.mode == LinkMode::Pty { "pty" } else { "serial" }
-                ),
+                "link.mode = \"serial\": the demo simulates the arm and the physics of the \
+                 object, so it runs the onboard runner itself, on a pseudo-terminal (link.mode = \
+                 \"pty\", the default) or in this process (--in-process); a runner on an arm \
+                 computer's serial port is reached with `transgrasp::link::LinkClient`",
             );
             return Ok(());
         }
@@ -664,19 +704,26 @@ fn pipeline(
     );
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
-    let improved =
-        refined.iter().filter(|r| r.is_valid() && r.loss.total < r.initial_loss.total).count();
-    report.done(
-        "refine",
-        t,
+    let rejected = ranked.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
+    let detail = if session.is_some() {
         format!(
-            "{} grasps x {} steps ({}): {valid} valid, {improved} lowered their loss; {} rejected by the table",
+            "{} grasps x {} steps (quantized, on the onboard runner over the link): {valid} \
+             valid; {rejected} rejected by the table",
+            refined.len(),
+            transgrasp_onboard::service::ServiceConfig::DEFAULT.refine.steps,
+        )
+    } else {
+        let improved =
+            refined.iter().filter(|r| r.is_valid() && r.loss.total < r.initial_loss.total).count();
+        format!(
+            "{} grasps x {} steps ({}, in process): {valid} valid, {improved} lowered their loss; \
+             {rejected} rejected by the table",
             refined.len(),
             refine_cfg.steps,
             if assets.refines_quantized() { "quantized" } else { "float" },
-            ranked.iter().filter(|g| g.scene != SceneVerdict::Clear).count()
-        ),
-    );
+        )
+    };
+    report.done("refine", t, detail);
     if chosen_by_rule.is_none() || valid == 0 {
         report.failed("refine", None, "no valid grasp after refinement");
         return Ok(());
@@ -831,18 +878,52 @@ fn pipeline(
     );
     let t = Instant::now();
     let held_in_physics = contact.held();
-    let exec = drive_fingers(contact, pose_truth.width, seed)?;
-    let detected = exec.state == State::ObjectDetected;
-    report.done(
-        "execute",
-        t,
-        format!(
-            "driver over the simulated JACO serial bus: {:?} after {:.0} ms simulated, fingers at {} mm",
-            exec.state,
-            exec.sim_ms,
-            exec.finger_widths_mm.iter().map(|w| format!("{w:.1}")).collect::<Vec<_>>().join(" / ")
-        ),
-    );
+    let mm = |w: &[f32]| w.iter().map(|w| format!("{w:.1}")).collect::<Vec<_>>().join(" / ");
+    let detected = if let Some(s) = session.as_mut() {
+        let Some(index) = transferred.source_index.iter().position(|&i| i == chosen.source_index)
+        else {
+            report.failed("execute", Some(t), "the chosen grasp is not among the refined ones");
+            return Ok(());
+        };
+        let exec = match s.execute(index, Box::new(contact)) {
+            Ok(e) => e,
+            Err(e) => {
+                report.failed("execute", Some(t), format!("{e:#}"));
+                return Ok(());
+            }
+        };
+        report.done(
+            "execute",
+            t,
+            format!(
+                "onboard runner over the link, its driver on the simulated JACO serial bus (pty): \
+                 {:?} {:.0} ms after the command, fingers at {} mm{}",
+                exec.state,
+                exec.ms,
+                mm(&exec.finger_widths_mm),
+                if exec.faults.is_empty() {
+                    String::new()
+                } else {
+                    format!(", faults {}", exec.faults.join(", "))
+                }
+            ),
+        );
+        exec.object_detected
+    } else {
+        let exec = drive_fingers(contact, pose_truth.width, seed)?;
+        report.done(
+            "execute",
+            t,
+            format!(
+                "in-process driver over the simulated JACO serial bus: {:?} after {:.0} ms \
+                 simulated, fingers at {} mm",
+                exec.state,
+                exec.sim_ms,
+                mm(&exec.finger_widths_mm)
+            ),
+        );
+        exec.state == State::ObjectDetected
+    };
     let held = detected && held_in_physics;
     report.verdict = Some(held);
     report.notes.push(format!(
@@ -861,6 +942,15 @@ fn picture_view(est: &crate::pose::ObjectPose) -> ViewDir {
     let e = est.rotation.transpose() * eye_cam;
     let az = e.y.atan2(e.x).to_degrees();
     ViewDir::orbit(az + 25.0, 30.0)
+}
+
+/// `link.mode`'s name in the configuration file.
+fn link_mode_name(mode: LinkMode) -> &'static str {
+    match mode {
+        LinkMode::Pty => "pty",
+        LinkMode::Serial => "serial",
+        LinkMode::InProcess => "in-process",
+    }
 }
 
 fn print_report(
@@ -886,7 +976,7 @@ fn print_report(
         let summary = serde_json::json!({
             "category": args.category.name(),
             "seed": args.seed,
-            "link": format!("{:?}", cfg.link.mode),
+            "link": link_mode_name(cfg.link.mode),
             "stages": stages,
             "not_run": skipped,
             "held": report.verdict,
@@ -898,10 +988,14 @@ fn print_report(
         return Ok(());
     }
     println!(
-        "transgrasp demo: {} (seed {}), refinement {:?}",
+        "transgrasp demo: {} (seed {}), refinement {}",
         args.category.name(),
         args.seed,
-        cfg.link.mode
+        match cfg.link.mode {
+            LinkMode::Pty => "on the onboard runner over a pty link",
+            LinkMode::Serial => "on a runner over a serial link",
+            LinkMode::InProcess => "in process",
+        }
     );
     println!("  {:<12} {:>10}  result", "stage", "time (ms)");
     for r in &report.rows {

@@ -13,9 +13,9 @@
 //!   `w_anti L_anti + w_touch L_touch`, the rule of `refine::select_grasp`; colliding grasps by
 //!   their total loss; invalid grasps are dropped) and sent back as `RefinedGrasps` frames in
 //!   the robot base frame.
-//! - **ExecuteGrasp**: closes the fingers through the driver to the grasp's width minus
-//!   [`ServiceConfig::close_margin_m`] (aiming past the contact so the fingers stall on the
-//!   object and the driver detects it). The arm is not moved: the caller has positioned it.
+//! - **ExecuteGrasp**: closes the fingers through the driver to
+//!   [`ServiceConfig::close_target`] of the grasp's width (aiming past the contact so the
+//!   fingers stall on the object and the driver detects it). The arm is not moved: the caller has positioned it.
 //! - **Stop** (emergency stop, servos off), **Release** (open), **Reset** (bring-up again).
 //! - **Heartbeat**: feeds the driver's watchdog; 250 ms without one stops all motion (the
 //!   driver holds in `Stopped`, reported in the status).
@@ -87,9 +87,13 @@ pub struct ServiceConfig {
     pub status_period_us: u64,
     /// Period of our own heartbeat (µs; the protocol asks for at most 100,000).
     pub heartbeat_period_us: u64,
-    /// The fingers are commanded to the grasp width minus this (m), so they stall on the
-    /// object before reaching their target: that stall is the object detection.
+    /// The fingers are commanded to the grasp width minus this (m) at least, so they stall on
+    /// the object before reaching their target: that stall is the object detection.
     pub close_margin_m: f32,
+    /// ... or minus this fraction of the width, when that is more: a planned width comes from
+    /// the reconstruction and is off in proportion to the object (measured: a bottle planned
+    /// at 97.8 mm met the fingers at 79.7 mm, and a 20 mm margin left the target above it).
+    pub close_margin_fraction: f32,
     /// The actuator bus is CAN (reported in the capabilities).
     pub can_bus: bool,
 }
@@ -120,6 +124,7 @@ impl ServiceConfig {
         status_period_us: 20_000,
         heartbeat_period_us: 50_000,
         close_margin_m: 0.02,
+        close_margin_fraction: 0.25,
         can_bus: false,
     };
 
@@ -141,7 +146,19 @@ impl ServiceConfig {
         if !(self.close_margin_m.is_finite() && self.close_margin_m >= 0.0) {
             return Err(ServiceError::InvalidConfig("close_margin_m must be finite and >= 0"));
         }
+        if !(0.0..=1.0).contains(&self.close_margin_fraction) {
+            return Err(ServiceError::InvalidConfig("close_margin_fraction must be in [0, 1]"));
+        }
         Ok(())
+    }
+
+    /// The finger opening commanded to execute a grasp of contact `width` (m): the width less
+    /// the larger of [`ServiceConfig::close_margin_m`] and [`ServiceConfig::close_margin_fraction`]
+    /// of it, at least 0 (NaN: 0, fully closed).
+    pub fn close_target(&self, width: f32) -> f32 {
+        let margin = self.close_margin_m.max(self.close_margin_fraction * width);
+        let t = width - margin;
+        if t.is_nan() { 0.0 } else { t.max(0.0) }
     }
 }
 
@@ -714,7 +731,7 @@ impl<'m, B: ActuatorBus> Service<'m, B> {
             self.refuse(ErrorCode::BadRank, u32::from(rank));
             return;
         };
-        let target = (width - self.config.close_margin_m).max(0.0);
+        let target = self.config.close_target(width);
         match self.driver.close_to_width(target, now_us) {
             Ok(()) => self.ack(tag::EXECUTE_GRASP, batch_id),
             Err(_) => self.refuse_state(),

@@ -558,6 +558,12 @@ fn replies_beyond_the_outbox_are_counted_not_blocking() {
 
 #[test]
 fn config_and_model_are_checked() {
+    let c = ServiceConfig::DEFAULT;
+    // The larger margin wins: 20 mm on a 40 mm grasp, a quarter of a 100 mm one.
+    assert!((c.close_target(0.04) - 0.02).abs() < 1e-6);
+    assert!((c.close_target(0.1) - 0.075).abs() < 1e-6);
+    assert_eq!(c.close_target(0.01), 0.0);
+    assert_eq!(c.close_target(f32::NAN), 0.0);
     let bytes = model_bytes();
     let model = Model::parse(&bytes).unwrap();
     let driver = || Driver::new(FakeFingers::default(), DriverConfig::KG2).unwrap();
@@ -566,6 +572,9 @@ fn config_and_model_are_checked() {
     assert!(matches!(Service::new(driver(), model, c), Err(ServiceError::InvalidConfig(_))));
     let mut c = config();
     c.heartbeat_period_us = 200_000;
+    assert!(matches!(Service::new(driver(), model, c), Err(ServiceError::InvalidConfig(_))));
+    let mut c = config();
+    c.close_margin_fraction = 1.5;
     assert!(matches!(Service::new(driver(), model, c), Err(ServiceError::InvalidConfig(_))));
     let mut c = config();
     c.refine.learning_rate = f32::NAN;

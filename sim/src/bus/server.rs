@@ -218,6 +218,12 @@ impl Server {
         &self.sim
     }
 
+    /// The simulated arm, to change it while serving (e.g. [`SimArm::set_contact`] through
+    /// [`JacoSim::arm_mut`] when the object to grasp is known).
+    pub fn sim_mut(&mut self) -> &mut JacoSim {
+        &mut self.sim
+    }
+
     fn log(&mut self, line: std::fmt::Arguments<'_>) {
         let t = self.clock.now_us() as f64 * 1e-3;
         // A closed log (a parent that went away) must not stop the arm.
@@ -344,14 +350,21 @@ impl Server {
 
     /// Serves until `stop` is set or `duration` passes.
     pub fn run(&mut self, stop: &AtomicBool, duration: Option<Duration>) -> Summary {
-        let step_us = self.sim.arm().config().step_us.max(1);
         while !stop.load(Ordering::Relaxed) && duration.is_none_or(|d| self.start.elapsed() < d) {
             self.step();
-            let now = self.clock.now_us();
-            let to_step = Duration::from_micros(step_us - now % step_us);
-            self.sim.wait_input(to_step.min(MAX_WAIT));
+            self.idle();
         }
         self.summary()
+    }
+
+    /// The idle wait of the serving loop after a [`Server::step`]: until input arrives or the
+    /// next physics step is due (at most 1 ms). A caller with its own loop (to change the arm
+    /// between steps) alternates `step` and `idle`.
+    pub fn idle(&mut self) {
+        let step_us = self.sim.arm().config().step_us.max(1);
+        let now = self.clock.now_us();
+        let to_step = Duration::from_micros(step_us - now % step_us);
+        self.sim.wait_input(to_step.min(MAX_WAIT));
     }
 
     /// What the run did so far.
