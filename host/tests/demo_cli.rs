@@ -82,3 +82,26 @@ fn help_shows_examples() {
     let text = String::from_utf8_lossy(&o.stdout);
     assert!(text.contains("--in-process") && text.contains("Examples:"), "{text}");
 }
+
+#[test]
+fn the_onboard_runner_subcommand_takes_the_runners_flags() {
+    let run = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_transgrasp"))
+            .arg("onboard")
+            .args(args)
+            .output()
+            .expect("the transgrasp binary runs")
+    };
+    let o = run(&["--help"]);
+    assert_eq!(o.status.code(), Some(0), "{}", stderr(&o));
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(out.contains("transgrasp onboard: the onboard runner") && out.contains("--bus-can"));
+    // A bad command line: the runner's message and usage, exit 2.
+    let o = run(&["--link"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(stderr(&o).contains("--link needs a value") && stderr(&o).contains("usage:"));
+    // A missing model: exit 1 naming the fix.
+    let o = run(&["--link", "pty", "--bus-serial", "/nonexistent/bus", "--model", "/no/mug.tgq"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(stderr(&o).contains("export-onboard"), "{}", stderr(&o));
+}

@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use transgrasp::cli::demo::link::{LinkSession, RunnerCommand};
+use transgrasp::cli::demo::link::{LinkSession, LinkSettings, RunnerCommand};
 use transgrasp::grasps_file::GraspsFile;
 use transgrasp::nn::io::ShapeModel;
 use transgrasp::shapes::Category;
@@ -37,7 +37,8 @@ fn the_runner_over_a_pty_refines_as_in_process_and_executes() {
 
     let runner = RunnerCommand::transgrasp(env!("CARGO_BIN_EXE_transgrasp"));
     let model = root.join("assets/onboard/mug.tgq");
-    let mut session = LinkSession::start(&runner, &model, Category::Mug, 3).unwrap();
+    let mut session =
+        LinkSession::start(&runner, &model, Category::Mug, 3, LinkSettings::default()).unwrap();
     let linked = session.refine(Category::Mug, &grasps, &latent, size).unwrap();
     assert_eq!(linked.len(), n);
 
@@ -86,9 +87,15 @@ fn the_runner_over_a_pty_refines_as_in_process_and_executes() {
 #[test]
 fn a_missing_model_names_the_fix() {
     let runner = RunnerCommand::transgrasp(env!("CARGO_BIN_EXE_transgrasp"));
-    let e = LinkSession::start(&runner, Path::new("/nonexistent/mug.tgq"), Category::Mug, 0)
-        .err()
-        .expect("no model, no session");
+    let e = LinkSession::start(
+        &runner,
+        Path::new("/nonexistent/mug.tgq"),
+        Category::Mug,
+        0,
+        LinkSettings::default(),
+    )
+    .err()
+    .expect("no model, no session");
     let text = format!("{e:#}");
     assert!(text.contains("export-onboard") && text.contains("--in-process"), "{text}");
 }

@@ -647,8 +647,13 @@ fn pipeline(
         }
         LinkMode::Pty => {
             let model = cfg.onboard_model(args.category.name());
-            let started = link::RunnerCommand::this_executable()
-                .and_then(|r| link::LinkSession::start(&r, &model, args.category, seed));
+            let started = link::RunnerCommand::this_executable().and_then(|r| {
+                let settings = link::LinkSettings {
+                    answer_timeout: std::time::Duration::from_millis(cfg.link.timeout_ms),
+                    heartbeat: std::time::Duration::from_millis(cfg.link.heartbeat_ms),
+                };
+                link::LinkSession::start(&r, &model, args.category, seed, settings)
+            });
             let mut s = match started {
                 Ok(s) => s,
                 Err(e) => {

@@ -26,7 +26,7 @@
 mod tests;
 
 use std::io::{self, Read, Write};
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -102,6 +102,7 @@ pub struct LinkClient {
     events: Receiver<Event>,
     stop: Arc<AtomicBool>,
     heartbeat_on: Arc<AtomicBool>,
+    heartbeat_us: Arc<AtomicU64>,
     threads: Vec<JoinHandle<()>>,
     last_status: Option<Status>,
     bad_frames: u32,
@@ -181,6 +182,7 @@ impl LinkClient {
         let writer: Arc<Mutex<Box<dyn Write + Send>>> = Arc::new(Mutex::new(Box::new(writer)));
         let stop = Arc::new(AtomicBool::new(false));
         let heartbeat_on = Arc::new(AtomicBool::new(true));
+        let heartbeat_us = Arc::new(AtomicU64::new(HEARTBEAT_PERIOD.as_micros() as u64));
         let (tx, events) = mpsc::channel();
         let mut threads = Vec::new();
         {
@@ -191,6 +193,7 @@ impl LinkClient {
         {
             let stop = Arc::clone(&stop);
             let on = Arc::clone(&heartbeat_on);
+            let period_us = Arc::clone(&heartbeat_us);
             let writer = Arc::clone(&writer);
             threads.push(std::thread::spawn(move || {
                 let mut seq = 0u32;
@@ -201,7 +204,7 @@ impl LinkClient {
                             break;
                         }
                     }
-                    std::thread::sleep(HEARTBEAT_PERIOD);
+                    std::thread::sleep(Duration::from_micros(period_us.load(Ordering::SeqCst)));
                 }
             }));
         }
@@ -210,11 +213,20 @@ impl LinkClient {
             events,
             stop,
             heartbeat_on,
+            heartbeat_us,
             threads,
             last_status: None,
             bad_frames: 0,
             peer: None,
         }
+    }
+
+    /// Sets the heartbeat period (default [`HEARTBEAT_PERIOD`]); it takes effect after the
+    /// current wait. The onboard watchdog trips after 250 ms of silence, so keep it well below
+    /// (the configuration's `link.heartbeat_ms` is checked to be under 250).
+    pub fn set_heartbeat_period(&self, period: Duration) {
+        let us = period.as_micros().clamp(1_000, 1_000_000) as u64;
+        self.heartbeat_us.store(us, Ordering::SeqCst);
     }
 
     /// Turns the heartbeat on or off (off: the onboard watchdog stops motion after 250 ms).

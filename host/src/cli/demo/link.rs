@@ -38,7 +38,7 @@ use transgrasp_sim::bus::{ArmConfig, Endpoint, FaultPlan, FingerContact, FreeFin
 use crate::link::LinkClient;
 use crate::shapes::Category;
 
-/// How long the runner and the arm may take to start, and each acknowledged request.
+/// How long the runner and the arm may take to start.
 const START_TIMEOUT: Duration = Duration::from_secs(10);
 /// The refinement of one batch on the runner.
 const BATCH_TIMEOUT: Duration = Duration::from_secs(60);
@@ -267,9 +267,30 @@ pub struct LinkExecution {
     pub faults: Vec<String>,
 }
 
+/// The host's side of the link: the configuration's `[link]` table.
+#[derive(Debug, Clone, Copy)]
+pub struct LinkSettings {
+    /// Longest wait for each answer of the runner (`link.timeout_ms`): hello, acknowledgements,
+    /// the gripper getting ready. A batch's refinement may take [`BATCH_TIMEOUT`] or this,
+    /// whichever is longer.
+    pub answer_timeout: Duration,
+    /// The host heartbeat's period (`link.heartbeat_ms`).
+    pub heartbeat: Duration,
+}
+
+impl Default for LinkSettings {
+    fn default() -> Self {
+        LinkSettings {
+            answer_timeout: Duration::from_secs(5),
+            heartbeat: crate::link::HEARTBEAT_PERIOD,
+        }
+    }
+}
+
 /// Host, runner and arm, connected.
 pub struct LinkSession {
     client: LinkClient,
+    settings: LinkSettings,
     // Declared after the client: dropped after it, so the host closes its end first.
     runner: Runner,
     arm: Arm,
@@ -291,6 +312,7 @@ impl LinkSession {
         model: &Path,
         category: Category,
         seed: u64,
+        settings: LinkSettings,
     ) -> anyhow::Result<LinkSession> {
         if !model.exists() {
             bail!(
@@ -304,11 +326,13 @@ impl LinkSession {
         let runner = Runner::start(runner, &arm.path, model, category)?;
         let mut client = LinkClient::open_serial(&runner.path, 921_600)
             .map_err(|e| anyhow!("cannot open the runner's link {}: {e}", runner.path))?;
-        client.hello(START_TIMEOUT).map_err(|e| {
+        client.set_heartbeat_period(settings.heartbeat);
+        client.hello(settings.answer_timeout).map_err(|e| {
             anyhow!("the runner did not answer hello: {e}; runner: {}", runner.err.tail(5))
         })?;
         Ok(LinkSession {
             client,
+            settings,
             runner,
             arm,
             batches: Vec::new(),
@@ -348,7 +372,7 @@ impl LinkSession {
             pose: Pose::IDENTITY,
         };
         self.client
-            .set_object(&object, START_TIMEOUT)
+            .set_object(&object, self.settings.answer_timeout)
             .map_err(|e| anyhow!("the runner refused the object: {e}"))?;
         let mut out = vec![RefinedGrasp::default(); grasps.len()];
         self.placed = vec![None; grasps.len()];
@@ -379,7 +403,8 @@ impl LinkSession {
         wire: &[transgrasp_protocol::types::GraspPoints],
     ) -> anyhow::Result<Vec<WireRefined>> {
         let id = u16::try_from(b + 1).map_err(|_| anyhow!("too many batches"))?;
-        let ranked = self.client.refine(id, OBJECT_ID, wire, BATCH_TIMEOUT).map_err(|e| {
+        let timeout = BATCH_TIMEOUT.max(self.settings.answer_timeout);
+        let ranked = self.client.refine(id, OBJECT_ID, wire, timeout).map_err(|e| {
             anyhow!("batch {id} was not refined: {e}; runner: {}", self.runner.err.tail(5))
         })?;
         self.current = Some(b);
@@ -415,13 +440,15 @@ impl LinkSession {
             rank = pos as u16;
         }
         let batch_id = (b + 1) as u16;
-        self.client.wait_status(|s| s.state == DriverState::Ready, START_TIMEOUT).map_err(|e| {
-            anyhow!("the runner's gripper is not ready: {e}; arm: {}", self.arm.log.tail(3))
-        })?;
+        self.client
+            .wait_status(|s| s.state == DriverState::Ready, self.settings.answer_timeout)
+            .map_err(|e| {
+                anyhow!("the runner's gripper is not ready: {e}; arm: {}", self.arm.log.tail(3))
+            })?;
         self.arm.set_contact(contact)?;
         let t = Instant::now();
         self.client
-            .execute(batch_id, rank, START_TIMEOUT)
+            .execute(batch_id, rank, self.settings.answer_timeout)
             .map_err(|e| anyhow!("the runner refused to execute: {e}"))?;
         let mut closing = false;
         let settled = self
