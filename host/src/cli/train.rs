@@ -15,7 +15,7 @@ use crate::nn::data::{sample_mesh_folder, sample_split, spec};
 use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
 use crate::nn::fit::FitConfig;
 use crate::nn::io::ShapeModel;
-use crate::nn::train::{Progress, TrainConfig, default_model_config, train_model};
+use crate::nn::train::{GradientMethod, Progress, TrainConfig, default_model_config, train_model};
 use crate::samples::SampleCounts;
 use crate::shapes::Category;
 use crate::shapes::dataset::{DatasetSpec, Split};
@@ -64,6 +64,23 @@ pub struct Args {
     /// Surface-extraction cells per side for the measurements.
     #[arg(long, default_value_t = SURFACE_RESOLUTION)]
     pub resolution: usize,
+    /// How the normal and eikonal terms get the SDF's input gradient: `tangent` (exact,
+    /// forward-mode tangents; the default) or `fd` (central finite differences of step
+    /// `--fd-step`). The template-normal and smoothness terms always use tangents.
+    #[arg(long, value_enum, default_value_t = GradientChoice::Tangent)]
+    pub gradient: GradientChoice,
+    /// Step of `--gradient fd` (shape-space units; the shapes fit in [-0.5, 0.5]^3).
+    #[arg(long, default_value_t = 1e-3)]
+    pub fd_step: f32,
+}
+
+/// `--gradient`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum GradientChoice {
+    /// Exact forward-mode tangents.
+    Tangent,
+    /// Central finite differences.
+    Fd,
 }
 
 /// Measures `model` on `n_test` held-out shapes of `dataset` and writes `<out>/<name>.eval.json`.
@@ -157,6 +174,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
         cfg.lr = lr;
     }
+    cfg.gradient = match args.gradient {
+        GradientChoice::Tangent => GradientMethod::Tangent,
+        GradientChoice::Fd => {
+            if !(args.fd_step > 0.0 && args.fd_step <= 0.05) {
+                return Err(BadInput(format!(
+                    "--fd-step {}: must be in (0, 0.05] (shape-space units; 1e-3 is the default)",
+                    args.fd_step
+                ))
+                .into());
+            }
+            GradientMethod::FiniteDifference { h: args.fd_step }
+        }
+    };
     if args.category == Category::Bowl {
         // REFERENCE: deformation smoothness 4 for bowls, 5 otherwise.
         cfg.weights.deform_smooth = 4.0;
