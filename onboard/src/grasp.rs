@@ -199,6 +199,29 @@ impl GraspPoints {
 }
 
 impl GraspPose {
+    /// From its host-link form (`rotation` row-major).
+    pub fn from_wire(g: &transgrasp_protocol::types::Grasp) -> Self {
+        GraspPose {
+            rotation: Mat3::from_row_slice(&g.pose.rotation),
+            translation: Vec3::from(g.pose.translation),
+            width: g.width,
+        }
+    }
+
+    /// Its host-link form.
+    pub fn to_wire(&self) -> transgrasp_protocol::types::Grasp {
+        let mut rotation = [0.0f32; 9];
+        for (k, slot) in rotation.iter_mut().enumerate() {
+            // Row-major; `get` keeps the no-panic contract (k < 9 always holds).
+            *slot = self.rotation.get((k / 3, k % 3)).copied().unwrap_or(0.0);
+        }
+        let t = &self.translation;
+        transgrasp_protocol::types::Grasp {
+            pose: transgrasp_protocol::types::Pose { rotation, translation: [t.x, t.y, t.z] },
+            width: self.width,
+        }
+    }
+
     /// The gripper's x axis (first column of `R`).
     pub fn x_axis(&self) -> Vec3 {
         self.rotation.column(0).into_owned()

@@ -6,11 +6,11 @@
 //!   pseudo-terminal, its stdout collected line by line.
 //! - [`PtyDriver`]: the onboard gripper driver on the pty's other side, on the wall clock.
 
-use std::io::{BufRead, BufReader};
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
+use std::process::Command;
 use std::time::{Duration, Instant};
+
+use transgrasp::link::child::PtyChild;
 
 use transgrasp_onboard::driver::{Driver, DriverConfig, SerialBus, State};
 use transgrasp_sim::bus::{PtyPort, WaitInput};
@@ -18,14 +18,17 @@ use transgrasp_sim::bus::{PtyPort, WaitInput};
 /// How long the simulator may take to print its pty.
 const START_TIMEOUT: Duration = Duration::from_secs(10);
 
-/// The simulated arm as a child process. Killed (this process's own child, by its handle)
-/// when dropped.
+/// The simulated arm (or the onboard runner) as a child process serving on a pty: a
+/// [`PtyChild`] (its `path`, `lines()`, `wait_for_line`), killed when dropped.
 #[derive(Debug)]
-pub struct SimProcess {
-    child: Child,
-    /// The pty the arm serves on.
-    pub path: String,
-    lines: Arc<Mutex<Vec<String>>>,
+pub struct SimProcess(PtyChild);
+
+impl std::ops::Deref for SimProcess {
+    type Target = PtyChild;
+
+    fn deref(&self) -> &PtyChild {
+        &self.0
+    }
 }
 
 impl SimProcess {
@@ -37,47 +40,14 @@ impl SimProcess {
     }
 
     /// Starts `exe <args>` and waits for the stdout line that starts with `ready`; what follows
-    /// it is [`SimProcess::path`] (the onboard runner prints `link: <pty>`).
+    /// it is the path (the onboard runner prints `link: <pty>`).
     pub fn start_ready(exe: &Path, args: &[&str], ready: &str) -> Result<SimProcess, String> {
-        let mut child = Command::new(exe)
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .map_err(|e| format!("cannot start {}: {e}", exe.display()))?;
-        let stdout = child.stdout.take().ok_or("no stdout")?;
-        let lines = Arc::new(Mutex::new(Vec::new()));
-        let sink = lines.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if let Ok(mut l) = sink.lock() {
-                    l.push(line);
-                }
-            }
-        });
-        let start = Instant::now();
-        let mut sim = SimProcess { child, path: String::new(), lines };
-        while start.elapsed() < START_TIMEOUT {
-            if let Some(path) = sim.lines().iter().find_map(|l| l.strip_prefix(ready)) {
-                sim.path = path.trim().to_string();
-                return Ok(sim);
-            }
-            if let Ok(Some(status)) = sim.child.try_wait() {
-                let mut err = String::new();
-                if let Some(mut e) = sim.child.stderr.take() {
-                    let _ = std::io::Read::read_to_string(&mut e, &mut err);
-                }
-                return Err(format!("{} exited ({status}): {err}", exe.display()));
-            }
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        Err(format!("{} did not print `{ready}<path>`", exe.display()))
+        PtyChild::start(Command::new(exe).args(args), ready, START_TIMEOUT).map(SimProcess)
     }
 
     /// Starts the onboard runner (`exe`: `hil-onboard`) on a new host-link pty, with its
     /// actuator bus on `bus` (the simulator's pty) and the quantized mug decoder `model`,
-    /// serving for `lifetime_s` seconds; [`SimProcess::path`] is the host-link pty.
+    /// serving for `lifetime_s` seconds; the path is the host-link pty.
     pub fn start_runner(
         exe: &Path,
         bus: &str,
@@ -98,32 +68,6 @@ impl SimProcess {
             lifetime_s,
         ];
         Self::start_ready(exe, &args, "link: ")
-    }
-
-    /// The log lines so far.
-    pub fn lines(&self) -> Vec<String> {
-        self.lines.lock().map(|l| l.clone()).unwrap_or_default()
-    }
-
-    /// Waits up to `timeout` for a log line containing `needle`.
-    pub fn wait_for_line(&self, needle: &str, timeout: Duration) -> Option<String> {
-        let start = Instant::now();
-        loop {
-            if let Some(l) = self.lines().into_iter().find(|l| l.contains(needle)) {
-                return Some(l);
-            }
-            if start.elapsed() > timeout {
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-    }
-}
-
-impl Drop for SimProcess {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
     }
 }
 

@@ -22,6 +22,7 @@
 //! # Ok(()) }
 //! ```
 
+pub mod child;
 #[cfg(test)]
 mod tests;
 

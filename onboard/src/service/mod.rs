@@ -53,11 +53,11 @@ use transgrasp_protocol::link::{
     RefinedGrasps, Role, Status, capability, encode_frame, tag,
 };
 use transgrasp_protocol::types::{
-    CategoryId, GRASPS_PER_FRAME, Grasp, MAX_GRASPS_PER_BATCH, MAX_LATENT, Pose, RefineLosses,
+    CategoryId, GRASPS_PER_FRAME, MAX_GRASPS_PER_BATCH, MAX_LATENT, Pose, RefineLosses,
 };
 
 use crate::driver::{ActuatorBus, Driver, FaultKind, State};
-use crate::grasp::{GraspPoints, Mat3};
+use crate::grasp::{GraspPoints, GraspPose, Mat3};
 use crate::quant::{Decoder, Model};
 use crate::refine::{self, RefineConfig, RefineError};
 use crate::sdf::Vec3;
@@ -809,19 +809,14 @@ impl<'m, B: ActuatorBus> Service<'m, B> {
         let object = self.object?;
         let r_obj = rotation(&object.pose);
         let t_obj = Vec3::from(object.pose.translation);
-        let rot = r_obj * pose.rotation;
-        let t = r_obj * pose.translation + t_obj;
-        let mut rotation = [0.0f32; 9];
-        for (k, slot) in rotation.iter_mut().enumerate() {
-            // Row-major; `get` keeps the no-panic contract (k < 9 always holds).
-            *slot = rot.get((k / 3, k % 3)).copied().unwrap_or(0.0);
-        }
+        let in_base = GraspPose {
+            rotation: r_obj * pose.rotation,
+            translation: r_obj * pose.translation + t_obj,
+            width: pose.width,
+        };
         Some(RefinedGrasp {
             source_index: u16::try_from(i).unwrap_or(u16::MAX),
-            grasp: Grasp {
-                pose: Pose { rotation, translation: [t.x, t.y, t.z] },
-                width: pose.width,
-            },
+            grasp: in_base.to_wire(),
             losses: RefineLosses {
                 anti: r.loss.anti,
                 touch: r.loss.touch,

@@ -18,9 +18,9 @@
 //! ([`GraspPoints::from_pose`]). The runner refines with its own settings
 //! (`ServiceConfig::DEFAULT`), not the configuration file's `[refine]` table.
 
-use std::io::{BufRead, BufReader, Write};
+use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
 use std::sync::{Arc, Mutex};
@@ -36,6 +36,7 @@ use transgrasp_protocol::types::{CategoryId, MAX_GRASPS_PER_BATCH, Pose};
 use transgrasp_sim::bus::{ArmConfig, Endpoint, FaultPlan, FingerContact, FreeFingers, Server};
 
 use crate::link::LinkClient;
+use crate::link::child::PtyChild;
 use crate::shapes::Category;
 
 /// How long the runner and the arm may take to start.
@@ -49,7 +50,7 @@ const RUNNER_LIFETIME_S: &str = "900";
 /// The object id of the demo's one object.
 const OBJECT_ID: u16 = 1;
 
-/// Lines a child process or the arm wrote, kept for error messages.
+/// Lines the arm wrote, kept for error messages.
 #[derive(Clone, Default)]
 struct Lines(Arc<Mutex<Vec<String>>>);
 
@@ -63,10 +64,6 @@ impl Lines {
     fn tail(&self, n: usize) -> String {
         let l = self.0.lock().map(|l| l.clone()).unwrap_or_default();
         l[l.len().saturating_sub(n)..].join(" | ")
-    }
-
-    fn find_map<T>(&self, f: impl FnMut(&String) -> Option<T>) -> Option<T> {
-        self.0.lock().ok()?.iter().find_map(f)
     }
 }
 
@@ -161,14 +158,6 @@ impl Drop for Arm {
     }
 }
 
-/// The onboard runner as a child process.
-struct Runner {
-    child: Child,
-    path: String,
-    out: Lines,
-    err: Lines,
-}
-
 /// How to start the onboard runner: an executable and the arguments before the runner's flags.
 #[derive(Debug, Clone)]
 pub struct RunnerCommand {
@@ -192,65 +181,22 @@ impl RunnerCommand {
     }
 }
 
-impl Runner {
-    fn start(
-        cmd: &RunnerCommand,
-        bus: &str,
-        model: &Path,
-        category: Category,
-    ) -> anyhow::Result<Runner> {
-        let exe = &cmd.exe;
-        let model_arg = model.to_str().ok_or_else(|| anyhow!("the model path is not UTF-8"))?;
-        let mut child = Command::new(exe)
-            .args(&cmd.prefix)
-            .args(["--link", "pty", "--bus-serial", bus, "--model", model_arg])
-            .args(["--category", category.name(), "--duration-s", RUNNER_LIFETIME_S])
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .with_context(|| {
-                format!(
-                    "cannot start the onboard runner `{} {}`",
-                    exe.display(),
-                    cmd.prefix.join(" ")
-                )
-            })?;
-        let (out, err) = (Lines::default(), Lines::default());
-        for (stream, lines) in [
-            (child.stdout.take().map(|s| Box::new(s) as Box<dyn std::io::Read + Send>), &out),
-            (child.stderr.take().map(|s| Box::new(s) as Box<dyn std::io::Read + Send>), &err),
-        ] {
-            let (Some(stream), lines) = (stream, lines.clone()) else { continue };
-            std::thread::spawn(move || {
-                for line in BufReader::new(stream).lines().map_while(Result::ok) {
-                    lines.push(line);
-                }
-            });
-        }
-        let mut runner = Runner { child, path: String::new(), out, err };
-        let start = Instant::now();
-        while start.elapsed() < START_TIMEOUT {
-            if let Some(p) = runner.out.find_map(|l| l.strip_prefix("link: ").map(str::to_string)) {
-                runner.path = p.trim().to_string();
-                return Ok(runner);
-            }
-            if let Ok(Some(status)) = runner.child.try_wait() {
-                // Let the reader threads take the last lines.
-                std::thread::sleep(Duration::from_millis(50));
-                bail!("the onboard runner exited ({status}): {}", runner.err.tail(5));
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
-        bail!("the onboard runner did not print its link pty: {}", runner.err.tail(5))
-    }
-}
-
-impl Drop for Runner {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+/// Starts the onboard runner (`cmd`) on a new host-link pty, its actuator bus on `bus`, with
+/// `model`; its [`PtyChild::path`] is the link pty it prints.
+fn start_runner(
+    cmd: &RunnerCommand,
+    bus: &str,
+    model: &Path,
+    category: Category,
+) -> anyhow::Result<PtyChild> {
+    let model_arg = model.to_str().ok_or_else(|| anyhow!("the model path is not UTF-8"))?;
+    let mut command = Command::new(&cmd.exe);
+    command
+        .args(&cmd.prefix)
+        .args(["--link", "pty", "--bus-serial", bus, "--model", model_arg])
+        .args(["--category", category.name(), "--duration-s", RUNNER_LIFETIME_S]);
+    PtyChild::start(&mut command, "link: ", START_TIMEOUT)
+        .map_err(|e| anyhow!("the onboard runner `{}`: {e}", cmd.prefix.join(" ")))
 }
 
 /// What the fingers did when the runner executed the grasp.
@@ -292,7 +238,7 @@ pub struct LinkSession {
     client: LinkClient,
     settings: LinkSettings,
     // Declared after the client: dropped after it, so the host closes its end first.
-    runner: Runner,
+    runner: PtyChild,
     arm: Arm,
     /// The batches sent, in order (grasps on the wire).
     batches: Vec<Vec<transgrasp_protocol::types::GraspPoints>>,
@@ -323,12 +269,12 @@ impl LinkSession {
             );
         }
         let arm = Arm::start(seed)?;
-        let runner = Runner::start(runner, &arm.path, model, category)?;
+        let runner = start_runner(runner, &arm.path, model, category)?;
         let mut client = LinkClient::open_serial(&runner.path, 921_600)
             .map_err(|e| anyhow!("cannot open the runner's link {}: {e}", runner.path))?;
         client.set_heartbeat_period(settings.heartbeat);
         client.hello(settings.answer_timeout).map_err(|e| {
-            anyhow!("the runner did not answer hello: {e}; runner: {}", runner.err.tail(5))
+            anyhow!("the runner did not answer hello: {e}; runner: {}", runner.stderr_tail(5))
         })?;
         Ok(LinkSession {
             client,
@@ -388,7 +334,7 @@ impl LinkSession {
                 let Some(initial) = chunk.get(local) else {
                     bail!("the runner returned grasp {local} of a batch of {}", chunk.len());
                 };
-                let pose = from_wire_pose(r);
+                let pose = GraspPose::from_wire(&r.grasp);
                 out[k] = refined_from_wire(r, &pose, initial);
                 self.placed[k] = Some((b, rank as u16));
                 self.poses[k] = Some(pose);
@@ -405,7 +351,7 @@ impl LinkSession {
         let id = u16::try_from(b + 1).map_err(|_| anyhow!("too many batches"))?;
         let timeout = BATCH_TIMEOUT.max(self.settings.answer_timeout);
         let ranked = self.client.refine(id, OBJECT_ID, wire, timeout).map_err(|e| {
-            anyhow!("batch {id} was not refined: {e}; runner: {}", self.runner.err.tail(5))
+            anyhow!("batch {id} was not refined: {e}; runner: {}", self.runner.stderr_tail(5))
         })?;
         self.current = Some(b);
         Ok(ranked)
@@ -430,7 +376,7 @@ impl LinkSession {
             let Some(pos) = ranked.iter().position(|r| r.source_index == local) else {
                 bail!("grasp {index} was dropped when its batch was refined again");
             };
-            let again = from_wire_pose(&ranked[pos]);
+            let again = GraspPose::from_wire(&ranked[pos].grasp);
             if let Some(before) = &self.poses[index]
                 && ((again.translation - before.translation).norm() > 1e-6
                     || (again.rotation - before.rotation).norm() > 1e-5)
@@ -496,15 +442,6 @@ fn category_id(c: Category) -> CategoryId {
         Category::Mug => CategoryId::MUG,
         Category::Bottle => CategoryId::BOTTLE,
         Category::Bowl => CategoryId::BOWL,
-    }
-}
-
-fn from_wire_pose(r: &WireRefined) -> GraspPose {
-    let g = &r.grasp;
-    GraspPose {
-        rotation: transgrasp_onboard::grasp::Mat3::from_row_slice(&g.pose.rotation),
-        translation: transgrasp_onboard::Vec3::from(g.pose.translation),
-        width: g.width,
     }
 }
 
