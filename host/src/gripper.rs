@@ -125,6 +125,8 @@ struct FingerSection {
 #[serde(deny_unknown_fields)]
 struct MotionSection {
     stroke: f64,
+    #[serde(default)]
+    approach_clearance: f64,
     tcp_z: f64,
     max_force: f64,
 }
@@ -178,6 +180,7 @@ pub fn parse(text: &str, origin: &str) -> Result<GripperSpec, GripperFileError> 
         finger_base_z: file.finger.base_z as f32,
         finger_tip_z: file.finger.tip_z as f32,
         stroke: file.motion.stroke as f32,
+        approach_clearance: file.motion.approach_clearance as f32,
         tcp_z: file.motion.tcp_z as f32,
         tool_frame_z: file.mount.tool_frame_z as f32,
         tool_frame_yaw: file.mount.tool_frame_yaw as f32,

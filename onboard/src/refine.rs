@@ -16,8 +16,8 @@
 //! - `L_collision = mean_k max(0, -sdf(q_k))` (the paper's Eq. (5); the sum, as in the
 //!   reference, is an option: [`CollisionReduction`]) over the gripper's surface points `q_k`, posed by
 //!   Algorithm 2 from the current `g`, with the fingers opened to the *initial* width plus
-//!   [`RefineConfig::opening_margin`], or to the gripper's approach opening (twice the width,
-//!   `GripperGeometry::approach_opening`) when that is wider (held fixed while refining). The points are sampled once per
+//!   [`RefineConfig::opening_margin`], or to the gripper's approach opening (twice the width, at least the width plus
+//!   the approach clearance per finger: `GripperGeometry::approach_opening`) when that is wider (held fixed while refining). The points are sampled once per
 //!   grasp from [`RefineConfig::seed`] by default ([`PointSchedule::Fixed`]: the loss is then one
 //!   deterministic function, so the best evaluated state is chosen on a consistent scale);
 //!   [`PointSchedule::ResampleEveryStep`] reproduces the reference's resampling.

@@ -79,6 +79,12 @@ pub struct GripperGeometry {
     pub finger_tip_z: f32,
     /// Maximum opening between the inner faces of the two fingers (m).
     pub stroke: f32,
+    /// Least free space (m) each finger keeps from the contact as the gripper approaches: the
+    /// approach opening is at least `width + 2 * approach_clearance`
+    /// ([`GripperGeometry::approach_opening`]). 0 is the paper's rule (twice the width); an
+    /// arm's placement error wants more for thin walls (a bowl's rim, a mug's lip).
+    #[serde(default)]
+    pub approach_clearance: f32,
     /// z of the tool centre point (the nominal pinch point) in the gripper frame (m).
     pub tcp_z: f32,
     /// z of the origin of the robot's tool frame (the frame an arm controller is commanded in)
@@ -251,6 +257,7 @@ impl GripperGeometry {
         finger_base_z: 0.066,
         finger_tip_z: 0.112,
         stroke: 0.08,
+        approach_clearance: 0.0,
         tcp_z: 0.1034,
         tool_frame_z: 0.1034,
         tool_frame_yaw: 0.0,
@@ -269,6 +276,7 @@ impl GripperGeometry {
         finger_base_z: 0.115,
         finger_tip_z: 0.203,
         stroke: 0.12,
+        approach_clearance: 0.005,
         tcp_z: 0.2,
         tool_frame_z: 0.16,
         tool_frame_yaw: core::f32::consts::FRAC_PI_2,
@@ -296,6 +304,7 @@ impl GripperGeometry {
         let base_z = finite("finger.base_z", self.finger_base_z)?;
         let tip_z = finite("finger.tip_z", self.finger_tip_z)?;
         let stroke = positive("motion.stroke", self.stroke)?;
+        non_negative("motion.approach_clearance", self.approach_clearance)?;
         finite("motion.tcp_z", self.tcp_z)?;
         finite("mount.tool_frame_z", self.tool_frame_z)?;
         finite("mount.tool_frame_yaw", self.tool_frame_yaw)?;
@@ -355,12 +364,19 @@ impl GripperGeometry {
         if opening.is_nan() { 0.0 } else { opening.clamp(0.0, self.stroke.max(0.0)) }
     }
 
-    /// The opening the gripper approaches a grasp of contact `width` with: twice the width
-    /// where the stroke allows, else the full stroke (NaN: the full stroke). One rule for every
+    /// The opening the gripper approaches a grasp of contact `width` with: twice the width,
+    /// and at least the width plus [`GripperGeometry::approach_clearance`] on each side, where
+    /// the stroke allows, else the full stroke (NaN: the full stroke). One rule for every
     /// crate: the physics trial opens to it, the driver commands it before the approach, and
     /// refinement, the scene check and the selection test collisions at it (or wider).
     pub fn approach_opening(&self, width: f32) -> f32 {
-        if width.is_nan() { self.stroke.max(0.0) } else { self.clamp_opening(2.0 * width) }
+        if width.is_nan() {
+            self.stroke.max(0.0)
+        } else {
+            let clearance =
+                if self.approach_clearance > 0.0 { self.approach_clearance } else { 0.0 };
+            self.clamp_opening((2.0 * width).max(width + 2.0 * clearance))
+        }
     }
 
     /// z of the palm's top face (where the fingers are mounted).
@@ -391,6 +407,12 @@ mod tests {
         assert_eq!(g.approach_opening(0.05), g.stroke);
         assert_eq!(g.approach_opening(f32::NAN), g.stroke);
         assert_eq!(g.approach_opening(-1.0), 0.0);
+        // The JACO2's clearance widens thin pinches only: a 6 mm wall opens to 16 mm, not
+        // 12 mm; from a 10 mm width on, twice the width is the wider.
+        let j = GripperGeometry::JACO2_2F;
+        assert!((j.approach_opening(0.006) - 0.016).abs() < 1e-6);
+        assert!((j.approach_opening(0.03) - 0.06).abs() < 1e-6);
+        assert_eq!(j.approach_opening(0.1), j.stroke);
     }
 
     #[test]

@@ -11,8 +11,8 @@ pub use decompose::{CacheSource, ConvexDecomposition, DecompositionCache, VhacdS
 pub use metric::{ObjectTally, transfer_success_rate};
 pub use object::{CERAMIC_DENSITY, ObjectMesh};
 pub use trial::{
-    GraspPose, PhysicsSettings, PoseJitter, PreparedObject, Protocol, TrialOutcome, TrialReason,
-    TrialSettings, run_batch, run_trial, run_trial_traced,
+    GraspPose, ObjectCollider, PhysicsSettings, PoseJitter, PreparedObject, Protocol, TrialOutcome,
+    TrialReason, TrialSettings, run_batch, run_trial, run_trial_traced,
 };
 
 /// What can go wrong before or around a trial (a grasp that fails is an outcome, not an error).

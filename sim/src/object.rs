@@ -101,6 +101,44 @@ impl ObjectMesh {
         props
     }
 
+    /// The mesh simplified by edge collapses (meshoptimizer, topology kept) until the next
+    /// collapse's estimated error exceeds `max_error` (m; a quadric estimate: the largest
+    /// vertex deviation on a 256-sided cylinder was 2.2x it), with unused vertices
+    /// dropped: the physics' copy of a dense mesh (contacts cost per triangle near a finger).
+    /// The mesh itself is returned when nothing can be collapsed or the result is degenerate.
+    pub fn simplified(&self, max_error: f32) -> ObjectMesh {
+        let indices: Vec<u32> = self.triangles.iter().flatten().copied().collect();
+        let bytes = meshopt::typed_to_bytes(&self.vertices);
+        let Ok(adapter) = meshopt::VertexDataAdapter::new(bytes, 12, 0) else {
+            return self.clone();
+        };
+        let kept = meshopt::simplify(
+            &indices,
+            &adapter,
+            0,
+            max_error,
+            meshopt::SimplifyOptions::ErrorAbsolute | meshopt::SimplifyOptions::LockBorder,
+            None,
+        );
+        let mut remap = vec![u32::MAX; self.vertices.len()];
+        let mut vertices = Vec::new();
+        let mut triangles = Vec::with_capacity(kept.len() / 3);
+        for t in kept.chunks_exact(3) {
+            let mut tri = [0u32; 3];
+            for (slot, &k) in tri.iter_mut().zip(t) {
+                let Some(r) = remap.get_mut(k as usize) else { return self.clone() };
+                if *r == u32::MAX {
+                    *r = vertices.len() as u32;
+                    vertices.push(self.vertices.get(k as usize).copied().unwrap_or_default());
+                }
+                *slot = *r;
+            }
+            triangles.push(tri);
+        }
+        let simplified = ObjectMesh { vertices, triangles };
+        if simplified.validate().is_ok() { simplified } else { self.clone() }
+    }
+
     /// Bytes that identify the mesh exactly (little-endian counts, coordinates and indices):
     /// the input of the decomposition cache's key.
     pub fn identity_bytes(&self) -> Vec<u8> {
@@ -217,6 +255,28 @@ mod tests {
     use super::*;
 
     const VOLUME_TOLERANCE: f32 = 1e-6;
+
+    #[test]
+    fn simplification_keeps_the_surface_within_its_error() {
+        use rapier3d::parry::query::PointQuery;
+        use rapier3d::parry::shape::TriMesh;
+        let dense = ObjectMesh::cylinder(0.03, 0.05, 256);
+        let max_error = 3e-4;
+        let coarse = dense.simplified(max_error);
+        coarse.validate().unwrap();
+        // A 256-gon within 0.3 mm needs no more than ~24 sides.
+        assert!(coarse.triangles.len() * 4 < dense.triangles.len(), "{}", coarse.triangles.len());
+        assert!((coarse.volume() - dense.volume()).abs() < 0.02 * dense.volume());
+        let surface = TriMesh::new(coarse.parry_vertices(), coarse.triangles.clone()).unwrap();
+        let worst = dense
+            .parry_vertices()
+            .iter()
+            .map(|&p| (surface.project_local_point(p, false).point - p).length())
+            .fold(0.0f32, f32::max);
+        // meshoptimizer's error is a quadric estimate, not a distance bound: measured 0.65 mm
+        // here for 0.3 mm.
+        assert!(worst <= 3.0 * max_error, "a vertex is {worst} m off the simplified surface");
+    }
 
     #[test]
     fn cuboid_volume_and_mass() {

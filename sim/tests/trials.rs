@@ -1,10 +1,11 @@
 //! Physics grasp trials on analytic objects: what must hold, what must fail, determinism.
 
 use transgrasp_protocol::gripper::GripperGeometry;
+use transgrasp_sim::trial::OVERFILL_LIMIT;
 use transgrasp_sim::trial::{LiftShakeProtocol, ReferenceProtocol, ShakeKind, ShakeMotion};
 use transgrasp_sim::{
-    DecompositionCache, GraspPose, ObjectMesh, PreparedObject, Protocol, TrialReason,
-    TrialSettings, VhacdSettings, run_batch, run_trial,
+    DecompositionCache, GraspPose, ObjectCollider, ObjectMesh, PreparedObject, Protocol,
+    TrialReason, TrialSettings, VhacdSettings, run_batch, run_trial,
 };
 
 /// Distance from the gripper origin to the object's centre along the approach axis (m): the
@@ -133,6 +134,54 @@ fn grasp_starting_in_collision_fails_unsimulated() {
     )
     .unwrap();
     assert_eq!(out.reason, TrialReason::InitialCollision);
+}
+
+/// A wide open cup (a bowl's cross-section: 16 cm across, 4 mm wall) and a JACO2 pinch of its
+/// rim from above, the contact 10 mm below the rim's top.
+fn rim_pinch_on_a_wide_cup() -> (PreparedObject, GraspPose) {
+    let object = prepare(ObjectMesh::cup(0.08, 0.03, 0.004, 0.006, 128));
+    // Closing along +x (radial) at the wall's middle, approaching along -z.
+    let contact_z = 0.03 - 0.01;
+    let tcp = GripperGeometry::JACO2_2F.tcp_z;
+    let grasp = GraspPose::from_axes(
+        [0.0, 1.0, 0.0],
+        [1.0, 0.0, 0.0],
+        [0.0, 0.0, -1.0],
+        [0.078, 0.0, contact_z + tcp],
+        0.004,
+    );
+    (object, grasp)
+}
+
+#[test]
+fn convex_objects_collide_through_their_parts_and_a_cup_through_its_mesh() {
+    for object in [box_object(), cylinder_object()] {
+        assert_eq!(object.collider(), ObjectCollider::Convex, "{object:?}");
+        assert!(object.convex_overfill() <= OVERFILL_LIMIT, "{object:?}");
+    }
+    let (cup, _) = rim_pinch_on_a_wide_cup();
+    assert!(cup.convex_overfill() > OVERFILL_LIMIT, "{cup:?}");
+    assert_eq!(cup.collider(), ObjectCollider::Mesh, "{cup:?}");
+    let forced = cup.with_collider(ObjectCollider::Convex);
+    assert_eq!(forced.collider(), ObjectCollider::Convex);
+}
+
+#[test]
+fn a_rim_pinch_holds_on_the_mesh_collider_and_a_finger_in_the_wall_is_a_collision() {
+    let (cup, grasp) = rim_pinch_on_a_wide_cup();
+    let gripper = GripperGeometry::JACO2_2F;
+    let out =
+        run_trial(&cup, &gripper, &grasp, &short_reference(), &TrialSettings::exact(), 3).unwrap();
+    assert_eq!(out.reason, TrialReason::Held, "{out:?}");
+    assert!(out.displacement_m < HELD_DISPLACEMENT, "{out:?}");
+    // The fingers closed on the 4 mm wall.
+    assert!((out.contact.closed_opening_m - 0.004).abs() < MAX_PENETRATION, "{out:?}");
+    // Moved 6 mm outwards, the inner finger (opened to 14 mm) cuts the wall.
+    let mut into_wall = grasp;
+    into_wall.translation[0] += 0.006;
+    let out = run_trial(&cup, &gripper, &into_wall, &short_reference(), &TrialSettings::exact(), 3)
+        .unwrap();
+    assert_eq!(out.reason, TrialReason::InitialCollision, "{out:?}");
 }
 
 #[test]

@@ -21,8 +21,8 @@ use transgrasp_onboard::Vec3;
 use transgrasp_onboard::grasp::{GraspPose, Mat3};
 use transgrasp_sim::decompose::default_cache_dir;
 use transgrasp_sim::{
-    DecompositionCache, PreparedObject, Protocol, TrialOutcome, TrialSettings, VhacdSettings,
-    run_batch,
+    DecompositionCache, ObjectCollider, PreparedObject, Protocol, TrialOutcome, TrialSettings,
+    VhacdSettings, run_batch,
 };
 
 use super::BadInput;
@@ -62,6 +62,10 @@ pub struct Args {
     /// rapier's CCD substeps per step (default 0: no CCD sweeps; 1 is rapier's default).
     #[arg(long)]
     pub ccd_substeps: Option<usize>,
+    /// What the physics collides the object through: auto (the mesh when the convex
+    /// decomposition fills a cavity, as in a bowl; else the decomposition), convex or mesh.
+    #[arg(long, default_value = "auto", value_parser = ["auto", "convex", "mesh"])]
+    pub collider: String,
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
@@ -82,6 +86,8 @@ struct Report {
     protocol: String,
     seed: u64,
     frame: Frame,
+    collider: ObjectCollider,
+    convex_overfill: f32,
     trials: usize,
     successes: usize,
     success_rate: f64,
@@ -201,8 +207,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         Some(dir) => DecompositionCache::with_dir(dir),
         None => DecompositionCache::in_memory(),
     };
-    let object = PreparedObject::new(mesh, &VhacdSettings::default(), &cache)
+    let mut object = PreparedObject::new(mesh, &VhacdSettings::default(), &cache)
         .map_err(|e| BadInput(format!("{}: {e}", args.mesh.display())))?;
+    if let Some(collider) = ObjectCollider::from_name(&args.collider) {
+        object = object.with_collider(collider);
+    }
     let started = Instant::now();
     let results = run_batch(&object, &gripper.geometry, &grasps, &protocol, &settings, args.seed);
     let elapsed = started.elapsed().as_secs_f64();
@@ -221,6 +230,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         protocol: protocol.name().to_string(),
         seed: args.seed,
         frame: file.header.frame,
+        collider: object.collider(),
+        convex_overfill: object.convex_overfill(),
         trials,
         successes,
         success_rate: successes as f64 / trials as f64,
@@ -243,10 +254,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     println!(
-        "{} protocol, gripper {}, seed {}: {}/{} held, success rate {:.4} ({:.1} trials/s)",
+        "{} protocol, gripper {}, seed {}, {} collider (convex overfill {:.3}): {}/{} held, \
+         success rate {:.4} ({:.1} trials/s)",
         report.protocol,
         report.gripper,
         report.seed,
+        report.collider.name(),
+        report.convex_overfill,
         successes,
         trials,
         report.success_rate,

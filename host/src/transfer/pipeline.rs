@@ -595,8 +595,8 @@ pub const MIN_OPEN_CLEARANCE_M: f32 = 0.01;
 const CLEARANCE_POINTS: PointCounts = PointCounts { palm: 96, per_finger: 160 };
 
 /// The smallest signed distance (m) from the gripper, opened as the physics trial and the
-/// driver open it ([`GripperGeometry::approach_opening`]: twice the grasp width where the
-/// stroke allows), at `grasp` (object frame, m) to the surface of `decoder` scaled by `size`.
+/// driver open it ([`GripperGeometry::approach_opening`]: twice the grasp width, and at
+/// least the width plus the gripper's approach clearance per finger, where the stroke allows), at `grasp` (object frame, m) to the surface of `decoder` scaled by `size`.
 /// `NEG_INFINITY` for a grasp without a pose.
 pub fn open_clearance<S: Sdf + ?Sized>(
     decoder: &S,

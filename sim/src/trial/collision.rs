@@ -11,12 +11,17 @@
 //! around a thin wall), which rejected nearly every rim grasp on mugs and bowls.
 
 use rapier3d::math::{Pose, Vector};
+use rapier3d::parry::query::PointQuery;
 use rapier3d::parry::shape::{Cuboid, SharedShape, TriMesh};
 
 use transgrasp_protocol::gripper::GripperGeometry;
 
 use crate::SimError;
 use crate::decompose::ConvexHull;
+use crate::object::ObjectMesh;
+
+/// Most probes [`overfill`] takes (every k-th vertex beyond that).
+const OVERFILL_MAX_PROBES: usize = 20_000;
 
 /// The gripper's boxes (palm, finger `-y`, finger `+y`) at `opening`, as poses in the object
 /// frame and shapes.
@@ -70,6 +75,12 @@ impl HullTest {
         Some(Self { min, max, triangles, planes })
     }
 
+    /// Whether `p` is inside the part (or on its boundary).
+    fn contains(&self, p: Vector) -> bool {
+        !(p.cmplt(self.min).any() || p.cmpgt(self.max).any())
+            && self.planes.iter().all(|(n, d)| n.dot(p) <= *d)
+    }
+
     /// Whether the box of half extents `h` at `box_pose` overlaps the part: one of its
     /// triangles cuts the box, or the box's centre is inside it (box wholly inside).
     fn overlaps_box(&self, box_pose: &Pose, h: Vector, aabb_min: Vector, aabb_max: Vector) -> bool {
@@ -86,8 +97,39 @@ impl HullTest {
     }
 }
 
+/// The share of the points `probe` outside the surface of `mesh` (one per vertex along its
+/// area-weighted normal; at most [`OVERFILL_MAX_PROBES`], evenly spread over the vertex list)
+/// that lie inside one of `parts`: 0 for a decomposition that fits, large where a part fills a
+/// cavity or bridges a gap.
+pub(crate) fn overfill(mesh: &ObjectMesh, parts: &[HullTest], probe: f32) -> f32 {
+    let v = |a: [f32; 3]| Vector::new(a[0], a[1], a[2]);
+    let mut normals = vec![Vector::ZERO; mesh.vertices.len()];
+    for t in &mesh.triangles {
+        let [a, b, c] =
+            t.map(|k| mesh.vertices.get(k as usize).copied().map(v).unwrap_or_default());
+        let n = (b - a).cross(c - a);
+        for k in t {
+            if let Some(slot) = normals.get_mut(*k as usize) {
+                *slot += n;
+            }
+        }
+    }
+    let stride = mesh.vertices.len().div_ceil(OVERFILL_MAX_PROBES).max(1);
+    let (mut probes, mut covered) = (0usize, 0usize);
+    for (p, n) in mesh.vertices.iter().zip(&normals).step_by(stride) {
+        let Some(n) = n.try_normalize() else { continue };
+        probes += 1;
+        let q = v(*p) + n * probe;
+        if parts.iter().any(|part| part.contains(q)) {
+            covered += 1;
+        }
+    }
+    if probes == 0 { 0.0 } else { covered as f32 / probes as f32 }
+}
+
 /// Whether any gripper box at `opening` and `pose` overlaps the object: its convex parts (the
-/// physics' collider) or its mesh.
+/// physics' collider; none when the mesh is) or its mesh (a triangle cuts the box, or the
+/// box's centre is inside the oriented mesh).
 pub(crate) fn gripper_overlaps(
     parts: &[HullTest],
     trimesh: &SharedShape,
@@ -103,6 +145,8 @@ pub(crate) fn gripper_overlaps(
         let (lo, hi) = (aabb.mins, aabb.maxs);
         if parts.iter().any(|p| p.overlaps_box(&box_pose, cuboid.half_extents, lo, hi))
             || box_overlaps_mesh(mesh, &box_pose, &cuboid)
+            || (mesh.pseudo_normals().is_some()
+                && mesh.project_local_point(box_pose.translation, true).is_inside)
         {
             return Ok(true);
         }

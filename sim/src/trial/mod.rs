@@ -6,9 +6,10 @@
 //!
 //! 1. The seed's generator perturbs the grasp pose by at most [`PoseJitter`] (the execution
 //!    error of an arm; zero for an exact replay) and picks the shake motions' signs.
-//! 2. The fingers open to twice the grasp width where the stroke allows, else fully; a grasp
+//! 2. The fingers open to twice the grasp width (at least the width plus the gripper's
+//!    approach clearance per finger) where the stroke allows, else fully; a grasp
 //!    wider than the stroke is [`TrialReason::TooWide`]. If the palm or a finger box then
-//!    overlaps the object (its decomposition or its mesh, tested with parry), the trial stops:
+//!    overlaps the object (its convex parts when they are the collider, and its mesh), the trial stops:
 //!    [`TrialReason::InitialCollision`].
 //! 3. The scene (see `scene.rs`) is built with the object at rest; the finger motors close at
 //!    [`PhysicsSettings::close_speed_mps`] with the gripper's force limit until the fingers
@@ -33,14 +34,14 @@ pub mod outcome;
 pub mod protocol;
 mod scene;
 
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Mat3, Quat};
 use rapier3d::math::{Pose, Vector};
 use rapier3d::parry::mass_properties::MassProperties;
-use rapier3d::parry::shape::SharedShape;
+use rapier3d::parry::shape::{SharedShape, TriMeshFlags};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -309,6 +310,65 @@ impl TrialSettings {
     }
 }
 
+/// What the physics collides the object through.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ObjectCollider {
+    /// The convex decomposition (robust, fast contacts). Its parts bridge concavities a
+    /// little: the part covering a bowl's inside fills the cavity by up to 2 mm (28 parts) or
+    /// 0.4 mm (136), enough to put the inner finger of every rim pinch in collision.
+    #[default]
+    Convex,
+    /// The triangle mesh itself, one-sided with its internal edges fixed (parry's
+    /// `FIX_INTERNAL_EDGES`): exact, for thin-walled open objects whose cavity the convex
+    /// parts fill.
+    Mesh,
+}
+
+impl ObjectCollider {
+    /// The name used on command lines and in reports: `convex` or `mesh`.
+    pub fn name(self) -> &'static str {
+        match self {
+            ObjectCollider::Convex => "convex",
+            ObjectCollider::Mesh => "mesh",
+        }
+    }
+
+    /// Parses [`ObjectCollider::name`].
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "convex" => Some(ObjectCollider::Convex),
+            "mesh" => Some(ObjectCollider::Mesh),
+            _ => None,
+        }
+    }
+}
+
+/// How far outside the surface (m) [`PreparedObject::convex_overfill`] probes.
+pub const OVERFILL_PROBE_M: f32 = 0.003;
+/// The share of probes inside a convex part above which [`PreparedObject::new`] collides
+/// the object through its mesh ([`ObjectCollider::Mesh`]).
+pub const OVERFILL_LIMIT: f32 = 0.10;
+
+/// The error target (m) of the simplified mesh the physics collides with
+/// ([`ObjectCollider::Mesh`]; [`ObjectMesh::simplified`], whose largest deviation can be about
+/// twice it): a finger's contact costs per triangle it overlaps, and a generated mesh's 1 mm
+/// triangles put hundreds under a finger.
+pub const PHYSICS_MESH_ERROR_M: f32 = 0.0003;
+
+/// The mesh as a parry triangle mesh, oriented (pseudo-normals for inside tests) with its
+/// internal edges fixed; a mesh that is not manifold (some scans), which pseudo-normals need,
+/// gets the plain triangle mesh (no inside test, no internal-edge fix).
+fn oriented_trimesh(mesh: &ObjectMesh) -> Result<SharedShape, SimError> {
+    SharedShape::trimesh_with_flags(
+        mesh.parry_vertices(),
+        mesh.triangles.clone(),
+        TriMeshFlags::ORIENTED | TriMeshFlags::FIX_INTERNAL_EDGES,
+    )
+    .or_else(|_| SharedShape::trimesh(mesh.parry_vertices(), mesh.triangles.clone()))
+    .map_err(|e| SimError::InvalidMesh(format!("parry rejected the mesh: {e}")))
+}
+
 /// An object ready for trials: its mesh, its convex decomposition and their parry shapes.
 #[derive(Clone)]
 pub struct PreparedObject {
@@ -316,7 +376,14 @@ pub struct PreparedObject {
     decomposition: Arc<ConvexDecomposition>,
     compound: SharedShape,
     parts: Arc<Vec<collision::HullTest>>,
+    /// The mesh, oriented (pseudo-normals for inside tests) with its internal edges fixed: the
+    /// overlap test's.
     trimesh: SharedShape,
+    /// The mesh simplified to [`PHYSICS_MESH_ERROR_M`]: the [`ObjectCollider::Mesh`] collider,
+    /// made when first needed.
+    physics_mesh: Arc<OnceLock<SharedShape>>,
+    collider: ObjectCollider,
+    overfill: f32,
     unit_density: MassProperties,
     volume: f32,
     source: CacheSource,
@@ -328,6 +395,8 @@ impl std::fmt::Debug for PreparedObject {
             .field("vertices", &self.mesh.vertices.len())
             .field("triangles", &self.mesh.triangles.len())
             .field("convex_parts", &self.decomposition.hulls.len())
+            .field("collider", &self.collider)
+            .field("overfill", &self.overfill)
             .field("volume", &self.volume)
             .field("source", &self.source)
             .finish()
@@ -335,7 +404,11 @@ impl std::fmt::Debug for PreparedObject {
 }
 
 impl PreparedObject {
-    /// Validates `mesh` and fetches (or computes) its decomposition through `cache`.
+    /// Validates `mesh` and fetches (or computes) its decomposition through `cache`. The
+    /// collider is chosen from the decomposition's fit: the mesh
+    /// ([`ObjectCollider::Mesh`]) when more than [`OVERFILL_LIMIT`] of the points
+    /// [`OVERFILL_PROBE_M`] outside the surface lie inside a convex part (a filled cavity),
+    /// else the parts; [`PreparedObject::with_collider`] overrides it.
     pub fn new(
         mesh: ObjectMesh,
         vhacd: &VhacdSettings,
@@ -344,22 +417,70 @@ impl PreparedObject {
         mesh.validate()?;
         let (decomposition, source) = cache.get_or_compute(&mesh, vhacd)?;
         let compound = decomposition.compound()?;
-        let parts =
-            Arc::new(decomposition.hulls.iter().filter_map(collision::HullTest::new).collect());
-        let trimesh = SharedShape::trimesh(mesh.parry_vertices(), mesh.triangles.clone())
-            .map_err(|e| SimError::InvalidMesh(format!("parry rejected the mesh: {e}")))?;
+        let parts: Vec<collision::HullTest> =
+            decomposition.hulls.iter().filter_map(collision::HullTest::new).collect();
+        let trimesh = oriented_trimesh(&mesh)?;
+        let overfill = collision::overfill(&mesh, &parts, OVERFILL_PROBE_M);
+        let collider =
+            if overfill > OVERFILL_LIMIT { ObjectCollider::Mesh } else { ObjectCollider::Convex };
         let unit_density = mesh.mass_properties(1.0);
         let volume = mesh.volume();
         Ok(Self {
             mesh: Arc::new(mesh),
             decomposition,
             compound,
-            parts,
+            parts: Arc::new(parts),
             trimesh,
+            physics_mesh: Arc::new(OnceLock::new()),
+            collider,
+            overfill,
             unit_density,
             volume,
             source,
         })
+    }
+
+    /// The same object colliding through `collider`.
+    pub fn with_collider(mut self, collider: ObjectCollider) -> Self {
+        self.collider = collider;
+        self
+    }
+
+    /// What the physics collides the object through.
+    pub fn collider(&self) -> ObjectCollider {
+        self.collider
+    }
+
+    /// The share of points [`OVERFILL_PROBE_M`] outside the surface (one per vertex, along its
+    /// normal) that lie inside a convex part: how much the decomposition fills what is empty.
+    pub fn convex_overfill(&self) -> f32 {
+        self.overfill
+    }
+
+    /// [`PreparedObject::convex_overfill`] with points `probe` (m) outside the surface.
+    pub fn convex_overfill_at(&self, probe: f32) -> f32 {
+        collision::overfill(&self.mesh, &self.parts, probe)
+    }
+
+    /// The convex parts the overlap test uses: none when the mesh is the collider.
+    fn collision_parts(&self) -> &[collision::HullTest] {
+        match self.collider {
+            ObjectCollider::Convex => &self.parts,
+            ObjectCollider::Mesh => &[],
+        }
+    }
+
+    fn physics_shape(&self) -> SharedShape {
+        match self.collider {
+            ObjectCollider::Convex => self.compound.clone(),
+            ObjectCollider::Mesh => self
+                .physics_mesh
+                .get_or_init(|| {
+                    oriented_trimesh(&self.mesh.simplified(PHYSICS_MESH_ERROR_M))
+                        .unwrap_or_else(|_| self.trimesh.clone())
+                })
+                .clone(),
+        }
     }
 
     /// The mesh.
@@ -406,7 +527,13 @@ pub fn gripper_overlaps(
     validate_gripper(gripper)?;
     grasp.validate()?;
     let opening = gripper.approach_opening(grasp.width);
-    collision::gripper_overlaps(&object.parts, &object.trimesh, gripper, &grasp.pose(), opening)
+    collision::gripper_overlaps(
+        object.collision_parts(),
+        &object.trimesh,
+        gripper,
+        &grasp.pose(),
+        opening,
+    )
 }
 
 /// The seed of trial `index` of a batch seeded with `seed` (SplitMix64 of both).
@@ -494,7 +621,13 @@ fn trial(
         return Ok(TrialOutcome::not_simulated(TrialReason::TooWide, gripper.stroke));
     }
     let opening = gripper.approach_opening(grasp.width);
-    if collision::gripper_overlaps(&object.parts, &object.trimesh, gripper, &pose, opening)? {
+    if collision::gripper_overlaps(
+        object.collision_parts(),
+        &object.trimesh,
+        gripper,
+        &pose,
+        opening,
+    )? {
         return Ok(TrialOutcome::not_simulated(TrialReason::InitialCollision, opening));
     }
 
@@ -503,7 +636,7 @@ fn trial(
         Protocol::LiftShake(p) => p.density_kg_m3 * object.volume,
     };
     let mut scene = Scene::new(
-        object.compound.clone(),
+        object.physics_shape(),
         object.mass_properties(mass),
         gripper,
         pose,
