@@ -5,7 +5,12 @@
 //! the source's code, `x + D(z_s, x)`. The target's surface points (vertices of the zero level
 //! set of its decoder, shape space) are deformed the same way with `z_t`; each template grasp
 //! point takes the nearest deformed target point (a kd-tree, `kiddo`) and the grasp gets that
-//! point's *original* position, scaled back to metres by the target's size. The approach depth
+//! point's *original* position, scaled back to metres by the target's size. When the target's
+//! surface normals are known ([`TargetSurface::with_normals`]), a grasp point takes the nearest
+//! deformed point whose outward normal faces away from the grasp's other point (the side an
+//! antipodal contact is on), among the [`FACING_CANDIDATES`] nearest, else the nearest: across a
+//! wall thinner than the deformation's error (a bowl's 4 mm rim), the nearest point is often on
+//! the wall's other face, and the pinch then lands inside the wall. The approach depth
 //! `d` and vector `v` are kept (metres and unit vector: the gripper does not scale). A grasp
 //! whose two points land on one target point, closer than [`TransferOptions::min_width`], or
 //! whose approach is parallel to its closing line (Algorithm 2 fails) is dropped.
@@ -17,6 +22,8 @@
 //! Deform-Net ([`crate::nn::decoder::Decoder`]) and on known analytic correspondences (tests).
 
 pub mod pipeline;
+
+use std::num::NonZeroUsize;
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use transgrasp_onboard::Vec3;
@@ -122,9 +129,15 @@ pub fn source_to_template(
     })
 }
 
+/// How many nearest deformed target points [`TargetSurface::nearest_facing`] looks through for
+/// one on the grasp point's side.
+pub const FACING_CANDIDATES: usize = 32;
+
 /// The target's surface points (shape space), their template images and a kd-tree over them.
 pub struct TargetSurface {
     points: Vec<[f32; 3]>,
+    /// Outward unit normals of `points`, when known.
+    normals: Option<Vec<[f32; 3]>>,
     tree: ImmutableKdTree<f32, 3>,
 }
 
@@ -143,7 +156,22 @@ impl TargetSurface {
         let deformed = target_map.to_template(&points);
         let tree = ImmutableKdTree::<f32, 3>::new_from_slice(&deformed)
             .map_err(|e| TransferError::KdTree(format!("{e:?}")))?;
-        Ok(Self { points, tree })
+        Ok(Self { points, normals: None, tree })
+    }
+
+    /// [`TargetSurface::new`] with the outward unit `normals` of the points (one each; a
+    /// mismatched count is ignored, as if none were given), which the matching uses to keep a
+    /// contact on its side of a thin wall.
+    pub fn with_normals(
+        target_map: &dyn TemplateMap,
+        points: Vec<[f32; 3]>,
+        normals: Vec<[f32; 3]>,
+    ) -> Result<Self, TransferError> {
+        let mut surface = Self::new(target_map, points)?;
+        if normals.len() == surface.points.len() {
+            surface.normals = Some(normals);
+        }
+        Ok(surface)
     }
 
     /// Number of surface points.
@@ -160,6 +188,23 @@ impl TargetSurface {
     pub fn nearest(&self, q: &[f32; 3]) -> usize {
         let r = self.tree.query(q).nearest_one::<SquaredEuclidean<f32>>().execute();
         r.item as usize
+    }
+
+    /// Index of the surface point nearest to `q` (template space) among the
+    /// [`FACING_CANDIDATES`] nearest whose normal has a positive component along `facing`;
+    /// the nearest when no normals are known or none of them faces that way.
+    pub fn nearest_facing(&self, q: &[f32; 3], facing: [f32; 3]) -> usize {
+        let Some(normals) = &self.normals else { return self.nearest(q) };
+        let k = NonZeroUsize::new(FACING_CANDIDATES).unwrap_or(NonZeroUsize::MIN);
+        let found = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+        let faces = |i: usize| {
+            normals.get(i).is_some_and(|n| n[0] * facing[0] + n[1] * facing[1] + n[2] * facing[2] > 0.0)
+        };
+        found
+            .iter()
+            .map(|r| r.item as usize)
+            .find(|&i| faces(i))
+            .unwrap_or_else(|| found.first().map_or_else(|| self.nearest(q), |r| r.item as usize))
     }
 
     /// Surface point `i` (shape space).
@@ -224,8 +269,11 @@ pub fn transfer(
         dropped: DropCounts::default(),
     };
     for i in 0..template.len() {
-        let a = target.nearest(&template.p1[i]);
-        let b = target.nearest(&template.p2[i]);
+        // An antipodal contact's outward normal points away from the other contact.
+        let (t1, t2) = (template.p1[i], template.p2[i]);
+        let away = [t1[0] - t2[0], t1[1] - t2[1], t1[2] - t2[2]];
+        let a = target.nearest_facing(&t1, away);
+        let b = target.nearest_facing(&t2, away.map(|c| -c));
         if a == b {
             out.dropped.same_point += 1;
             continue;
@@ -302,6 +350,50 @@ mod tests {
         assert!((g.p1 - Vec3::new(0.0, -0.02, 0.0)).norm() < 1e-6);
         assert!((g.depth - 0.09).abs() < 1e-7 && g.approach == Vec3::x());
         assert!(TargetSurface::new(&ScaleZ(1.0), vec![]).is_err());
+    }
+
+    /// A template map that shifts x (a deformation error across a thin wall).
+    struct ShiftX(f32);
+
+    impl TemplateMap for ShiftX {
+        fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+            points.iter().map(|p| [p[0] + self.0, p[1], p[2]]).collect()
+        }
+    }
+
+    #[test]
+    fn normals_keep_a_pinch_on_both_faces_of_a_thin_wall() {
+        // A 10 mm wall (shape space): its outer face x = +0.005 (normal +x) and inner face
+        // x = -0.005 (normal -x), 5 x 5 points each; the target's map shifts x by 8 mm, more
+        // than half the wall, so the outer face's nearest image is an inner-face point.
+        let mut points = Vec::new();
+        let mut normals = Vec::new();
+        for (x, n) in [(0.005, 1.0), (-0.005, -1.0)] {
+            for j in 0..5 {
+                for k in 0..5 {
+                    points.push([x, 0.01 * j as f32 - 0.02, 0.01 * k as f32 - 0.02]);
+                    normals.push([n, 0.0, 0.0]);
+                }
+            }
+        }
+        // The source's pinch across the wall at its middle, outer contact first.
+        let t = TemplateGrasps {
+            p1: vec![[0.005, 0.0, 0.0]],
+            p2: vec![[-0.005, 0.0, 0.0]],
+            depth: vec![0.09],
+            approach: vec![Vec3::z()],
+        };
+        let opts = TransferOptions { min_width: 0.0005 };
+        let plain = TargetSurface::new(&ShiftX(0.008), points.clone()).unwrap();
+        let out = transfer(&t, &plain, 1.0, &opts).unwrap();
+        // Without normals both contacts land on the inner face.
+        assert_eq!(out.grasps.len(), 0, "{out:?}");
+        let facing = TargetSurface::with_normals(&ShiftX(0.008), points, normals).unwrap();
+        let out = transfer(&t, &facing, 1.0, &opts).unwrap();
+        assert_eq!(out.grasps.len(), 1, "{out:?}");
+        let g = out.grasps[0];
+        assert!((g.p1 - Vec3::new(0.005, 0.0, 0.0)).norm() < 1e-6, "{g:?}");
+        assert!((g.p2 - Vec3::new(-0.005, 0.0, 0.0)).norm() < 1e-6, "{g:?}");
     }
 
     #[test]

@@ -490,7 +490,8 @@ impl CategoryAssets {
         let mesh =
             extract_surface(&dec, resolution).map_err(|e| stage("surface")(e.to_string()))?;
         let t1 = Instant::now();
-        let surface = TargetSurface::new(&dec, mesh.vertices)
+        let normals = mesh.vertex_normals();
+        let surface = TargetSurface::with_normals(&dec, mesh.vertices, normals)
             .map_err(|e| stage("transfer")(e.to_string()))?;
         let mut out =
             transfer(&self.template_subset(idx), &surface, size, &TransferOptions::default())
