@@ -198,7 +198,9 @@ impl TargetSurface {
         let k = NonZeroUsize::new(FACING_CANDIDATES).unwrap_or(NonZeroUsize::MIN);
         let found = self.tree.query(q).nearest_n::<SquaredEuclidean<f32>>(k).execute();
         let faces = |i: usize| {
-            normals.get(i).is_some_and(|n| n[0] * facing[0] + n[1] * facing[1] + n[2] * facing[2] > 0.0)
+            normals
+                .get(i)
+                .is_some_and(|n| n[0] * facing[0] + n[1] * facing[1] + n[2] * facing[2] > 0.0)
         };
         found
             .iter()
