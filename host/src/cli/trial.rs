@@ -1,5 +1,8 @@
 //! `transgrasp trial --mesh M --grasps G.json [--protocol reference|lift-shake] [--pose POSE.json]
-//! [--seed S] [--gripper G] [--up z|y] [--exact] [--json]`: physics trials of a grasps file.
+//! [--seed S] [--gripper G] [--up z|y] [--exact] [--collider auto|convex|mesh] [--json]`: physics
+//! trials of a grasps file. The object collides through its convex decomposition, or through its
+//! mesh where the decomposition fills a cavity (`auto`, [`transgrasp_sim::PreparedObject::new`]);
+//! the report names the collider and the decomposition's overfill.
 //!
 //! The mesh is read and cleaned and rotated by `--up`, not re-centred (see
 //! [`crate::label::load_object_mesh`]): object-frame grasps are in the mesh file's coordinates,
