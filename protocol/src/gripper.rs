@@ -373,8 +373,8 @@ impl GripperGeometry {
         if width.is_nan() {
             self.stroke.max(0.0)
         } else {
-            let clearance =
-                if self.approach_clearance > 0.0 { self.approach_clearance } else { 0.0 };
+            // `max` drops a NaN clearance as it does a negative one.
+            let clearance = self.approach_clearance.max(0.0);
             self.clamp_opening((2.0 * width).max(width + 2.0 * clearance))
         }
     }

@@ -8,24 +8,37 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-/// Lines a child wrote on one stream.
+/// Lines a process wrote, shared between the thread that collects them and readers (the
+/// demo's simulated arm keeps its log in one too).
 #[derive(Debug, Clone, Default)]
-struct Lines(Arc<Mutex<Vec<String>>>);
+pub(crate) struct Lines(Arc<Mutex<Vec<String>>>);
 
 impl Lines {
+    /// Appends `line`.
+    pub(crate) fn push(&self, line: String) {
+        if let Ok(mut l) = self.0.lock() {
+            l.push(line);
+        }
+    }
+
+    /// Collects the lines of `stream` on a thread of their own.
     fn collect(&self, stream: impl Read + Send + 'static) {
         let sink = self.clone();
         std::thread::spawn(move || {
             for line in BufReader::new(stream).lines().map_while(Result::ok) {
-                if let Ok(mut l) = sink.0.lock() {
-                    l.push(line);
-                }
+                sink.push(line);
             }
         });
     }
 
     fn all(&self) -> Vec<String> {
         self.0.lock().map(|l| l.clone()).unwrap_or_default()
+    }
+
+    /// The last `n` lines, joined by ` | `.
+    pub(crate) fn tail(&self, n: usize) -> String {
+        let l = self.all();
+        l[l.len().saturating_sub(n)..].join(" | ")
     }
 }
 
@@ -86,8 +99,7 @@ impl PtyChild {
 
     /// Its last `n` stderr lines, joined by ` | `.
     pub fn stderr_tail(&self, n: usize) -> String {
-        let l = self.err.all();
-        l[l.len().saturating_sub(n)..].join(" | ")
+        self.err.tail(n)
     }
 
     /// Waits up to `timeout` for a stdout line containing `needle`.

@@ -2,8 +2,8 @@
 //! prismatic joints driven by position motors limited to the gripper's force.
 //!
 //! Bodies: the object is dynamic, at the identity pose (the world frame is the object frame),
-//! with the mass properties the protocol gives it and the convex decomposition as its
-//! collider. The palm is kinematic (position based): the trial moves it by setting its next
+//! with the mass properties the protocol gives it and the shape the object collides through
+//! (its convex decomposition, or its simplified mesh: `ObjectCollider`) as its collider. The palm is kinematic (position based): the trial moves it by setting its next
 //! pose, which is how an arm holds it. Each finger is a dynamic body (the gripper's finger
 //! mass, no gravity: the arm carries it) on a prismatic joint to the palm along `+-y` whose
 //! coordinate is half the opening between the inner faces, limited to `[0, stroke / 2]`.

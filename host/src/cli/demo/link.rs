@@ -21,9 +21,9 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc;
-use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -36,7 +36,7 @@ use transgrasp_protocol::types::{CategoryId, MAX_GRASPS_PER_BATCH, Pose};
 use transgrasp_sim::bus::{ArmConfig, Endpoint, FaultPlan, FingerContact, FreeFingers, Server};
 
 use crate::link::LinkClient;
-use crate::link::child::PtyChild;
+use crate::link::child::{Lines, PtyChild};
 use crate::shapes::Category;
 
 /// How long the runner and the arm may take to start.
@@ -49,23 +49,6 @@ const CLOSE_TIMEOUT: Duration = Duration::from_secs(5);
 const RUNNER_LIFETIME_S: &str = "900";
 /// The object id of the demo's one object.
 const OBJECT_ID: u16 = 1;
-
-/// Lines the arm wrote, kept for error messages.
-#[derive(Clone, Default)]
-struct Lines(Arc<Mutex<Vec<String>>>);
-
-impl Lines {
-    fn push(&self, line: String) {
-        if let Ok(mut l) = self.0.lock() {
-            l.push(line);
-        }
-    }
-
-    fn tail(&self, n: usize) -> String {
-        let l = self.0.lock().map(|l| l.clone()).unwrap_or_default();
-        l[l.len().saturating_sub(n)..].join(" | ")
-    }
-}
 
 /// The arm's log: the server writes lines into it.
 struct LogSink(Lines, Vec<u8>);
