@@ -136,6 +136,41 @@ fn grasp_starting_in_collision_fails_unsimulated() {
     assert_eq!(out.reason, TrialReason::InitialCollision);
 }
 
+#[test]
+fn a_grasp_free_only_without_the_jitter_is_caught_by_the_jittered_overlap_test() {
+    use transgrasp_sim::PoseJitter;
+    use transgrasp_sim::trial::{gripper_overlaps, gripper_overlaps_within};
+    let object = box_object();
+    let gripper = GripperGeometry::FRANKA;
+    let jitter = TrialSettings::default().jitter;
+    // The palm's top face (z = 0.066) 0.3 mm short of the box's face: free as placed, but the
+    // default jitter (0.5 mm, 0.5 degrees) can push it in.
+    let grazing = side_grasp(0.05, [-0.0087, 0.0, 0.0]);
+    assert!(!gripper_overlaps(&object, &gripper, &grazing).unwrap());
+    assert!(!gripper_overlaps_within(&object, &gripper, &grazing, &PoseJitter::NONE).unwrap());
+    assert!(gripper_overlaps_within(&object, &gripper, &grazing, &jitter).unwrap());
+    let starts_in_collision = (0..32)
+        .filter(|&seed| {
+            let out = run_trial(
+                &object,
+                &gripper,
+                &grazing,
+                &short_reference(),
+                &TrialSettings::default(),
+                seed,
+            )
+            .unwrap();
+            out.reason == TrialReason::InitialCollision
+        })
+        .count();
+    assert!(starts_in_collision > 0, "no jittered trial of the grazing grasp started in the box");
+    // 5 mm of clearance: free under any jitter of that size.
+    let clear = side_grasp(0.05, [-0.004, 0.0, 0.0]);
+    assert!(!gripper_overlaps_within(&object, &gripper, &clear, &jitter).unwrap());
+    let bad = PoseJitter { translation_m: f32::NAN, rotation_rad: 0.0 };
+    assert!(gripper_overlaps_within(&object, &gripper, &clear, &bad).is_err());
+}
+
 /// A wide open cup (a bowl's cross-section: 16 cm across, 4 mm wall) and a JACO2 pinch of its
 /// rim from above, the contact 10 mm below the rim's top.
 fn rim_pinch_on_a_wide_cup() -> (PreparedObject, GraspPose) {

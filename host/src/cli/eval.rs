@@ -30,8 +30,9 @@ use serde::Serialize;
 use transgrasp_onboard::grasp::GraspPoints;
 use transgrasp_sim::{
     DecompositionCache, GraspPose as SimGrasp, ObjectMesh, ObjectTally, PreparedObject, Protocol,
-    TrialSettings, VhacdSettings, run_batch, transfer_success_rate,
+    TrialReason, TrialSettings, VhacdSettings, run_batch, transfer_success_rate,
 };
+use transgrasp_protocol::gripper::GripperGeometry;
 
 use super::BadInput;
 use crate::mesh::{TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
@@ -111,6 +112,11 @@ pub struct Args {
     /// `--json` output (`selection_study`): the data that a selection rule is judged on.
     #[arg(long)]
     pub study_selection: bool,
+    /// The paper's transfer (nearest reconstructed points, the source's depth), without this
+    /// system's antipodal snap onto the continuous reconstruction and palm clearance (for the
+    /// ablation).
+    #[arg(long)]
+    pub paper_transfer: bool,
 }
 
 /// One ranked grasp of a Table-2 estimate, tried on the true object (`--study-selection`).
@@ -158,6 +164,17 @@ struct EvalObject {
     name: String,
     mesh: TriMesh,
     size: f32,
+}
+
+/// Which part of the opened gripper starts in the object, at the grasp's pose without the
+/// trial's jitter: the palm, the fingers, or neither (only the jittered pose overlaps).
+fn collision_part(object: &PreparedObject, gripper: &GripperGeometry, grasp: &SimGrasp) -> &'static str {
+    match transgrasp_sim::trial::overlapping_boxes(object, gripper, grasp) {
+        Ok([true, false, false]) => "initial-collision (palm)",
+        Ok([false, f1, f2]) if f1 || f2 => "initial-collision (fingers)",
+        Ok([true, ..]) => "initial-collision (palm and fingers)",
+        _ => "initial-collision (jitter only)",
+    }
 }
 
 fn sim_grasp(g: &GraspPoints) -> Option<SimGrasp> {
@@ -280,8 +297,11 @@ fn eval_object(
         }
         let outcomes =
             run_batch(prepared, &gripper, &poses, protocol, &TrialSettings::default(), s);
-        for o in &outcomes {
+        for (o, pose) in outcomes.iter().zip(&poses) {
             let name = match o {
+                Ok(o) if o.reason == TrialReason::InitialCollision => {
+                    collision_part(prepared, &gripper, pose)
+                }
                 Ok(o) => o.reason.name(),
                 Err(_) => "error",
             };
@@ -530,7 +550,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &args.assets.onboard,
             spec_g.geometry,
         );
-        let a = match loaded {
+        let mut a = match loaded {
             Ok(a) => a,
             Err(PipelineError::Asset(m)) if args.category == "all" => {
                 eprintln!("{}: skipped: {m}", c.name());
@@ -548,6 +568,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             t.elapsed().as_secs_f64(),
             a.notes.join("; ")
         );
+        if args.paper_transfer {
+            a.transfer_options.antipodal_snap = false;
+            a.transfer_options.palm_clearance = None;
+        }
         let objs = objects_of(c, &args, &a)?;
         assets_all.push((c, a, objs));
     }

@@ -80,6 +80,15 @@ pub struct Args {
     /// held is the label's `score`, which the selection prefers. 0 skips them.
     #[arg(long, default_value_t = 8)]
     pub score_trials: u32,
+    /// Largest share of --count that single-wall grasps may take (pinches across a wall,
+    /// grasps across a solid part); further verified ones are skipped. Default: no cap.
+    #[arg(long)]
+    pub max_single_wall_share: Option<f32>,
+    /// Test approaches for collision at the grasp pose only, not at every pose within the
+    /// trials' placement jitter (the labels of before 2026-12-18 evening; kept grasps may then
+    /// start in collision in a re-verification with another seed).
+    #[arg(long)]
+    pub exact_collision: bool,
 }
 
 /// How the generated source instance is made, written to `<category>-source.json`.
@@ -246,6 +255,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         .into());
     }
     settings.outer_fraction = args.outer_fraction;
+    if let Some(share) = args.max_single_wall_share
+        && !(0.0..=1.0).contains(&share)
+    {
+        return Err(BadInput(format!(
+            "--max-single-wall-share {share} must be between 0 and 1"
+        ))
+        .into());
+    }
+    settings.max_single_wall_share = args.max_single_wall_share;
+    settings.jitter_clearance = !args.exact_collision;
     settings.support_clearance = if args.free_floating {
         None
     } else if args.support_clearance.is_finite() {
@@ -306,8 +325,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     });
     header.source = Some(format!(
         "transgrasp label --category {category}{} --gripper {} --count {} --seed {} \
-         --verify-seeds {} --score-trials {} --outer-fraction {}{} (antipodal, cone friction {}, reference \
-         protocol; score: lift-shake, 4 mm / 4 deg jitter)",
+         --verify-seeds {} --score-trials {} --outer-fraction {}{}{}{} (antipodal, cone friction {}, \
+         reference protocol; score: lift-shake, 4 mm / 4 deg jitter)",
         args.source.as_ref().map(|p| format!(" --source {}", p.display())).unwrap_or_default(),
         args.gripper,
         args.count,
@@ -319,6 +338,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(c) => format!(" --support-clearance {c}"),
             None => " --free-floating".into(),
         },
+        args.max_single_wall_share
+            .map(|s| format!(" --max-single-wall-share {s}"))
+            .unwrap_or_default(),
+        if args.exact_collision { " --exact-collision" } else { "" },
         settings.cone_friction
     ));
     header.seed = Some(args.seed);
@@ -343,8 +366,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     println!(
         "labelled {} grasps of {} ({} triangles) into {} in {:.1} s (prepare {:.1} s, sampling \
          {:.1} s, physics {:.1} s): {} candidates, {} not antipodal, {} bad width, {} in \
-         collision or below the table, {} simulated, {} trials ({:.1} trials/s); {} \
-         robustness trials in {:.1} s, mean score {:.2}",
+         collision or below the table, {} simulated, {} trials ({:.1} trials/s), {} \
+         single-wall grasps over the cap; {} robustness trials in {:.1} s, mean score {:.2}",
         grasps.len(),
         mesh_path.display(),
         triangles,
@@ -360,6 +383,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         stats.simulated,
         stats.trials,
         stats.trials as f64 / stats.physics_s.max(1e-9),
+        stats.capped,
         stats.score_trials,
         stats.scoring_s,
         grasps.iter().map(|g| f64::from(g.score)).sum::<f64>() / grasps.len() as f64

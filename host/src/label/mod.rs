@@ -18,8 +18,10 @@
 //!    `(p1, p2, d, v)` into the pose, so both representations agree by construction. The
 //!    gripper's palm and finger boxes, opened as the trial opens them, are tested against the
 //!    mesh and its convex decomposition with parry
-//!    ([`transgrasp_sim::trial::gripper_overlaps`]); the first free approach is the candidate,
-//!    and a pair with none is dropped.
+//!    ([`transgrasp_sim::trial::gripper_overlaps_within`]), grown by the farthest the trials'
+//!    placement jitter can move them ([`LabelSettings::jitter_clearance`]), so that a kept
+//!    grasp starts free in every trial; the first free approach is the candidate, and a pair
+//!    with none is dropped.
 //!    With a support ([`LabelSettings::support_clearance`], the default), the source stands
 //!    on a table through its lowest point, as every object of a tabletop category does: an
 //!    approach whose palm or fingers reach below `support + clearance` is not free either, so
@@ -98,6 +100,17 @@ pub struct LabelSettings {
     pub approach_tries: u32,
     /// Physics trials each candidate must hold (each with its own jitter seed). Default 2.
     pub verify_seeds: u32,
+    /// The collision test covers the trials' pose jitter: an approach is free only when the
+    /// gripper is free at every pose within [`TrialSettings::jitter`] of it
+    /// ([`transgrasp_sim::trial::gripper_overlaps_within`]), so no kept grasp can start in
+    /// collision in a later trial with another seed. Default true. (Measured on the bowl: 4.8%
+    /// of the rim pinches verified in 4 trials started in the rim in a fifth.)
+    pub jitter_clearance: bool,
+    /// Largest share of the `count` grasps that may be single-wall grasps (the closing line
+    /// crosses the material once: pinches across a mug's or a bowl's wall, and grasps across a
+    /// solid part); further ones are skipped. `None`: no cap (the default). Measured on the KG-2
+    /// mug: pinch-heavy label sets transfer worse (Table 1 79.5% -> 69.9% at 45% pinches).
+    pub max_single_wall_share: Option<f32>,
     /// Fraction of the antipodal pairs whose second contact is the outermost exit of the
     /// closing line within the stroke (around a hollow body: the far wall's outer face)
     /// instead of its first exit (across the near wall). Default 0.5: both kinds of grasp.
@@ -139,6 +152,8 @@ impl LabelSettings {
             depth_range: (0.2, 0.8),
             approach_tries: 16,
             verify_seeds: 2,
+            jitter_clearance: true,
+            max_single_wall_share: None,
             outer_fraction: 0.5,
             support_clearance: Some(0.005),
             score_trials: 8,
@@ -172,6 +187,11 @@ impl LabelSettings {
         }
         if self.verify_seeds == 0 || self.chunk == 0 || self.max_candidates == 0 {
             return bad("verify_seeds, chunk and max_candidates must be at least 1".into());
+        }
+        if let Some(share) = self.max_single_wall_share
+            && !(0.0..=1.0).contains(&share)
+        {
+            return bad(format!("single-wall share {share} must be in [0, 1]"));
         }
         if !(0.0..=1.0).contains(&self.outer_fraction) {
             return bad(format!("outer fraction {} must be in [0, 1]", self.outer_fraction));
@@ -350,9 +370,13 @@ fn sample_candidate(
         return Err(Rejection::NotAntipodal);
     }
     let mut q = origin + d * toi;
-    if rng.random::<f32>() < settings.outer_fraction {
-        q = outermost_exit(surface, &p, &q, &d, gripper.stroke - settings.stroke_margin, cos_max)
-            .unwrap_or(q);
+    let mut one_wall = true;
+    if rng.random::<f32>() < settings.outer_fraction
+        && let Some(outer) =
+            outermost_exit(surface, &p, &q, &d, gripper.stroke - settings.stroke_margin, cos_max)
+    {
+        q = outer;
+        one_wall = false;
     }
     let width = (q - p).norm();
     if width < settings.min_width || width > gripper.stroke - settings.stroke_margin {
@@ -372,7 +396,7 @@ fn sample_candidate(
         let points = GraspPoints { p1: p, p2: q, depth, approach };
         let Ok(pose) = points.to_pose() else { continue };
         if !collides(&pose) {
-            return Ok((points, pose));
+            return Ok((points, pose, one_wall));
         }
     }
     Err(Rejection::Collision)
@@ -454,6 +478,8 @@ pub struct LabelStats {
     pub trials: usize,
     /// Candidates that held in every trial.
     pub verified: usize,
+    /// Verified single-wall candidates skipped for [`LabelSettings::max_single_wall_share`].
+    pub capped: usize,
     /// Wall time of sampling and collision checks (s).
     pub sampling_s: f64,
     /// Wall time of the physics trials (s).
@@ -482,8 +508,9 @@ pub fn gripper_lowest_z(gripper: &GripperGeometry, pose: &OnboardPose, opening: 
         .fold(f32::INFINITY, f32::min)
 }
 
-/// A sampled candidate: its two forms, or why it was dropped.
-type Candidate = Result<(GraspPoints, OnboardPose), Rejection>;
+/// A sampled candidate: its two forms and whether its closing line crosses one wall only, or
+/// why it was dropped.
+type Candidate = Result<(GraspPoints, OnboardPose, bool), Rejection>;
 
 /// Labels the object: the first `settings.count` verified grasps (fewer if
 /// `settings.max_candidates` runs out). `progress(verified, candidates)` is called after each
@@ -499,6 +526,11 @@ pub fn label(
     transgrasp_sim::trial::validate_gripper(gripper)?;
     let mut stats = LabelStats::default();
     let mut kept: Vec<LabelledGrasp> = Vec::with_capacity(settings.count);
+    let single_wall_cap = settings
+        .max_single_wall_share
+        .map_or(usize::MAX, |share| (share * settings.count as f32).floor() as usize);
+    let mut single_wall = 0usize;
+    let jitter = if settings.jitter_clearance { settings.trial.jitter } else { PoseJitter::NONE };
     let support_z = surface.vertices.iter().map(|v| v[2]).fold(f32::INFINITY, f32::min);
     let below_support = |pose: &OnboardPose| match settings.support_clearance {
         Some(c) => {
@@ -517,10 +549,11 @@ pub fn label(
                 let collides = |pose: &OnboardPose| {
                     below_support(pose)
                         || !matches!(
-                            transgrasp_sim::trial::gripper_overlaps(
+                            transgrasp_sim::trial::gripper_overlaps_within(
                                 object,
                                 gripper,
-                                &to_sim_pose(pose)
+                                &to_sim_pose(pose),
+                                &jitter,
                             ),
                             Ok(false)
                         )
@@ -547,7 +580,7 @@ pub fn label(
         let outcomes: Vec<Result<bool, SimError>> = jobs
             .par_iter()
             .map(|&(k, s)| {
-                let (i, (_, pose)) = &free[k];
+                let (i, (_, pose, _)) = &free[k];
                 let seed = trial_seed(settings.seed ^ VERIFY_SALT.wrapping_add(s), *i);
                 run_trial(
                     object,
@@ -563,14 +596,17 @@ pub fn label(
         stats.physics_s += started.elapsed().as_secs_f64();
         stats.simulated += free.len();
         stats.trials += jobs.len();
-        for (k, (i, (points, pose))) in free.iter().enumerate() {
+        for (k, (i, (points, pose, one_wall))) in free.iter().enumerate() {
             let mut held = 0;
             for s in 0..seeds {
                 if outcomes[k * seeds + s].as_ref().map_err(clone_sim_error)? == &true {
                     held += 1;
                 }
             }
-            if held == seeds && kept.len() < settings.count {
+            if held == seeds && *one_wall && single_wall >= single_wall_cap {
+                stats.capped += 1;
+            } else if held == seeds && kept.len() < settings.count {
+                single_wall += usize::from(*one_wall);
                 kept.push(LabelledGrasp {
                     candidate: *i,
                     points: *points,
@@ -665,7 +701,7 @@ mod tests {
         let cos_max = 1.0 / (1.0f32 + 0.25).sqrt();
         let mut found = 0;
         for i in 0..200 {
-            let Ok((g, _)) = sample_candidate(&surface, &gripper, &settings, i, &|_| false) else {
+            let Ok((g, _, _)) = sample_candidate(&surface, &gripper, &settings, i, &|_| false) else {
                 continue;
             };
             found += 1;
@@ -695,18 +731,23 @@ mod tests {
         let object = ObjectMesh::new(mesh.vertices, mesh.triangles).unwrap();
         let surface = Surface::new(&object).unwrap();
         let gripper = GripperGeometry::JACO2_2F;
-        let widths = |outer: f32| {
+        let sample = |outer: f32| {
             let mut settings = LabelSettings::new(10, 5);
             settings.outer_fraction = outer;
             (0..400)
                 .filter_map(|i| sample_candidate(&surface, &gripper, &settings, i, &|_| false).ok())
-                .map(|(g, _)| g.width())
-                .collect::<Vec<f32>>()
+                .map(|(g, _, one_wall)| (g.width(), one_wall))
+                .collect::<Vec<(f32, bool)>>()
         };
+        let widths = |s: &[(f32, bool)]| s.iter().map(|c| c.0).collect::<Vec<f32>>();
         // Across one wall only: pinches (the solid base and the handle give a few wide ones).
-        let near = widths(0.0);
-        // Around the body: a good share as wide as the mug.
-        let outer = widths(1.0);
+        let near_samples = sample(0.0);
+        assert!(near_samples.iter().all(|c| c.1), "a first exit is a single-wall grasp");
+        let near = widths(&near_samples);
+        // Around the body: a good share as wide as the mug, and those cross two walls.
+        let outer_samples = sample(1.0);
+        assert!(outer_samples.iter().any(|c| c.0 > 0.05 && !c.1), "{outer_samples:?}");
+        let outer = widths(&outer_samples);
         let wide = |w: &[f32]| w.iter().filter(|&&w| w > 0.05).count();
         assert!(wide(&outer) > 3 * wide(&near).max(5), "{} vs {}", wide(&outer), wide(&near));
         assert!(outer.iter().all(|&w| w <= gripper.stroke), "{outer:?}");
@@ -730,6 +771,24 @@ mod tests {
         };
         let tip = gripper_lowest_z(&gripper, &flipped, 0.08);
         assert!((tip - (1.0 - gripper.finger_tip_z)).abs() < 1e-6, "{tip}");
+    }
+
+    #[test]
+    fn a_zero_single_wall_share_keeps_no_grasp_across_a_solid_box() {
+        let (object, surface) = box_object();
+        let mut settings = LabelSettings::new(4, 11);
+        settings.chunk = 64;
+        settings.max_candidates = 128;
+        settings.verify_seeds = 1;
+        settings.score_trials = 0;
+        settings.max_single_wall_share = Some(0.0);
+        let (kept, stats) =
+            label(&object, &surface, &GripperGeometry::FRANKA, &settings, &|_, _| {}).unwrap();
+        // Every line across a solid box crosses one wall: all verified ones are over the cap.
+        assert!(kept.is_empty(), "{kept:?}");
+        assert!(stats.capped > 0, "{stats:?}");
+        settings.max_single_wall_share = Some(1.5);
+        assert!(label(&object, &surface, &GripperGeometry::FRANKA, &settings, &|_, _| {}).is_err());
     }
 
     #[test]

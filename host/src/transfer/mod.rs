@@ -66,12 +66,19 @@ pub enum TransferError {
 pub struct TransferOptions {
     /// Grasps narrower than this after transfer are dropped (metres).
     pub min_width: f32,
+    /// Make every transferred pair antipodal on the continuous reconstruction
+    /// ([`snap_antipodal`], applied by the pipeline, which holds the decoder).
+    pub antipodal_snap: bool,
+    /// Move the gripper back along its approach until the palm clears the reconstruction by
+    /// this much (metres; [`clear_palm`], applied by the pipeline). `None`: the source's depth.
+    pub palm_clearance: Option<f32>,
 }
 
 impl Default for TransferOptions {
-    /// 2 mm: two contacts closer than that are one point of the surface.
+    /// 2 mm: two contacts closer than that are one point of the surface; the snap on; the
+    /// palm kept 5 mm clear of the reconstruction.
     fn default() -> Self {
-        Self { min_width: 0.002 }
+        Self { min_width: 0.002, antipodal_snap: true, palm_clearance: Some(0.005) }
     }
 }
 
@@ -293,6 +300,181 @@ pub fn transfer(
     Ok(out)
 }
 
+/// Samples along each closing line searched by [`snap_antipodal`].
+pub const SNAP_LINE_SAMPLES: usize = 64;
+/// Newton projections of a contact onto the zero level set in [`snap_antipodal`].
+const SNAP_PROJECTIONS: usize = 3;
+/// Bisection iterations locating a surface crossing in [`snap_antipodal`].
+const SNAP_BISECTIONS: usize = 10;
+
+/// Makes a transferred pair of contacts antipodal on the continuous target surface `sdf`
+/// (shape space): for each contact in turn, project it onto the zero level set, cast the line
+/// along its inward normal through the material, and take the exit (inside to outside) nearest
+/// to the other transferred contact, within 1.5 times the pair's width; the pair whose new
+/// contact lands nearer its transferred counterpart is returned, in the order `(p1, p2)`.
+/// `None` when neither line leaves the material within reach (the pair is then kept as it was).
+///
+/// Why: the transferred contacts are vertices of a surface extracted on a coarse grid
+/// (40^3 cells, 4-5 mm on a bowl), matched independently; across a bowl's 4 mm rim the two
+/// land a few millimetres apart along the wall, and a closing line tilted that much drives the
+/// 88 mm fingers into the wall (measured: 94% of raw transferred bowl pinches started in the
+/// object). The line along the surface normal crosses the wall squarely.
+pub fn snap_antipodal<S: transgrasp_onboard::Sdf + ?Sized>(
+    sdf: &S,
+    p1: Vec3,
+    p2: Vec3,
+) -> Option<(Vec3, Vec3)> {
+    let width = (p2 - p1).norm();
+    if !(width.is_finite() && width > 0.0) {
+        return None;
+    }
+    let reach = 1.5 * width;
+    let from = |a: Vec3, other: Vec3| -> Option<(Vec3, Vec3, f32)> {
+        let a = project_to_surface(sdf, a)?;
+        let (_, g) = sdf.distance_gradient(&a);
+        let inward = -g.try_normalize(1e-12)?;
+        let line: Vec<Vec3> = (1..=SNAP_LINE_SAMPLES)
+            .map(|k| a + inward * (reach * k as f32 / SNAP_LINE_SAMPLES as f32))
+            .collect();
+        let mut d = vec![0.0f32; line.len()];
+        sdf.distance_batch(&line, &mut d);
+        // Exits: inside (< 0) at one sample, outside (>= 0) at the next. The start counts as
+        // inside (the line enters the material at `a`).
+        let mut best: Option<(Vec3, f32)> = None;
+        let mut prev = (a, -1.0f32);
+        for (q, &dq) in line.iter().zip(&d) {
+            if prev.1 < 0.0 && dq >= 0.0 {
+                let exit = bisect(sdf, prev.0, *q);
+                let miss = (exit - other).norm();
+                if best.is_none_or(|(_, m)| miss < m) {
+                    best = Some((exit, miss));
+                }
+            }
+            prev = (*q, dq);
+        }
+        best.map(|(exit, miss)| (a, exit, miss))
+    };
+    match (from(p1, p2), from(p2, p1)) {
+        (Some((a, e, m1)), Some((b, f, m2))) => {
+            Some(if m1 <= m2 { (a, e) } else { (f, b) })
+        }
+        (Some((a, e, _)), None) => Some((a, e)),
+        (None, Some((b, f, _))) => Some((f, b)),
+        (None, None) => None,
+    }
+}
+
+/// `p` moved onto the zero level set by a few Newton steps along the gradient; `None` where
+/// the gradient vanishes or a value is not finite.
+fn project_to_surface<S: transgrasp_onboard::Sdf + ?Sized>(sdf: &S, p: Vec3) -> Option<Vec3> {
+    let mut p = p;
+    for _ in 0..SNAP_PROJECTIONS {
+        let (d, g) = sdf.distance_gradient(&p);
+        let g2 = g.norm_squared();
+        if !(d.is_finite() && g2.is_finite() && g2 > 1e-12) {
+            return None;
+        }
+        p -= g * (d / g2);
+    }
+    Some(p)
+}
+
+/// The zero crossing between `inside` (sdf < 0) and `outside` (sdf >= 0), by bisection.
+fn bisect<S: transgrasp_onboard::Sdf + ?Sized>(sdf: &S, inside: Vec3, outside: Vec3) -> Vec3 {
+    let (mut lo, mut hi) = (inside, outside);
+    for _ in 0..SNAP_BISECTIONS {
+        let mid = (lo + hi) * 0.5;
+        if sdf.distance(&mid) < 0.0 {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    (lo + hi) * 0.5
+}
+
+/// [`snap_antipodal`] on every grasp (object frame, metres, an object of size `size` whose
+/// shape-space field is `sdf`); a grasp whose snap finds no exit, or whose snapped form fails
+/// Algorithm 2, is kept as it was.
+pub fn snap_grasps<S: transgrasp_onboard::Sdf + ?Sized>(
+    grasps: &mut [GraspPoints],
+    sdf: &S,
+    size: f32,
+) {
+    for g in grasps.iter_mut() {
+        if let Some((a, b)) = snap_antipodal(sdf, g.p1 / size, g.p2 / size) {
+            let snapped = GraspPoints { p1: a * size, p2: b * size, ..*g };
+            if snapped.width() >= MIN_SNAPPED_WIDTH && snapped.to_pose().is_ok() {
+                *g = snapped;
+            }
+        }
+    }
+}
+
+/// Palm-face samples across x and y in [`clear_palm`].
+const PALM_SAMPLES: (usize, usize) = (7, 11);
+/// Rounds of [`clear_palm`]'s depth correction.
+const PALM_ROUNDS: usize = 3;
+/// Farthest along the fingers [`clear_palm`] moves the contacts, as a fraction of the finger
+/// length from its base (the labels lie in 0.2 .. 0.8).
+const PALM_MAX_DEPTH_FRACTION: f32 = 0.85;
+
+/// Moves each grasp's gripper back along its approach (a larger depth `d`, the contacts
+/// further out along the fingers) until the palm's face towards the fingers clears the target
+/// by `clearance` (metres) on `sdf` (shape space, an object of size `size`), or the contacts
+/// reach [`PALM_MAX_DEPTH_FRACTION`] of the fingers. Returns how many grasps moved.
+///
+/// Why: the depth is kept from the source, so on a target wider or longer than the source
+/// beyond the contact line the palm starts inside it (measured on the generated bottles: 24%
+/// of the transferred and refined grasps started in collision, all by the palm); the
+/// refinement moves a grasp by millimetres, not the centimetres this takes.
+pub fn clear_palm<S: transgrasp_onboard::Sdf + ?Sized>(
+    grasps: &mut [GraspPoints],
+    sdf: &S,
+    size: f32,
+    gripper: &transgrasp_protocol::gripper::GripperGeometry,
+    clearance: f32,
+) -> usize {
+    let face_z = gripper.palm.center[2] + gripper.palm.half_extents[2];
+    let [hx, hy, _] = gripper.palm.half_extents;
+    let (nx, ny) = PALM_SAMPLES;
+    let face: Vec<Vec3> = (0..nx)
+        .flat_map(|i| {
+            (0..ny).map(move |j| {
+                let u = i as f32 / (nx - 1) as f32 * 2.0 - 1.0;
+                let w = j as f32 / (ny - 1) as f32 * 2.0 - 1.0;
+                Vec3::new(u * hx, w * hy, face_z)
+            })
+        })
+        .collect();
+    let max_depth = gripper.finger_base_z + PALM_MAX_DEPTH_FRACTION * gripper.finger_length();
+    let mut moved = 0;
+    let mut world = vec![Vec3::zeros(); face.len()];
+    let mut d = vec![0.0f32; face.len()];
+    for g in grasps.iter_mut() {
+        let start = g.depth;
+        for _ in 0..PALM_ROUNDS {
+            let Ok(pose) = g.to_pose() else { break };
+            for (w, q) in world.iter_mut().zip(&face) {
+                *w = pose.transform_point(q) / size;
+            }
+            sdf.distance_batch(&world, &mut d);
+            let nearest = d.iter().fold(f32::INFINITY, |m, &v| m.min(v)) * size;
+            if !nearest.is_finite() || nearest >= clearance || g.depth >= max_depth {
+                break;
+            }
+            g.depth = (g.depth + clearance - nearest).min(max_depth);
+        }
+        if g.depth != start {
+            moved += 1;
+        }
+    }
+    moved
+}
+
+/// Narrowest snapped pair kept (metres): below it the snap found the entry again.
+const MIN_SNAPPED_WIDTH: f32 = 1e-3;
+
 /// The direct-mapping baseline: source points scaled by `target_size / source_size`, `d` and
 /// `v` kept.
 pub fn direct_mapping(
@@ -363,6 +545,90 @@ mod tests {
         }
     }
 
+    /// An analytic field for the snap tests: a closure over the point, gradient by central
+    /// differences.
+    struct Field<F: Fn(Vec3) -> f32>(F);
+
+    impl<F: Fn(Vec3) -> f32> transgrasp_onboard::Sdf for Field<F> {
+        fn distance(&self, p: &Vec3) -> f32 {
+            (self.0)(*p)
+        }
+        fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+            let h = 1e-5;
+            let g = Vec3::from_fn(|k, _| {
+                let mut e = Vec3::zeros();
+                e[k] = h;
+                ((self.0)(p + e) - (self.0)(p - e)) / (2.0 * h)
+            });
+            ((self.0)(*p), g)
+        }
+    }
+
+    #[test]
+    fn the_snap_squares_a_pinch_across_a_thin_wall() {
+        // A 4 mm wall |x| <= 2 mm; contacts on its faces, 3 mm apart along the wall.
+        let wall = Field(|p: Vec3| p.x.abs() - 0.002);
+        let (a, b) =
+            snap_antipodal(&wall, Vec3::new(-0.002, 0.0, 0.0), Vec3::new(0.002, 0.003, 0.001))
+                .expect("snapped");
+        assert!((b - a - Vec3::new(0.004, 0.0, 0.0)).norm() < 1e-5, "{a:?} {b:?}");
+        assert!(a.x < 0.0 && b.x > 0.0, "the order of p1, p2 is kept");
+        // Contacts off the surface are projected onto it first.
+        let (a, b) =
+            snap_antipodal(&wall, Vec3::new(-0.0025, 0.0, 0.0), Vec3::new(0.0015, 0.0, 0.0))
+                .expect("snapped");
+        assert!((a.x + 0.002).abs() < 1e-5 && (b.x - 0.002).abs() < 1e-5, "{a:?} {b:?}");
+    }
+
+    #[test]
+    fn the_snap_keeps_a_grasp_around_a_hollow_body_around_it() {
+        // A tube of outer radius 40 mm and 4 mm wall about z: a grasp around the body has two
+        // exits on its line (into the cavity, and out of the far wall); the far one is nearer
+        // the transferred p2.
+        let tube = Field(|p: Vec3| {
+            let r = (p.x * p.x + p.y * p.y).sqrt();
+            (r - 0.038).abs() - 0.002
+        });
+        let (a, b) =
+            snap_antipodal(&tube, Vec3::new(-0.040, 0.0, 0.0), Vec3::new(0.040, 0.002, 0.0))
+                .expect("snapped");
+        // Either line serves: both pass through the axis, from outer face to outer face.
+        assert!((a + b).norm() < 1e-4, "{a:?} {b:?}");
+        assert!((a.norm() - 0.040).abs() < 1e-5 && a.x < -0.039, "{a:?}");
+        // No material along either line: nothing to snap to.
+        let empty = Field(|_p: Vec3| 1.0);
+        assert!(snap_antipodal(&empty, Vec3::zeros(), Vec3::new(0.01, 0.0, 0.0)).is_none());
+        assert!(snap_antipodal(&tube, Vec3::zeros(), Vec3::zeros()).is_none());
+    }
+
+    #[test]
+    fn clear_palm_backs_the_gripper_off_until_the_palm_is_clear() {
+        let gripper = transgrasp_protocol::gripper::GripperGeometry::JACO2_2F;
+        // An 80 mm cube (shape space = metres: size 1), grasped across y from above.
+        let cube = Field(|p: Vec3| p.x.abs().max(p.y.abs()).max(p.z.abs()) - 0.04);
+        let approach = Vec3::new(0.0, 0.0, -1.0);
+        let grasp = |depth: f32| GraspPoints {
+            p1: Vec3::new(0.0, -0.04, 0.0),
+            p2: Vec3::new(0.0, 0.04, 0.0),
+            depth,
+            approach,
+        };
+        // The palm face 15 mm above the contact line: 25 mm inside the cube.
+        let mut grasps = [grasp(gripper.finger_base_z + 0.015), grasp(0.18)];
+        let moved = clear_palm(&mut grasps, &cube, 1.0, &gripper, 0.005);
+        assert_eq!(moved, 1, "the clear grasp stays");
+        let needed = gripper.finger_base_z + 0.04 + 0.005;
+        assert!((grasps[0].depth - needed).abs() < 1e-4, "{} vs {needed}", grasps[0].depth);
+        assert_eq!(grasps[1].depth, 0.18);
+        assert_eq!(grasps[0].p1, grasp(0.0).p1, "the contacts stay");
+        // A cube too tall to clear: the contacts stop at 85% of the fingers.
+        let tall = Field(|p: Vec3| p.x.abs().max(p.y.abs()).max(p.z.abs() - 0.06) - 0.04);
+        let mut grasps = [grasp(gripper.finger_base_z + 0.015)];
+        clear_palm(&mut grasps, &tall, 1.0, &gripper, 0.005);
+        let cap = gripper.finger_base_z + 0.85 * gripper.finger_length();
+        assert!((grasps[0].depth - cap).abs() < 1e-6, "{}", grasps[0].depth);
+    }
+
     #[test]
     fn normals_keep_a_pinch_on_both_faces_of_a_thin_wall() {
         // A 10 mm wall (shape space): its outer face x = +0.005 (normal +x) and inner face
@@ -385,7 +651,7 @@ mod tests {
             depth: vec![0.09],
             approach: vec![Vec3::z()],
         };
-        let opts = TransferOptions { min_width: 0.0005 };
+        let opts = TransferOptions { min_width: 0.0005, ..TransferOptions::default() };
         let plain = TargetSurface::new(&ShiftX(0.008), points.clone()).unwrap();
         let out = transfer(&t, &plain, 1.0, &opts).unwrap();
         // Without normals both contacts land on the inner face.

@@ -22,7 +22,8 @@ use transgrasp_onboard::{Sdf, Vec3};
 use transgrasp_protocol::gripper::GripperGeometry;
 
 use super::{
-    TargetSurface, TemplateGrasps, TransferOptions, Transferred, source_to_template, transfer,
+    TargetSurface, TemplateGrasps, TransferOptions, Transferred, clear_palm, snap_grasps,
+    source_to_template, transfer,
 };
 use crate::grasps_file::{Frame, GraspsFile};
 use crate::mesh::TriMesh;
@@ -205,6 +206,8 @@ pub struct CategoryAssets {
     pub quantized: Option<Vec<u8>>,
     /// The gripper.
     pub gripper: GripperGeometry,
+    /// How [`CategoryAssets::transfer`] transfers (the antipodal snap on by default).
+    pub transfer_options: TransferOptions,
     /// Notes on how the assets were found.
     pub notes: Vec<String>,
 }
@@ -369,6 +372,7 @@ impl CategoryAssets {
             template,
             quantized,
             gripper,
+            transfer_options: TransferOptions::default(),
             notes,
         })
     }
@@ -493,9 +497,14 @@ impl CategoryAssets {
         let normals = mesh.vertex_normals();
         let surface = TargetSurface::with_normals(&dec, mesh.vertices, normals)
             .map_err(|e| stage("transfer")(e.to_string()))?;
-        let mut out =
-            transfer(&self.template_subset(idx), &surface, size, &TransferOptions::default())
-                .map_err(|e| stage("transfer")(e.to_string()))?;
+        let mut out = transfer(&self.template_subset(idx), &surface, size, &self.transfer_options)
+            .map_err(|e| stage("transfer")(e.to_string()))?;
+        if self.transfer_options.antipodal_snap {
+            snap_grasps(&mut out.grasps, &dec, size);
+        }
+        if let Some(c) = self.transfer_options.palm_clearance {
+            clear_palm(&mut out.grasps, &dec, size, &self.gripper, c);
+        }
         out.source_index = out.source_index.iter().map(|&k| idx[k]).collect();
         let t2 = Instant::now();
         Ok((out, (t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3))

@@ -1,19 +1,89 @@
 //! The per-object quantized decoder: setup from a latent code, then SDF and input gradient at
 //! blocks of points, and the [`Sdf`] implementation.
 //!
+//! The input gradient is computed in reverse mode: one value-only forward pass through both
+//! networks that records every activation's derivative (the tape), then one backward pass
+//! (vector-Jacobian products, the transposed layers) from the SDF back to the point. Both
+//! passes cost about one forward pass each, so the gradient costs 2 forward passes instead of
+//! the 4 of forward-mode tangents (value plus three directional derivatives).
+//!
 //! Panic contract: never panics, never allocates; every call does a fixed amount of work for
-//! a given model and block size (no data-dependent loops). Stack use per call is two activation
-//! buffers of `MAX_WIDTH * P * C * 4` bytes (16 KiB each for the gradient of an 8-point block).
+//! a given model and block size (no data-dependent loops). Stack use of a gradient batch is
+//! one [`GradientScratch`] (32 KiB for [`BLOCK`] = 8 points; a 4-point one more for a short
+//! tail); a value block, two activation buffers of `MAX_WIDTH * P * 4` bytes.
 
 use core::fmt;
 
 use super::format::{DEFORM_OUT, MAX_WIDTH, Model, NetView, POINT_DIM};
-use super::kernels::{Lanes, activate, add_bias, dense_i8, point_layer};
+use super::kernels::{
+    Lanes, activate, activate_taped, add_bias, dense_i8, dense_i8_backward, point_layer,
+    point_layer_backward, scale_by_tape,
+};
 use crate::sdf::{Sdf, Vec3};
 
 /// Points per block in the batched [`Sdf`] methods (a measured choice: see
 /// docs/MEASUREMENTS.md).
 pub const BLOCK: usize = 8;
+
+/// Hidden activations (over both networks) whose derivatives the reverse-mode tape holds.
+/// The shipped models have 3 x 64 per network (384); REFERENCE's widths (3 x 128 each) do
+/// not fit and take the forward-mode path.
+pub const TAPE_NEURONS: usize = 512;
+
+/// The working memory of a reverse-mode gradient block of `P` points: two activation buffers,
+/// two gradient buffers and the tape (each hidden activation's derivative, the Deform-Net's
+/// layers first). `(4 MAX_WIDTH + TAPE_NEURONS) * P * 4` bytes: 32 KiB for `P = 8`. Made once
+/// per batch and reused by its blocks ([`Decoder::distance_gradient_block_with`]).
+#[derive(Debug, Clone)]
+pub struct GradientScratch<const P: usize> {
+    a: [Lanes<P, 1>; MAX_WIDTH],
+    b: [Lanes<P, 1>; MAX_WIDTH],
+    g: [[f32; P]; MAX_WIDTH],
+    h: [[f32; P]; MAX_WIDTH],
+    tape: [[f32; P]; TAPE_NEURONS],
+}
+
+impl<const P: usize> GradientScratch<P> {
+    /// Zeroed working memory.
+    pub fn new() -> Self {
+        Self {
+            a: [[[0.0; P]; 1]; MAX_WIDTH],
+            b: [[[0.0; P]; 1]; MAX_WIDTH],
+            g: [[0.0; P]; MAX_WIDTH],
+            h: [[0.0; P]; MAX_WIDTH],
+            tape: [[0.0; P]; TAPE_NEURONS],
+        }
+    }
+}
+
+impl<const P: usize> Default for GradientScratch<P> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Hidden activations of a network (every layer's output but the last).
+fn hidden_neurons(net: &NetView<'_>) -> usize {
+    let layers = net.layers();
+    layers.iter().take(layers.len().saturating_sub(1)).map(|l| l.out_dim).sum()
+}
+
+/// Activates a hidden layer's output and records the derivatives on `tape` from row `*at`
+/// on, advancing `*at`. A layer that does not fit (never: [`Decoder::reverse_mode`] checks
+/// first) is left as NaN.
+fn record<const P: usize>(
+    act: super::Activation,
+    out: &mut [Lanes<P, 1>],
+    tape: &mut [[f32; P]],
+    at: &mut usize,
+) {
+    let end = *at + out.len();
+    match tape.get_mut(*at..end) {
+        Some(rows) => activate_taped(act, out, rows),
+        None => out.iter_mut().for_each(|ch| *ch = [[f32::NAN; P]; 1]),
+    }
+    *at = end;
+}
 
 /// Why a latent code was refused.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -97,51 +167,88 @@ impl<'a> Decoder<'a> {
     }
 
     /// Signed distances and gradients (d sdf / dx, through both nets) at a block of `P`
-    /// points.
+    /// points: reverse mode when the model's hidden layers fit the tape ([`TAPE_NEURONS`];
+    /// every shipped model does), else forward-mode tangents. Sets up its own
+    /// [`GradientScratch`]; batches reuse one ([`Decoder::distance_gradient_block_with`]).
     pub fn distance_gradient_block<const P: usize>(
         &self,
         points: &[Vec3; P],
     ) -> ([f32; P], [Vec3; P]) {
-        let [sdf, ..] = self.forward::<P, 4>(points);
-        let [value, gx, gy, gz] = sdf;
-        let mut grads = [Vec3::zeros(); P];
-        for (((g, x), y), z) in grads.iter_mut().zip(gx).zip(gy).zip(gz) {
-            *g = Vec3::new(x, y, z);
-        }
-        (value, grads)
+        self.distance_gradient_block_with(points, &mut GradientScratch::new())
     }
 
-    /// The forward pass with `C - 1` tangents; returns the Template-Net's output channel (the
-    /// SDF in column 0 and its derivatives in columns 1..4). Points with a non-finite
-    /// coordinate get NaN in every column.
+    /// Whether gradients take the reverse-mode path (the model's hidden activations fit
+    /// [`TAPE_NEURONS`]).
+    pub fn reverse_mode(&self) -> bool {
+        hidden_neurons(self.model.deform()) + hidden_neurons(self.model.template())
+            <= TAPE_NEURONS
+    }
+
+    /// [`Decoder::distance_gradient_block`] in the working memory `scratch` (whose contents
+    /// on entry do not matter).
+    pub fn distance_gradient_block_with<const P: usize>(
+        &self,
+        points: &[Vec3; P],
+        scratch: &mut GradientScratch<P>,
+    ) -> ([f32; P], [Vec3; P]) {
+        if !self.reverse_mode() {
+            return self.distance_gradient_forward_mode(points);
+        }
+        let GradientScratch { a, b, g, h, tape } = scratch;
+        let (deform, template) = (self.model.deform(), self.model.template());
+        let (deform_tape, template_tape) = tape.split_at_mut(hidden_neurons(deform));
+
+        let x = input_lanes::<P, 1>(points);
+        let mut at = 0;
+        let d = run_net(deform, Some(&self.deform_bias0), &x, a, b, |_, out| {
+            record(deform.activation, out, deform_tape, &mut at);
+        });
+        let y = displaced(x, &d);
+        let mut at = 0;
+        let [[value], ..] = run_net(template, None, &y, a, b, |_, out| {
+            record(template.activation, out, template_tape, &mut at);
+        });
+
+        // d sdf / dy through the Template-Net, then d sdf / dx = g_y + (dD/dx)^T g_y.
+        let mut seed = [[0.0f32; P]; 3];
+        seed[0] = [1.0; P];
+        let g_y = backward_net(template, template_tape, &seed, g, h);
+        let g_d = backward_net(deform, deform_tape, &g_y, g, h);
+
+        let mut values = value;
+        let mut grads = [Vec3::zeros(); P];
+        for (k, (gy, gd)) in g_y.iter().zip(&g_d).enumerate() {
+            for ((grad, a), b) in grads.iter_mut().zip(gy).zip(gd) {
+                if let Some(c) = grad.get_mut(k) {
+                    *c = a + b;
+                }
+            }
+        }
+        for ((v, grad), p) in values.iter_mut().zip(grads.iter_mut()).zip(points) {
+            if !p.iter().all(|c| c.is_finite()) {
+                *v = f32::NAN;
+                *grad = Vec3::repeat(f32::NAN);
+            }
+        }
+        (values, grads)
+    }
+
+    /// The forward pass with `C - 1` forward-mode tangents (the identity's columns); returns
+    /// the Template-Net's output channel (the SDF in column 0 and, for `C = 4`, its
+    /// derivatives in columns 1..4). Points with a non-finite coordinate get NaN in every
+    /// column. The value path (`C = 1`) of [`Decoder::distance_block`]; `C = 4` is the
+    /// forward-mode gradient the tests check the reverse mode against.
     fn forward<const P: usize, const C: usize>(&self, points: &[Vec3; P]) -> [Lanes<P, C>; 3] {
         let mut a = [[[0.0f32; P]; C]; MAX_WIDTH];
         let mut b = [[[0.0f32; P]; C]; MAX_WIDTH];
-
-        // Input lanes: the point and the identity tangents.
-        let mut x = [[[0.0f32; P]; C]; POINT_DIM];
-        for (k, lanes) in x.iter_mut().enumerate() {
-            if let Some(values) = lanes.first_mut() {
-                for (v, p) in values.iter_mut().zip(points) {
-                    *v = p.get(k).copied().unwrap_or(f32::NAN);
-                }
-            }
-            if let Some(t) = lanes.get_mut(k + 1) {
-                *t = [1.0; P];
-            }
-        }
-
-        let d = run_net(self.model.deform(), Some(&self.deform_bias0), &x, &mut a, &mut b);
-        // y = x + D(z, x); dy/dx = I + dD/dx: columns add.
-        let mut y = x;
-        for (yc, dc) in y.iter_mut().zip(d.iter().take(DEFORM_OUT)) {
-            for (yv, dv) in yc.iter_mut().zip(dc) {
-                for (a, b) in yv.iter_mut().zip(dv) {
-                    *a += b;
-                }
-            }
-        }
-        let mut out = run_net(self.model.template(), None, &y, &mut a, &mut b);
+        let (deform, template) = (self.model.deform(), self.model.template());
+        let x = input_lanes::<P, C>(points);
+        let d = run_net(deform, Some(&self.deform_bias0), &x, &mut a, &mut b, |_, out| {
+            activate(deform.activation, out)
+        });
+        let y = displaced(x, &d);
+        let mut out =
+            run_net(template, None, &y, &mut a, &mut b, |_, out| activate(template.activation, out));
 
         for (p, point) in points.iter().enumerate() {
             if !point.iter().all(|c| c.is_finite()) {
@@ -154,10 +261,99 @@ impl<'a> Decoder<'a> {
         }
         out
     }
+
+    /// Forward-mode gradient (three tangents through every layer): the path of models whose
+    /// hidden layers do not fit the tape, and the reference the tests compare the reverse
+    /// mode with.
+    pub(crate) fn distance_gradient_forward_mode<const P: usize>(
+        &self,
+        points: &[Vec3; P],
+    ) -> ([f32; P], [Vec3; P]) {
+        let [[value, gx, gy, gz], ..] = self.forward::<P, 4>(points);
+        let mut grads = [Vec3::zeros(); P];
+        for (((g, x), y), z) in grads.iter_mut().zip(gx).zip(gy).zip(gz) {
+            *g = Vec3::new(x, y, z);
+        }
+        (value, grads)
+    }
+}
+
+/// A block's input lanes: the point coordinates in column 0 and, for `C = 4`, the identity's
+/// tangents in columns 1..4.
+fn input_lanes<const P: usize, const C: usize>(points: &[Vec3; P]) -> [Lanes<P, C>; POINT_DIM] {
+    let mut x = [[[0.0f32; P]; C]; POINT_DIM];
+    for (k, lanes) in x.iter_mut().enumerate() {
+        if let Some(values) = lanes.first_mut() {
+            for (v, p) in values.iter_mut().zip(points) {
+                *v = p.get(k).copied().unwrap_or(f32::NAN);
+            }
+        }
+        if let Some(t) = lanes.get_mut(k + 1) {
+            *t = [1.0; P];
+        }
+    }
+    x
+}
+
+/// The template-space point y = x + D(z, x) (all columns add: dy/dx = I + dD/dx).
+fn displaced<const P: usize, const C: usize>(
+    x: [Lanes<P, C>; POINT_DIM],
+    d: &[Lanes<P, C>; 3],
+) -> [Lanes<P, C>; POINT_DIM] {
+    let mut y = x;
+    for (yc, dc) in y.iter_mut().zip(d.iter().take(DEFORM_OUT)) {
+        for (yv, dv) in yc.iter_mut().zip(dc) {
+            for (a, b) in yv.iter_mut().zip(dv) {
+                *a += b;
+            }
+        }
+    }
+    y
+}
+
+/// The backward pass of one network at a block: from the gradient with respect to its first
+/// three outputs (`grad_out`; the Template-Net uses the first only) to the gradient with
+/// respect to its three point inputs, through the activation derivatives on `tape`. A model
+/// whose widths do not fit the buffers (never for a parsed model) gives NaN.
+fn backward_net<const P: usize>(
+    net: &NetView<'_>,
+    tape: &[[f32; P]],
+    grad_out: &[[f32; P]; 3],
+    ga: &mut [[f32; P]; MAX_WIDTH],
+    gb: &mut [[f32; P]; MAX_WIDTH],
+) -> [[f32; P]; 3] {
+    let nan = [[f32::NAN; P]; 3];
+    let layers = net.layers();
+    let Some(last) = layers.last() else { return nan };
+    for (g, o) in ga.iter_mut().zip(grad_out).take(last.out_dim) {
+        *g = *o;
+    }
+    let (mut g, mut h) = (ga, gb);
+    let mut grad_in = [[0.0f32; P]; 3];
+    // The tape rows of hidden layer i start after those of the layers before it.
+    let mut end = hidden_neurons(net);
+    for (i, layer) in layers.iter().enumerate().rev() {
+        let Some(grad) = g.get_mut(..layer.out_dim) else { return nan };
+        if i + 1 < layers.len() {
+            let start = end.saturating_sub(layer.out_dim);
+            let Some(derivs) = tape.get(start..end) else { return nan };
+            scale_by_tape(grad, derivs);
+            end = start;
+        }
+        if i == 0 {
+            point_layer_backward(layer.point_rows(), grad, &mut grad_in);
+        } else {
+            let Some(prev) = h.get_mut(..layer.in_dim) else { return nan };
+            dense_i8_backward(layer.weights, layer.stride, layer.scales, grad, prev);
+            core::mem::swap(&mut g, &mut h);
+        }
+    }
+    grad_in
 }
 
 /// Runs one network on a block; `bias0` replaces layer 0's bias (the Deform-Net's per-object
-/// bias). Returns the first three output channels (only the first is meaningful for the
+/// bias); `activate_layer(i, out)` applies the activation to hidden layer `i`'s output.
+/// Returns the first three output channels (only the first is meaningful for the
 /// Template-Net).
 #[inline(always)]
 fn run_net<const P: usize, const C: usize>(
@@ -166,6 +362,7 @@ fn run_net<const P: usize, const C: usize>(
     input: &[Lanes<P, C>; POINT_DIM],
     a: &mut [Lanes<P, C>; MAX_WIDTH],
     b: &mut [Lanes<P, C>; MAX_WIDTH],
+    mut activate_layer: impl FnMut(usize, &mut [Lanes<P, C>]),
 ) -> [Lanes<P, C>; 3] {
     const { assert!(MAX_WIDTH >= 3) };
     let nan = [[[f32::NAN; P]; C]; 3];
@@ -185,7 +382,7 @@ fn run_net<const P: usize, const C: usize>(
             add_bias(out, layer.biases());
         }
         if i + 1 < layers.len() {
-            activate(net.activation, out);
+            activate_layer(i, out);
         }
         core::mem::swap(&mut src, &mut dst);
     }
@@ -254,12 +451,13 @@ impl Sdf for Decoder<'_> {
         let points = points.get(..n).unwrap_or(&[]);
         let distances = distances.get_mut(..n).unwrap_or(&mut []);
         let gradients = gradients.get_mut(..n).unwrap_or(&mut []);
+        let mut scratch = GradientScratch::<BLOCK>::new();
         for ((pc, dc), gc) in
             points.chunks(BLOCK).zip(distances.chunks_mut(BLOCK)).zip(gradients.chunks_mut(BLOCK))
         {
             if pc.len() > SMALL_TAIL {
                 let (block, m) = fill_block::<BLOCK>(pc);
-                let (d, g) = self.distance_gradient_block(&block);
+                let (d, g) = self.distance_gradient_block_with(&block, &mut scratch);
                 for ((dst_d, dst_g), (v, gr)) in
                     dc.iter_mut().zip(gc.iter_mut()).zip(d.into_iter().zip(g)).take(m)
                 {

@@ -85,6 +85,141 @@ pub fn activate<const P: usize, const C: usize>(
     }
 }
 
+/// [`activate`] on a value-only block that also records each lane's derivative f'(h) in
+/// `tape` (one row per channel) for the backward pass ([`dense_i8_backward`]).
+#[inline]
+pub fn activate_taped<const P: usize>(
+    act: super::Activation,
+    channels: &mut [Lanes<P, 1>],
+    tape: &mut [[f32; P]],
+) {
+    match act {
+        super::Activation::Sine => taped(channels, tape, sincos),
+        super::Activation::Relu => taped(channels, tape, relu),
+        super::Activation::Softplus { beta } => taped(channels, tape, |h| softplus(h, beta)),
+    }
+}
+
+#[inline(always)]
+fn taped<const P: usize>(
+    channels: &mut [Lanes<P, 1>],
+    tape: &mut [[f32; P]],
+    f: impl Fn(f32) -> (f32, f32),
+) {
+    for ([value], deriv) in channels.iter_mut().zip(tape.iter_mut()) {
+        for (v, d) in value.iter_mut().zip(deriv.iter_mut()) {
+            let (fv, fd) = f(*v);
+            *v = fv;
+            *d = fd;
+        }
+    }
+}
+
+/// Multiplies each gradient row by the recorded activation derivatives (the backward pass
+/// through an activation: `g * f'(h)`).
+#[inline]
+pub fn scale_by_tape<const P: usize>(grad: &mut [[f32; P]], tape: &[[f32; P]]) {
+    for (g, d) in grad.iter_mut().zip(tape) {
+        for (gv, dv) in g.iter_mut().zip(d) {
+            *gv *= dv;
+        }
+    }
+}
+
+/// The backward pass through a layer 0's point columns: `grad_in[k] = sum_r P_rk grad[r]`
+/// for the three point coordinates.
+#[inline]
+pub fn point_layer_backward<const P: usize>(
+    rows: impl Iterator<Item = [f32; 3]>,
+    grad: &[[f32; P]],
+    grad_in: &mut [[f32; P]; 3],
+) {
+    *grad_in = [[0.0; P]; 3];
+    let [gx, gy, gz] = grad_in;
+    for (g, [wx, wy, wz]) in grad.iter().zip(rows) {
+        for (((x, y), z), gv) in gx.iter_mut().zip(gy.iter_mut()).zip(gz.iter_mut()).zip(g) {
+            *x += wx * gv;
+            *y += wy * gv;
+            *z += wz * gv;
+        }
+    }
+}
+
+/// The backward pass through a dense int8 layer (the transpose of [`dense_i8`]):
+/// `grad_in[j] = sum_r scale_r q_rj grad[r]` for `j < grad_in.len()`, over the rows that
+/// `grad` covers. Four rows at a time, so that each `grad_in` lane is loaded and stored once
+/// per four rows; every int8 weight is converted once and used on `P` lanes.
+#[inline]
+pub fn dense_i8_backward<const P: usize>(
+    weights: &[u8],
+    stride: usize,
+    scales: &[u8],
+    grad: &[[f32; P]],
+    grad_in: &mut [[f32; P]],
+) {
+    let stride = stride.max(1);
+    for g in grad_in.iter_mut() {
+        *g = [0.0; P];
+    }
+    let scaled = |g: &[f32; P], s: f32| {
+        let mut u = [0.0f32; P];
+        for (uv, gv) in u.iter_mut().zip(g) {
+            *uv = gv * s;
+        }
+        u
+    };
+    let mut g4 = grad.chunks_exact(4);
+    let mut w4 = weights.chunks_exact(4 * stride);
+    let mut s4 = scales.chunks_exact(16);
+    for ((g, w), s) in (&mut g4).zip(&mut w4).zip(&mut s4) {
+        let mut rows = w.chunks_exact(stride);
+        let mut sc = s.chunks_exact(4).map(super::format::le_f32);
+        let (
+            Some(r0),
+            Some(r1),
+            Some(r2),
+            Some(r3),
+            Some(s0),
+            Some(s1),
+            Some(s2),
+            Some(s3),
+            [g0, g1, g2, g3],
+        ) = (
+            rows.next(),
+            rows.next(),
+            rows.next(),
+            rows.next(),
+            sc.next(),
+            sc.next(),
+            sc.next(),
+            sc.next(),
+            g,
+        )
+        else {
+            continue;
+        };
+        let (u0, u1, u2, u3) = (scaled(g0, s0), scaled(g1, s1), scaled(g2, s2), scaled(g3, s3));
+        for ((((gi, &q0), &q1), &q2), &q3) in grad_in.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
+            let (w0, w1, w2, w3) =
+                (f32::from(q0 as i8), f32::from(q1 as i8), f32::from(q2 as i8), f32::from(q3 as i8));
+            for ((((gv, a), b), c), d) in gi.iter_mut().zip(&u0).zip(&u1).zip(&u2).zip(&u3) {
+                *gv += w0 * a + w1 * b + w2 * c + w3 * d;
+            }
+        }
+    }
+    let rows = w4.remainder().chunks_exact(stride);
+    let sc = s4.remainder().chunks_exact(4).map(super::format::le_f32);
+    for ((g, row), s) in g4.remainder().iter().zip(rows).zip(sc) {
+        let u = scaled(g, s);
+        for (gi, &q) in grad_in.iter_mut().zip(row) {
+            let w = f32::from(q as i8);
+            for (gv, uv) in gi.iter_mut().zip(&u) {
+                *gv += w * uv;
+            }
+        }
+    }
+}
+
 #[inline(always)]
 fn activate_channel<const P: usize, const C: usize>(
     ch: &mut Lanes<P, C>,

@@ -38,7 +38,7 @@ pub mod kernels;
 #[cfg(feature = "std")]
 pub mod synth;
 
-pub use decoder::{BLOCK, Decoder, SetupError};
+pub use decoder::{BLOCK, Decoder, GradientScratch, SetupError, TAPE_NEURONS};
 pub use format::{
     Activation, EmitError, FormatError, LayerSpec, LayerView, MAX_LATENT, MAX_LAYERS, MAX_WIDTH,
     Model, ModelSpec, NetKind, NetSpec, NetView, crc32, emit, encoded_len,
@@ -244,6 +244,58 @@ mod tests {
                     "{k}: fd {fd} vs {}",
                     g[k]
                 );
+            }
+        }
+    }
+
+    #[test]
+    fn reverse_mode_gradient_equals_forward_mode_tangents() {
+        // Widths 13 and 10: four-row groups and tails in both passes; three layers each.
+        for (seed, act) in [(21, Activation::Sine), (22, Activation::Relu), (23, Activation::Sine)]
+        {
+            let spec = SynthShape {
+                latent_dim: 5,
+                template_hidden: std::vec![13, 10, 13],
+                deform_hidden: std::vec![10, 13],
+                activation: act,
+            };
+            let bytes = random_model(seed, &spec).expect("emit");
+            let dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(seed, 5))
+                .expect("setup");
+            let pts = points(seed, 8);
+            let block: [Vec3; 8] = core::array::from_fn(|i| pts[i]);
+            assert!(dec.reverse_mode());
+            let (dr, gr) = dec.distance_gradient_block(&block);
+            let (df, gf) = dec.distance_gradient_forward_mode(&block);
+            for i in 0..8 {
+                assert!((dr[i] - df[i]).abs() < 1e-6, "{act:?} value {} vs {}", dr[i], df[i]);
+                let tol = 1e-5 * gf[i].norm().max(1.0);
+                assert!((gr[i] - gf[i]).norm() < tol, "{act:?} {:?} vs {:?}", gr[i], gf[i]);
+            }
+        }
+    }
+
+    #[test]
+    fn models_too_wide_for_the_tape_take_forward_mode() {
+        let wide = SynthShape {
+            latent_dim: 4,
+            template_hidden: std::vec![100, 100, 100],
+            deform_hidden: std::vec![100, 100, 100],
+            activation: Activation::Sine,
+        };
+        const { assert!(600 > TAPE_NEURONS) };
+        let bytes = random_model(31, &wide).expect("emit");
+        let model = Model::parse(&bytes).expect("parse");
+        let z = random_latent(31, 4);
+        let dec = Decoder::new(model, &z).expect("setup");
+        assert!(!dec.reverse_mode());
+        for p in points(32, 5) {
+            let (d, g) = dec.distance_gradient(&p);
+            let (rv, rg) = reference(&model, &z, &p);
+            assert!((f64::from(d) - rv).abs() < KERNEL_SDF_TOL);
+            let gn = rg.iter().map(|x| x * x).sum::<f64>().sqrt().max(1.0);
+            for k in 0..3 {
+                assert!((f64::from(g[k]) - rg[k]).abs() / gn < KERNEL_GRAD_TOL);
             }
         }
     }

@@ -30,15 +30,33 @@ pub(crate) fn gripper_boxes(
     pose: &Pose,
     opening: f32,
 ) -> [(Pose, Cuboid); 3] {
+    inflated_gripper_boxes(gripper, pose, opening, 0.0, 0.0)
+}
+
+/// [`gripper_boxes`] with each box grown by the farthest any of its points moves under a pose
+/// perturbation of at most `translation` (m) and `rotation` (rad, about an axis through the
+/// gripper origin): `translation + rotation * r`, `r` the distance from the origin to the box's
+/// farthest corner (a rotation by `a` moves a point at distance `r` by `2 r sin(a/2) <= a r`).
+/// Every perturbed box lies inside its grown box, so a gripper whose grown boxes are free is
+/// free at every such pose.
+pub(crate) fn inflated_gripper_boxes(
+    gripper: &GripperGeometry,
+    pose: &Pose,
+    opening: f32,
+    translation: f32,
+    rotation: f32,
+) -> [(Pose, Cuboid); 3] {
     let v = |a: [f32; 3]| Vector::new(a[0], a[1], a[2]);
-    let finger = Cuboid::new(v(gripper.finger_half_extents));
+    let grown = |centre: Vector, half: Vector| {
+        let corner = centre.abs() + half;
+        let margin = translation.max(0.0) + rotation.abs() * corner.length();
+        (*pose * Pose::from_translation(centre), Cuboid::new(half + Vector::splat(margin)))
+    };
+    let finger = v(gripper.finger_half_extents);
     [
-        (
-            *pose * Pose::from_translation(v(gripper.palm.center)),
-            Cuboid::new(v(gripper.palm.half_extents)),
-        ),
-        (*pose * Pose::from_translation(v(gripper.finger_center(0, opening))), finger),
-        (*pose * Pose::from_translation(v(gripper.finger_center(1, opening))), finger),
+        grown(v(gripper.palm.center), v(gripper.palm.half_extents)),
+        grown(v(gripper.finger_center(0, opening)), finger),
+        grown(v(gripper.finger_center(1, opening)), finger),
     ]
 }
 
@@ -137,10 +155,19 @@ pub(crate) fn gripper_overlaps(
     pose: &Pose,
     opening: f32,
 ) -> Result<bool, SimError> {
+    boxes_overlap(parts, trimesh, gripper_boxes(gripper, pose, opening))
+}
+
+/// Whether any of `boxes` overlaps the object (the test of [`gripper_overlaps`]).
+pub(crate) fn boxes_overlap(
+    parts: &[HullTest],
+    trimesh: &SharedShape,
+    boxes: impl IntoIterator<Item = (Pose, Cuboid)>,
+) -> Result<bool, SimError> {
     let mesh = trimesh
         .as_trimesh()
         .ok_or(SimError::Unsupported("the object's mesh shape is not a triangle mesh"))?;
-    for (box_pose, cuboid) in gripper_boxes(gripper, pose, opening) {
+    for (box_pose, cuboid) in boxes {
         let aabb = cuboid.aabb(&box_pose);
         let (lo, hi) = (aabb.mins, aabb.maxs);
         if parts.iter().any(|p| p.overlaps_box(&box_pose, cuboid.half_extents, lo, hi))

@@ -536,6 +536,56 @@ pub fn gripper_overlaps(
     )
 }
 
+/// Whether the gripper could overlap the object at some pose within `jitter` of `grasp`
+/// (opened as [`gripper_overlaps`] opens it): the same test with every box grown by the
+/// farthest the jitter can move it (translation plus rotation times the box's farthest corner
+/// from the gripper origin). Conservative: `false` proves that every jittered trial of the
+/// grasp starts free, so a grasp labelled with the trials' jitter cannot fail a re-verification
+/// by starting in collision. [`PoseJitter::NONE`] gives [`gripper_overlaps`].
+pub fn gripper_overlaps_within(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasp: &GraspPose,
+    jitter: &PoseJitter,
+) -> Result<bool, SimError> {
+    validate_gripper(gripper)?;
+    grasp.validate()?;
+    if !(jitter.translation_m.is_finite() && jitter.rotation_rad.is_finite()) {
+        return Err(SimError::InvalidSettings(format!(
+            "pose jitter ({} m, {} rad) must be finite",
+            jitter.translation_m, jitter.rotation_rad
+        )));
+    }
+    let opening = gripper.approach_opening(grasp.width);
+    let boxes = collision::inflated_gripper_boxes(
+        gripper,
+        &grasp.pose(),
+        opening,
+        jitter.translation_m,
+        jitter.rotation_rad,
+    );
+    collision::boxes_overlap(object.collision_parts(), &object.trimesh, boxes)
+}
+
+/// Which of the gripper's boxes overlap the object at `grasp`, opened as
+/// [`gripper_overlaps`] opens it: `[palm, finger -y, finger +y]` (for diagnosing why grasps
+/// start in collision).
+pub fn overlapping_boxes(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasp: &GraspPose,
+) -> Result<[bool; 3], SimError> {
+    validate_gripper(gripper)?;
+    grasp.validate()?;
+    let opening = gripper.approach_opening(grasp.width);
+    let boxes = collision::gripper_boxes(gripper, &grasp.pose(), opening);
+    let mut out = [false; 3];
+    for (hit, b) in out.iter_mut().zip(boxes) {
+        *hit = collision::boxes_overlap(object.collision_parts(), &object.trimesh, [b])?;
+    }
+    Ok(out)
+}
+
 /// The seed of trial `index` of a batch seeded with `seed` (SplitMix64 of both).
 pub fn trial_seed(seed: u64, index: u64) -> u64 {
     splitmix64(seed ^ splitmix64(index.wrapping_add(0x5851_F42D_4C95_7F2D)))
