@@ -53,8 +53,8 @@ fn main() -> Result<(), String> {
     let improved = out.iter().filter(|r| r.is_valid() && r.best_step > 0).count();
     println!("model: {label}; {} grasps ({valid} valid, {improved} moved)", grasps.len());
     println!(
-        "{mode:?}, {culling:?}: per grasp-step {v:.2} distance + {g:.2} gradient points, {:.0} MAC ({m} per SDF point, 4x with gradient)",
-        (v + 4.0 * g) * m
+        "{mode:?}, {culling:?}: per grasp-step {v:.2} distance + {g:.2} gradient points, {:.0} MAC ({m} per SDF point, 2x with the reverse-mode gradient: the forward pass and its transpose)",
+        (v + 2.0 * g) * m
     );
     Ok(())
 }

@@ -276,7 +276,7 @@ impl GripperGeometry {
         finger_base_z: 0.115,
         finger_tip_z: 0.203,
         stroke: 0.12,
-        approach_clearance: 0.005,
+        approach_clearance: 0.008,
         tcp_z: 0.2,
         tool_frame_z: 0.16,
         tool_frame_yaw: core::f32::consts::FRAC_PI_2,
@@ -407,10 +407,10 @@ mod tests {
         assert_eq!(g.approach_opening(0.05), g.stroke);
         assert_eq!(g.approach_opening(f32::NAN), g.stroke);
         assert_eq!(g.approach_opening(-1.0), 0.0);
-        // The JACO2's clearance widens thin pinches only: a 6 mm wall opens to 16 mm, not
-        // 12 mm; from a 10 mm width on, twice the width is the wider.
+        // The JACO2's clearance widens thin pinches only: a 6 mm wall opens to 22 mm (8 mm per
+        // finger), not 12 mm; from a 16 mm width on, twice the width is the wider.
         let j = GripperGeometry::JACO2_2F;
-        assert!((j.approach_opening(0.006) - 0.016).abs() < 1e-6);
+        assert!((j.approach_opening(0.006) - 0.022).abs() < 1e-6);
         assert!((j.approach_opening(0.03) - 0.06).abs() < 1e-6);
         assert_eq!(j.approach_opening(0.1), j.stroke);
     }

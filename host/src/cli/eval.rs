@@ -112,11 +112,14 @@ pub struct Args {
     /// `--json` output (`selection_study`): the data that a selection rule is judged on.
     #[arg(long)]
     pub study_selection: bool,
-    /// The paper's transfer (nearest reconstructed points, the source's depth), without this
-    /// system's antipodal snap onto the continuous reconstruction and palm clearance (for the
-    /// ablation).
+    /// Snap every transferred pair antipodal onto the continuous reconstruction
+    /// (`transfer::snap_antipodal`; off by default, measured worse after refinement).
     #[arg(long)]
-    pub paper_transfer: bool,
+    pub snap: bool,
+    /// Clearance (m) the transfer backs the palm off the reconstruction by; 0 keeps the
+    /// source's depth (the paper's).
+    #[arg(long, default_value_t = 0.005)]
+    pub palm_clearance: f32,
 }
 
 /// One ranked grasp of a Table-2 estimate, tried on the true object (`--study-selection`).
@@ -568,10 +571,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             t.elapsed().as_secs_f64(),
             a.notes.join("; ")
         );
-        if args.paper_transfer {
-            a.transfer_options.antipodal_snap = false;
-            a.transfer_options.palm_clearance = None;
-        }
+        a.transfer_options.antipodal_snap = args.snap;
+        a.transfer_options.palm_clearance = match args.palm_clearance {
+            c if c == 0.0 => None,
+            c if c.is_finite() && c > 0.0 => Some(c),
+            c => {
+                return Err(BadInput(format!(
+                    "--palm-clearance {c} must be a distance in metres (0 turns it off)"
+                ))
+                .into());
+            }
+        };
         let objs = objects_of(c, &args, &a)?;
         assets_all.push((c, a, objs));
     }

@@ -67,7 +67,9 @@ pub struct TransferOptions {
     /// Grasps narrower than this after transfer are dropped (metres).
     pub min_width: f32,
     /// Make every transferred pair antipodal on the continuous reconstruction
-    /// ([`snap_antipodal`], applied by the pipeline, which holds the decoder).
+    /// ([`snap_antipodal`], applied by the pipeline, which holds the decoder). Off by default:
+    /// measured, it raises the raw transfer on bowls (2.5 -> 29.5%) but lowers what the
+    /// refinement makes of it (70.8 -> 57.1%), and lowers bottles and mugs slightly.
     pub antipodal_snap: bool,
     /// Move the gripper back along its approach until the palm clears the reconstruction by
     /// this much (metres; [`clear_palm`], applied by the pipeline). `None`: the source's depth.
@@ -75,10 +77,10 @@ pub struct TransferOptions {
 }
 
 impl Default for TransferOptions {
-    /// 2 mm: two contacts closer than that are one point of the surface; the snap on; the
-    /// palm kept 5 mm clear of the reconstruction.
+    /// 2 mm: two contacts closer than that are one point of the surface; no snap; the palm
+    /// kept 5 mm clear of the reconstruction.
     fn default() -> Self {
-        Self { min_width: 0.002, antipodal_snap: true, palm_clearance: Some(0.005) }
+        Self { min_width: 0.002, antipodal_snap: false, palm_clearance: Some(0.005) }
     }
 }
 
@@ -317,8 +319,12 @@ const SNAP_BISECTIONS: usize = 10;
 /// Why: the transferred contacts are vertices of a surface extracted on a coarse grid
 /// (40^3 cells, 4-5 mm on a bowl), matched independently; across a bowl's 4 mm rim the two
 /// land a few millimetres apart along the wall, and a closing line tilted that much drives the
-/// 88 mm fingers into the wall (measured: 94% of raw transferred bowl pinches started in the
-/// object). The line along the surface normal crosses the wall squarely.
+/// 88 mm fingers into the wall (measured: 95% of raw transferred bowl pinches started in the
+/// object, 65% after the snap). The line along the surface normal crosses the wall squarely,
+/// but it also narrows the pinch to the reconstructed wall, so the fingers open less around the
+/// true one: after refinement the unsnapped pinches hold more often (docs/MEASUREMENTS.md,
+/// issue 6), and the pipeline leaves the snap off by default
+/// ([`TransferOptions::antipodal_snap`]).
 pub fn snap_antipodal<S: transgrasp_onboard::Sdf + ?Sized>(
     sdf: &S,
     p1: Vec3,
