@@ -211,9 +211,9 @@ fn a_rim_pinch_holds_on_the_mesh_collider_and_a_finger_in_the_wall_is_a_collisio
     assert!(out.displacement_m < HELD_DISPLACEMENT, "{out:?}");
     // The fingers closed on the 4 mm wall.
     assert!((out.contact.closed_opening_m - 0.004).abs() < MAX_PENETRATION, "{out:?}");
-    // Moved 6 mm outwards, the inner finger (opened to 14 mm) cuts the wall.
+    // Moved 9 mm outwards, the inner finger (opened to 4 + 2 x 8 = 20 mm) cuts the wall.
     let mut into_wall = grasp;
-    into_wall.translation[0] += 0.006;
+    into_wall.translation[0] += 0.009;
     let out = run_trial(&cup, &gripper, &into_wall, &short_reference(), &TrialSettings::exact(), 3)
         .unwrap();
     assert_eq!(out.reason, TrialReason::InitialCollision, "{out:?}");

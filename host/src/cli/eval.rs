@@ -28,11 +28,11 @@ use indicatif::{ProgressBar, ProgressStyle};
 use nalgebra::Vector3;
 use serde::Serialize;
 use transgrasp_onboard::grasp::GraspPoints;
+use transgrasp_protocol::gripper::GripperGeometry;
 use transgrasp_sim::{
     DecompositionCache, GraspPose as SimGrasp, ObjectMesh, ObjectTally, PreparedObject, Protocol,
     TrialReason, TrialSettings, VhacdSettings, run_batch, transfer_success_rate,
 };
-use transgrasp_protocol::gripper::GripperGeometry;
 
 use super::BadInput;
 use crate::mesh::{TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
@@ -171,7 +171,11 @@ struct EvalObject {
 
 /// Which part of the opened gripper starts in the object, at the grasp's pose without the
 /// trial's jitter: the palm, the fingers, or neither (only the jittered pose overlaps).
-fn collision_part(object: &PreparedObject, gripper: &GripperGeometry, grasp: &SimGrasp) -> &'static str {
+fn collision_part(
+    object: &PreparedObject,
+    gripper: &GripperGeometry,
+    grasp: &SimGrasp,
+) -> &'static str {
     match transgrasp_sim::trial::overlapping_boxes(object, gripper, grasp) {
         Ok([true, false, false]) => "initial-collision (palm)",
         Ok([false, f1, f2]) if f1 || f2 => "initial-collision (fingers)",
@@ -573,7 +577,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         a.transfer_options.antipodal_snap = args.snap;
         a.transfer_options.palm_clearance = match args.palm_clearance {
-            c if c == 0.0 => None,
+            0.0 => None,
             c if c.is_finite() && c > 0.0 => Some(c),
             c => {
                 return Err(BadInput(format!(

@@ -258,10 +258,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if let Some(share) = args.max_single_wall_share
         && !(0.0..=1.0).contains(&share)
     {
-        return Err(BadInput(format!(
-            "--max-single-wall-share {share} must be between 0 and 1"
-        ))
-        .into());
+        return Err(
+            BadInput(format!("--max-single-wall-share {share} must be between 0 and 1")).into()
+        );
     }
     settings.max_single_wall_share = args.max_single_wall_share;
     settings.jitter_clearance = !args.exact_collision;

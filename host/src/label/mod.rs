@@ -701,7 +701,8 @@ mod tests {
         let cos_max = 1.0 / (1.0f32 + 0.25).sqrt();
         let mut found = 0;
         for i in 0..200 {
-            let Ok((g, _, _)) = sample_candidate(&surface, &gripper, &settings, i, &|_| false) else {
+            let Ok((g, _, _)) = sample_candidate(&surface, &gripper, &settings, i, &|_| false)
+            else {
                 continue;
             };
             found += 1;

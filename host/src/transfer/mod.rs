@@ -361,9 +361,7 @@ pub fn snap_antipodal<S: transgrasp_onboard::Sdf + ?Sized>(
         best.map(|(exit, miss)| (a, exit, miss))
     };
     match (from(p1, p2), from(p2, p1)) {
-        (Some((a, e, m1)), Some((b, f, m2))) => {
-            Some(if m1 <= m2 { (a, e) } else { (f, b) })
-        }
+        (Some((a, e, m1)), Some((b, f, m2))) => Some(if m1 <= m2 { (a, e) } else { (f, b) }),
         (Some((a, e, _)), None) => Some((a, e)),
         (None, Some((b, f, _))) => Some((f, b)),
         (None, None) => None,

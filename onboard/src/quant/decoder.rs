@@ -180,8 +180,7 @@ impl<'a> Decoder<'a> {
     /// Whether gradients take the reverse-mode path (the model's hidden activations fit
     /// [`TAPE_NEURONS`]).
     pub fn reverse_mode(&self) -> bool {
-        hidden_neurons(self.model.deform()) + hidden_neurons(self.model.template())
-            <= TAPE_NEURONS
+        hidden_neurons(self.model.deform()) + hidden_neurons(self.model.template()) <= TAPE_NEURONS
     }
 
     /// [`Decoder::distance_gradient_block`] in the working memory `scratch` (whose contents
@@ -247,8 +246,9 @@ impl<'a> Decoder<'a> {
             activate(deform.activation, out)
         });
         let y = displaced(x, &d);
-        let mut out =
-            run_net(template, None, &y, &mut a, &mut b, |_, out| activate(template.activation, out));
+        let mut out = run_net(template, None, &y, &mut a, &mut b, |_, out| {
+            activate(template.activation, out)
+        });
 
         for (p, point) in points.iter().enumerate() {
             if !point.iter().all(|c| c.is_finite()) {

@@ -200,8 +200,12 @@ pub fn dense_i8_backward<const P: usize>(
         };
         let (u0, u1, u2, u3) = (scaled(g0, s0), scaled(g1, s1), scaled(g2, s2), scaled(g3, s3));
         for ((((gi, &q0), &q1), &q2), &q3) in grad_in.iter_mut().zip(r0).zip(r1).zip(r2).zip(r3) {
-            let (w0, w1, w2, w3) =
-                (f32::from(q0 as i8), f32::from(q1 as i8), f32::from(q2 as i8), f32::from(q3 as i8));
+            let (w0, w1, w2, w3) = (
+                f32::from(q0 as i8),
+                f32::from(q1 as i8),
+                f32::from(q2 as i8),
+                f32::from(q3 as i8),
+            );
             for ((((gv, a), b), c), d) in gi.iter_mut().zip(&u0).zip(&u1).zip(&u2).zip(&u3) {
                 *gv += w0 * a + w1 * b + w2 * c + w3 * d;
             }
