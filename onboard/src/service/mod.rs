@@ -154,13 +154,20 @@ impl ServiceConfig {
 
     /// The finger opening commanded to execute a grasp of contact `width` (m): the width less
     /// the larger of [`ServiceConfig::close_margin_m`] and [`ServiceConfig::close_margin_fraction`]
-    /// of it, at least 0 (NaN: 0, fully closed).
+    /// of it; fully closed (0) when that is under [`MIN_CLOSE_GAP_M`] or NaN.
     pub fn close_target(&self, width: f32) -> f32 {
         let margin = self.close_margin_m.max(self.close_margin_fraction * width);
         let t = width - margin;
-        if t.is_nan() { 0.0 } else { t.max(0.0) }
+        if t.is_nan() || t < MIN_CLOSE_GAP_M { 0.0 } else { t }
     }
 }
+
+/// Targets narrower than this (m) close the fingers fully. Near closed the KG-2's opening
+/// changes steeply with the finger angle, so a target a few millimetres inside a thin part
+/// leaves the fingers almost no travel past the contact: measured on a bowl's rim (demo
+/// `--category bowl --seed 1`), a 26 mm refined pinch aimed at 6.1 mm stopped on the 6.8 mm rim
+/// within the position tolerance, and the driver reported its target reached, not an object.
+pub const MIN_CLOSE_GAP_M: f32 = 0.01;
 
 impl Default for ServiceConfig {
     fn default() -> Self {

@@ -563,6 +563,9 @@ fn config_and_model_are_checked() {
     assert!((c.close_target(0.04) - 0.02).abs() < 1e-6);
     assert!((c.close_target(0.1) - 0.075).abs() < 1e-6);
     assert_eq!(c.close_target(0.01), 0.0);
+    // A target under 1 cm closes fully: the fingers then always travel past a thin part.
+    assert_eq!(c.close_target(0.026), 0.0);
+    assert!((c.close_target(0.03) - 0.01).abs() < 1e-6);
     assert_eq!(c.close_target(f32::NAN), 0.0);
     let bytes = model_bytes();
     let model = Model::parse(&bytes).unwrap();
