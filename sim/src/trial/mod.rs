@@ -41,7 +41,7 @@ use rand_chacha::ChaCha8Rng;
 use rapier3d::glamx::{Mat3, Quat};
 use rapier3d::math::{Pose, Vector};
 use rapier3d::parry::mass_properties::MassProperties;
-use rapier3d::parry::shape::{SharedShape, TriMeshFlags};
+use rapier3d::parry::shape::{Cuboid, SharedShape, TriMeshFlags};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -524,16 +524,7 @@ pub fn gripper_overlaps(
     gripper: &GripperGeometry,
     grasp: &GraspPose,
 ) -> Result<bool, SimError> {
-    validate_gripper(gripper)?;
-    grasp.validate()?;
-    let opening = gripper.approach_opening(grasp.width);
-    collision::gripper_overlaps(
-        object.collision_parts(),
-        &object.trimesh,
-        gripper,
-        &grasp.pose(),
-        opening,
-    )
+    gripper_overlaps_within(object, gripper, grasp, &PoseJitter::NONE)
 }
 
 /// Whether the gripper could overlap the object at some pose within `jitter` of `grasp`
@@ -548,22 +539,7 @@ pub fn gripper_overlaps_within(
     grasp: &GraspPose,
     jitter: &PoseJitter,
 ) -> Result<bool, SimError> {
-    validate_gripper(gripper)?;
-    grasp.validate()?;
-    if !(jitter.translation_m.is_finite() && jitter.rotation_rad.is_finite()) {
-        return Err(SimError::InvalidSettings(format!(
-            "pose jitter ({} m, {} rad) must be finite",
-            jitter.translation_m, jitter.rotation_rad
-        )));
-    }
-    let opening = gripper.approach_opening(grasp.width);
-    let boxes = collision::inflated_gripper_boxes(
-        gripper,
-        &grasp.pose(),
-        opening,
-        jitter.translation_m,
-        jitter.rotation_rad,
-    );
+    let boxes = opened_boxes(gripper, grasp, jitter)?;
     collision::boxes_overlap(object.collision_parts(), &object.trimesh, boxes)
 }
 
@@ -575,15 +551,35 @@ pub fn overlapping_boxes(
     gripper: &GripperGeometry,
     grasp: &GraspPose,
 ) -> Result<[bool; 3], SimError> {
-    validate_gripper(gripper)?;
-    grasp.validate()?;
-    let opening = gripper.approach_opening(grasp.width);
-    let boxes = collision::gripper_boxes(gripper, &grasp.pose(), opening);
     let mut out = [false; 3];
-    for (hit, b) in out.iter_mut().zip(boxes) {
+    for (hit, b) in out.iter_mut().zip(opened_boxes(gripper, grasp, &PoseJitter::NONE)?) {
         *hit = collision::boxes_overlap(object.collision_parts(), &object.trimesh, [b])?;
     }
     Ok(out)
+}
+
+/// The validated gripper's boxes at `grasp`, opened to its approach opening and grown by the
+/// reach of `jitter` (the inputs of the overlap tests above).
+fn opened_boxes(
+    gripper: &GripperGeometry,
+    grasp: &GraspPose,
+    jitter: &PoseJitter,
+) -> Result<[(Pose, Cuboid); 3], SimError> {
+    validate_gripper(gripper)?;
+    grasp.validate()?;
+    if !(jitter.translation_m.is_finite() && jitter.rotation_rad.is_finite()) {
+        return Err(SimError::InvalidSettings(format!(
+            "pose jitter ({} m, {} rad) must be finite",
+            jitter.translation_m, jitter.rotation_rad
+        )));
+    }
+    Ok(collision::inflated_gripper_boxes(
+        gripper,
+        &grasp.pose(),
+        gripper.approach_opening(grasp.width),
+        jitter.translation_m,
+        jitter.rotation_rad,
+    ))
 }
 
 /// The seed of trial `index` of a batch seeded with `seed` (SplitMix64 of both).
