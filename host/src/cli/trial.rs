@@ -62,6 +62,9 @@ pub struct Args {
     /// No pose jitter: replay every grasp exactly.
     #[arg(long)]
     pub exact: bool,
+    /// Run every trial to the protocol's end: no early exit once the result is settled.
+    #[arg(long)]
+    pub full_length: bool,
     /// rapier's CCD substeps per step (default 0: no CCD sweeps; 1 is rapier's default).
     #[arg(long)]
     pub ccd_substeps: Option<usize>,
@@ -186,6 +189,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     })?;
     let protocol = Protocol::from_name(&args.protocol).map_err(|e| BadInput(e.to_string()))?;
     let mut settings = if args.exact { TrialSettings::exact() } else { TrialSettings::default() };
+    settings.early_exit = !args.full_length;
     if let Some(n) = args.ccd_substeps {
         settings.physics.ccd_substeps = n;
     }

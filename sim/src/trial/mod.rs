@@ -23,11 +23,21 @@
 //! batch's outcomes do not depend on the number of threads.
 //!
 //! Early exit ([`TrialSettings::early_exit`], on by default): the reference protocol stops with
-//! a success once the object has been under load for at least 1 s and has moved slower than
-//! 1 mm/s for 0.5 s, provided that even creeping at 1 mm/s for the rest of the load it could
-//! not reach half the failure displacement (a body at rest under a constant load stays at
-//! rest); both protocols stop with a failure as soon as the object is past recovery. The
-//! outcome says when it ended early ([`TrialOutcome::ended_early`]).
+//! a success once the object is at rest under load, provided that even creeping at 1 mm/s
+//! for the rest of the load it could not reach half the failure displacement (a body at rest
+//! under a constant load stays at rest); both protocols stop with a failure as soon as the
+//! object is past recovery. The outcome says when it ended early
+//! ([`TrialOutcome::ended_early`]). At rest means either of:
+//!
+//! - *still*: after 1 s of load, slower than 1 mm/s for 0.5 s;
+//! - *chattering in place*: after 4.5 s of load, the means of its centre of mass over three
+//!   consecutive 1.5 s blocks within 0.75 mm of each other (a mean drift under 0.25 mm/s). Stiff
+//!   contacts on a thin rim chatter: a rim-held bowl shakes at 50-120 mm/s with a
+//!   sub-millimetre amplitude, so the speed test never fires and every bowl trial ran the whole
+//!   15 s. A chattering pinch can also work loose after standing still for a few seconds (the
+//!   Franka mug's rim pinches: three 0.25 s blocks within 0.5 mm gave 10 false holds in
+//!   1000), hence the long blocks; chosen on 2,200 recorded full-length trials
+//!   (docs/MEASUREMENTS.md, issue 3).
 
 mod collision;
 pub mod outcome;
@@ -63,10 +73,16 @@ const CLOSE_STILL_SPEED: f32 = 0.005;
 const CLOSE_STILL_TIME: f32 = 0.05;
 /// Opening below which the fingers closed on nothing (m).
 const CLOSED_EMPTY_OPENING: f32 = 2e-4;
-/// Early success: object speed below which it counts as at rest (m/s).
+/// Early success, still: speed below which the object counts as at rest (m/s).
 const QUIET_SPEED: f32 = 1e-3;
-/// Early success: how long it must be at rest (s).
+/// Early success, still: how long it must be slower than [`QUIET_SPEED`] (s).
 const QUIET_TIME: f32 = 0.5;
+/// Early success, chattering in place: the block over which the centre of mass is averaged (s).
+const CHATTER_BLOCK: f32 = 1.5;
+/// Early success, chattering in place: largest drift speed of the block means (m/s).
+const CHATTER_DRIFT_SPEED: f32 = 2.5e-4;
+/// Early success, chattering in place: load time before it may be declared (s).
+const CHATTER_MIN_LOAD_TIME: f32 = 4.5;
 /// Early success: load time before it may be declared (s).
 const MIN_LOAD_TIME: f32 = 1.0;
 /// Lift-shake: drift in the palm frame at which the object is gone for good (m).
@@ -808,9 +824,8 @@ fn reference(
     let com0 = scene.object_com();
     scene.add_object_force(Vector::new(0.0, 0.0, -p.load_n));
     let load_steps = (p.load_duration_s / dt).round() as u32;
-    let quiet_steps = (QUIET_TIME / dt).ceil() as u32;
     let min_steps = (MIN_LOAD_TIME / dt).ceil() as u32;
-    let mut quiet = 0;
+    let mut rest = RestDetector::new(dt, min_steps);
     let mut displacement = 0.0;
     for i in 1..=load_steps {
         if !run.step(scene) {
@@ -827,17 +842,75 @@ fn reference(
             return run.finish(scene, reason, displacement, i < load_steps);
         }
         if settings.early_exit {
-            quiet = if scene.object_speed() < QUIET_SPEED { quiet + 1 } else { 0 };
+            let at_rest = rest.push(scene.object_com(), scene.object_velocity());
             let remaining = (load_steps - i) as f32 * dt;
-            if i >= min_steps
-                && quiet >= quiet_steps
-                && displacement + QUIET_SPEED * remaining < 0.5 * p.max_displacement_m
-            {
+            if at_rest && displacement + QUIET_SPEED * remaining < 0.5 * p.max_displacement_m {
                 return run.finish(scene, TrialReason::Held, displacement, i < load_steps);
             }
         }
     }
     run.finish(scene, TrialReason::Held, displacement, false)
+}
+
+/// Whether the object under load is at rest: still, or chattering in place (see the module
+/// docs), from one sample of its centre of mass and velocity per step.
+struct RestDetector {
+    dt: f32,
+    steps: u32,
+    min_steps: u32,
+    quiet_steps: u32,
+    quiet: u32,
+    chatter_min_steps: u32,
+    block_steps: u32,
+    in_block: u32,
+    sum: Vector,
+    means: [Option<Vector>; 3],
+}
+
+impl RestDetector {
+    fn new(dt: f32, min_steps: u32) -> Self {
+        Self {
+            dt,
+            steps: 0,
+            min_steps,
+            quiet_steps: (QUIET_TIME / dt).ceil() as u32,
+            quiet: 0,
+            chatter_min_steps: (CHATTER_MIN_LOAD_TIME / dt).ceil() as u32,
+            block_steps: (CHATTER_BLOCK / dt).round().max(1.0) as u32,
+            in_block: 0,
+            sum: Vector::ZERO,
+            means: [None; 3],
+        }
+    }
+
+    /// Adds one step; true when the object is at rest.
+    fn push(&mut self, com: Vector, velocity: Vector) -> bool {
+        self.steps += 1;
+        self.quiet = if velocity.length() < QUIET_SPEED { self.quiet + 1 } else { 0 };
+        let still = self.steps >= self.min_steps && self.quiet >= self.quiet_steps;
+        still || self.chattering_in_place(com)
+    }
+
+    /// The block-mean test; decided only as a block closes.
+    fn chattering_in_place(&mut self, com: Vector) -> bool {
+        self.sum += com;
+        self.in_block += 1;
+        if self.in_block < self.block_steps {
+            return false;
+        }
+        let mean = self.sum / self.block_steps as f32;
+        self.sum = Vector::ZERO;
+        self.in_block = 0;
+        self.means = [self.means[1], self.means[2], Some(mean)];
+        let [Some(a), Some(b), Some(c)] = self.means else {
+            return false;
+        };
+        let reach = CHATTER_DRIFT_SPEED * 2.0 * self.block_steps as f32 * self.dt;
+        self.steps >= self.chatter_min_steps
+            && (a - b).length() < reach
+            && (b - c).length() < reach
+            && (a - c).length() < reach
+    }
 }
 
 /// The palm's trajectory in lift-shake: pieces of `(duration, motion)` after the closing.
@@ -919,4 +992,45 @@ fn lift_shake(
         TrialReason::Held
     };
     run.finish(scene, reason, drift, false)
+}
+
+#[cfg(test)]
+mod rest_tests {
+    use super::*;
+
+    const DT: f32 = 1.0 / 240.0;
+
+    /// Feeds `seconds` of a centre of mass `f(t)` (velocity by finite differences) and returns
+    /// the first time the detector called rest.
+    fn rest_time(seconds: f32, f: impl Fn(f32) -> Vector) -> Option<f32> {
+        let mut rest = RestDetector::new(DT, (MIN_LOAD_TIME / DT).ceil() as u32);
+        (1..=(seconds / DT) as u32).find_map(|i| {
+            let t = i as f32 * DT;
+            let v = (f(t) - f(t - DT)) / DT;
+            rest.push(f(t), v).then_some(t)
+        })
+    }
+
+    /// 0.2 mm step-to-step chatter: 96 mm/s of instantaneous speed.
+    fn chatter(t: f32) -> Vector {
+        let k = (t / DT).round() as i32;
+        Vector::new(if k % 2 == 0 { 2e-4 } else { -2e-4 }, 0.0, 0.0)
+    }
+
+    #[test]
+    fn a_still_object_rests_after_the_minimum_load_time() {
+        let t = rest_time(3.0, |_| Vector::ZERO).unwrap();
+        assert!((MIN_LOAD_TIME..MIN_LOAD_TIME + 0.01).contains(&t), "{t}");
+    }
+
+    #[test]
+    fn an_object_chattering_in_place_rests_only_after_three_long_blocks() {
+        let t = rest_time(10.0, chatter).unwrap();
+        assert!((CHATTER_MIN_LOAD_TIME..CHATTER_MIN_LOAD_TIME + 0.01).contains(&t), "{t}");
+    }
+
+    #[test]
+    fn a_chattering_object_drifting_at_half_a_mm_per_s_never_rests() {
+        assert_eq!(rest_time(15.0, |t| chatter(t) + Vector::new(5e-4 * t, 0.0, 0.0)), None);
+    }
 }

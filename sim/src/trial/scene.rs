@@ -237,10 +237,6 @@ impl Scene {
         self.world.bodies.get(self.object).map(|b| b.linvel()).unwrap_or(Vector::ZERO)
     }
 
-    pub fn object_speed(&self) -> f32 {
-        self.object_velocity().length()
-    }
-
     pub fn set_object_gravity_scale(&mut self, scale: f32) {
         if let Some(object) = self.world.bodies.get_mut(self.object) {
             object.set_gravity_scale(scale, true);
