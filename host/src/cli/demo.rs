@@ -701,12 +701,8 @@ fn pipeline(
     };
     let check = SceneCheck::new(table, &[]);
     let mut ranked = assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
-    rank(
-        &mut ranked,
-        &refine_cfg,
-        crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M,
-        crate::transfer::pipeline::SelectionOrder::default(),
-    );
+    crate::transfer::pipeline::set_observed_gaps(&mut ranked, &object_points);
+    rank(&mut ranked, &refine_cfg, &crate::transfer::pipeline::Selection::default());
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
     let rejected = ranked.iter().filter(|g| g.scene != SceneVerdict::Clear).count();

@@ -95,6 +95,10 @@ pub struct Args {
     /// Clearance (m) the selection asks of the open gripper against the reconstruction.
     #[arg(long, default_value_t = crate::transfer::pipeline::MIN_OPEN_CLEARANCE_M)]
     pub min_clearance: f32,
+    /// Grasps whose contacts both lie within this distance (m) of the observed cloud rank
+    /// first in Table 2's selection; 0 turns the observed class off.
+    #[arg(long, default_value_t = crate::transfer::pipeline::MAX_OBSERVED_GAP_M)]
+    pub max_observed_gap: f32,
     /// Order of the clear grasps in Table 2's selection: robust (the source label's robustness
     /// score, then the onboard rule), onboard (the onboard rule) or clearance (the most
     /// clearance from the reconstruction first).
@@ -137,6 +141,8 @@ struct StudyRow {
     initial_total: f32,
     source_index: usize,
     source_score: f32,
+    /// Distance of the farther contact from the observed cloud (m).
+    observed_gap: f32,
     /// The grasp in the estimated object frame (m): p1, p2, approach, depth.
     p1: [f32; 3],
     p2: [f32; 3],
@@ -374,11 +380,18 @@ fn eval_object(
         candidates: args.candidates,
         resolution: args.resolution,
         refine: *refine_cfg,
-        min_clearance: args.min_clearance,
-        order: match args.select.as_str() {
-            "clearance" => crate::transfer::pipeline::SelectionOrder::Clearance,
-            "onboard" => crate::transfer::pipeline::SelectionOrder::Onboard,
-            _ => crate::transfer::pipeline::SelectionOrder::Robust,
+        selection: crate::transfer::pipeline::Selection {
+            min_clearance: args.min_clearance,
+            max_observed_gap: if args.max_observed_gap > 0.0 {
+                args.max_observed_gap
+            } else {
+                f32::NEG_INFINITY
+            },
+            order: match args.select.as_str() {
+                "clearance" => crate::transfer::pipeline::SelectionOrder::Clearance,
+                "onboard" => crate::transfer::pipeline::SelectionOrder::Onboard,
+                _ => crate::transfer::pipeline::SelectionOrder::Robust,
+            },
         },
         seed,
         ..EstimateOptions::default()
@@ -485,6 +498,7 @@ fn study_selection(
                 initial_total: g.refined.initial_loss.total,
                 source_index: g.source_index,
                 source_score: g.source_score,
+                observed_gap: g.observed_gap,
                 p1: v(g.object.p1),
                 p2: v(g.object.p2),
                 approach: v(g.object.approach),

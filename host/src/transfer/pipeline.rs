@@ -11,6 +11,7 @@ use std::cmp::Ordering;
 use std::path::Path;
 use std::time::Instant;
 
+use kiddo::{ImmutableKdTree, SquaredEuclidean};
 use nalgebra::Vector3;
 use rand::SeedableRng;
 use rand::seq::SliceRandom;
@@ -436,6 +437,7 @@ impl CategoryAssets {
                     clearance,
                     source_index: si,
                     source_score: self.label_scores.get(si).copied().unwrap_or(1.0),
+                    observed_gap: f32::INFINITY,
                 }
             })
             .collect()
@@ -535,11 +537,8 @@ pub struct EstimateOptions {
     pub refine: RefineConfig,
     /// Reject grasps that collide with the table or clutter.
     pub scene_checks: bool,
-    /// Clearance (m) the open gripper must keep from the reconstruction to rank first
-    /// ([`MIN_OPEN_CLEARANCE_M`] by default).
-    pub min_clearance: f32,
-    /// How the clear grasps are ordered.
-    pub order: SelectionOrder,
+    /// How the grasps are ranked for the selection.
+    pub selection: Selection,
     /// Seed of every random choice.
     pub seed: u64,
 }
@@ -553,12 +552,45 @@ impl Default for EstimateOptions {
             pose: PoseOptions::default(),
             refine: RefineConfig::default(),
             scene_checks: true,
-            min_clearance: MIN_OPEN_CLEARANCE_M,
-            order: SelectionOrder::Onboard,
+            selection: Selection::default(),
             seed: 0,
         }
     }
 }
+
+/// The settings of [`rank`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Selection {
+    /// Clearance (m) the open gripper must keep from the reconstruction to rank first among
+    /// its class ([`MIN_OPEN_CLEARANCE_M`] by default).
+    pub min_clearance: f32,
+    /// Grasps whose two contacts both lie within this distance (m) of the observed cloud rank
+    /// before all others ([`MAX_OBSERVED_GAP_M`] by default; infinite: no such class).
+    pub max_observed_gap: f32,
+    /// How the clear grasps are ordered.
+    pub order: SelectionOrder,
+}
+
+impl Default for Selection {
+    fn default() -> Self {
+        Self {
+            min_clearance: MIN_OPEN_CLEARANCE_M,
+            max_observed_gap: MAX_OBSERVED_GAP_M,
+            order: SelectionOrder::Robust,
+        }
+    }
+}
+
+/// Largest distance (m) of a grasp's contacts from the observed cloud for the grasp to rank in
+/// the first, observed class ([`RankedGrasp::observed_gap`]). A contact on the seen surface is
+/// where the camera put it; one on the reconstructed, unseen side is where the pose and the
+/// shape code put it, centimetres off when they are. Measured with `transgrasp eval
+/// --skip-table1 --study-selection` (every ranked grasp tried on the true object): on the
+/// bowls, grasps with both contacts within 10 mm of the cloud held 63-81% of the time, those
+/// beyond 20 mm 0-4%; the gate was chosen on seed 0 (10 objects a category: Table 2 bowl 20 ->
+/// 80%, mug and bottle 100%) and checked on seed 1 (20 a category: bowl 50 -> 85%, mug 100 ->
+/// 95%, bottle 100%); 8 and 15 mm did worse (docs/MEASUREMENTS.md issue 6).
+pub const MAX_OBSERVED_GAP_M: f32 = 0.01;
 
 /// How [`rank`] orders the valid, scene-clear grasps that keep the clearance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -591,6 +623,10 @@ pub struct RankedGrasp {
     pub source_index: usize,
     /// The source label's robustness score ([`CategoryAssets::label_scores`]).
     pub source_score: f32,
+    /// How far the farther contact lies from the observed cloud (m, camera frame): a contact
+    /// on the seen surface is where the camera put it, one on the reconstructed far side is
+    /// where the pose and the shape code put it. Infinite where nothing was observed.
+    pub observed_gap: f32,
 }
 
 /// Smallest clearance the selection asks of the open gripper against the reconstructed
@@ -757,11 +793,12 @@ pub fn estimate(
         SceneCheck::new(None, &[])
     };
     let mut grasps = assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
+    set_observed_gaps(&mut grasps, &object_points);
     let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
 
     let t = Instant::now();
-    rank(&mut grasps, &opts.refine, opts.min_clearance, opts.order);
+    rank(&mut grasps, &opts.refine, &opts.selection);
     timings.push(("select", t.elapsed().as_secs_f64() * 1e3));
     Ok(EstimateOutput {
         notes,
@@ -774,17 +811,36 @@ pub fn estimate(
     })
 }
 
+/// Sets each grasp's [`RankedGrasp::observed_gap`]: the distance from its farther contact to
+/// the nearest of the observed `points` (camera frame).
+pub fn set_observed_gaps(grasps: &mut [RankedGrasp], points: &[[f32; 3]]) {
+    if points.is_empty() {
+        return;
+    }
+    let Ok(tree) = ImmutableKdTree::<f32, 3>::new_from_slice(points) else {
+        return;
+    };
+    let gap = |p: &Vec3| {
+        tree.query(&[p.x, p.y, p.z])
+            .nearest_one::<SquaredEuclidean<f32>>()
+            .execute()
+            .distance
+            .sqrt()
+    };
+    for g in grasps {
+        g.observed_gap = gap(&g.camera.p1).max(gap(&g.camera.p2));
+    }
+}
+
 /// Orders grasps. First the valid, scene-clear grasps whose open gripper clears the
 /// reconstruction by `min_clearance` (default [`MIN_OPEN_CLEARANCE_M`]), by `order` (default:
 /// the most robust source label first, then the onboard selection rule `select_grasp`:
 /// collision-free by anti + touch, then by total); then the valid scene-clear ones that do not
-/// (most clearance first); then the scene-rejected and the invalid, by the onboard rule.
-pub fn rank(
-    grasps: &mut Vec<RankedGrasp>,
-    cfg: &RefineConfig,
-    min_clearance: f32,
-    order: SelectionOrder,
-) {
+/// (most clearance first); then the scene-rejected and the invalid, by the onboard rule. Before
+/// all of them, in the same order among themselves, the valid scene-clear grasps whose contacts
+/// both lie within `max_observed_gap` of the observed cloud (default [`MAX_OBSERVED_GAP_M`]).
+pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig, selection: &Selection) {
+    let Selection { min_clearance, max_observed_gap, order } = *selection;
     let class = |g: &RankedGrasp| {
         if !g.refined.is_valid() {
             3
@@ -827,6 +883,11 @@ pub fn rank(
         grasps.extend(group);
     }
     pool.clear();
+    // A stable sort: the observed class first, each part in the order above.
+    let observed = |g: &RankedGrasp| {
+        g.refined.is_valid() && g.scene == SceneVerdict::Clear && g.observed_gap <= max_observed_gap
+    };
+    grasps.sort_by_key(|g| !observed(g));
 }
 
 #[cfg(test)]
@@ -893,6 +954,7 @@ mod tests {
             clearance,
             source_index: id,
             source_score: score,
+            observed_gap: f32::INFINITY,
         }
     }
 
@@ -911,11 +973,37 @@ mod tests {
         ];
         let order = |o: SelectionOrder| {
             let mut g = pool.clone();
-            rank(&mut g, &cfg, MIN_OPEN_CLEARANCE_M, o);
+            rank(&mut g, &cfg, &Selection { order: o, ..Selection::default() });
             g.iter().map(|g| g.source_index).collect::<Vec<_>>()
         };
         assert_eq!(order(SelectionOrder::Robust), [2, 1, 0, 3, 4]);
         assert_eq!(order(SelectionOrder::Onboard), [0, 2, 1, 3, 4]);
+    }
+
+    #[test]
+    fn grasps_on_the_observed_surface_rank_first_in_their_own_order() {
+        let cfg = RefineConfig::default();
+        let clear = SceneVerdict::Clear;
+        let seen = |mut g: RankedGrasp| {
+            g.observed_gap = 0.004;
+            g
+        };
+        let pool = vec![
+            candidate(0, 0.5, 0.01, 0.02, clear),
+            seen(candidate(1, 0.2, 0.30, 0.02, clear)),
+            // Seen, but too close to the reconstruction: after the seen clear one.
+            seen(candidate(2, 1.0, 0.00, 0.001, clear)),
+            candidate(3, 1.0, 0.10, 0.02, clear),
+            // Seen but through the table: never ahead of a scene-clear grasp.
+            seen(candidate(4, 1.0, 0.00, 0.05, SceneVerdict::BelowTable(0.01))),
+        ];
+        let mut g = pool.clone();
+        rank(&mut g, &cfg, &Selection::default());
+        assert_eq!(g.iter().map(|g| g.source_index).collect::<Vec<_>>(), [1, 2, 3, 0, 4]);
+        // Without the observed class: the robust order.
+        let mut g = pool;
+        rank(&mut g, &cfg, &Selection { max_observed_gap: -1.0, ..Selection::default() });
+        assert_eq!(g.iter().map(|g| g.source_index).collect::<Vec<_>>(), [3, 0, 1, 2, 4]);
     }
 
     #[test]
