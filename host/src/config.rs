@@ -266,6 +266,9 @@ pub struct RefineSection {
     pub collision: CollisionChoice,
     /// Finger opening of the collision points beyond the grasp width (m).
     pub opening_margin: f32,
+    /// After the last step, back the gripper off until the palm clears the field by this much
+    /// (m; 0 turns it off, the paper's refinement has no such step).
+    pub palm_clearance: f32,
 }
 
 impl Default for RefineSection {
@@ -279,6 +282,7 @@ impl Default for RefineSection {
             reg_norm: RegNormChoice::Euclidean,
             collision: CollisionChoice::Mean,
             opening_margin: r.opening_margin,
+            palm_clearance: r.palm_clearance,
         }
     }
 }
@@ -621,6 +625,11 @@ impl PipelineConfig {
             r.opening_margin,
             "give the extra finger opening in metres (default 0.01)",
         )?;
+        c.finite_non_negative(
+            "refine.palm_clearance",
+            r.palm_clearance,
+            "give the palm's clearance in metres (default 0: no back-off; 0.005 measured)",
+        )?;
         self.refine_config(0).validate().map_err(|e| {
             c.fail("refine", format!("is rejected by the onboard core: {e}"), "see the keys above")
         })?;
@@ -772,6 +781,7 @@ impl PipelineConfig {
                 CollisionChoice::Sum => CollisionReduction::Sum,
             },
             opening_margin: r.opening_margin,
+            palm_clearance: r.palm_clearance,
             seed,
             ..RefineConfig::default()
         }

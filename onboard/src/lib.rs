@@ -19,6 +19,7 @@ extern crate std;
 pub mod driver;
 pub mod grasp;
 pub mod gripper_points;
+pub mod palm;
 pub mod quant;
 pub mod refine;
 #[cfg(feature = "std")]

@@ -225,28 +225,45 @@ pub struct RefineConfig {
     pub point_schedule: PointSchedule,
     /// Seed of the gripper point sampling.
     pub seed: u64,
+    /// After the last step, back the gripper off along its approach until the palm's face
+    /// clears the field by this much (m; [`crate::palm::clear_palm`]), then take the losses
+    /// there; 0 (the default, the paper's refinement) turns it off. Measured with `transgrasp
+    /// eval --objects 10 --seed 0 --refine-config F` (`[refine] palm_clearance`), KG-2: at 5 mm
+    /// Table 1's transfer + refine rose from 91.2 to 95.2% on the bottles (the refinement had
+    /// put 4% of the palms back in), 87.7 to 88.7% on the mugs and 74.7 to 75.2% on the bowls,
+    /// but Table 2 on the bowls fell from 90 to 70% (seed 1, 20 views: 75 to 70%; 1 mm: 90%, 3
+    /// mm: 80%): backing the palm off a reconstruction at an estimated pose moves a rim pinch
+    /// towards the fingertips, off a rim that is not where the reconstruction put it.
+    pub palm_clearance: f32,
+}
+
+impl RefineConfig {
+    /// The paper's settings, the exact (finite-difference Hessian) normal derivative, fixed
+    /// points, a 1 cm opening margin and a 0.1 mm Hessian step (object frame in metres); no palm
+    /// back-off.
+    pub const DEFAULT: RefineConfig = RefineConfig {
+        weights: LossWeights::PAPER,
+        learning_rate: 1e-3,
+        steps: 10,
+        beta1: 0.9,
+        beta2: 0.999,
+        epsilon: 1e-8,
+        normal_derivative: NormalDerivative::FiniteDifferenceHessian,
+        reg_norm: RegNorm::Euclidean,
+        collision_reduction: CollisionReduction::Mean,
+        hessian_step: 1e-4,
+        opening_margin: 0.01,
+        point_counts: PointCounts::PAPER,
+        point_schedule: PointSchedule::Fixed,
+        seed: 0,
+        palm_clearance: 0.0,
+    };
 }
 
 impl Default for RefineConfig {
-    /// The paper's settings, the exact (finite-difference Hessian) normal derivative, fixed
-    /// points, a 1 cm opening margin and a 0.1 mm Hessian step (object frame in metres).
+    /// [`RefineConfig::DEFAULT`].
     fn default() -> Self {
-        RefineConfig {
-            weights: LossWeights::PAPER,
-            learning_rate: 1e-3,
-            steps: 10,
-            beta1: 0.9,
-            beta2: 0.999,
-            epsilon: 1e-8,
-            normal_derivative: NormalDerivative::FiniteDifferenceHessian,
-            reg_norm: RegNorm::Euclidean,
-            collision_reduction: CollisionReduction::Mean,
-            hessian_step: 1e-4,
-            opening_margin: 0.01,
-            point_counts: PointCounts::PAPER,
-            point_schedule: PointSchedule::Fixed,
-            seed: 0,
-        }
+        RefineConfig::DEFAULT
     }
 }
 
@@ -408,6 +425,9 @@ impl RefineConfig {
         }
         if !(self.beta1 >= 0.0 && self.beta1 < 1.0 && self.beta2 >= 0.0 && self.beta2 < 1.0) {
             return Err(RefineError::InvalidConfig("beta1 and beta2 must be in [0, 1)"));
+        }
+        if !(self.palm_clearance.is_finite() && self.palm_clearance >= 0.0) {
+            return Err(RefineError::InvalidConfig("palm_clearance must be finite and >= 0"));
         }
         if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
             return Err(RefineError::InvalidConfig("epsilon must be finite and > 0"));
@@ -861,8 +881,16 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
             *p -= config.learning_rate * m_hat / (libm::sqrtf(v_hat) + config.epsilon);
         }
     }
-    if let Some((p, loss, step)) = best {
-        let g = apply_offsets(initial, &p);
+    if let Some((mut p, mut loss, step)) = best {
+        let mut g = apply_offsets(initial, &p);
+        if crate::palm::clear_palm(sdf, gripper, &mut g, config.palm_clearance) {
+            if let Some(depth) = p.get_mut(6) {
+                *depth = g.depth - initial.depth;
+            }
+            if let Ok(backed_off) = objective.evaluate(&p, None) {
+                loss = backed_off;
+            }
+        }
         result.grasp = g;
         result.pose = g.to_pose().ok();
         result.loss = loss;

@@ -415,18 +415,12 @@ pub fn snap_grasps<S: transgrasp_onboard::Sdf + ?Sized>(
     }
 }
 
-/// Palm-face samples across x and y in [`clear_palm`].
-const PALM_SAMPLES: (usize, usize) = (7, 11);
-/// Rounds of [`clear_palm`]'s depth correction.
-const PALM_ROUNDS: usize = 3;
-/// Farthest along the fingers [`clear_palm`] moves the contacts, as a fraction of the finger
-/// length from its base (the labels lie in 0.2 .. 0.8).
-const PALM_MAX_DEPTH_FRACTION: f32 = 0.85;
-
 /// Moves each grasp's gripper back along its approach (a larger depth `d`, the contacts
 /// further out along the fingers) until the palm's face towards the fingers clears the target
 /// by `clearance` (metres) on `sdf` (shape space, an object of size `size`), or the contacts
-/// reach [`PALM_MAX_DEPTH_FRACTION`] of the fingers. Returns how many grasps moved.
+/// reach `transgrasp_onboard::palm::MAX_DEPTH_FRACTION` of the fingers: the onboard
+/// [`transgrasp_onboard::palm::clear_palm`], which the refinement can also run after its last
+/// step (`RefineConfig::palm_clearance`). Returns how many grasps moved.
 ///
 /// Why: the depth is kept from the source, so on a target wider or longer than the source
 /// beyond the contact line the palm starts inside it (measured on the generated bottles: 24%
@@ -439,37 +433,10 @@ pub fn clear_palm<S: transgrasp_onboard::Sdf + ?Sized>(
     gripper: &transgrasp_protocol::gripper::GripperGeometry,
     clearance: f32,
 ) -> usize {
-    let face_z = gripper.palm.center[2] + gripper.palm.half_extents[2];
-    let [hx, hy, _] = gripper.palm.half_extents;
-    let (nx, ny) = PALM_SAMPLES;
-    let face: Vec<Vec3> = (0..nx)
-        .flat_map(|i| {
-            (0..ny).map(move |j| {
-                let u = i as f32 / (nx - 1) as f32 * 2.0 - 1.0;
-                let w = j as f32 / (ny - 1) as f32 * 2.0 - 1.0;
-                Vec3::new(u * hx, w * hy, face_z)
-            })
-        })
-        .collect();
-    let max_depth = gripper.finger_base_z + PALM_MAX_DEPTH_FRACTION * gripper.finger_length();
+    let metric = pipeline::MetricSdf { inner: sdf, scale: size };
     let mut moved = 0;
-    let mut world = vec![Vec3::zeros(); face.len()];
-    let mut d = vec![0.0f32; face.len()];
     for g in grasps.iter_mut() {
-        let start = g.depth;
-        for _ in 0..PALM_ROUNDS {
-            let Ok(pose) = g.to_pose() else { break };
-            for (w, q) in world.iter_mut().zip(&face) {
-                *w = pose.transform_point(q) / size;
-            }
-            sdf.distance_batch(&world, &mut d);
-            let nearest = d.iter().fold(f32::INFINITY, |m, &v| m.min(v)) * size;
-            if !nearest.is_finite() || nearest >= clearance || g.depth >= max_depth {
-                break;
-            }
-            g.depth = (g.depth + clearance - nearest).min(max_depth);
-        }
-        if g.depth != start {
+        if transgrasp_onboard::palm::clear_palm(&metric, gripper, g, clearance) {
             moved += 1;
         }
     }

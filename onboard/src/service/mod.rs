@@ -99,27 +99,12 @@ pub struct ServiceConfig {
 }
 
 impl ServiceConfig {
-    /// The KG-2 gripper on the JACO2, the paper's refinement, 50 Hz status, 50 ms heartbeat,
-    /// a 2 cm close margin, for mugs.
+    /// The KG-2 gripper on the JACO2, the paper's refinement ([`RefineConfig::DEFAULT`]), 50 Hz
+    /// status, 50 ms heartbeat, a 2 cm close margin, for mugs.
     pub const DEFAULT: ServiceConfig = ServiceConfig {
         category: CategoryId::MUG,
         gripper: GripperGeometry::JACO2_2F,
-        refine: RefineConfig {
-            weights: refine::LossWeights::PAPER,
-            learning_rate: 1e-3,
-            steps: 10,
-            beta1: 0.9,
-            beta2: 0.999,
-            epsilon: 1e-8,
-            normal_derivative: refine::NormalDerivative::FiniteDifferenceHessian,
-            reg_norm: refine::RegNorm::Euclidean,
-            collision_reduction: refine::CollisionReduction::Mean,
-            hessian_step: 1e-4,
-            opening_margin: 0.01,
-            point_counts: crate::gripper_points::PointCounts::PAPER,
-            point_schedule: refine::PointSchedule::Fixed,
-            seed: 0,
-        },
+        refine: RefineConfig::DEFAULT,
         grasps_per_poll: 1,
         status_period_us: 20_000,
         heartbeat_period_us: 50_000,

@@ -1,0 +1,135 @@
+//! Backing a grasp's palm off the object.
+//!
+//! A grasp keeps the depth `d` (contact line to gripper origin) it came with; on an object
+//! wider or longer than the one it was made for, the palm beyond the contact line starts inside
+//! it, and the refinement, which moves a grasp by millimetres, does not move it out (its
+//! `L_collision` is a mean over 150 gripper points, of which the palm is one face). Measured on
+//! the generated bottles: 24% of the transferred grasps started with the palm in the bottle
+//! before the transfer backed them off, and the refinement put 4% back in. [`clear_palm`]
+//! moves the gripper back along its approach (a larger `d`: the contacts further out along the
+//! fingers) until the palm's face towards the fingers clears the field by a margin. The host
+//! runs it after the transfer; the refinement can run it after its last step
+//! ([`crate::refine::RefineConfig::palm_clearance`], off by default).
+
+use transgrasp_protocol::gripper::GripperGeometry;
+
+use crate::Vec3;
+use crate::grasp::GraspPoints;
+use crate::sdf::Sdf;
+
+/// Samples of the palm's face across its x and y extents.
+pub const FACE_SAMPLES: (usize, usize) = (7, 11);
+/// `FACE_SAMPLES.0 x FACE_SAMPLES.1`.
+const FACE_POINTS: usize = FACE_SAMPLES.0 * FACE_SAMPLES.1;
+/// Rounds of the depth correction (each moves by the clearance still missing).
+pub const ROUNDS: usize = 3;
+/// Farthest along the fingers the contacts may move, as a fraction of the finger length from
+/// its base (labels lie within 0.2-0.8).
+pub const MAX_DEPTH_FRACTION: f32 = 0.85;
+
+/// Moves `grasp` back along its approach until the palm's face towards the fingers is at least
+/// `clearance` (m) outside `sdf` (a field in metres, in the grasp's frame), or the contacts
+/// reach [`MAX_DEPTH_FRACTION`] of the fingers. Returns whether the depth changed. A
+/// non-positive or non-finite clearance, a degenerate grasp or a non-finite field leave the
+/// grasp as it is. No allocation; never panics.
+pub fn clear_palm<S: Sdf + ?Sized>(
+    sdf: &S,
+    gripper: &GripperGeometry,
+    grasp: &mut GraspPoints,
+    clearance: f32,
+) -> bool {
+    if !(clearance.is_finite() && clearance > 0.0) {
+        return false;
+    }
+    let [_, _, centre_z] = gripper.palm.center;
+    let [hx, hy, hz] = gripper.palm.half_extents;
+    let face_z = centre_z + hz;
+    let (nx, ny) = FACE_SAMPLES;
+    let mut face = [Vec3::zeros(); FACE_POINTS];
+    for (k, f) in face.iter_mut().enumerate() {
+        let u = (k / ny) as f32 / (nx - 1) as f32 * 2.0 - 1.0;
+        let w = (k % ny) as f32 / (ny - 1) as f32 * 2.0 - 1.0;
+        *f = Vec3::new(u * hx, w * hy, face_z);
+    }
+    let max_depth = gripper.finger_base_z + MAX_DEPTH_FRACTION * gripper.finger_length();
+    let start = grasp.depth;
+    let mut world = [Vec3::zeros(); FACE_POINTS];
+    let mut distance = [0.0f32; FACE_POINTS];
+    for _ in 0..ROUNDS {
+        let Ok(pose) = grasp.to_pose() else { break };
+        for (w, q) in world.iter_mut().zip(&face) {
+            *w = pose.transform_point(q);
+        }
+        sdf.distance_batch(&world, &mut distance);
+        let nearest = distance.iter().fold(f32::INFINITY, |m, &v| m.min(v));
+        if !nearest.is_finite() || nearest >= clearance || grasp.depth >= max_depth {
+            break;
+        }
+        grasp.depth = (grasp.depth + clearance - nearest).min(max_depth);
+    }
+    grasp.depth != start
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::shapes::Cylinder;
+
+    /// A grasp across a vertical cylinder of radius `r` at mid height, approaching along +x,
+    /// the contact line `depth` from the gripper origin.
+    fn across(r: f32, depth: f32) -> GraspPoints {
+        GraspPoints {
+            p1: Vec3::new(0.0, -r, 0.0),
+            p2: Vec3::new(0.0, r, 0.0),
+            depth,
+            approach: Vec3::new(1.0, 0.0, 0.0),
+        }
+    }
+
+    fn palm_face_x(gripper: &GripperGeometry, g: &GraspPoints) -> f32 {
+        // The approach is +x: the palm face sits `depth - face_z` before the contact line.
+        let [_, _, cz] = gripper.palm.center;
+        let [_, _, hz] = gripper.palm.half_extents;
+        -(g.depth - (cz + hz))
+    }
+
+    #[test]
+    fn the_palm_is_backed_off_a_wide_cylinder_until_it_clears_it() {
+        let kg2 = GripperGeometry::JACO2_2F;
+        let cyl =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.04, half_height: 0.1 };
+        // Contacts at the finger base: the palm face is inside the 4 cm cylinder.
+        let mut g = across(0.04, kg2.finger_base_z + 0.002);
+        assert!(palm_face_x(&kg2, &g) > -0.04, "the test must start with the palm inside");
+        assert!(clear_palm(&cyl, &kg2, &mut g, 0.005));
+        // The face now clears the cylinder's side (x = -0.04) by the clearance.
+        let face = palm_face_x(&kg2, &g);
+        assert!((-0.0455..=-0.0449).contains(&face), "{face}");
+        // Already clear: nothing moves.
+        let before = g;
+        assert!(!clear_palm(&cyl, &kg2, &mut g, 0.005));
+        assert_eq!(g, before);
+    }
+
+    #[test]
+    fn the_contacts_stay_on_the_fingers_and_bad_inputs_change_nothing() {
+        let kg2 = GripperGeometry::JACO2_2F;
+        // A cylinder far wider than the fingers are long: the depth stops at the limit.
+        let wide =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.5, half_height: 0.1 };
+        let mut g = across(0.5, kg2.finger_base_z);
+        assert!(clear_palm(&wide, &kg2, &mut g, 0.005));
+        let limit = kg2.finger_base_z + MAX_DEPTH_FRACTION * kg2.finger_length();
+        assert!((g.depth - limit).abs() < 1e-6, "{} vs {limit}", g.depth);
+        for clearance in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            let mut g = across(0.04, kg2.finger_base_z);
+            let before = g;
+            assert!(!clear_palm(&wide, &kg2, &mut g, clearance));
+            assert_eq!(g, before);
+        }
+        let mut degenerate = GraspPoints { p2: Vec3::new(0.0, -0.04, 0.0), ..across(0.04, 0.1) };
+        let before = degenerate;
+        assert!(!clear_palm(&wide, &kg2, &mut degenerate, 0.005));
+        assert_eq!(degenerate, before);
+    }
+}
