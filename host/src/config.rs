@@ -266,8 +266,8 @@ pub struct RefineSection {
     pub collision: CollisionChoice,
     /// Finger opening of the collision points beyond the grasp width (m).
     pub opening_margin: f32,
-    /// After the last step, back the gripper off until the palm clears the field by this much
-    /// (m; 0 turns it off, the paper's refinement has no such step).
+    /// After the last step, back the gripper off when its palm is inside the object, until the
+    /// palm clears it by this much (m; 0 turns it off, the paper's refinement has no such step).
     pub palm_clearance: f32,
 }
 
@@ -628,7 +628,7 @@ impl PipelineConfig {
         c.finite_non_negative(
             "refine.palm_clearance",
             r.palm_clearance,
-            "give the palm's clearance in metres (default 0: no back-off; 0.005 measured)",
+            "give the palm's clearance in metres (default 0.005; 0 turns the back-off off)",
         )?;
         self.refine_config(0).validate().map_err(|e| {
             c.fail("refine", format!("is rejected by the onboard core: {e}"), "see the keys above")

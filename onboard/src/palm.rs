@@ -8,8 +8,8 @@
 //! before the transfer backed them off, and the refinement put 4% back in. [`clear_palm`]
 //! moves the gripper back along its approach (a larger `d`: the contacts further out along the
 //! fingers) until the palm's face towards the fingers clears the field by a margin. The host
-//! runs it after the transfer; the refinement can run it after its last step
-//! ([`crate::refine::RefineConfig::palm_clearance`], off by default).
+//! runs it after the transfer; the refinement runs it after its last step on palms found inside
+//! the object ([`clear_palm_within`], [`crate::refine::RefineConfig::palm_clearance`]).
 
 use transgrasp_protocol::gripper::GripperGeometry;
 
@@ -38,7 +38,20 @@ pub fn clear_palm<S: Sdf + ?Sized>(
     grasp: &mut GraspPoints,
     clearance: f32,
 ) -> bool {
-    if !(clearance.is_finite() && clearance > 0.0) {
+    clear_palm_within(sdf, gripper, grasp, clearance, clearance)
+}
+
+/// [`clear_palm`] for grasps whose palm face comes nearer than `trigger` (m) only: a palm
+/// farther than that stays where it is, one nearer is backed off to `clearance`. A trigger of 0
+/// moves only palms that start inside the field.
+pub fn clear_palm_within<S: Sdf + ?Sized>(
+    sdf: &S,
+    gripper: &GripperGeometry,
+    grasp: &mut GraspPoints,
+    trigger: f32,
+    clearance: f32,
+) -> bool {
+    if !(clearance.is_finite() && clearance > 0.0 && trigger.is_finite() && trigger <= clearance) {
         return false;
     }
     let [_, _, centre_z] = gripper.palm.center;
@@ -55,14 +68,15 @@ pub fn clear_palm<S: Sdf + ?Sized>(
     let start = grasp.depth;
     let mut world = [Vec3::zeros(); FACE_POINTS];
     let mut distance = [0.0f32; FACE_POINTS];
-    for _ in 0..ROUNDS {
+    for round in 0..ROUNDS {
         let Ok(pose) = grasp.to_pose() else { break };
         for (w, q) in world.iter_mut().zip(&face) {
             *w = pose.transform_point(q);
         }
         sdf.distance_batch(&world, &mut distance);
         let nearest = distance.iter().fold(f32::INFINITY, |m, &v| m.min(v));
-        if !nearest.is_finite() || nearest >= clearance || grasp.depth >= max_depth {
+        let limit = if round == 0 { trigger } else { clearance };
+        if !nearest.is_finite() || nearest >= limit || grasp.depth >= max_depth {
             break;
         }
         grasp.depth = (grasp.depth + clearance - nearest).min(max_depth);
@@ -109,6 +123,26 @@ mod tests {
         let before = g;
         assert!(!clear_palm(&cyl, &kg2, &mut g, 0.005));
         assert_eq!(g, before);
+    }
+
+    #[test]
+    fn a_trigger_of_zero_moves_only_a_palm_inside_the_object() {
+        let kg2 = GripperGeometry::JACO2_2F;
+        let cyl =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.04, half_height: 0.1 };
+        let [_, _, cz] = kg2.palm.center;
+        let [_, _, hz] = kg2.palm.half_extents;
+        // The palm face 2 mm outside the cylinder: near, but not inside.
+        let mut near = across(0.04, cz + hz + 0.042);
+        let before = near;
+        assert!(!clear_palm_within(&cyl, &kg2, &mut near, 0.0, 0.005));
+        assert_eq!(near, before);
+        assert!(clear_palm(&cyl, &kg2, &mut near, 0.005), "the plain back-off moves it");
+        // 2 mm inside: backed off to the full clearance.
+        let mut inside = across(0.04, cz + hz + 0.038);
+        assert!(clear_palm_within(&cyl, &kg2, &mut inside, 0.0, 0.005));
+        let face = palm_face_x(&kg2, &inside);
+        assert!((-0.0455..=-0.0449).contains(&face), "{face}");
     }
 
     #[test]

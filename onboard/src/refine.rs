@@ -225,22 +225,23 @@ pub struct RefineConfig {
     pub point_schedule: PointSchedule,
     /// Seed of the gripper point sampling.
     pub seed: u64,
-    /// After the last step, back the gripper off along its approach until the palm's face
-    /// clears the field by this much (m; [`crate::palm::clear_palm`]), then take the losses
-    /// there; 0 (the default, the paper's refinement) turns it off. Measured with `transgrasp
-    /// eval --objects 10 --seed 0 --refine-config F` (`[refine] palm_clearance`), KG-2: at 5 mm
-    /// Table 1's transfer + refine rose from 91.2 to 95.2% on the bottles (the refinement had
-    /// put 4% of the palms back in), 87.7 to 88.7% on the mugs and 74.7 to 75.2% on the bowls,
-    /// but Table 2 on the bowls fell from 90 to 70% (seed 1, 20 views: 75 to 70%; 1 mm: 90%, 3
-    /// mm: 80%): backing the palm off a reconstruction at an estimated pose moves a rim pinch
-    /// towards the fingertips, off a rim that is not where the reconstruction put it.
+    /// After the last step, back the gripper off along its approach when its palm's face is
+    /// inside the field, until it clears it by this much (m; [`crate::palm::clear_palm_within`]
+    /// with a trigger of 0), then take the losses there; 0 turns it off (the paper has no such
+    /// step). Default 5 mm. Measured with `transgrasp eval --objects 10 --seed 0 --refine-config
+    /// F` (`[refine] palm_clearance`), KG-2, transfer + refine: bottles 91.2 -> 92.6% (the
+    /// refinement had put palms back into the bottle), mugs 87.7 and bowls 74.8 unchanged, Table
+    /// 2 unchanged (bottle / mug / bowl 100 / 90 / 90; bowls, seed 1, 20 views: 75). Backing off
+    /// every palm nearer than 5 mm, not only those inside, gave the bottles 95.2% but the bowls'
+    /// Table 2 70% (the back-off, measured on a reconstruction at an estimated pose, moves a rim
+    /// pinch towards the fingertips, off a rim that is not where the reconstruction put it).
     pub palm_clearance: f32,
 }
 
 impl RefineConfig {
     /// The paper's settings, the exact (finite-difference Hessian) normal derivative, fixed
-    /// points, a 1 cm opening margin and a 0.1 mm Hessian step (object frame in metres); no palm
-    /// back-off.
+    /// points, a 1 cm opening margin and a 0.1 mm Hessian step (object frame in metres), and a
+    /// palm found inside the object after the last step backed off to 5 mm.
     pub const DEFAULT: RefineConfig = RefineConfig {
         weights: LossWeights::PAPER,
         learning_rate: 1e-3,
@@ -256,7 +257,7 @@ impl RefineConfig {
         point_counts: PointCounts::PAPER,
         point_schedule: PointSchedule::Fixed,
         seed: 0,
-        palm_clearance: 0.0,
+        palm_clearance: 0.005,
     };
 }
 
@@ -883,7 +884,7 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
     }
     if let Some((mut p, mut loss, step)) = best {
         let mut g = apply_offsets(initial, &p);
-        if crate::palm::clear_palm(sdf, gripper, &mut g, config.palm_clearance) {
+        if crate::palm::clear_palm_within(sdf, gripper, &mut g, 0.0, config.palm_clearance) {
             if let Some(depth) = p.get_mut(6) {
                 *depth = g.depth - initial.depth;
             }

@@ -419,8 +419,9 @@ pub fn snap_grasps<S: transgrasp_onboard::Sdf + ?Sized>(
 /// further out along the fingers) until the palm's face towards the fingers clears the target
 /// by `clearance` (metres) on `sdf` (shape space, an object of size `size`), or the contacts
 /// reach `transgrasp_onboard::palm::MAX_DEPTH_FRACTION` of the fingers: the onboard
-/// [`transgrasp_onboard::palm::clear_palm`], which the refinement can also run after its last
-/// step (`RefineConfig::palm_clearance`). Returns how many grasps moved.
+/// [`transgrasp_onboard::palm::clear_palm`]; the refinement runs the same back-off after its
+/// last step on palms inside the object (`RefineConfig::palm_clearance`). Returns how many
+/// grasps moved.
 ///
 /// Why: the depth is kept from the source, so on a target wider or longer than the source
 /// beyond the contact line the palm starts inside it (measured on the generated bottles: 24%

@@ -99,8 +99,9 @@ pub struct ServiceConfig {
 }
 
 impl ServiceConfig {
-    /// The KG-2 gripper on the JACO2, the paper's refinement ([`RefineConfig::DEFAULT`]), 50 Hz
-    /// status, 50 ms heartbeat, a 2 cm close margin, for mugs.
+    /// The KG-2 gripper on the JACO2, the default refinement ([`RefineConfig::DEFAULT`]: the
+    /// paper's, and a palm inside the object backed off), 50 Hz status, 50 ms heartbeat, a 2 cm
+    /// close margin, for mugs.
     pub const DEFAULT: ServiceConfig = ServiceConfig {
         category: CategoryId::MUG,
         gripper: GripperGeometry::JACO2_2F,
