@@ -5,11 +5,12 @@
 //! ```text
 //! cargo build --release -p transgrasp-onboard --example refine_profile
 //! valgrind --tool=callgrind --toggle-collect='*refine_batch_with*' \
-//!     target/release/examples/refine_profile [hessian|constant] [culled|all]
+//!     target/release/examples/refine_profile [hessian|constant] [culled|all] [nopalm]
 //! ```
 //!
 //! Instructions per grasp-step = the reported total / 1000. The example prints the field
-//! points evaluated per grasp-step and the multiply-accumulates they cost. Model and object
+//! points evaluated per grasp-step and the multiply-accumulates they cost; `nopalm` turns off
+//! the palm back-off after the last step (`RefineConfig::palm_clearance = 0`). Model and object
 //! size as in the `refine` bench (`$TGQ_MODEL`, `$TGQ_SCALE`).
 
 use transgrasp_onboard::quant::Model;
@@ -24,15 +25,17 @@ mod support;
 fn main() -> Result<(), String> {
     let mut mode = NormalDerivative::FiniteDifferenceHessian;
     let mut culling = Culling::DEFAULT;
+    let mut palm_clearance = RefineConfig::DEFAULT.palm_clearance;
     for arg in std::env::args().skip(1) {
         match arg.as_str() {
             "hessian" => mode = NormalDerivative::FiniteDifferenceHessian,
             "constant" => mode = NormalDerivative::ConstantNormal,
             "culled" => culling = Culling::DEFAULT,
             "all" => culling = Culling::Off,
+            "nopalm" => palm_clearance = 0.0,
             other => {
                 return Err(format!(
-                    "unknown argument `{other}`: expected hessian|constant and culled|all"
+                    "unknown argument `{other}`: expected hessian|constant, culled|all, nopalm"
                 ));
             }
         }
@@ -41,7 +44,8 @@ fn main() -> Result<(), String> {
     let model = Model::parse(&bytes).map_err(|e| format!("{label}: {e}"))?;
     let (field, grasps) = support::field_and_grasps(model, synthetic);
     let counting = support::Counting::new(&field);
-    let config = RefineConfig { normal_derivative: mode, ..RefineConfig::default() };
+    let config =
+        RefineConfig { normal_derivative: mode, palm_clearance, ..RefineConfig::default() };
     let mut out = vec![RefinedGrasp::default(); grasps.len()];
     refine_batch_with(&counting, &GripperGeometry::FRANKA, &grasps, &config, culling, &mut out)
         .map_err(|e| e.to_string())?;
