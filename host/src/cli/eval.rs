@@ -120,6 +120,10 @@ pub struct Args {
     /// (`transfer::snap_antipodal`; off by default, measured worse after refinement).
     #[arg(long)]
     pub snap: bool,
+    /// Keep the template's closing direction for every transferred pair
+    /// (`TransferOptions::keep_closing_direction`; off by default).
+    #[arg(long)]
+    pub keep_closing_direction: bool,
     /// Clearance (m) the transfer backs the palm off the reconstruction by; 0 keeps the
     /// source's depth (the paper's).
     #[arg(long, default_value_t = 0.005)]
@@ -590,6 +594,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             a.notes.join("; ")
         );
         a.transfer_options.antipodal_snap = args.snap;
+        a.transfer_options.keep_closing_direction = args.keep_closing_direction;
         a.transfer_options.palm_clearance = match args.palm_clearance {
             0.0 => None,
             c if c.is_finite() && c > 0.0 => Some(c),

@@ -74,13 +74,29 @@ pub struct TransferOptions {
     /// Move the gripper back along its approach until the palm clears the reconstruction by
     /// this much (metres; [`clear_palm`], applied by the pipeline). `None`: the source's depth.
     pub palm_clearance: Option<f32>,
+    /// Keep the template's closing direction: the transferred pair is re-centred on the
+    /// midpoint of its two matched points, along the template pair's direction, at their
+    /// distance. The matched points are vertices of the extracted surface, matched
+    /// independently, millimetres apart along a thin wall, which tilts the closing line: 86% of
+    /// the bowls' raw transferred rim pinches started with a finger in the wall. Off by default:
+    /// measured with `transgrasp eval --category C --objects 10 --seed 0
+    /// [--keep-closing-direction]` (Table 1, KG-2, transfer / transfer + refine), bowls 10.2 /
+    /// 74.8 -> 60.3 / 72.4%, bottles 94.9 / 92.6 -> 95.5 / 93.7%, mugs 85.5 / 87.7 -> 87.6 /
+    /// 87.5%, Table 2 unchanged (100 / 90 / 90), but the demo lost bottle seed 0 and bowl seed
+    /// 4 under lift-and-shake (docs/MEASUREMENTS.md issue 6).
+    pub keep_closing_direction: bool,
 }
 
 impl Default for TransferOptions {
     /// 2 mm: two contacts closer than that are one point of the surface; no snap; the palm
-    /// kept 5 mm clear of the reconstruction.
+    /// kept 5 mm clear of the reconstruction; the matched points as they are.
     fn default() -> Self {
-        Self { min_width: 0.002, antipodal_snap: false, palm_clearance: Some(0.005) }
+        Self {
+            min_width: 0.002,
+            antipodal_snap: false,
+            palm_clearance: Some(0.005),
+            keep_closing_direction: false,
+        }
     }
 }
 
@@ -291,12 +307,17 @@ pub fn transfer(
         }
         let pa = target.point(a);
         let pb = target.point(b);
-        let g = GraspPoints {
-            p1: Vec3::new(pa[0], pa[1], pa[2]) * target_size,
-            p2: Vec3::new(pb[0], pb[1], pb[2]) * target_size,
-            depth: template.depth[i],
-            approach: template.approach[i],
-        };
+        let (mut p1, mut p2) = (
+            Vec3::new(pa[0], pa[1], pa[2]) * target_size,
+            Vec3::new(pb[0], pb[1], pb[2]) * target_size,
+        );
+        let along = Vec3::new(t2[0] - t1[0], t2[1] - t1[1], t2[2] - t1[2]);
+        if opts.keep_closing_direction && along.norm() > 0.0 {
+            let (mid, half) = ((p1 + p2) * 0.5, (p2 - p1).norm() * 0.5);
+            let u = along.normalize();
+            (p1, p2) = (mid - u * half, mid + u * half);
+        }
+        let g = GraspPoints { p1, p2, depth: template.depth[i], approach: template.approach[i] };
         keep_or_drop(g, i, opts, &mut out);
     }
     Ok(out)
@@ -634,6 +655,38 @@ mod tests {
         let g = out.grasps[0];
         assert!((g.p1 - Vec3::new(0.005, 0.0, 0.0)).norm() < 1e-6, "{g:?}");
         assert!((g.p2 - Vec3::new(-0.005, 0.0, 0.0)).norm() < 1e-6, "{g:?}");
+    }
+
+    #[test]
+    fn a_pinch_keeps_the_templates_closing_direction_across_staggered_vertices() {
+        // A 10 mm wall whose two faces' vertices are staggered by 4 mm in z, as the vertices of
+        // an extracted surface are: the matched pair tilts; kept, it closes along x again.
+        let mut points = Vec::new();
+        let mut normals = Vec::new();
+        for (x, n, dz) in [(0.005, 1.0, 0.0), (-0.005, -1.0, 0.004)] {
+            for j in 0..5 {
+                for k in 0..5 {
+                    points.push([x, 0.01 * j as f32 - 0.02, 0.01 * k as f32 - 0.02 + dz]);
+                    normals.push([n, 0.0, 0.0]);
+                }
+            }
+        }
+        let t = TemplateGrasps {
+            p1: vec![[0.005, 0.0, 0.0]],
+            p2: vec![[-0.005, 0.0, 0.0]],
+            depth: vec![0.09],
+            approach: vec![Vec3::z()],
+        };
+        let surface = TargetSurface::with_normals(&ShiftX(0.0), points, normals).unwrap();
+        let g = transfer(&t, &surface, 1.0, &TransferOptions::default()).unwrap().grasps[0];
+        assert!(((g.p2 - g.p1).z - 0.004).abs() < 1e-6, "the matched pair tilts: {g:?}");
+        let kept = TransferOptions { keep_closing_direction: true, ..TransferOptions::default() };
+        let g = transfer(&t, &surface, 1.0, &kept).unwrap().grasps[0];
+        let d = g.p2 - g.p1;
+        assert!(d.y.abs() < 1e-6 && d.z.abs() < 1e-6 && d.x < 0.0, "along the template: {g:?}");
+        assert!((d.norm() - (0.01f32.powi(2) + 0.004f32.powi(2)).sqrt()).abs() < 1e-6, "{g:?}");
+        let mid = (g.p1 + g.p2) * 0.5;
+        assert!((mid - Vec3::new(0.0, 0.0, 0.002)).norm() < 1e-6, "{g:?}");
     }
 
     #[test]
