@@ -660,10 +660,10 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             // Losses only: the gripper points need their distances, the contacts their normals.
             let (contacts, points) = qs.split_at(gripper_start.min(qs.len()));
             let (contact_d, point_d) = ds.split_at_mut(gripper_start.min(ds.len()));
-            let (contact_g, point_g) = gs.split_at_mut(gripper_start.min(gs.len()));
+            // The gripper points' gradients stay the zeros they were made with: unused here.
+            let (contact_g, _) = gs.split_at_mut(gripper_start.min(gs.len()));
             self.sdf.distance_gradient_batch(contacts, contact_d, contact_g);
             self.sdf.distance_batch(points, point_d);
-            point_g.fill(Vec3::zeros());
         }
         if ds.iter().any(|d| !d.is_finite()) || gs.iter().any(|g| !finite3(g)) {
             return Err(InvalidReason::NonFiniteField);

@@ -622,28 +622,40 @@ mod tests {
         assert!((grasps[0].depth - cap).abs() < 1e-6, "{}", grasps[0].depth);
     }
 
+    /// A 10 mm wall in shape space: its outer face x = +0.005 (normal +x) and its inner face
+    /// x = -0.005 (normal -x), 5 x 5 points each 1 cm apart, the inner face's shifted by
+    /// `inner_dz` in z.
+    fn wall(inner_dz: f32) -> (Vec<[f32; 3]>, Vec<[f32; 3]>) {
+        let mut points = Vec::new();
+        let mut normals = Vec::new();
+        for (x, n, dz) in [(0.005, 1.0, 0.0), (-0.005, -1.0, inner_dz)] {
+            for j in 0..5 {
+                for k in 0..5 {
+                    points.push([x, 0.01 * j as f32 - 0.02, 0.01 * k as f32 - 0.02 + dz]);
+                    normals.push([n, 0.0, 0.0]);
+                }
+            }
+        }
+        (points, normals)
+    }
+
+    /// The source's pinch across [`wall`] at its middle, outer contact first.
+    fn pinch_across_wall() -> TemplateGrasps {
+        TemplateGrasps {
+            p1: vec![[0.005, 0.0, 0.0]],
+            p2: vec![[-0.005, 0.0, 0.0]],
+            depth: vec![0.09],
+            approach: vec![Vec3::z()],
+        }
+    }
+
     #[test]
     fn normals_keep_a_pinch_on_both_faces_of_a_thin_wall() {
         // A 10 mm wall (shape space): its outer face x = +0.005 (normal +x) and inner face
         // x = -0.005 (normal -x), 5 x 5 points each; the target's map shifts x by 8 mm, more
         // than half the wall, so the outer face's nearest image is an inner-face point.
-        let mut points = Vec::new();
-        let mut normals = Vec::new();
-        for (x, n) in [(0.005, 1.0), (-0.005, -1.0)] {
-            for j in 0..5 {
-                for k in 0..5 {
-                    points.push([x, 0.01 * j as f32 - 0.02, 0.01 * k as f32 - 0.02]);
-                    normals.push([n, 0.0, 0.0]);
-                }
-            }
-        }
-        // The source's pinch across the wall at its middle, outer contact first.
-        let t = TemplateGrasps {
-            p1: vec![[0.005, 0.0, 0.0]],
-            p2: vec![[-0.005, 0.0, 0.0]],
-            depth: vec![0.09],
-            approach: vec![Vec3::z()],
-        };
+        let (points, normals) = wall(0.0);
+        let t = pinch_across_wall();
         let opts = TransferOptions { min_width: 0.0005, ..TransferOptions::default() };
         let plain = TargetSurface::new(&ShiftX(0.008), points.clone()).unwrap();
         let out = transfer(&t, &plain, 1.0, &opts).unwrap();
@@ -661,22 +673,8 @@ mod tests {
     fn a_pinch_keeps_the_templates_closing_direction_across_staggered_vertices() {
         // A 10 mm wall whose two faces' vertices are staggered by 4 mm in z, as the vertices of
         // an extracted surface are: the matched pair tilts; kept, it closes along x again.
-        let mut points = Vec::new();
-        let mut normals = Vec::new();
-        for (x, n, dz) in [(0.005, 1.0, 0.0), (-0.005, -1.0, 0.004)] {
-            for j in 0..5 {
-                for k in 0..5 {
-                    points.push([x, 0.01 * j as f32 - 0.02, 0.01 * k as f32 - 0.02 + dz]);
-                    normals.push([n, 0.0, 0.0]);
-                }
-            }
-        }
-        let t = TemplateGrasps {
-            p1: vec![[0.005, 0.0, 0.0]],
-            p2: vec![[-0.005, 0.0, 0.0]],
-            depth: vec![0.09],
-            approach: vec![Vec3::z()],
-        };
+        let (points, normals) = wall(0.004);
+        let t = pinch_across_wall();
         let surface = TargetSurface::with_normals(&ShiftX(0.0), points, normals).unwrap();
         let g = transfer(&t, &surface, 1.0, &TransferOptions::default()).unwrap().grasps[0];
         assert!(((g.p2 - g.p1).z - 0.004).abs() < 1e-6, "the matched pair tilts: {g:?}");

@@ -565,7 +565,7 @@ pub struct Selection {
     /// its class ([`MIN_OPEN_CLEARANCE_M`] by default).
     pub min_clearance: f32,
     /// Grasps whose two contacts both lie within this distance (m) of the observed cloud rank
-    /// before all others ([`MAX_OBSERVED_GAP_M`] by default; infinite: no such class).
+    /// before all others ([`MAX_OBSERVED_GAP_M`] by default; negative: no such class).
     pub max_observed_gap: f32,
     /// How the clear grasps are ordered.
     pub order: SelectionOrder,
@@ -587,9 +587,10 @@ impl Default for Selection {
 /// shape code put it, centimetres off when they are. Measured with `transgrasp eval
 /// --skip-table1 --study-selection` (every ranked grasp tried on the true object): on the
 /// bowls, grasps with both contacts within 10 mm of the cloud held 63-81% of the time, those
-/// beyond 20 mm 0-4%; the gate was chosen on seed 0 (10 objects a category: Table 2 bowl 20 ->
-/// 80%, mug and bottle 100%) and checked on seed 1 (20 a category: bowl 50 -> 85%, mug 100 ->
-/// 95%, bottle 100%); 8 and 15 mm did worse (docs/MEASUREMENTS.md issue 6).
+/// beyond 20 mm 0-4%; the gate was chosen on seed 0 (10 objects a category, the selection
+/// replayed on the recorded outcomes: Table 2 bowl 20 -> 80%, mug and bottle 100%) and checked
+/// on seed 1 (20 a category, replayed: bowl 50 -> 85%, mug 100 -> 95%, bottle 100%; measured:
+/// 75 / 95 / 100%); 8 and 15 mm did worse (docs/MEASUREMENTS.md issue 6).
 pub const MAX_OBSERVED_GAP_M: f32 = 0.01;
 
 /// How [`rank`] orders the valid, scene-clear grasps that keep the clearance.
