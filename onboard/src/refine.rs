@@ -49,6 +49,9 @@
 //! those of the unculled objective; only the cost changes (most of the 150 points are
 //! centimetres from the surface and a refinement moves them by millimetres).
 //! [`Culling::Off`] evaluates every point at every step (the reference's cost).
+//! Of the points evaluated, only those found inside get a gradient (distances first, then one
+//! gradient batch of the penetrating points: a gradient costs two distances), again without
+//! changing the losses or their gradients.
 //!
 //! # Selection and the best state
 //! Each grasp's loss is evaluated at the initial state and after every Adam step (the state
@@ -60,8 +63,9 @@
 //!
 //! # Capacity, allocation, panics
 //! At most [`MAX_GRASPS_PER_BATCH`] grasps per call and [`MAX_GRIPPER_POINTS`] gripper points;
-//! results go into a caller-provided slice. Per grasp, one block of at most
-//! [`MAX_QUERY_POINTS`] points is evaluated with [`Sdf::distance_gradient_batch`] per step. No
+//! results go into a caller-provided slice. Per grasp and step, at most [`MAX_QUERY_POINTS`]
+//! points are evaluated: the contacts with [`Sdf::distance_gradient_batch`], the gripper points
+//! with [`Sdf::distance_batch`] and again, where inside, with the gradient. No
 //! allocation, no panic on any input: a non-finite grasp or field value marks the grasp
 //! invalid ([`GraspStatus`]) instead of propagating NaN.
 
@@ -613,6 +617,42 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         params: &[f32; PARAMS],
         gradient: Option<&mut [f32; PARAMS]>,
     ) -> Result<LossTerms, InvalidReason> {
+        self.evaluate_at(params, gradient, None)
+    }
+
+    /// [`GraspObjective::evaluate`], then the gripper points it evaluated become the culling
+    /// bound's anchors (their distances where they are now). A refinement moves each point by
+    /// a millimetre or so per step, so the bound from the last evaluated state rules out far
+    /// more points than the one from the initial state; it is as exact (the same
+    /// [`Culling::Lipschitz`] constant, measured distances), so the losses do not change.
+    pub fn evaluate_and_reanchor(
+        &mut self,
+        params: &[f32; PARAMS],
+        gradient: Option<&mut [f32; PARAMS]>,
+    ) -> Result<LossTerms, InvalidReason> {
+        let mut seen = Seen::new();
+        let terms = self.evaluate_at(params, gradient, Some(&mut seen))?;
+        if self.culling != Culling::Off {
+            for ((&k, q), &d) in
+                seen.which.iter().zip(&seen.points).zip(&seen.distances).take(seen.count)
+            {
+                if let (Some(a), Some(s)) =
+                    (self.anchor_point.get_mut(k), self.anchor_distance.get_mut(k))
+                {
+                    *a = *q;
+                    *s = d;
+                }
+            }
+        }
+        Ok(terms)
+    }
+
+    fn evaluate_at(
+        &self,
+        params: &[f32; PARAMS],
+        gradient: Option<&mut [f32; PARAMS]>,
+        seen: Option<&mut Seen>,
+    ) -> Result<LossTerms, InvalidReason> {
         if params.iter().any(|p| !p.is_finite()) {
             return Err(InvalidReason::NonFiniteGrasp);
         }
@@ -654,19 +694,30 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         else {
             return Err(InvalidReason::NonFiniteField);
         };
+        // The contacts need their normals; the gripper points their distances, and their
+        // gradients only where they are inside (L_collision's gradient is zero outside), so
+        // the gradient pass (twice a distance's cost) runs on the penetrating points alone.
+        let (contacts, points) = qs.split_at(gripper_start.min(qs.len()));
+        let (contact_d, point_d) = ds.split_at_mut(gripper_start.min(ds.len()));
+        let (contact_g, point_g) = gs.split_at_mut(gripper_start.min(gs.len()));
+        self.sdf.distance_gradient_batch(contacts, contact_d, contact_g);
+        self.sdf.distance_batch(points, point_d);
         if gradient.is_some() {
-            self.sdf.distance_gradient_batch(qs, ds, gs);
-        } else {
-            // Losses only: the gripper points need their distances, the contacts their normals.
-            let (contacts, points) = qs.split_at(gripper_start.min(qs.len()));
-            let (contact_d, point_d) = ds.split_at_mut(gripper_start.min(ds.len()));
-            // The gripper points' gradients stay the zeros they were made with: unused here.
-            let (contact_g, _) = gs.split_at_mut(gripper_start.min(gs.len()));
-            self.sdf.distance_gradient_batch(contacts, contact_d, contact_g);
-            self.sdf.distance_batch(points, point_d);
+            gradients_inside(self.sdf, points, point_d, point_g);
         }
         if ds.iter().any(|d| !d.is_finite()) || gs.iter().any(|g| !finite3(g)) {
             return Err(InvalidReason::NonFiniteField);
+        }
+        if let Some(seen) = seen {
+            let posed = qs.get(gripper_start..).unwrap_or(&[]);
+            let measured = ds.get(gripper_start..).unwrap_or(&[]);
+            let evaluated = which.iter().zip(posed).zip(measured).take(n - gripper_start);
+            for (((&k, q), &d), ((w, p), s)) in evaluated.zip(
+                seen.which.iter_mut().zip(seen.points.iter_mut()).zip(seen.distances.iter_mut()),
+            ) {
+                (*w, *p, *s) = (k, *q, d);
+                seen.count += 1;
+            }
         }
         let at = |i: usize| {
             (dist.get(i).copied().unwrap_or(0.0), grad.get(i).copied().unwrap_or_else(Vec3::zeros))
@@ -822,6 +873,59 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     }
 }
 
+/// The gripper points one evaluation measured: index, posed point, distance.
+struct Seen {
+    count: usize,
+    which: [usize; MAX_GRIPPER_POINTS],
+    points: [Vec3; MAX_GRIPPER_POINTS],
+    distances: [f32; MAX_GRIPPER_POINTS],
+}
+
+impl Seen {
+    fn new() -> Self {
+        Seen {
+            count: 0,
+            which: [0; MAX_GRIPPER_POINTS],
+            points: [Vec3::zeros(); MAX_GRIPPER_POINTS],
+            distances: [0.0; MAX_GRIPPER_POINTS],
+        }
+    }
+}
+
+/// Writes the field's gradient at the points whose distance (in `distances`) is negative into
+/// `gradients`, in one batch of those points; the others keep theirs. Distances stay those
+/// given, so that the loss and its gradient count the same points.
+fn gradients_inside<S: Sdf + ?Sized>(
+    sdf: &S,
+    points: &[Vec3],
+    distances: &[f32],
+    gradients: &mut [Vec3],
+) {
+    let mut inside = [Vec3::zeros(); MAX_GRIPPER_POINTS];
+    let mut slot = [0usize; MAX_GRIPPER_POINTS];
+    let mut m = 0usize;
+    for (i, (p, d)) in points.iter().zip(distances).enumerate() {
+        if *d < 0.0 {
+            if let (Some(q), Some(s)) = (inside.get_mut(m), slot.get_mut(m)) {
+                *q = *p;
+                *s = i;
+                m += 1;
+            }
+        }
+    }
+    let mut d = [0.0f32; MAX_GRIPPER_POINTS];
+    let mut g = [Vec3::zeros(); MAX_GRIPPER_POINTS];
+    let (Some(q), Some(dm), Some(gm)) = (inside.get(..m), d.get_mut(..m), g.get_mut(..m)) else {
+        return;
+    };
+    sdf.distance_gradient_batch(q, dm, gm);
+    for (&i, gi) in slot.iter().zip(gm.iter()).take(m) {
+        if let Some(out) = gradients.get_mut(i) {
+            *out = *gi;
+        }
+    }
+}
+
 /// Mixes a step index into a seed (for [`PointSchedule::ResampleEveryStep`]).
 fn step_seed(seed: u64, step: u32) -> u64 {
     let mut rng = crate::gripper_points::SplitMix64::new(seed ^ (u64::from(step) << 32));
@@ -860,7 +964,8 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
             objective.resample(gripper, step_seed(config.seed, step))?;
         }
         let last = step == config.steps;
-        let evaluated = objective.evaluate(&params, if last { None } else { Some(&mut grad) });
+        let evaluated =
+            objective.evaluate_and_reanchor(&params, if last { None } else { Some(&mut grad) });
         let loss = match evaluated {
             Ok(loss) => loss,
             Err(reason) => {
@@ -898,7 +1003,7 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
             if let Some(depth) = p.get_mut(6) {
                 *depth = g.depth - initial.depth;
             }
-            if let Ok(backed_off) = objective.evaluate(&p, None) {
+            if let Ok(backed_off) = objective.evaluate_and_reanchor(&p, None) {
                 loss = backed_off;
             }
         }
