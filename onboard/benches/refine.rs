@@ -15,7 +15,7 @@ use std::hint::black_box;
 
 use criterion::{Criterion, criterion_group, criterion_main};
 use transgrasp_onboard::grasp::GraspPoints;
-use transgrasp_onboard::quant::Model;
+use transgrasp_onboard::quant::{Arithmetic, Model};
 use transgrasp_onboard::refine::{
     Culling, NormalDerivative, RefineConfig, RefinedGrasp, refine_batch_with,
 };
@@ -51,7 +51,7 @@ fn bench_on<S: Sdf>(
         let (v, g) =
             (counting.values.get() as f64 / steps, counting.gradients.get() as f64 / steps);
         let macs = macs_per_point.map_or(String::new(), |m| {
-            format!(", {:.0} MAC per grasp-step", (v + 4.0 * g) * m as f64)
+            format!(", {:.0} MAC per grasp-step", (v + 2.0 * g) * m as f64)
         });
         eprintln!(
             "{name}/{label}: {valid} of {} grasps valid; per grasp-step {v:.1} distance + {g:.1} gradient points{macs}",
@@ -80,6 +80,9 @@ fn refine_benches(c: &mut Criterion) {
     let (field, grasps) = support::field_and_grasps(model, synthetic);
     assert_eq!(grasps.len(), support::GRASPS, "chord grasps on the model");
     bench_on(c, "quant", &field, &grasps, Some(model.macs_per_point()));
+    let mut float = field.clone();
+    float.inner.set_arithmetic(Arithmetic::Float);
+    bench_on(c, "quant_f32", &float, &grasps, Some(model.macs_per_point()));
 
     let sphere = Sphere { center: Vec3::zeros(), radius: 0.03 };
     let grasps = support::perturbed_grasps(&sphere, 0.05, 1);

@@ -49,6 +49,20 @@ fn main() -> Result<(), String> {
     let mut out = vec![RefinedGrasp::default(); grasps.len()];
     refine_batch_with(&counting, &GripperGeometry::FRANKA, &grasps, &config, culling, &mut out)
         .map_err(|e| e.to_string())?;
+    // `$TGQ_REPEAT` more runs, timed (without the counting wrapper): min and median.
+    let repeat: usize = std::env::var("TGQ_REPEAT").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
+    let mut times = Vec::with_capacity(repeat);
+    let mut again = out.clone();
+    for _ in 0..repeat {
+        let t = std::time::Instant::now();
+        refine_batch_with(&field, &GripperGeometry::FRANKA, &grasps, &config, culling, &mut again)
+            .map_err(|e| e.to_string())?;
+        times.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    times.sort_by(f64::total_cmp);
+    if let (Some(min), Some(median)) = (times.first(), times.get(times.len() / 2)) {
+        println!("time of 100 x 10 over {repeat} runs: min {min:.1} ms, median {median:.1} ms");
+    }
     let steps = (grasps.len() * config.steps as usize) as f64;
     let v = counting.values.get() as f64 / steps;
     let g = counting.gradients.get() as f64 / steps;

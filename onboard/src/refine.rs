@@ -700,11 +700,9 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let (contacts, points) = qs.split_at(gripper_start.min(qs.len()));
         let (contact_d, point_d) = ds.split_at_mut(gripper_start.min(ds.len()));
         let (contact_g, point_g) = gs.split_at_mut(gripper_start.min(gs.len()));
-        self.sdf.distance_gradient_batch(contacts, contact_d, contact_g);
         self.sdf.distance_batch(points, point_d);
-        if gradient.is_some() {
-            gradients_inside(self.sdf, points, point_d, point_g);
-        }
+        let inside = if gradient.is_some() { Some(point_g) } else { None };
+        contacts_and_inside(self.sdf, contacts, contact_d, contact_g, points, point_d, inside);
         if ds.iter().any(|d| !d.is_finite()) || gs.iter().any(|g| !finite3(g)) {
             return Err(InvalidReason::NonFiniteField);
         }
@@ -892,36 +890,54 @@ impl Seen {
     }
 }
 
-/// Writes the field's gradient at the points whose distance (in `distances`) is negative into
-/// `gradients`, in one batch of those points; the others keep theirs. Distances stay those
-/// given, so that the loss and its gradient count the same points.
-fn gradients_inside<S: Sdf + ?Sized>(
+/// One gradient batch (so that its blocks are full): distances and gradients at the
+/// `contacts`, and, with `inside_gradients`, the gradients of the gripper points whose distance
+/// (in `distances`) is negative; the other gripper points keep theirs, and the gripper points'
+/// distances stay those given, so that the loss and its gradient count the same points.
+fn contacts_and_inside<S: Sdf + ?Sized>(
     sdf: &S,
+    contacts: &[Vec3],
+    contact_d: &mut [f32],
+    contact_g: &mut [Vec3],
     points: &[Vec3],
     distances: &[f32],
-    gradients: &mut [Vec3],
+    inside_gradients: Option<&mut [Vec3]>,
 ) {
-    let mut inside = [Vec3::zeros(); MAX_GRIPPER_POINTS];
-    let mut slot = [0usize; MAX_GRIPPER_POINTS];
+    let mut query = [Vec3::zeros(); MAX_QUERY_POINTS];
+    let mut slot = [usize::MAX; MAX_QUERY_POINTS];
     let mut m = 0usize;
-    for (i, (p, d)) in points.iter().zip(distances).enumerate() {
-        if *d < 0.0 {
-            if let (Some(q), Some(s)) = (inside.get_mut(m), slot.get_mut(m)) {
-                *q = *p;
-                *s = i;
-                m += 1;
+    let mut push = |q: Vec3, s: usize, m: &mut usize| {
+        if let (Some(dst), Some(ds)) = (query.get_mut(*m), slot.get_mut(*m)) {
+            *dst = q;
+            *ds = s;
+            *m += 1;
+        }
+    };
+    for c in contacts {
+        push(*c, usize::MAX, &mut m);
+    }
+    let first_point = m;
+    if inside_gradients.is_some() {
+        for (i, (p, d)) in points.iter().zip(distances).enumerate() {
+            if *d < 0.0 {
+                push(*p, i, &mut m);
             }
         }
     }
-    let mut d = [0.0f32; MAX_GRIPPER_POINTS];
-    let mut g = [Vec3::zeros(); MAX_GRIPPER_POINTS];
-    let (Some(q), Some(dm), Some(gm)) = (inside.get(..m), d.get_mut(..m), g.get_mut(..m)) else {
+    let mut d = [0.0f32; MAX_QUERY_POINTS];
+    let mut g = [Vec3::zeros(); MAX_QUERY_POINTS];
+    let (Some(q), Some(dm), Some(gm)) = (query.get(..m), d.get_mut(..m), g.get_mut(..m)) else {
         return;
     };
     sdf.distance_gradient_batch(q, dm, gm);
-    for (&i, gi) in slot.iter().zip(gm.iter()).take(m) {
-        if let Some(out) = gradients.get_mut(i) {
-            *out = *gi;
+    for (((cd, cg), dv), gv) in contact_d.iter_mut().zip(contact_g.iter_mut()).zip(&*dm).zip(&*gm) {
+        (*cd, *cg) = (*dv, *gv);
+    }
+    if let Some(out) = inside_gradients {
+        for (&i, gv) in slot.iter().zip(gm.iter()).take(m).skip(first_point) {
+            if let Some(o) = out.get_mut(i) {
+                *o = *gv;
+            }
         }
     }
 }

@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use transgrasp_onboard::grasp::{GraspPoints, grasp_across};
 use transgrasp_onboard::gripper_points::SplitMix64;
 use transgrasp_onboard::quant::synth::{SynthShape, random_latent, random_model};
-use transgrasp_onboard::quant::{Decoder, Model};
+use transgrasp_onboard::quant::{Arithmetic, Decoder, Model};
 use transgrasp_onboard::shapes::Scaled;
 use transgrasp_onboard::{Sdf, Vec3};
 use transgrasp_protocol::gripper::GripperGeometry;
@@ -41,12 +41,23 @@ pub fn object_scale() -> f32 {
     std::env::var("TGQ_SCALE").ok().and_then(|s| s.parse().ok()).unwrap_or(0.15)
 }
 
+/// The dense layers' arithmetic: `$TGQ_ARITHMETIC` = `fixed` (default) or `float`.
+pub fn arithmetic() -> Arithmetic {
+    match std::env::var("TGQ_ARITHMETIC").as_deref() {
+        Ok("float") => Arithmetic::Float,
+        Ok("fixed") | Err(_) => Arithmetic::FixedPointValues,
+        Ok(other) => panic!("TGQ_ARITHMETIC={other}: expected fixed or float"),
+    }
+}
+
 /// The decoder of a model with a zero latent code (the category's mean shape for codes
-/// regularised towards zero; a synthetic model gets a random code).
+/// regularised towards zero; a synthetic model gets a random code), in [`arithmetic`].
 pub fn decoder<'a>(model: Model<'a>, synthetic: bool) -> Decoder<'a> {
     let l = model.latent_dim();
     let z = if synthetic { random_latent(7, l) } else { vec![0.0; l] };
-    Decoder::new(model, &z).expect("latent")
+    let mut decoder = Decoder::new(model, &z).expect("latent");
+    decoder.set_arithmetic(arithmetic());
+    decoder
 }
 
 fn unit(rng: &mut SplitMix64) -> Vec3 {

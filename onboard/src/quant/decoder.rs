@@ -16,14 +16,18 @@ use core::fmt;
 
 use super::format::{DEFORM_OUT, MAX_WIDTH, Model, NetView, POINT_DIM};
 use super::kernels::{
-    Lanes, activate, activate_taped, add_bias, dense_i8, dense_i8_backward, point_layer,
-    point_layer_backward, scale_by_tape,
+    Arithmetic, Lanes, activate, activate_taped, add_bias, dense_i8_backward, dense_i8_with,
+    point_layer, point_layer_backward, scale_by_tape,
 };
 use crate::sdf::{Sdf, Vec3};
 
 /// Points per block in the batched [`Sdf`] methods (a measured choice: see
 /// docs/MEASUREMENTS.md).
 pub const BLOCK: usize = 8;
+
+/// Points per block of [`Sdf::distance_batch`] (value-only blocks need no tape, so they can
+/// be wider: each weight is then used on more points).
+pub const VALUE_BLOCK: usize = 32;
 
 /// Hidden activations (over both networks) whose derivatives the reverse-mode tape holds.
 /// The shipped models have 3 x 64 per network (384); REFERENCE's widths (3 x 128 each) do
@@ -63,6 +67,7 @@ impl<const P: usize> Default for GradientScratch<P> {
 }
 
 /// Hidden activations of a network (every layer's output but the last).
+#[inline(always)]
 fn hidden_neurons(net: &NetView<'_>) -> usize {
     let layers = net.layers();
     layers.iter().take(layers.len().saturating_sub(1)).map(|l| l.out_dim).sum()
@@ -71,18 +76,26 @@ fn hidden_neurons(net: &NetView<'_>) -> usize {
 /// Activates a hidden layer's output and records the derivatives on `tape` from row `*at`
 /// on, advancing `*at`. A layer that does not fit (never: [`Decoder::reverse_mode`] checks
 /// first) is left as NaN.
-fn record<const P: usize>(
+#[inline(always)]
+fn record<const P: usize, const C: usize>(
     act: super::Activation,
-    out: &mut [Lanes<P, 1>],
+    out: &mut [Lanes<P, C>],
     tape: &mut [[f32; P]],
     at: &mut usize,
 ) {
     let end = *at + out.len();
     match tape.get_mut(*at..end) {
         Some(rows) => activate_taped(act, out, rows),
-        None => out.iter_mut().for_each(|ch| *ch = [[f32::NAN; P]; 1]),
+        None => out.iter_mut().for_each(|ch| *ch = [[f32::NAN; P]; C]),
     }
     *at = end;
+}
+
+/// What [`run_net`] does after each hidden layer: activate, or activate and record the
+/// derivatives on a tape (value blocks of a reverse-mode gradient).
+enum Hidden<'t, const P: usize> {
+    Activate,
+    Record(&'t mut [[f32; P]]),
 }
 
 /// Why a latent code was refused.
@@ -121,12 +134,14 @@ impl core::error::Error for SetupError {}
 pub struct Decoder<'a> {
     model: Model<'a>,
     deform_bias0: [f32; MAX_WIDTH],
+    arithmetic: Arithmetic,
 }
 
 impl<'a> Decoder<'a> {
     /// Sets up the decoder for the object with latent code `latent`.
     pub fn new(model: Model<'a>, latent: &[f32]) -> Result<Self, SetupError> {
-        let mut decoder = Decoder { model, deform_bias0: [0.0; MAX_WIDTH] };
+        let mut decoder =
+            Decoder { model, deform_bias0: [0.0; MAX_WIDTH], arithmetic: Arithmetic::default() };
         decoder.set_latent(latent)?;
         Ok(decoder)
     }
@@ -154,6 +169,16 @@ impl<'a> Decoder<'a> {
         Ok(())
     }
 
+    /// Chooses how the dense layers multiply (default [`Arithmetic::FixedPointValues`]).
+    pub fn set_arithmetic(&mut self, arithmetic: Arithmetic) {
+        self.arithmetic = arithmetic;
+    }
+
+    /// How the dense layers multiply.
+    pub fn arithmetic(&self) -> Arithmetic {
+        self.arithmetic
+    }
+
     /// The model.
     pub fn model(&self) -> &Model<'a> {
         &self.model
@@ -161,9 +186,37 @@ impl<'a> Decoder<'a> {
 
     /// Signed distances at a block of `P` points.
     pub fn distance_block<const P: usize>(&self, points: &[Vec3; P]) -> [f32; P] {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if super::isa::level() >= super::isa::Level::Avx2 {
+            #[allow(unsafe_code)]
+            // SAFETY: `isa::level` found AVX2 and FMA on this CPU at run time.
+            return unsafe { self.distance_block_avx2(points) };
+        }
+        self.distance_block_portable(points)
+    }
+
+    /// [`Decoder::distance_block`] compiled for AVX2 + FMA (the same arithmetic: Rust does not
+    /// contract `a * b + c` into an FMA, so the results are the same bits).
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn distance_block_avx2<const P: usize>(&self, points: &[Vec3; P]) -> [f32; P] {
+        self.distance_block_portable(points)
+    }
+
+    #[inline(always)]
+    pub(crate) fn distance_block_portable<const P: usize>(&self, points: &[Vec3; P]) -> [f32; P] {
         let [sdf, ..] = self.forward::<P, 1>(points);
         let [value] = sdf;
         value
+    }
+
+    /// The distances of up to `P` points into `out`, through one `P`-point block.
+    fn distance_into<const P: usize>(&self, points: &[Vec3], out: &mut [f32]) {
+        let (block, m) = fill_block::<P>(points);
+        let d = self.distance_block(&block);
+        for (o, v) in out.iter_mut().zip(d).take(m) {
+            *o = v;
+        }
     }
 
     /// Signed distances and gradients (d sdf / dx, through both nets) at a block of `P`
@@ -190,6 +243,32 @@ impl<'a> Decoder<'a> {
         points: &[Vec3; P],
         scratch: &mut GradientScratch<P>,
     ) -> ([f32; P], [Vec3; P]) {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if super::isa::level() >= super::isa::Level::Avx2 {
+            #[allow(unsafe_code)]
+            // SAFETY: `isa::level` found AVX2 and FMA on this CPU at run time.
+            return unsafe { self.distance_gradient_block_avx2(points, scratch) };
+        }
+        self.distance_gradient_block_portable(points, scratch)
+    }
+
+    /// [`Decoder::distance_gradient_block_with`] compiled for AVX2 + FMA (same bits).
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) fn distance_gradient_block_avx2<const P: usize>(
+        &self,
+        points: &[Vec3; P],
+        scratch: &mut GradientScratch<P>,
+    ) -> ([f32; P], [Vec3; P]) {
+        self.distance_gradient_block_portable(points, scratch)
+    }
+
+    #[inline(always)]
+    pub(crate) fn distance_gradient_block_portable<const P: usize>(
+        &self,
+        points: &[Vec3; P],
+        scratch: &mut GradientScratch<P>,
+    ) -> ([f32; P], [Vec3; P]) {
         if !self.reverse_mode() {
             return self.distance_gradient_forward_mode(points);
         }
@@ -198,15 +277,11 @@ impl<'a> Decoder<'a> {
         let (deform_tape, template_tape) = tape.split_at_mut(hidden_neurons(deform));
 
         let x = input_lanes::<P, 1>(points);
-        let mut at = 0;
-        let d = run_net(deform, Some(&self.deform_bias0), &x, a, b, |_, out| {
-            record(deform.activation, out, deform_tape, &mut at);
-        });
+        let bias0 = Some(&self.deform_bias0);
+        let d = run_net(self.arithmetic, deform, bias0, &x, a, b, Hidden::Record(deform_tape));
         let y = displaced(x, &d);
-        let mut at = 0;
-        let [[value], ..] = run_net(template, None, &y, a, b, |_, out| {
-            record(template.activation, out, template_tape, &mut at);
-        });
+        let [[value], ..] =
+            run_net(self.arithmetic, template, None, &y, a, b, Hidden::Record(template_tape));
 
         // d sdf / dy through the Template-Net, then d sdf / dx = g_y + (dD/dx)^T g_y.
         let mut seed = [[0.0f32; P]; 3];
@@ -237,18 +312,17 @@ impl<'a> Decoder<'a> {
     /// derivatives in columns 1..4). Points with a non-finite coordinate get NaN in every
     /// column. The value path (`C = 1`) of [`Decoder::distance_block`]; `C = 4` is the
     /// forward-mode gradient the tests check the reverse mode against.
+    #[inline(always)]
     fn forward<const P: usize, const C: usize>(&self, points: &[Vec3; P]) -> [Lanes<P, C>; 3] {
         let mut a = [[[0.0f32; P]; C]; MAX_WIDTH];
         let mut b = [[[0.0f32; P]; C]; MAX_WIDTH];
         let (deform, template) = (self.model.deform(), self.model.template());
         let x = input_lanes::<P, C>(points);
-        let d = run_net(deform, Some(&self.deform_bias0), &x, &mut a, &mut b, |_, out| {
-            activate(deform.activation, out)
-        });
+        let bias0 = Some(&self.deform_bias0);
+        let d = run_net(self.arithmetic, deform, bias0, &x, &mut a, &mut b, Hidden::Activate);
         let y = displaced(x, &d);
-        let mut out = run_net(template, None, &y, &mut a, &mut b, |_, out| {
-            activate(template.activation, out)
-        });
+        let mut out =
+            run_net(self.arithmetic, template, None, &y, &mut a, &mut b, Hidden::Activate);
 
         for (p, point) in points.iter().enumerate() {
             if !point.iter().all(|c| c.is_finite()) {
@@ -280,6 +354,7 @@ impl<'a> Decoder<'a> {
 
 /// A block's input lanes: the point coordinates in column 0 and, for `C = 4`, the identity's
 /// tangents in columns 1..4.
+#[inline(always)]
 fn input_lanes<const P: usize, const C: usize>(points: &[Vec3; P]) -> [Lanes<P, C>; POINT_DIM] {
     let mut x = [[[0.0f32; P]; C]; POINT_DIM];
     for (k, lanes) in x.iter_mut().enumerate() {
@@ -296,6 +371,7 @@ fn input_lanes<const P: usize, const C: usize>(points: &[Vec3; P]) -> [Lanes<P, 
 }
 
 /// The template-space point y = x + D(z, x) (all columns add: dy/dx = I + dD/dx).
+#[inline(always)]
 fn displaced<const P: usize, const C: usize>(
     x: [Lanes<P, C>; POINT_DIM],
     d: &[Lanes<P, C>; 3],
@@ -315,6 +391,7 @@ fn displaced<const P: usize, const C: usize>(
 /// three outputs (`grad_out`; the Template-Net uses the first only) to the gradient with
 /// respect to its three point inputs, through the activation derivatives on `tape`. A model
 /// whose widths do not fit the buffers (never for a parsed model) gives NaN.
+#[inline(always)]
 fn backward_net<const P: usize>(
     net: &NetView<'_>,
     tape: &[[f32; P]],
@@ -352,18 +429,21 @@ fn backward_net<const P: usize>(
 }
 
 /// Runs one network on a block; `bias0` replaces layer 0's bias (the Deform-Net's per-object
-/// bias); `activate_layer(i, out)` applies the activation to hidden layer `i`'s output.
+/// bias); `hidden` says what happens to each hidden layer's output (a tape is filled from its
+/// first row, the network's first hidden layer first).
 /// Returns the first three output channels (only the first is meaningful for the
 /// Template-Net).
 #[inline(always)]
 fn run_net<const P: usize, const C: usize>(
+    arithmetic: Arithmetic,
     net: &NetView<'_>,
     bias0: Option<&[f32; MAX_WIDTH]>,
     input: &[Lanes<P, C>; POINT_DIM],
     a: &mut [Lanes<P, C>; MAX_WIDTH],
     b: &mut [Lanes<P, C>; MAX_WIDTH],
-    mut activate_layer: impl FnMut(usize, &mut [Lanes<P, C>]),
+    mut hidden: Hidden<'_, P>,
 ) -> [Lanes<P, C>; 3] {
+    let mut at = 0;
     const { assert!(MAX_WIDTH >= 3) };
     let nan = [[[f32::NAN; P]; C]; 3];
     let layers = net.layers();
@@ -378,11 +458,14 @@ fn run_net<const P: usize, const C: usize>(
             }
         } else {
             let Some(inp) = src.get(..layer.in_dim) else { return nan };
-            dense_i8(layer.weights, layer.stride, layer.scales, inp, out);
+            dense_i8_with(arithmetic, layer.weights, layer.stride, layer.scales, inp, out);
             add_bias(out, layer.biases());
         }
         if i + 1 < layers.len() {
-            activate_layer(i, out);
+            match &mut hidden {
+                Hidden::Activate => activate(net.activation, out),
+                Hidden::Record(tape) => record(net.activation, out, tape, &mut at),
+            }
         }
         core::mem::swap(&mut src, &mut dst);
     }
@@ -419,23 +502,19 @@ impl Sdf for Decoder<'_> {
         (d, g)
     }
 
-    /// Blocks of [`BLOCK`] points through the blocked kernels.
+    /// Blocks of [`VALUE_BLOCK`] points (16 in [`Arithmetic::Float`], whose f32 kernels run
+    /// out of registers beyond; a tail in the smallest block of 4, 8, 16 or 32 points that
+    /// holds it) through the blocked kernels.
     fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
         let n = points.len().min(out.len());
         let (points, out) = (points.get(..n).unwrap_or(&[]), out.get_mut(..n).unwrap_or(&mut []));
-        for (pc, oc) in points.chunks(BLOCK).zip(out.chunks_mut(BLOCK)) {
-            if pc.len() > SMALL_TAIL {
-                let (block, m) = fill_block::<BLOCK>(pc);
-                let d = self.distance_block(&block);
-                for (o, v) in oc.iter_mut().zip(d).take(m) {
-                    *o = v;
-                }
-            } else {
-                let (block, m) = fill_block::<SMALL_TAIL>(pc);
-                let d = self.distance_block(&block);
-                for (o, v) in oc.iter_mut().zip(d).take(m) {
-                    *o = v;
-                }
+        let block = if self.arithmetic == Arithmetic::Float { 16 } else { VALUE_BLOCK };
+        for (pc, oc) in points.chunks(block).zip(out.chunks_mut(block)) {
+            match pc.len() {
+                0..=4 => self.distance_into::<4>(pc, oc),
+                5..=8 => self.distance_into::<8>(pc, oc),
+                9..=16 => self.distance_into::<16>(pc, oc),
+                _ => self.distance_into::<VALUE_BLOCK>(pc, oc),
             }
         }
     }

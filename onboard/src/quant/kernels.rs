@@ -10,6 +10,8 @@
 /// One channel of a block: `C` columns of `P` points.
 pub type Lanes<const P: usize, const C: usize> = [[f32; P]; C];
 
+use super::format::MAX_WIDTH;
+
 /// Largest |argument| for which [`sincos`] is accurate (Cody-Waite reduction with a
 /// three-part pi/2); beyond it [`sincos`] returns NaN. A SIREN's pre-activations are a few
 /// tens inside the shape box.
@@ -61,7 +63,7 @@ pub fn relu(h: f32) -> (f32, f32) {
 
 /// Applies an activation to a layer's channels: column 0 (pre-activation value) becomes
 /// f(h), the tangent columns are multiplied by f'(h).
-#[inline]
+#[inline(always)]
 pub fn activate<const P: usize, const C: usize>(
     act: super::Activation,
     channels: &mut [Lanes<P, C>],
@@ -86,11 +88,12 @@ pub fn activate<const P: usize, const C: usize>(
 }
 
 /// [`activate`] on a value-only block that also records each lane's derivative f'(h) in
-/// `tape` (one row per channel) for the backward pass ([`dense_i8_backward`]).
-#[inline]
-pub fn activate_taped<const P: usize>(
+/// `tape` (one row per channel) for the backward pass ([`dense_i8_backward`]). Only the value
+/// column (column 0) is read and written: the blocks it is for have no tangents.
+#[inline(always)]
+pub fn activate_taped<const P: usize, const C: usize>(
     act: super::Activation,
-    channels: &mut [Lanes<P, 1>],
+    channels: &mut [Lanes<P, C>],
     tape: &mut [[f32; P]],
 ) {
     match act {
@@ -101,12 +104,13 @@ pub fn activate_taped<const P: usize>(
 }
 
 #[inline(always)]
-fn taped<const P: usize>(
-    channels: &mut [Lanes<P, 1>],
+fn taped<const P: usize, const C: usize>(
+    channels: &mut [Lanes<P, C>],
     tape: &mut [[f32; P]],
     f: impl Fn(f32) -> (f32, f32),
 ) {
-    for ([value], deriv) in channels.iter_mut().zip(tape.iter_mut()) {
+    let values = channels.iter_mut().filter_map(|ch| ch.first_mut());
+    for (value, deriv) in values.zip(tape.iter_mut()) {
         for (v, d) in value.iter_mut().zip(deriv.iter_mut()) {
             let (fv, fd) = f(*v);
             *v = fv;
@@ -117,7 +121,7 @@ fn taped<const P: usize>(
 
 /// Multiplies each gradient row by the recorded activation derivatives (the backward pass
 /// through an activation: `g * f'(h)`).
-#[inline]
+#[inline(always)]
 pub fn scale_by_tape<const P: usize>(grad: &mut [[f32; P]], tape: &[[f32; P]]) {
     for (g, d) in grad.iter_mut().zip(tape) {
         for (gv, dv) in g.iter_mut().zip(d) {
@@ -128,7 +132,7 @@ pub fn scale_by_tape<const P: usize>(grad: &mut [[f32; P]], tape: &[[f32; P]]) {
 
 /// The backward pass through a layer 0's point columns: `grad_in[k] = sum_r P_rk grad[r]`
 /// for the three point coordinates.
-#[inline]
+#[inline(always)]
 pub fn point_layer_backward<const P: usize>(
     rows: impl Iterator<Item = [f32; 3]>,
     grad: &[[f32; P]],
@@ -149,7 +153,7 @@ pub fn point_layer_backward<const P: usize>(
 /// `grad_in[j] = sum_r scale_r q_rj grad[r]` for `j < grad_in.len()`, over the rows that
 /// `grad` covers. Four rows at a time, so that each `grad_in` lane is loaded and stored once
 /// per four rows; every int8 weight is converted once and used on `P` lanes.
-#[inline]
+#[inline(always)]
 pub fn dense_i8_backward<const P: usize>(
     weights: &[u8],
     stride: usize,
@@ -244,7 +248,7 @@ fn activate_channel<const P: usize, const C: usize>(
 }
 
 /// Adds `bias` to the value column of each channel.
-#[inline]
+#[inline(always)]
 pub fn add_bias<const P: usize, const C: usize>(
     channels: &mut [Lanes<P, C>],
     bias: impl Iterator<Item = f32>,
@@ -261,7 +265,7 @@ pub fn add_bias<const P: usize, const C: usize>(
 /// A network's layer 0 on a point block: `out[r] = W_r . input` over the three point
 /// coordinates, in all columns (the tangents of the input go through the same linear map).
 /// The bias is added separately.
-#[inline]
+#[inline(always)]
 pub fn point_layer<const P: usize, const C: usize>(
     rows: impl Iterator<Item = [f32; 3]>,
     input: &[Lanes<P, C>; 3],
@@ -277,14 +281,45 @@ pub fn point_layer<const P: usize, const C: usize>(
     }
 }
 
-/// A dense int8 layer on a block: `out[r] = scale_r * sum_j q_rj * input[j]` in all lanes.
+/// A dense int8 layer on a block: `out[r] = scale_r * sum_j q_rj * input[j]` in all lanes,
+/// in the chosen [`Arithmetic`].
 /// `rows` are `stride`-byte int8 rows; only the first `input.len()` bytes of each are read.
 /// Output channels past the number of rows are left alone.
 ///
 /// Value-only blocks (`C == 1`) process four rows at a time so that four independent
 /// accumulators hide the add latency and each input lane load is shared; gradient blocks
 /// already have `4 P` independent lanes per row.
-#[inline]
+#[inline(always)]
+pub fn dense_i8_with<const P: usize, const C: usize>(
+    arithmetic: Arithmetic,
+    weights: &[u8],
+    stride: usize,
+    scales: &[u8],
+    input: &[Lanes<P, C>],
+    out: &mut [Lanes<P, C>],
+) {
+    if C == 1 && arithmetic == Arithmetic::FixedPointValues {
+        let mut pairs = [[[0i16; 2]; P]; MAX_WIDTH / 2];
+        let point_scale = super::fixed::quantize(input, &mut pairs);
+        super::fixed::dense(weights, stride, scales, input.len(), &pairs, &point_scale, out);
+    } else {
+        dense_i8(weights, stride, scales, input, out);
+    }
+}
+
+/// How a dense int8 layer multiplies (see the module documentation of [`super`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Arithmetic {
+    /// Value-only blocks (the distances, and the forward pass of a reverse-mode gradient) in
+    /// int16 fixed point with i32 sums ([`super::fixed`]); forward-mode tangent blocks in f32.
+    #[default]
+    FixedPointValues,
+    /// Every block in f32 (each int8 weight converted to f32).
+    Float,
+}
+
+/// A dense int8 layer in f32: see [`dense_i8_with`].
+#[inline(always)]
 pub fn dense_i8<const P: usize, const C: usize>(
     weights: &[u8],
     stride: usize,

@@ -33,16 +33,20 @@
 //! wrong number. The decoder works in shape space (points in [-0.5, 0.5]^3 for the object).
 
 pub mod decoder;
+pub mod fixed;
 pub mod format;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub mod isa;
 pub mod kernels;
 #[cfg(feature = "std")]
 pub mod synth;
 
-pub use decoder::{BLOCK, Decoder, GradientScratch, SetupError, TAPE_NEURONS};
+pub use decoder::{BLOCK, Decoder, GradientScratch, SetupError, TAPE_NEURONS, VALUE_BLOCK};
 pub use format::{
     Activation, EmitError, FormatError, LayerSpec, LayerView, MAX_LATENT, MAX_LAYERS, MAX_WIDTH,
     Model, ModelSpec, NetKind, NetSpec, NetView, crc32, emit, encoded_len,
 };
+pub use kernels::Arithmetic;
 
 #[cfg(test)]
 mod tests {
@@ -56,6 +60,11 @@ mod tests {
     const KERNEL_SDF_TOL: f64 = 2e-4;
     /// Same, per gradient component, relative to the gradient's norm.
     const KERNEL_GRAD_TOL: f64 = 2e-3;
+    /// |fixed-point value layers - f32 layers|, SDF (shape units): each activation is rounded
+    /// to 1/65534 of its point's largest.
+    const FIXED_SDF_TOL: f32 = 2e-5;
+    /// Same, per gradient, relative to its norm.
+    const FIXED_GRAD_TOL: f32 = 2e-4;
     /// Central finite-difference step (shape units) and agreement with the tangents.
     const FD_STEP: f32 = 1e-3;
     const FD_TOL: f32 = 2e-2;
@@ -260,11 +269,14 @@ mod tests {
                 activation: act,
             };
             let bytes = random_model(seed, &spec).expect("emit");
-            let dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(seed, 5))
-                .expect("setup");
+            let mut dec =
+                Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(seed, 5))
+                    .expect("setup");
             let pts = points(seed, 8);
             let block: [Vec3; 8] = core::array::from_fn(|i| pts[i]);
             assert!(dec.reverse_mode());
+            // The same (f32) arithmetic in both modes: the algebra of the backward pass.
+            dec.set_arithmetic(Arithmetic::Float);
             let (dr, gr) = dec.distance_gradient_block(&block);
             let (df, gf) = dec.distance_gradient_forward_mode(&block);
             for i in 0..8 {
@@ -272,6 +284,55 @@ mod tests {
                 let tol = 1e-5 * gf[i].norm().max(1.0);
                 assert!((gr[i] - gf[i]).norm() < tol, "{act:?} {:?} vs {:?}", gr[i], gf[i]);
             }
+            // Fixed-point value layers: the activations' rounding only.
+            dec.set_arithmetic(Arithmetic::FixedPointValues);
+            let (dq, gq) = dec.distance_gradient_block(&block);
+            for i in 0..8 {
+                assert!((dq[i] - df[i]).abs() < FIXED_SDF_TOL, "{act:?} {} vs {}", dq[i], df[i]);
+                let tol = FIXED_GRAD_TOL * gf[i].norm().max(1.0);
+                assert!((gq[i] - gf[i]).norm() < tol, "{act:?} {:?} vs {:?}", gq[i], gf[i]);
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn every_kernel_build_gives_the_same_bits() {
+        if !(std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma")) {
+            std::eprintln!("no AVX2 + FMA on this CPU: nothing to compare");
+            return;
+        }
+        let spec = SynthShape {
+            latent_dim: 6,
+            template_hidden: std::vec![64, 64, 64],
+            deform_hidden: std::vec![64, 64, 64],
+            activation: Activation::Sine,
+        };
+        let bytes = random_model(31, &spec).expect("emit");
+        let mut dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(31, 6))
+            .expect("setup");
+        let pts = points(31, 32);
+        let block: [Vec3; 32] = core::array::from_fn(|i| pts[i]);
+        let small: [Vec3; 8] = core::array::from_fn(|i| pts[i]);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<std::vec::Vec<_>>();
+        for arithmetic in [Arithmetic::FixedPointValues, Arithmetic::Float] {
+            dec.set_arithmetic(arithmetic);
+            #[allow(unsafe_code)]
+            // SAFETY: AVX2 and FMA were detected above.
+            let (fast, (fast_d, fast_g)) = unsafe {
+                (
+                    dec.distance_block_avx2(&block),
+                    dec.distance_gradient_block_avx2(&small, &mut GradientScratch::new()),
+                )
+            };
+            let slow = dec.distance_block_portable(&block);
+            let (slow_d, slow_g) =
+                dec.distance_gradient_block_portable(&small, &mut GradientScratch::new());
+            assert_eq!(bits(&fast), bits(&slow), "{arithmetic:?} distances");
+            assert_eq!(bits(&fast_d), bits(&slow_d), "{arithmetic:?} gradient-block distances");
+            let flat =
+                |g: &[Vec3]| g.iter().flat_map(|v| v.iter().copied()).collect::<std::vec::Vec<_>>();
+            assert_eq!(bits(&flat(&fast_g)), bits(&flat(&slow_g)), "{arithmetic:?} gradients");
         }
     }
 
@@ -484,15 +545,24 @@ mod tests {
         assert_eq!(offsets(&d[0]), (Some(160), Some(208), Some(224), Some(240)));
         assert_eq!(offsets(&d[1]), (None, Some(320), Some(304), Some(336)));
         // The per-object bias of the document's z = (1, -1).
-        let dec = Decoder::new(m, &[1.0, -1.0]).expect("setup");
-        let mut out = [0.0f32; 1];
-        dec.distance_batch(&[Vec3::zeros()], &mut out);
+        let mut dec = Decoder::new(m, &[1.0, -1.0]).expect("setup");
         // x = 0: D = 0.001 * sin(-0.01) per axis, y = D, T(y) = s . q . sin(P y + b) - 0.1.
         let dy = 0.001 * (-0.01f64).sin();
         let h = [dy.sin(), dy.sin(), dy.sin(), (3.0 * dy + 0.5).sin()];
         let expect =
             f64::from(inv127) * (64.0 * h[0] - 64.0 * h[1] + 32.0 * h[2] + 127.0 * h[3]) - 0.1;
-        assert!((f64::from(out[0]) - expect).abs() < 1e-6, "{} vs {expect}", out[0]);
+        for (arithmetic, tol) in
+            [(Arithmetic::Float, 1e-6), (Arithmetic::FixedPointValues, f64::from(FIXED_SDF_TOL))]
+        {
+            dec.set_arithmetic(arithmetic);
+            let mut out = [0.0f32; 1];
+            dec.distance_batch(&[Vec3::zeros()], &mut out);
+            assert!(
+                (f64::from(out[0]) - expect).abs() < tol,
+                "{arithmetic:?}: {} vs {expect}",
+                out[0]
+            );
+        }
     }
 
     #[test]

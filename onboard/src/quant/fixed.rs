@@ -1,0 +1,384 @@
+//! The value-only dense layer in fixed point: int8 weights times int16 activations, summed in
+//! i32 by pairwise multiply-adds (`i16x8::dot`: SSE2 `pmaddwd`, NEON `smull` + `addp`, a scalar
+//! loop elsewhere), one multiply per output back to f32.
+//!
+//! A value block's activations (a SIREN's sines, in [-1, 1]; any activation in general) are
+//! quantized per point: each point's largest |a| maps to 32 767, so a lane's rounding error is
+//! at most 1.5e-5 of its own largest activation and one point never sets another's scale. The
+//! sum of at most [`MAX_WIDTH`] products of an int8 and an int16 stays below 2^29, so the i32
+//! accumulators cannot overflow. Integer sums are exact: the SIMD and the scalar paths (blocks
+//! whose point count is not a multiple of 4) give the same bits.
+//!
+//! A point with a non-finite activation gets NaN outputs (its scale is NaN); the other points
+//! of the block are unaffected.
+
+use wide::{i16x8, i32x4};
+
+use super::format::{MAX_WIDTH, le_f32};
+use super::kernels::Lanes;
+
+/// One int16 activation pair (channels `2i`, `2i + 1`) per point: the operand layout of a
+/// pairwise multiply-add.
+pub type Pairs<const P: usize> = [[[i16; 2]; P]; MAX_WIDTH / 2];
+
+/// Chunks of four points the vector path takes (blocks of up to 32 points; larger ones take
+/// the scalar loop).
+const CHUNKS4: usize = 8;
+
+/// The largest quantized activation.
+const Q_MAX: f32 = 32_767.0;
+
+/// Rounds `x` (|x| <= 2^22) to the nearest integer, ties to even, without a branch or a call
+/// (1.5 * 2^23 pushes the fraction out of the mantissa).
+#[inline(always)]
+fn round_to_i16(x: f32) -> i16 {
+    const MAGIC: f32 = 12_582_912.0;
+    let r = (x + MAGIC) - MAGIC;
+    r as i16
+}
+
+/// Quantizes the channels `input` (their value column, column 0) into `pairs` (the channel past an odd count is zero) and
+/// returns each point's scale `s` (activation = `s * q`; NaN for a point with a non-finite
+/// activation, 0 for an all-zero one).
+#[inline(always)]
+pub fn quantize<const P: usize, const C: usize>(
+    input: &[Lanes<P, C>],
+    pairs: &mut Pairs<P>,
+) -> [f32; P] {
+    let mut max = [0.0f32; P];
+    let mut probe = [0.0f32; P];
+    for ch in input.iter().filter_map(|c| c.first()) {
+        for ((m, z), v) in max.iter_mut().zip(probe.iter_mut()).zip(ch) {
+            let a = v.abs();
+            *m = if a > *m { a } else { *m };
+            // NaN for NaN or an infinity, 0 otherwise.
+            *z += *v * 0.0;
+        }
+    }
+    let mut inv = [0.0f32; P];
+    let mut scale = [0.0f32; P];
+    for (((i, s), m), z) in inv.iter_mut().zip(scale.iter_mut()).zip(max).zip(probe) {
+        // NaN max never happens (comparisons skip NaN); an infinite one zeroes the lane,
+        // whose scale the probe makes NaN.
+        *i = if m > 0.0 && m.is_finite() { Q_MAX / m } else { 0.0 };
+        *s = m / Q_MAX + z;
+    }
+    let mut channels = input.chunks(2);
+    for pair in pairs.iter_mut() {
+        match channels
+            .next()
+            .map(|c| (c.first().and_then(|l| l.first()), c.get(1).and_then(|h| h.first())))
+        {
+            Some((Some(lo), Some(hi))) => {
+                for ((q, (a, b)), k) in pair.iter_mut().zip(lo.iter().zip(hi)).zip(inv) {
+                    *q = [round_to_i16(a * k), round_to_i16(b * k)];
+                }
+            }
+            Some((Some(lo), None)) => {
+                for ((q, a), k) in pair.iter_mut().zip(lo).zip(inv) {
+                    *q = [round_to_i16(a * k), 0];
+                }
+            }
+            _ => break,
+        }
+    }
+    scale
+}
+
+/// `out[r] = scale_r * sum_j q_rj * a_j` over the first `in_dim` channels of `pairs` (with
+/// per-point scales `point_scale`, from [`quantize`]), for each `stride`-byte int8 row of
+/// `weights` and its f32 scale in `scales`. Output channels past the number of rows are left
+/// alone (as are columns past the first).
+#[inline(always)]
+pub fn dense<const P: usize, const C: usize>(
+    weights: &[u8],
+    stride: usize,
+    scales: &[u8],
+    in_dim: usize,
+    pairs: &Pairs<P>,
+    point_scale: &[f32; P],
+    out: &mut [Lanes<P, C>],
+) {
+    let stride = stride.max(1);
+    let pairs = pairs.get(..in_dim.div_ceil(2)).unwrap_or(pairs);
+    let mut blocks = out.chunks_exact_mut(4);
+    let mut wblocks = weights.chunks_exact(4 * stride);
+    let mut sblocks = scales.chunks_exact(16);
+    for ((o4, w4), s4) in (&mut blocks).zip(&mut wblocks).zip(&mut sblocks) {
+        let mut rows = w4.chunks_exact(stride);
+        let (Some(r0), Some(r1), Some(r2), Some(r3)) =
+            (rows.next(), rows.next(), rows.next(), rows.next())
+        else {
+            continue;
+        };
+        let sums = dot4([r0, r1, r2, r3], pairs);
+        for ((o, sum), s) in o4.iter_mut().zip(&sums).zip(s4.chunks_exact(4).map(le_f32)) {
+            write_row(o, sum, s, point_scale);
+        }
+    }
+    let rows = wblocks.remainder().chunks_exact(stride);
+    let scales = sblocks.remainder().chunks_exact(4).map(le_f32);
+    for ((o, row), s) in blocks.into_remainder().iter_mut().zip(rows).zip(scales) {
+        let [sum, ..] = dot4([row, row, row, row], pairs);
+        write_row(o, &sum, s, point_scale);
+    }
+}
+
+#[inline(always)]
+fn write_row<const P: usize, const C: usize>(
+    out: &mut Lanes<P, C>,
+    sum: &[i32; P],
+    scale: f32,
+    point_scale: &[f32; P],
+) {
+    let Some(o) = out.first_mut() else { return };
+    for ((ov, &acc), ps) in o.iter_mut().zip(sum).zip(point_scale) {
+        *ov = acc as f32 * (scale * ps);
+    }
+}
+
+/// An int8 weight pair as int16, broadcast to the four points of a vector.
+#[inline(always)]
+fn broadcast(pair: &[u8]) -> i16x8 {
+    let (w0, w1) = match *pair {
+        [a, b] => (i16::from(a as i8), i16::from(b as i8)),
+        _ => (0, 0),
+    };
+    // Little-endian lanes: the low half of each 32-bit lane is the first of the pair.
+    let bits = u32::from(w0 as u16) | (u32::from(w1 as u16) << 16);
+    bytemuck::cast(i32x4::splat(bits as i32))
+}
+
+/// Four points' activation pairs as eight int16 lanes.
+#[inline(always)]
+fn lanes4(points: &[[i16; 2]]) -> i16x8 {
+    match <[i16; 8]>::try_from(points.as_flattened()) {
+        Ok(lanes) => i16x8::new(lanes),
+        Err(_) => i16x8::ZERO,
+    }
+}
+
+/// The integer dot products of four int8 rows with every point's activations (`pairs` has
+/// one entry per pair of input channels; the rows are read that far).
+#[inline(always)]
+fn dot4<const P: usize>(rows: [&[u8]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]; 4] {
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if P.is_multiple_of(16)
+        && P <= 16 * vnni::CHUNKS
+        && super::isa::level() == super::isa::Level::Avx512
+    {
+        #[allow(unsafe_code)]
+        // SAFETY: `isa::level` found AVX-512 F, BW and VNNI on this CPU at run time.
+        return unsafe { vnni::dot4(rows, pairs) };
+    }
+    let [r0, r1, r2, r3] = rows.map(|r| r.chunks_exact(2));
+    let weights = r0.zip(r1).zip(r2).zip(r3);
+    let mut acc = [[0i32; P]; 4];
+    if !P.is_multiple_of(4) || P > 4 * CHUNKS4 {
+        for (pair, (((w0, w1), w2), w3)) in pairs.iter().zip(weights) {
+            for (a, w) in acc.iter_mut().zip([w0, w1, w2, w3]) {
+                let (k0, k1) = match *w {
+                    [a, b] => (i32::from(a as i8), i32::from(b as i8)),
+                    _ => (0, 0),
+                };
+                for (s, [x0, x1]) in a.iter_mut().zip(pair) {
+                    *s += k0 * i32::from(*x0) + k1 * i32::from(*x1);
+                }
+            }
+        }
+        return acc;
+    }
+    // Per weight pair, the four rows' pairs broadcast once and used on every chunk of four
+    // points (the first P / 4 of `sums`).
+    let mut sums = [[i32x4::ZERO; 4]; CHUNKS4];
+    for (pair, (((w0, w1), w2), w3)) in pairs.iter().zip(weights) {
+        let w = [broadcast(w0), broadcast(w1), broadcast(w2), broadcast(w3)];
+        for (s, points) in sums.iter_mut().zip(pair.chunks_exact(4)) {
+            let x = lanes4(points);
+            for (sv, wv) in s.iter_mut().zip(w) {
+                *sv += x.dot(wv);
+            }
+        }
+    }
+    for (s, c) in sums.iter().zip(0..P / 4) {
+        for (a, sv) in acc.iter_mut().zip(s) {
+            for (dst, v) in a.iter_mut().skip(4 * c).zip(sv.to_array()) {
+                *dst = v;
+            }
+        }
+    }
+    acc
+}
+
+/// The same dot products with AVX-512 VNNI (`vpdpwssd`: 16 points' pairs times a broadcast
+/// weight pair, added to 16 i32 sums, in one instruction), for blocks of 16 or 32 points. The
+/// sums are the same integers as the portable path's.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod vnni {
+    use core::arch::x86_64::{
+        __m512i, _mm512_dpwssd_epi32, _mm512_set1_epi32, _mm512_setzero_si512,
+    };
+
+    /// Chunks of 16 points a block may have.
+    pub const CHUNKS: usize = 2;
+
+    #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
+    pub fn dot4<const P: usize>(rows: [&[u8]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]; 4] {
+        let [r0, r1, r2, r3] = rows.map(|r| r.chunks_exact(2));
+        let weights = r0.zip(r1).zip(r2).zip(r3);
+        let bits = |pair: &[u8]| match *pair {
+            [a, b] => i32::from(a as i8 as i16 as u16) | (i32::from(b as i8 as i16 as u16) << 16),
+            _ => 0,
+        };
+        let mut acc = [[_mm512_setzero_si512(); 4]; CHUNKS];
+        for (pair, (((w0, w1), w2), w3)) in pairs.iter().zip(weights) {
+            let w = [w0, w1, w2, w3].map(|p| _mm512_set1_epi32(bits(p)));
+            for (a, chunk) in acc.iter_mut().zip(pair.chunks_exact(16)) {
+                let Ok(lanes) = <[[i16; 2]; 16]>::try_from(chunk) else { continue };
+                let x: __m512i = bytemuck::cast(lanes);
+                for (av, wv) in a.iter_mut().zip(w) {
+                    *av = _mm512_dpwssd_epi32(*av, x, wv);
+                }
+            }
+        }
+        let mut out = [[0i32; P]; 4];
+        for (c, a) in acc.iter().enumerate().take(P / 16) {
+            for (row, av) in out.iter_mut().zip(a) {
+                let sums: [i32; 16] = bytemuck::cast(*av);
+                for (dst, v) in row.iter_mut().skip(16 * c).zip(sums) {
+                    *dst = v;
+                }
+            }
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quant::kernels::dense_i8;
+
+    fn lcg(state: &mut u64) -> f32 {
+        *state =
+            state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+        ((*state >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    /// A random int8 layer (`rows` x `cols`, stride 16-aligned) and its scales.
+    fn layer(rows: usize, cols: usize, seed: u64) -> (std::vec::Vec<u8>, usize, std::vec::Vec<u8>) {
+        let stride = cols.div_ceil(16) * 16;
+        let mut st = seed;
+        let mut w = std::vec![0u8; rows * stride];
+        for r in 0..rows {
+            for c in 0..cols {
+                w[r * stride + c] = ((lcg(&mut st) * 127.0) as i8) as u8;
+            }
+        }
+        let scales =
+            (0..rows).flat_map(|_| (0.01 + 0.01 * lcg(&mut st).abs()).to_le_bytes()).collect();
+        (w, stride, scales)
+    }
+
+    fn block<const P: usize>(channels: usize, seed: u64) -> std::vec::Vec<Lanes<P, 1>> {
+        let mut st = seed;
+        (0..channels).map(|_| [core::array::from_fn(|_| lcg(&mut st))]).collect()
+    }
+
+    fn run<const P: usize>(
+        w: &[u8],
+        stride: usize,
+        s: &[u8],
+        input: &[Lanes<P, 1>],
+        rows: usize,
+    ) -> std::vec::Vec<Lanes<P, 1>> {
+        let mut pairs = [[[0i16; 2]; P]; MAX_WIDTH / 2];
+        let ps = quantize(input, &mut pairs);
+        let mut out = std::vec![[[0.0f32; P]]; rows];
+        dense(w, stride, s, input.len(), &pairs, &ps, &mut out);
+        out
+    }
+
+    #[test]
+    fn fixed_point_layer_matches_the_f32_layer() {
+        for (rows, cols) in [(64, 64), (7, 33), (3, 64), (128, 128), (5, 1)] {
+            let (w, stride, s) = layer(rows, cols, rows as u64 * 31 + cols as u64);
+            let input = block::<8>(cols, 7);
+            let fixed = run(&w, stride, &s, &input, rows);
+            let mut float = std::vec![[[0.0f32; 8]]; rows];
+            dense_i8(&w, stride, &s, &input, &mut float);
+            let size: f32 = s.chunks_exact(4).map(le_f32).fold(0.0, f32::max) * 127.0 * cols as f32;
+            for (a, b) in fixed.iter().flatten().flatten().zip(float.iter().flatten().flatten()) {
+                // Rounding each activation by <= 1/65534 of the point's largest.
+                assert!((a - b).abs() <= size * 1.6e-5, "{rows}x{cols}: {a} vs {b}");
+            }
+        }
+    }
+
+    #[test]
+    fn simd_and_scalar_paths_give_the_same_bits() {
+        let (w, stride, s) = layer(64, 64, 3);
+        let input8 = block::<8>(64, 11);
+        let wide = run(&w, stride, &s, &input8, 64);
+        // The same points one at a time (P = 1: the scalar path).
+        for p in 0..8 {
+            let single: std::vec::Vec<Lanes<1, 1>> = input8.iter().map(|[c]| [[c[p]]]).collect();
+            let one = run(&w, stride, &s, &single, 64);
+            for (r, [[v]]) in one.iter().enumerate() {
+                assert_eq!(v.to_bits(), wide[r][0][p].to_bits(), "row {r} point {p}");
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_vnni_sums_are_the_portable_sums() {
+        let vnni = std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vnni");
+        if !vnni {
+            std::eprintln!("no AVX-512 VNNI on this CPU: nothing to compare");
+            return;
+        }
+        for cols in [64, 33, 128] {
+            let (w, stride, _) = layer(4, cols, cols as u64);
+            let rows: std::vec::Vec<&[u8]> = w.chunks_exact(stride).collect();
+            let rows = [rows[0], rows[1], rows[2], rows[3]];
+            let input = block::<32>(cols, 5);
+            let mut pairs = [[[0i16; 2]; 32]; MAX_WIDTH / 2];
+            quantize(&input, &mut pairs);
+            let pairs = &pairs[..cols.div_ceil(2)];
+            // The portable path's integers (no dispatch inside: the scalar and wide loops).
+            let mut portable = [[0i32; 32]; 4];
+            for (r, row) in rows.iter().enumerate() {
+                for (p, acc) in portable[r].iter_mut().enumerate() {
+                    *acc = (0..cols)
+                        .map(|j| i32::from(row[j] as i8) * i32::from(pairs[j / 2][p][j % 2]))
+                        .sum();
+                }
+            }
+            #[allow(unsafe_code)]
+            // SAFETY: AVX-512 F, BW and VNNI were detected above.
+            let fast = unsafe { vnni::dot4(rows, pairs) };
+            assert_eq!(fast, portable, "{cols} columns");
+            assert_eq!(dot4(rows, pairs), portable, "{cols} columns, dispatched");
+        }
+    }
+
+    #[test]
+    fn a_bad_point_does_not_touch_its_neighbours() {
+        let (w, stride, s) = layer(8, 16, 5);
+        let clean = block::<4>(16, 9);
+        let mut dirty = clean.clone();
+        dirty[3][0][1] = f32::NAN;
+        dirty[5][0][2] = f32::INFINITY;
+        let (a, b) = (run(&w, stride, &s, &clean, 8), run(&w, stride, &s, &dirty, 8));
+        for (ra, rb) in a.iter().zip(&b) {
+            assert!(rb[0][1].is_nan() && rb[0][2].is_nan());
+            assert_eq!(ra[0][0].to_bits(), rb[0][0].to_bits());
+            assert_eq!(ra[0][3].to_bits(), rb[0][3].to_bits());
+        }
+        let zero = std::vec![[[0.0f32; 4]]; 16];
+        assert!(run(&w, stride, &s, &zero, 8).iter().flatten().flatten().all(|v| *v == 0.0));
+    }
+}
