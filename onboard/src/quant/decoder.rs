@@ -14,7 +14,7 @@
 
 use core::fmt;
 
-use super::format::{DEFORM_OUT, MAX_WIDTH, Model, NetView, POINT_DIM};
+use super::format::{DEFORM_OUT, MAX_LAYERS, MAX_WIDTH, Model, NetView, POINT_DIM};
 use super::kernels::{
     Arithmetic, Lanes, activate, activate_taped, add_bias, dense_i8_backward, dense_i8_with,
     point_layer, point_layer_backward, scale_by_tape,
@@ -24,6 +24,12 @@ use crate::sdf::{Sdf, Vec3};
 /// Points per block in the batched [`Sdf`] methods (a measured choice: see
 /// docs/MEASUREMENTS.md).
 pub const BLOCK: usize = 8;
+
+/// Weight pair words ([`super::fixed::pair_word`]) a decoder keeps, made once at setup, for
+/// the fixed-point layers: every dense layer after the first of both networks, while they fit
+/// (the shipped models' four 64 x 64 layers and two output layers need 8 320; larger models
+/// pack what fits and make the rest's words as they go, four rows at a time).
+pub const PACKED_WORDS: usize = 8_448;
 
 /// Points per block of [`Sdf::distance_batch`] (value-only blocks need no tape, so they can
 /// be wider: each weight is then used on more points).
@@ -135,13 +141,54 @@ pub struct Decoder<'a> {
     model: Model<'a>,
     deform_bias0: [f32; MAX_WIDTH],
     arithmetic: Arithmetic,
+    packed: Packed,
+}
+
+/// The packed weight pair words and where each layer's are (`(start, len)`, len 0: not
+/// packed), Deform-Net first.
+#[derive(Clone)]
+struct Packed {
+    words: [u32; PACKED_WORDS],
+    spans: [[(usize, usize); MAX_LAYERS]; 2],
+}
+
+impl Packed {
+    fn new(model: &Model<'_>) -> Self {
+        let mut packed = Packed { words: [0; PACKED_WORDS], spans: [[(0, 0); MAX_LAYERS]; 2] };
+        let mut at = 0;
+        for (spans, net) in packed.spans.iter_mut().zip([model.deform(), model.template()]) {
+            for (span, layer) in spans.iter_mut().zip(net.layers()).skip(1) {
+                let Some(out) = packed.words.get_mut(at..) else { break };
+                let n = super::fixed::pack_rows(layer.weights, layer.stride, layer.in_dim, out);
+                *span = (at, n);
+                at += n;
+            }
+        }
+        packed
+    }
+
+    /// Layer `layer` of network `net` (0 Deform, 1 Template), if packed.
+    fn rows(&self, net: usize, layer: usize) -> Option<&[u32]> {
+        let &(start, len) = self.spans.get(net)?.get(layer)?;
+        if len == 0 { None } else { self.words.get(start..start + len) }
+    }
+}
+
+impl fmt::Debug for Packed {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Packed").field("spans", &self.spans).finish_non_exhaustive()
+    }
 }
 
 impl<'a> Decoder<'a> {
     /// Sets up the decoder for the object with latent code `latent`.
     pub fn new(model: Model<'a>, latent: &[f32]) -> Result<Self, SetupError> {
-        let mut decoder =
-            Decoder { model, deform_bias0: [0.0; MAX_WIDTH], arithmetic: Arithmetic::default() };
+        let mut decoder = Decoder {
+            model,
+            deform_bias0: [0.0; MAX_WIDTH],
+            arithmetic: Arithmetic::default(),
+            packed: Packed::new(&model),
+        };
         decoder.set_latent(latent)?;
         Ok(decoder)
     }
@@ -167,6 +214,11 @@ impl<'a> Decoder<'a> {
         }
         self.deform_bias0 = bias;
         Ok(())
+    }
+
+    /// Dense layers whose weight pair words were packed at setup ([`PACKED_WORDS`]).
+    pub fn packed_layers(&self) -> usize {
+        self.packed.spans.iter().flatten().filter(|&&(_, len)| len > 0).count()
     }
 
     /// Chooses how the dense layers multiply (default [`Arithmetic::FixedPointValues`]).
@@ -278,10 +330,25 @@ impl<'a> Decoder<'a> {
 
         let x = input_lanes::<P, 1>(points);
         let bias0 = Some(&self.deform_bias0);
-        let d = run_net(self.arithmetic, deform, bias0, &x, a, b, Hidden::Record(deform_tape));
+        let d = run_net(
+            (self.arithmetic, &self.packed, 0),
+            deform,
+            bias0,
+            &x,
+            a,
+            b,
+            Hidden::Record(deform_tape),
+        );
         let y = displaced(x, &d);
-        let [[value], ..] =
-            run_net(self.arithmetic, template, None, &y, a, b, Hidden::Record(template_tape));
+        let [[value], ..] = run_net(
+            (self.arithmetic, &self.packed, 1),
+            template,
+            None,
+            &y,
+            a,
+            b,
+            Hidden::Record(template_tape),
+        );
 
         // d sdf / dy through the Template-Net, then d sdf / dx = g_y + (dD/dx)^T g_y.
         let mut seed = [[0.0f32; P]; 3];
@@ -319,10 +386,25 @@ impl<'a> Decoder<'a> {
         let (deform, template) = (self.model.deform(), self.model.template());
         let x = input_lanes::<P, C>(points);
         let bias0 = Some(&self.deform_bias0);
-        let d = run_net(self.arithmetic, deform, bias0, &x, &mut a, &mut b, Hidden::Activate);
+        let d = run_net(
+            (self.arithmetic, &self.packed, 0),
+            deform,
+            bias0,
+            &x,
+            &mut a,
+            &mut b,
+            Hidden::Activate,
+        );
         let y = displaced(x, &d);
-        let mut out =
-            run_net(self.arithmetic, template, None, &y, &mut a, &mut b, Hidden::Activate);
+        let mut out = run_net(
+            (self.arithmetic, &self.packed, 1),
+            template,
+            None,
+            &y,
+            &mut a,
+            &mut b,
+            Hidden::Activate,
+        );
 
         for (p, point) in points.iter().enumerate() {
             if !point.iter().all(|c| c.is_finite()) {
@@ -435,7 +517,7 @@ fn backward_net<const P: usize>(
 /// Template-Net).
 #[inline(always)]
 fn run_net<const P: usize, const C: usize>(
-    arithmetic: Arithmetic,
+    (arithmetic, packed, net_index): (Arithmetic, &Packed, usize),
     net: &NetView<'_>,
     bias0: Option<&[f32; MAX_WIDTH]>,
     input: &[Lanes<P, C>; POINT_DIM],
@@ -458,7 +540,8 @@ fn run_net<const P: usize, const C: usize>(
             }
         } else {
             let Some(inp) = src.get(..layer.in_dim) else { return nan };
-            dense_i8_with(arithmetic, layer.weights, layer.stride, layer.scales, inp, out);
+            let words = packed.rows(net_index, i);
+            dense_i8_with(arithmetic, layer.weights, layer.stride, layer.scales, words, inp, out);
             add_bias(out, layer.biases());
         }
         if i + 1 < layers.len() {

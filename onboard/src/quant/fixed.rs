@@ -21,6 +21,31 @@ use super::kernels::Lanes;
 /// pairwise multiply-add.
 pub type Pairs<const P: usize> = [[[i16; 2]; P]; MAX_WIDTH / 2];
 
+/// The int8 weight pair `(a, b)` as the 32-bit word of two int16 (little-endian lanes: `a` in
+/// the low half), the operand a pairwise multiply-add broadcasts.
+#[inline(always)]
+pub fn pair_word(a: u8, b: u8) -> u32 {
+    u32::from(a as i8 as i16 as u16) | (u32::from(b as i8 as i16 as u16) << 16)
+}
+
+/// Writes the pair words of `rows` (each `stride` bytes, `in_dim` used) into `out`, row after
+/// row, `in_dim.div_ceil(2)` words per row; returns the words written (0 if `out` is short).
+pub fn pack_rows(weights: &[u8], stride: usize, in_dim: usize, out: &mut [u32]) -> usize {
+    let per_row = in_dim.div_ceil(2);
+    let rows = weights.len() / stride.max(1);
+    let Some(out) = out.get_mut(..rows * per_row) else { return 0 };
+    for (dst, row) in out.chunks_exact_mut(per_row.max(1)).zip(weights.chunks_exact(stride.max(1)))
+    {
+        for (w, pair) in dst.iter_mut().zip(row.chunks_exact(2)) {
+            *w = match *pair {
+                [a, b] => pair_word(a, b),
+                _ => 0,
+            };
+        }
+    }
+    rows * per_row
+}
+
 /// Chunks of four points the vector path takes (blocks of up to 32 points; larger ones take
 /// the scalar loop).
 const CHUNKS4: usize = 8;
@@ -28,13 +53,13 @@ const CHUNKS4: usize = 8;
 /// The largest quantized activation.
 const Q_MAX: f32 = 32_767.0;
 
-/// Rounds `x` (|x| <= 2^22) to the nearest integer, ties to even, without a branch or a call
-/// (1.5 * 2^23 pushes the fraction out of the mantissa).
+/// Rounds `x` (|x| <= 32 767) to the nearest integer, ties to even, without a branch, a call
+/// or a float-to-int conversion: adding 1.5 * 2^23 pushes the fraction out of the mantissa,
+/// whose low bits are then the integer. (A NaN gives some integer; its lane's scale is NaN.)
 #[inline(always)]
 fn round_to_i16(x: f32) -> i16 {
     const MAGIC: f32 = 12_582_912.0;
-    let r = (x + MAGIC) - MAGIC;
-    r as i16
+    ((x + MAGIC).to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32) as i16
 }
 
 /// Quantizes the channels `input` (their value column, column 0) into `pairs` (the channel past an odd count is zero) and
@@ -90,37 +115,56 @@ pub fn quantize<const P: usize, const C: usize>(
 /// `weights` and its f32 scale in `scales`. Output channels past the number of rows are left
 /// alone (as are columns past the first).
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 pub fn dense<const P: usize, const C: usize>(
     weights: &[u8],
     stride: usize,
     scales: &[u8],
+    packed: Option<&[u32]>,
     in_dim: usize,
     pairs: &Pairs<P>,
     point_scale: &[f32; P],
     out: &mut [Lanes<P, C>],
 ) {
     let stride = stride.max(1);
+    let per_row = in_dim.div_ceil(2).max(1);
     let pairs = pairs.get(..in_dim.div_ceil(2)).unwrap_or(pairs);
-    let mut blocks = out.chunks_exact_mut(4);
-    let mut wblocks = weights.chunks_exact(4 * stride);
+    // The rows' pair words: `packed` (made once per decoder, [`pack_rows`]) or, for a model
+    // too large for that, made here four rows at a time.
+    let mut local = [[0u32; MAX_WIDTH / 2]; 4];
+    let rows = out.len().min(scales.len() / 4).min(weights.len() / stride);
+    let mut blocks = out.get_mut(..rows).unwrap_or(&mut []).chunks_exact_mut(4);
     let mut sblocks = scales.chunks_exact(16);
-    for ((o4, w4), s4) in (&mut blocks).zip(&mut wblocks).zip(&mut sblocks) {
-        let mut rows = w4.chunks_exact(stride);
-        let (Some(r0), Some(r1), Some(r2), Some(r3)) =
-            (rows.next(), rows.next(), rows.next(), rows.next())
-        else {
-            continue;
+    let mut r = 0;
+    for (o4, s4) in (&mut blocks).zip(&mut sblocks) {
+        let words: [&[u32]; 4] = match packed.and_then(|p| p.get(r * per_row..(r + 4) * per_row)) {
+            Some(rows) => {
+                let mut it = rows.chunks_exact(per_row);
+                [(); 4].map(|_| it.next().unwrap_or(&[]))
+            }
+            None => {
+                for (k, dst) in local.iter_mut().enumerate() {
+                    let row = weights.get((r + k) * stride..(r + k + 1) * stride).unwrap_or(&[]);
+                    pack_rows(row, stride, in_dim, dst);
+                }
+                let [a, b, c, d] = &local;
+                [a.as_slice(), b.as_slice(), c.as_slice(), d.as_slice()]
+            }
         };
-        let sums = dot4([r0, r1, r2, r3], pairs);
+        let sums = dot4(words, pairs);
         for ((o, sum), s) in o4.iter_mut().zip(&sums).zip(s4.chunks_exact(4).map(le_f32)) {
             write_row(o, sum, s, point_scale);
         }
+        r += 4;
     }
-    let rows = wblocks.remainder().chunks_exact(stride);
     let scales = sblocks.remainder().chunks_exact(4).map(le_f32);
-    for ((o, row), s) in blocks.into_remainder().iter_mut().zip(rows).zip(scales) {
-        let [sum, ..] = dot4([row, row, row, row], pairs);
+    for (o, s) in blocks.into_remainder().iter_mut().zip(scales) {
+        let mut one = [0u32; MAX_WIDTH / 2];
+        let row = weights.get(r * stride..(r + 1) * stride).unwrap_or(&[]);
+        pack_rows(row, stride, in_dim, &mut one);
+        let [sum, ..] = dot4([&one[..], &one[..], &one[..], &one[..]], pairs);
         write_row(o, &sum, s, point_scale);
+        r += 1;
     }
 }
 
@@ -137,16 +181,10 @@ fn write_row<const P: usize, const C: usize>(
     }
 }
 
-/// An int8 weight pair as int16, broadcast to the four points of a vector.
+/// A weight pair word ([`pair_word`]) broadcast to the four points of a vector.
 #[inline(always)]
-fn broadcast(pair: &[u8]) -> i16x8 {
-    let (w0, w1) = match *pair {
-        [a, b] => (i16::from(a as i8), i16::from(b as i8)),
-        _ => (0, 0),
-    };
-    // Little-endian lanes: the low half of each 32-bit lane is the first of the pair.
-    let bits = u32::from(w0 as u16) | (u32::from(w1 as u16) << 16);
-    bytemuck::cast(i32x4::splat(bits as i32))
+fn broadcast(word: u32) -> i16x8 {
+    bytemuck::cast(i32x4::splat(word as i32))
 }
 
 /// Four points' activation pairs as eight int16 lanes.
@@ -158,10 +196,11 @@ fn lanes4(points: &[[i16; 2]]) -> i16x8 {
     }
 }
 
-/// The integer dot products of four int8 rows with every point's activations (`pairs` has
-/// one entry per pair of input channels; the rows are read that far).
+/// The integer dot products of four rows of weight pair words ([`pair_word`]) with every
+/// point's activations (`pairs` has one entry per pair of input channels; the rows are read
+/// that far).
 #[inline(always)]
-fn dot4<const P: usize>(rows: [&[u8]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]; 4] {
+fn dot4<const P: usize>(rows: [&[u32]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]; 4] {
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if P.is_multiple_of(16)
         && P <= 16 * vnni::CHUNKS
@@ -171,16 +210,13 @@ fn dot4<const P: usize>(rows: [&[u8]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P];
         // SAFETY: `isa::level` found AVX-512 F, BW and VNNI on this CPU at run time.
         return unsafe { vnni::dot4(rows, pairs) };
     }
-    let [r0, r1, r2, r3] = rows.map(|r| r.chunks_exact(2));
+    let [r0, r1, r2, r3] = rows.map(|r| r.iter());
     let weights = r0.zip(r1).zip(r2).zip(r3);
     let mut acc = [[0i32; P]; 4];
     if !P.is_multiple_of(4) || P > 4 * CHUNKS4 {
         for (pair, (((w0, w1), w2), w3)) in pairs.iter().zip(weights) {
-            for (a, w) in acc.iter_mut().zip([w0, w1, w2, w3]) {
-                let (k0, k1) = match *w {
-                    [a, b] => (i32::from(a as i8), i32::from(b as i8)),
-                    _ => (0, 0),
-                };
+            for (a, &w) in acc.iter_mut().zip([w0, w1, w2, w3]) {
+                let (k0, k1) = (i32::from(w as u16 as i16), i32::from((w >> 16) as u16 as i16));
                 for (s, [x0, x1]) in a.iter_mut().zip(pair) {
                     *s += k0 * i32::from(*x0) + k1 * i32::from(*x1);
                 }
@@ -192,7 +228,7 @@ fn dot4<const P: usize>(rows: [&[u8]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P];
     // points (the first P / 4 of `sums`).
     let mut sums = [[i32x4::ZERO; 4]; CHUNKS4];
     for (pair, (((w0, w1), w2), w3)) in pairs.iter().zip(weights) {
-        let w = [broadcast(w0), broadcast(w1), broadcast(w2), broadcast(w3)];
+        let w = [broadcast(*w0), broadcast(*w1), broadcast(*w2), broadcast(*w3)];
         for (s, points) in sums.iter_mut().zip(pair.chunks_exact(4)) {
             let x = lanes4(points);
             for (sv, wv) in s.iter_mut().zip(w) {
@@ -223,16 +259,12 @@ mod vnni {
     pub const CHUNKS: usize = 2;
 
     #[target_feature(enable = "avx512f,avx512bw,avx512vnni")]
-    pub fn dot4<const P: usize>(rows: [&[u8]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]; 4] {
-        let [r0, r1, r2, r3] = rows.map(|r| r.chunks_exact(2));
+    pub fn dot4<const P: usize>(rows: [&[u32]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]; 4] {
+        let [r0, r1, r2, r3] = rows.map(|r| r.iter());
         let weights = r0.zip(r1).zip(r2).zip(r3);
-        let bits = |pair: &[u8]| match *pair {
-            [a, b] => i32::from(a as i8 as i16 as u16) | (i32::from(b as i8 as i16 as u16) << 16),
-            _ => 0,
-        };
         let mut acc = [[_mm512_setzero_si512(); 4]; CHUNKS];
         for (pair, (((w0, w1), w2), w3)) in pairs.iter().zip(weights) {
-            let w = [w0, w1, w2, w3].map(|p| _mm512_set1_epi32(bits(p)));
+            let w = [w0, w1, w2, w3].map(|&word| _mm512_set1_epi32(word as i32));
             for (a, chunk) in acc.iter_mut().zip(pair.chunks_exact(16)) {
                 let Ok(lanes) = <[[i16; 2]; 16]>::try_from(chunk) else { continue };
                 let x: __m512i = bytemuck::cast(lanes);
@@ -295,7 +327,16 @@ mod tests {
         let mut pairs = [[[0i16; 2]; P]; MAX_WIDTH / 2];
         let ps = quantize(input, &mut pairs);
         let mut out = std::vec![[[0.0f32; P]]; rows];
-        dense(w, stride, s, input.len(), &pairs, &ps, &mut out);
+        dense(w, stride, s, None, input.len(), &pairs, &ps, &mut out);
+        // The same with the rows packed beforehand.
+        let mut words = std::vec![0u32; rows * input.len().div_ceil(2)];
+        assert_eq!(pack_rows(w, stride, input.len(), &mut words), words.len());
+        let mut again = std::vec![[[0.0f32; P]]; rows];
+        dense(w, stride, s, Some(&words), input.len(), &pairs, &ps, &mut again);
+        let bits = |o: &[Lanes<P, 1>]| {
+            o.iter().flatten().flatten().map(|v| v.to_bits()).collect::<std::vec::Vec<_>>()
+        };
+        assert_eq!(bits(&out), bits(&again));
         out
     }
 
@@ -342,15 +383,19 @@ mod tests {
         }
         for cols in [64, 33, 128] {
             let (w, stride, _) = layer(4, cols, cols as u64);
-            let rows: std::vec::Vec<&[u8]> = w.chunks_exact(stride).collect();
-            let rows = [rows[0], rows[1], rows[2], rows[3]];
+            let per_row = cols.div_ceil(2);
+            let mut words = std::vec![0u32; 4 * per_row];
+            pack_rows(&w, stride, cols, &mut words);
+            let byte_rows: std::vec::Vec<&[u8]> = w.chunks_exact(stride).collect();
+            let word_rows: std::vec::Vec<&[u32]> = words.chunks_exact(per_row).collect();
+            let rows = [word_rows[0], word_rows[1], word_rows[2], word_rows[3]];
             let input = block::<32>(cols, 5);
             let mut pairs = [[[0i16; 2]; 32]; MAX_WIDTH / 2];
             quantize(&input, &mut pairs);
             let pairs = &pairs[..cols.div_ceil(2)];
             // The portable path's integers (no dispatch inside: the scalar and wide loops).
             let mut portable = [[0i32; 32]; 4];
-            for (r, row) in rows.iter().enumerate() {
+            for (r, row) in byte_rows.iter().take(4).enumerate() {
                 for (p, acc) in portable[r].iter_mut().enumerate() {
                     *acc = (0..cols)
                         .map(|j| i32::from(row[j] as i8) * i32::from(pairs[j / 2][p][j % 2]))

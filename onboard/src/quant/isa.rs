@@ -9,7 +9,9 @@
 //! into an FMA, so wider f32 lanes change nothing but the speed (a test checks it).
 //!
 //! `TRANSGRASP_KERNELS=portable|avx2|avx512` caps the level (to measure one against another);
-//! the default is the best the CPU has.
+//! the default is the best the CPU has. The level is read once, at the first decoder query of
+//! the process; that reads the environment, which allocates nothing unless the variable is set
+//! (the no-allocation tests run without it).
 //!
 //! The one use of `unsafe` in the onboard crate is calling those `#[target_feature]` copies,
 //! each after [`level`] has checked the features at run time.

@@ -46,6 +46,47 @@ pub fn sincos(x: f32) -> (f32, f32) {
     (s0 * sin_sign + bad, c0 * cos_sign + bad)
 }
 
+/// [`sincos`] of every lane, as a chain of element-wise passes (selects as bit operations), so
+/// that short blocks vectorise too (a loop of 8 calls is unrolled before it is vectorised and
+/// then stays scalar). The same operations as [`sincos`], so the same bits (a test checks it).
+#[inline(always)]
+pub fn sincos_lanes<const P: usize>(x: &[f32; P]) -> ([f32; P], [f32; P]) {
+    const MAGIC: f32 = 12_582_912.0;
+    const FRAC_2_PI: f32 = core::f32::consts::FRAC_2_PI;
+    const PIO2_1: f32 = 1.570_312_5;
+    const PIO2_2: f32 = 4.837_513e-4;
+    const PIO2_3: f32 = 7.549_79e-8;
+    let mut q = [0u32; P];
+    let mut r = [0.0f32; P];
+    for ((q, r), &x) in q.iter_mut().zip(r.iter_mut()).zip(x) {
+        let t = x * FRAC_2_PI + MAGIC;
+        let k = t - MAGIC;
+        *q = t.to_bits();
+        *r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3;
+    }
+    let mut s = [0.0f32; P];
+    let mut c = [0.0f32; P];
+    for ((s, c), &r) in s.iter_mut().zip(c.iter_mut()).zip(&r) {
+        let r2 = r * r;
+        *s = r + r * r2 * (-1.666_665_5e-1 + r2 * (8.332_161e-3 + r2 * -1.951_529_6e-4));
+        *c = 1.0 - 0.5 * r2
+            + r2 * r2 * (4.166_664_6e-2 + r2 * (-1.388_731_6e-3 + r2 * 2.443_315_7e-5));
+    }
+    let one = 1.0f32.to_bits();
+    for (((s, c), &q), &x) in s.iter_mut().zip(c.iter_mut()).zip(&q).zip(x) {
+        let swap = 0u32.wrapping_sub(q & 1);
+        let (sb, cb) = (s.to_bits(), c.to_bits());
+        let s0 = f32::from_bits((sb & !swap) | (cb & swap));
+        let c0 = f32::from_bits((cb & !swap) | (sb & swap));
+        let sin_sign = f32::from_bits(one | ((q & 2) << 30));
+        let cos_sign = f32::from_bits(one | ((q.wrapping_add(1) & 2) << 30));
+        let bad = f32::from_bits(if x.abs() <= MAX_SINE_ARG { 0 } else { f32::NAN.to_bits() });
+        *s = s0 * sin_sign + bad;
+        *c = c0 * cos_sign + bad;
+    }
+    (s, c)
+}
+
 /// Softplus and its derivative (the sigmoid), as the model files define them:
 /// log(1 + exp(beta h)) / beta, stable for large |beta h|.
 #[inline]
@@ -97,7 +138,12 @@ pub fn activate_taped<const P: usize, const C: usize>(
     tape: &mut [[f32; P]],
 ) {
     match act {
-        super::Activation::Sine => taped(channels, tape, sincos),
+        super::Activation::Sine => {
+            let values = channels.iter_mut().filter_map(|ch| ch.first_mut());
+            for (value, deriv) in values.zip(tape.iter_mut()) {
+                (*value, *deriv) = sincos_lanes(value);
+            }
+        }
         super::Activation::Relu => taped(channels, tape, relu),
         super::Activation::Softplus { beta } => taped(channels, tape, |h| softplus(h, beta)),
     }
@@ -111,11 +157,13 @@ fn taped<const P: usize, const C: usize>(
 ) {
     let values = channels.iter_mut().filter_map(|ch| ch.first_mut());
     for (value, deriv) in values.zip(tape.iter_mut()) {
-        for (v, d) in value.iter_mut().zip(deriv.iter_mut()) {
-            let (fv, fd) = f(*v);
-            *v = fv;
-            *d = fd;
+        // Through local lanes, so that the loop vectorises (one array in, two out).
+        let (mut fv, mut fd) = ([0.0f32; P], [0.0f32; P]);
+        for ((a, b), v) in fv.iter_mut().zip(fd.iter_mut()).zip(value.iter()) {
+            (*a, *b) = f(*v);
         }
+        *value = fv;
+        *deriv = fd;
     }
 }
 
@@ -282,7 +330,8 @@ pub fn point_layer<const P: usize, const C: usize>(
 }
 
 /// A dense int8 layer on a block: `out[r] = scale_r * sum_j q_rj * input[j]` in all lanes,
-/// in the chosen [`Arithmetic`].
+/// in the chosen [`Arithmetic`]; `packed` are the rows' weight pair words when the decoder
+/// keeps them (fixed point only).
 /// `rows` are `stride`-byte int8 rows; only the first `input.len()` bytes of each are read.
 /// Output channels past the number of rows are left alone.
 ///
@@ -290,18 +339,21 @@ pub fn point_layer<const P: usize, const C: usize>(
 /// accumulators hide the add latency and each input lane load is shared; gradient blocks
 /// already have `4 P` independent lanes per row.
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 pub fn dense_i8_with<const P: usize, const C: usize>(
     arithmetic: Arithmetic,
     weights: &[u8],
     stride: usize,
     scales: &[u8],
+    packed: Option<&[u32]>,
     input: &[Lanes<P, C>],
     out: &mut [Lanes<P, C>],
 ) {
     if C == 1 && arithmetic == Arithmetic::FixedPointValues {
         let mut pairs = [[[0i16; 2]; P]; MAX_WIDTH / 2];
         let point_scale = super::fixed::quantize(input, &mut pairs);
-        super::fixed::dense(weights, stride, scales, input.len(), &pairs, &point_scale, out);
+        let n = input.len();
+        super::fixed::dense(weights, stride, scales, packed, n, &pairs, &point_scale, out);
     } else {
         dense_i8(weights, stride, scales, input, out);
     }
@@ -428,6 +480,23 @@ mod tests {
         for x in [MAX_SINE_ARG * 0.99, -MAX_SINE_ARG * 0.7, 12345.678] {
             let (s, c) = sincos(x);
             assert!((s - libm::sinf(x)).abs() < 1e-4 && (c - libm::cosf(x)).abs() < 1e-4, "{x}");
+        }
+    }
+
+    #[test]
+    fn sincos_lanes_gives_the_bits_of_sincos() {
+        let mut x = [0.0f32; 64];
+        for (i, v) in x.iter_mut().enumerate() {
+            *v = (i as f32 - 32.0) * 0.731 + 1e-3;
+        }
+        x[0] = f32::NAN;
+        x[1] = f32::INFINITY;
+        x[2] = -0.0;
+        x[3] = 1e6;
+        let (s, c) = sincos_lanes(&x);
+        for ((v, s), c) in x.iter().zip(s).zip(c) {
+            let (es, ec) = sincos(*v);
+            assert_eq!((s.to_bits(), c.to_bits()), (es.to_bits(), ec.to_bits()), "at {v}");
         }
     }
 

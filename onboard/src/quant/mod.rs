@@ -4,25 +4,38 @@
 //! - [`format`]: the `.tgq` model image (spec: `onboard/FORMAT.md`), parsed zero-copy from a
 //!   `&[u8]` ([`Model::parse`]) and written by [`emit`] (the host's `export-onboard` uses it).
 //! - [`kernels`]: the blocked int8 x f32 kernels, the branchless sine, the activations.
+//! - [`fixed`]: the int8 x int16 value layers.
+//! - `isa` (feature `std`, x86-64): which compiled copy of the kernels this CPU runs.
 //! - [`decoder`]: per-object setup ([`Decoder::new`] folds the latent code into the
 //!   Deform-Net's first-layer bias once) and the [`crate::Sdf`] implementation.
 //! - `synth` (feature `std`): random models in the trained models' regime, for tests/benches.
 //!
-//! # Number format: int8 weights, f32 activations (and why)
+//! # Number format: int8 weights; int16 activations in value blocks, f32 elsewhere (and why)
 //!
-//! Weights are int8 with one f32 scale per output channel; activations, their three
-//! forward-mode tangents and the accumulators are f32. Layer 0 of each net (three point
+//! Weights are int8 with one f32 scale per output channel. Layer 0 of each net (three point
 //! inputs, SIREN's w0 = 30 folded in) keeps f32 weights: it is 3 MACs per neuron, and its
 //! weights are 30x larger than the rest, so int8 there would put the largest phase error into
-//! every sine that follows. The alternative, fixed-point activations (int16 values and
-//! tangents with i32 accumulation), was measured against this (see docs/MEASUREMENTS.md,
-//! "quantized decoder"): the tangents of a SIREN grow by ~w0 per layer and change range from
-//! block to block, so they need a per-block dynamic scale and a requantization after every
-//! layer; without a pairwise multiply-add that the compiler emits for this loop shape the
-//! integer kernel is no faster here, and its SDF error is larger. With f32 lanes each int8
-//! weight is converted once and then used by `P x C` lanes (8 points x 4 columns in a
-//! gradient block), so the conversion costs ~1/8 of the multiply-adds and the kernel runs at
-//! the f32 multiply-add rate, while the weights take a quarter of the flash.
+//! every sine that follows.
+//!
+//! Activations ([`Arithmetic`], per [`Decoder`]; [`Arithmetic::FixedPointValues`] by default):
+//! - *value-only blocks* (every distance, and the forward pass of a reverse-mode gradient) go
+//!   through the dense layers in int16 fixed point ([`fixed`]): each point's activations are
+//!   scaled so that its largest is 32 767 (a SIREN's sines are in [-1, 1], so nothing is
+//!   lost to range), multiplied by the int8 weights in pairs with i32 sums (`pmaddwd` on
+//!   SSE2/AVX2, `vpdpwssd` with AVX-512 VNNI, `smull`+`addp` on NEON; on a Cortex-M4/M7 the
+//!   pair layout is `SMLAD`'s), and scaled back to f32 once per output;
+//! - *gradient tangents* (forward mode) and the *backward pass* stay f32: their ranges change
+//!   by ~w0 per layer and from block to block, so fixed point there would need a rescaling
+//!   after every layer, and a refinement evaluates ~8 times more distances than gradients
+//!   (most gripper points are outside the object and need no gradient).
+//!
+//! Measured (docs/MEASUREMENTS.md, issue 5): on the shipped mug model the SDF and normal
+//! errors against the float decoder are unchanged to the digits reported (mean |dSDF| on the
+//! band 0.028% of the object size, median normal angle 0.30 deg; the activations' rounding is
+//! ~1e-5 of the int8 weights' error), and the refinement is as fast or faster than with f32
+//! activations at every kernel level (`onboard/examples/refine_profile.rs`), so fixed point is
+//! the default. With `std` on x86-64 the blocks run a copy compiled for AVX2 + FMA when the CPU
+//! has them (`isa`); every level gives the same bits.
 //!
 //! # Non-finite and out-of-range input
 //!
@@ -333,6 +346,39 @@ mod tests {
             let flat =
                 |g: &[Vec3]| g.iter().flat_map(|v| v.iter().copied()).collect::<std::vec::Vec<_>>();
             assert_eq!(bits(&flat(&fast_g)), bits(&flat(&slow_g)), "{arithmetic:?} gradients");
+        }
+    }
+
+    #[test]
+    fn the_shipped_shape_of_model_is_packed_whole_and_a_wider_one_in_part() {
+        let shipped = SynthShape {
+            latent_dim: 32,
+            template_hidden: std::vec![64, 64, 64],
+            deform_hidden: std::vec![64, 64, 64],
+            activation: Activation::Sine,
+        };
+        let bytes = random_model(3, &shipped).expect("emit");
+        let dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(3, 32))
+            .expect("setup");
+        assert_eq!(dec.packed_layers(), 6);
+        let wide = SynthShape {
+            latent_dim: 4,
+            template_hidden: std::vec![128, 128, 128],
+            deform_hidden: std::vec![128, 128, 128],
+            activation: Activation::Sine,
+        };
+        let bytes = random_model(4, &wide).expect("emit");
+        let mut dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(4, 4))
+            .expect("setup");
+        assert!((1..6).contains(&dec.packed_layers()), "{}", dec.packed_layers());
+        // Packed or not, the same sums: against the f32 layers within the rounding.
+        let pts = points(4, 32);
+        let block: [Vec3; 32] = core::array::from_fn(|i| pts[i]);
+        let fixed = dec.distance_block(&block);
+        dec.set_arithmetic(Arithmetic::Float);
+        let float = dec.distance_block(&block);
+        for (a, b) in fixed.iter().zip(&float) {
+            assert!((a - b).abs() < FIXED_SDF_TOL * 4.0, "{a} vs {b}");
         }
     }
 
