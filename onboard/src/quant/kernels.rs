@@ -494,9 +494,12 @@ mod tests {
         x[2] = -0.0;
         x[3] = 1e6;
         let (s, c) = sincos_lanes(&x);
+        // The same bits, but for NaN, whose sign and payload depend on the order in which the
+        // compiler puts the operands of an add (both are NaN).
+        let same = |a: f32, b: f32| a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan());
         for ((v, s), c) in x.iter().zip(s).zip(c) {
             let (es, ec) = sincos(*v);
-            assert_eq!((s.to_bits(), c.to_bits()), (es.to_bits(), ec.to_bits()), "at {v}");
+            assert!(same(s, es) && same(c, ec), "at {v}: {s}, {c} vs {es}, {ec}");
         }
     }
 
