@@ -120,6 +120,10 @@ pub struct Args {
     /// (`transfer::snap_antipodal`; off by default, measured worse after refinement).
     #[arg(long)]
     pub snap: bool,
+    /// How the quantized decoder's dense layers multiply: fixed (int16 activations in the
+    /// value layers, the default) or float (f32 activations); `onboard::quant::Arithmetic`.
+    #[arg(long, default_value = "fixed", value_parser = ["fixed", "float"])]
+    pub decoder_arithmetic: String,
     /// Keep the template's closing direction for every transferred pair
     /// (`TransferOptions::keep_closing_direction`; off by default).
     #[arg(long)]
@@ -595,6 +599,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
         a.transfer_options.antipodal_snap = args.snap;
         a.transfer_options.keep_closing_direction = args.keep_closing_direction;
+        a.arithmetic = match args.decoder_arithmetic.as_str() {
+            "float" => transgrasp_onboard::quant::Arithmetic::Float,
+            _ => transgrasp_onboard::quant::Arithmetic::FixedPointValues,
+        };
         a.transfer_options.palm_clearance = match args.palm_clearance {
             0.0 => None,
             c if c.is_finite() && c > 0.0 => Some(c),

@@ -205,6 +205,9 @@ pub struct CategoryAssets {
     pub template: TemplateGrasps,
     /// The quantized decoder file, when present.
     pub quantized: Option<Vec<u8>>,
+    /// How the quantized decoder's dense layers multiply (fixed-point value layers by default;
+    /// `eval --decoder-arithmetic float` for f32 activations).
+    pub arithmetic: transgrasp_onboard::quant::Arithmetic,
     /// The gripper.
     pub gripper: GripperGeometry,
     /// How [`CategoryAssets::transfer`] transfers (the antipodal snap on by default).
@@ -372,6 +375,7 @@ impl CategoryAssets {
             source_code,
             template,
             quantized,
+            arithmetic: transgrasp_onboard::quant::Arithmetic::default(),
             gripper,
             transfer_options: TransferOptions::default(),
             notes,
@@ -463,8 +467,9 @@ impl CategoryAssets {
             Some(bytes) => {
                 let model = transgrasp_onboard::quant::format::Model::parse(bytes)
                     .map_err(|e| err(format!("{e:?}")))?;
-                let dec = transgrasp_onboard::quant::decoder::Decoder::new(model, z)
+                let mut dec = transgrasp_onboard::quant::decoder::Decoder::new(model, z)
                     .map_err(|e| err(format!("{e:?}")))?;
+                dec.set_arithmetic(self.arithmetic);
                 let sdf = MetricSdf { inner: dec, scale: size };
                 for (c_in, c_out) in grasps.chunks(256).zip(out.chunks_mut(256)) {
                     refine_batch(&sdf, &self.gripper, c_in, config, c_out)
