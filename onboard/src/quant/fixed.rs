@@ -191,7 +191,7 @@ fn broadcast(word: u32) -> i16x8 {
 #[inline(always)]
 fn lanes4(points: &[[i16; 2]]) -> i16x8 {
     match <[i16; 8]>::try_from(points.as_flattened()) {
-        Ok(lanes) => i16x8::new(lanes),
+        Ok(lanes) => i16x8::from(lanes),
         Err(_) => i16x8::ZERO,
     }
 }
