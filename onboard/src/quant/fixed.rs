@@ -1,6 +1,12 @@
 //! The value-only dense layer in fixed point: int8 weights times int16 activations, summed in
 //! i32 by pairwise multiply-adds (`i16x8::dot`: SSE2 `pmaddwd`, NEON `smull` + `addp`, a scalar
-//! loop elsewhere), one multiply per output back to f32.
+//! loop elsewhere; AVX-512 VNNI `vpdpwssd` on 16 points at once where `isa` finds it), one
+//! multiply per output back to f32.
+//!
+//! Operands: each point's activations as int16 pairs of consecutive channels ([`Pairs`]), and
+//! each weight pair as one 32-bit word of two int16 ([`pair_word`]) that the kernel broadcasts
+//! to every point of a vector. The decoder packs those words once at setup ([`pack_rows`],
+//! `decoder::PACKED_WORDS`); rows it could not keep are packed here, four at a time.
 //!
 //! A value block's activations (a SIREN's sines, in [-1, 1]; any activation in general) are
 //! quantized per point: each point's largest |a| maps to 32 767, so a lane's rounding error is
