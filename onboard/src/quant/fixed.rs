@@ -135,42 +135,34 @@ pub fn dense<const P: usize, const C: usize>(
     let stride = stride.max(1);
     let per_row = in_dim.div_ceil(2).max(1);
     let pairs = pairs.get(..in_dim.div_ceil(2)).unwrap_or(pairs);
-    // The rows' pair words: `packed` (made once per decoder, [`pack_rows`]) or, for a model
-    // too large for that, made here four rows at a time.
+    // The rows' pair words, four rows at a time (a last group of fewer repeats its first row,
+    // whose extra sums are not written): `packed` (made once per decoder, [`pack_rows`]) or,
+    // for a model too large for that, made here.
     let mut local = [[0u32; MAX_WIDTH / 2]; 4];
     let rows = out.len().min(scales.len() / 4).min(weights.len() / stride);
-    let mut blocks = out.get_mut(..rows).unwrap_or(&mut []).chunks_exact_mut(4);
-    let mut sblocks = scales.chunks_exact(16);
-    let mut r = 0;
-    for (o4, s4) in (&mut blocks).zip(&mut sblocks) {
-        let words: [&[u32]; 4] = match packed.and_then(|p| p.get(r * per_row..(r + 4) * per_row)) {
+    let groups = out.get_mut(..rows).unwrap_or(&mut []).chunks_mut(4).zip(scales.chunks(16));
+    for (g, (o4, s4)) in groups.enumerate() {
+        let (r, m) = (4 * g, o4.len());
+        let words: [&[u32]; 4] = match packed.and_then(|p| p.get(r * per_row..(r + m) * per_row)) {
             Some(rows) => {
-                let mut it = rows.chunks_exact(per_row);
-                [(); 4].map(|_| it.next().unwrap_or(&[]))
+                let (first, mut it) =
+                    (rows.get(..per_row).unwrap_or(&[]), rows.chunks_exact(per_row));
+                [(); 4].map(|_| it.next().unwrap_or(first))
             }
             None => {
-                for (k, dst) in local.iter_mut().enumerate() {
+                for (k, dst) in local.iter_mut().enumerate().take(m) {
                     let row = weights.get((r + k) * stride..(r + k + 1) * stride).unwrap_or(&[]);
                     pack_rows(row, stride, in_dim, dst);
                 }
-                let [a, b, c, d] = &local;
-                [a.as_slice(), b.as_slice(), c.as_slice(), d.as_slice()]
+                core::array::from_fn(|k| {
+                    local.get(if k < m { k } else { 0 }).map_or(&[][..], |w| &w[..])
+                })
             }
         };
         let sums = dot4(words, pairs);
         for ((o, sum), s) in o4.iter_mut().zip(&sums).zip(s4.chunks_exact(4).map(le_f32)) {
             write_row(o, sum, s, point_scale);
         }
-        r += 4;
-    }
-    let scales = sblocks.remainder().chunks_exact(4).map(le_f32);
-    for (o, s) in blocks.into_remainder().iter_mut().zip(scales) {
-        let mut one = [0u32; MAX_WIDTH / 2];
-        let row = weights.get(r * stride..(r + 1) * stride).unwrap_or(&[]);
-        pack_rows(row, stride, in_dim, &mut one);
-        let [sum, ..] = dot4([&one[..], &one[..], &one[..], &one[..]], pairs);
-        write_row(o, &sum, s, point_scale);
-        r += 1;
     }
 }
 
