@@ -329,26 +329,8 @@ impl<'a> Decoder<'a> {
         let (deform_tape, template_tape) = tape.split_at_mut(hidden_neurons(deform));
 
         let x = input_lanes::<P, 1>(points);
-        let bias0 = Some(&self.deform_bias0);
-        let d = run_net(
-            (self.arithmetic, &self.packed, 0),
-            deform,
-            bias0,
-            &x,
-            a,
-            b,
-            Hidden::Record(deform_tape),
-        );
-        let y = displaced(x, &d);
-        let [[value], ..] = run_net(
-            (self.arithmetic, &self.packed, 1),
-            template,
-            None,
-            &y,
-            a,
-            b,
-            Hidden::Record(template_tape),
-        );
+        let [[value], ..] =
+            self.run_nets(x, a, b, [Hidden::Record(deform_tape), Hidden::Record(template_tape)]);
 
         // d sdf / dy through the Template-Net, then d sdf / dx = g_y + (dD/dx)^T g_y.
         let mut seed = [[0.0f32; P]; 3];
@@ -374,6 +356,74 @@ impl<'a> Decoder<'a> {
         (values, grads)
     }
 
+    /// Both networks on a block: the Deform-Net on the points `x`, then the Template-Net on
+    /// y = x + D(z, x); returns the Template-Net's first three output channels (only the first
+    /// is meaningful). `hidden` says, per network, what happens to each hidden layer's output.
+    #[inline(always)]
+    fn run_nets<const P: usize, const C: usize>(
+        &self,
+        x: [Lanes<P, C>; POINT_DIM],
+        a: &mut [Lanes<P, C>; MAX_WIDTH],
+        b: &mut [Lanes<P, C>; MAX_WIDTH],
+        [deform, template]: [Hidden<'_, P>; 2],
+    ) -> [Lanes<P, C>; 3] {
+        let d = self.run_net(0, &x, a, b, deform);
+        let y = displaced(x, &d);
+        self.run_net(1, &y, a, b, template)
+    }
+
+    /// Runs network `net_index` (0: the Deform-Net, whose layer 0 takes the per-object bias;
+    /// 1: the Template-Net) on a block; `hidden` says what happens to each hidden layer's
+    /// output (a tape is filled from its first row, the network's first hidden layer first).
+    /// Returns the first three output channels.
+    #[inline(always)]
+    fn run_net<const P: usize, const C: usize>(
+        &self,
+        net_index: usize,
+        input: &[Lanes<P, C>; POINT_DIM],
+        a: &mut [Lanes<P, C>; MAX_WIDTH],
+        b: &mut [Lanes<P, C>; MAX_WIDTH],
+        mut hidden: Hidden<'_, P>,
+    ) -> [Lanes<P, C>; 3] {
+        const { assert!(MAX_WIDTH >= 3) };
+        let (net, bias0) = match net_index {
+            0 => (self.model.deform(), Some(&self.deform_bias0)),
+            _ => (self.model.template(), None),
+        };
+        let mut at = 0;
+        let nan = [[[f32::NAN; P]; C]; 3];
+        let layers = net.layers();
+        let (mut src, mut dst) = (a, b);
+        for (i, layer) in layers.iter().enumerate() {
+            let Some(out) = dst.get_mut(..layer.out_dim) else { return nan };
+            if i == 0 {
+                point_layer(layer.point_rows(), input, out);
+                match bias0 {
+                    Some(b) => add_bias(out, b.iter().copied()),
+                    None => add_bias(out, layer.biases()),
+                }
+            } else {
+                let Some(inp) = src.get(..layer.in_dim) else { return nan };
+                let words = self.packed.rows(net_index, i);
+                let (w, stride, scales) = (layer.weights, layer.stride, layer.scales);
+                dense_i8_with(self.arithmetic, w, stride, scales, words, inp, out);
+                add_bias(out, layer.biases());
+            }
+            if i + 1 < layers.len() {
+                match &mut hidden {
+                    Hidden::Activate => activate(net.activation, out),
+                    Hidden::Record(tape) => record(net.activation, out, tape, &mut at),
+                }
+            }
+            core::mem::swap(&mut src, &mut dst);
+        }
+        let mut result = [[[0.0f32; P]; C]; 3];
+        for (r, s) in result.iter_mut().zip(src.iter()) {
+            *r = *s;
+        }
+        result
+    }
+
     /// The forward pass with `C - 1` forward-mode tangents (the identity's columns); returns
     /// the Template-Net's output channel (the SDF in column 0 and, for `C = 4`, its
     /// derivatives in columns 1..4). Points with a non-finite coordinate get NaN in every
@@ -383,28 +433,8 @@ impl<'a> Decoder<'a> {
     fn forward<const P: usize, const C: usize>(&self, points: &[Vec3; P]) -> [Lanes<P, C>; 3] {
         let mut a = [[[0.0f32; P]; C]; MAX_WIDTH];
         let mut b = [[[0.0f32; P]; C]; MAX_WIDTH];
-        let (deform, template) = (self.model.deform(), self.model.template());
         let x = input_lanes::<P, C>(points);
-        let bias0 = Some(&self.deform_bias0);
-        let d = run_net(
-            (self.arithmetic, &self.packed, 0),
-            deform,
-            bias0,
-            &x,
-            &mut a,
-            &mut b,
-            Hidden::Activate,
-        );
-        let y = displaced(x, &d);
-        let mut out = run_net(
-            (self.arithmetic, &self.packed, 1),
-            template,
-            None,
-            &y,
-            &mut a,
-            &mut b,
-            Hidden::Activate,
-        );
+        let mut out = self.run_nets(x, &mut a, &mut b, [Hidden::Activate, Hidden::Activate]);
 
         for (p, point) in points.iter().enumerate() {
             if !point.iter().all(|c| c.is_finite()) {
@@ -508,55 +538,6 @@ fn backward_net<const P: usize>(
         }
     }
     grad_in
-}
-
-/// Runs one network on a block; `bias0` replaces layer 0's bias (the Deform-Net's per-object
-/// bias); `hidden` says what happens to each hidden layer's output (a tape is filled from its
-/// first row, the network's first hidden layer first).
-/// Returns the first three output channels (only the first is meaningful for the
-/// Template-Net).
-#[inline(always)]
-fn run_net<const P: usize, const C: usize>(
-    (arithmetic, packed, net_index): (Arithmetic, &Packed, usize),
-    net: &NetView<'_>,
-    bias0: Option<&[f32; MAX_WIDTH]>,
-    input: &[Lanes<P, C>; POINT_DIM],
-    a: &mut [Lanes<P, C>; MAX_WIDTH],
-    b: &mut [Lanes<P, C>; MAX_WIDTH],
-    mut hidden: Hidden<'_, P>,
-) -> [Lanes<P, C>; 3] {
-    let mut at = 0;
-    const { assert!(MAX_WIDTH >= 3) };
-    let nan = [[[f32::NAN; P]; C]; 3];
-    let layers = net.layers();
-    let (mut src, mut dst) = (a, b);
-    for (i, layer) in layers.iter().enumerate() {
-        let Some(out) = dst.get_mut(..layer.out_dim) else { return nan };
-        if i == 0 {
-            point_layer(layer.point_rows(), input, out);
-            match bias0 {
-                Some(b) => add_bias(out, b.iter().copied()),
-                None => add_bias(out, layer.biases()),
-            }
-        } else {
-            let Some(inp) = src.get(..layer.in_dim) else { return nan };
-            let words = packed.rows(net_index, i);
-            dense_i8_with(arithmetic, layer.weights, layer.stride, layer.scales, words, inp, out);
-            add_bias(out, layer.biases());
-        }
-        if i + 1 < layers.len() {
-            match &mut hidden {
-                Hidden::Activate => activate(net.activation, out),
-                Hidden::Record(tape) => record(net.activation, out, tape, &mut at),
-            }
-        }
-        core::mem::swap(&mut src, &mut dst);
-    }
-    let mut result = [[[0.0f32; P]; C]; 3];
-    for (r, s) in result.iter_mut().zip(src.iter()) {
-        *r = *s;
-    }
-    result
 }
 
 /// Copies up to `N` points into a block (the rest zero) and returns how many were copied.
