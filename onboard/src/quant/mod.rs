@@ -315,13 +315,7 @@ mod tests {
             std::eprintln!("no AVX2 + FMA on this CPU: nothing to compare");
             return;
         }
-        let spec = SynthShape {
-            latent_dim: 6,
-            template_hidden: std::vec![64, 64, 64],
-            deform_hidden: std::vec![64, 64, 64],
-            activation: Activation::Sine,
-        };
-        let bytes = random_model(31, &spec).expect("emit");
+        let bytes = random_model(31, &SynthShape::siren(64, 6)).expect("emit");
         let mut dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(31, 6))
             .expect("setup");
         let pts = points(31, 32);
@@ -351,23 +345,11 @@ mod tests {
 
     #[test]
     fn the_shipped_shape_of_model_is_packed_whole_and_a_wider_one_in_part() {
-        let shipped = SynthShape {
-            latent_dim: 32,
-            template_hidden: std::vec![64, 64, 64],
-            deform_hidden: std::vec![64, 64, 64],
-            activation: Activation::Sine,
-        };
-        let bytes = random_model(3, &shipped).expect("emit");
+        let bytes = random_model(3, &SynthShape::siren(64, 32)).expect("emit");
         let dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(3, 32))
             .expect("setup");
         assert_eq!(dec.packed_layers(), 6);
-        let wide = SynthShape {
-            latent_dim: 4,
-            template_hidden: std::vec![128, 128, 128],
-            deform_hidden: std::vec![128, 128, 128],
-            activation: Activation::Sine,
-        };
-        let bytes = random_model(4, &wide).expect("emit");
+        let bytes = random_model(4, &SynthShape::siren(128, 4)).expect("emit");
         let mut dec = Decoder::new(Model::parse(&bytes).expect("parse"), &random_latent(4, 4))
             .expect("setup");
         assert!((1..6).contains(&dec.packed_layers()), "{}", dec.packed_layers());
