@@ -1,7 +1,9 @@
 //! Diagnosis of the pose search on one generated test view (the view `transgrasp eval --seed
 //! SEED` renders for its object INDEX; object points by the renderer's labels, the true up):
-//! the estimate's errors (and its signed yaw error), the decoder's and encoder's timings, and
-//! the SDF and free-space costs of STEPS yaws about the true pose.
+//! the estimate's errors (and its signed yaw error), its size against the truth and its
+//! translation error along and across the up axis, how high it and the truth put the object's
+//! origin above the table plane the pipeline's RANSAC finds, the decoder's and encoder's
+//! timings, and the SDF and free-space costs of STEPS yaws about the true pose.
 //!
 //! `cargo run --release -p transgrasp --example pose_debug -- CATEGORY INDEX SEED`
 //!
@@ -99,6 +101,13 @@ fn main() -> anyhow::Result<()> {
     if let Some(v) = env("PRIOR") {
         opts.latent_prior = v;
     }
+    // The table plane as the pipeline finds it (the view keeps the table's points), to say
+    // how high the estimate puts the object.
+    let table = transgrasp::pose::plane::find_table(
+        &view.cloud.points,
+        &transgrasp::pose::plane::RansacOptions::default(),
+    )
+    .map(|f| f.plane);
     let handle = pts
         .iter()
         .filter(|p| {
@@ -152,6 +161,24 @@ fn main() -> anyhow::Result<()> {
         pose_errors(&est.pose, &gt, false),
         rel[(1, 0)].atan2(rel[(0, 0)]).to_degrees()
     );
+    // Where the error lies: along the up axis or across it, and the scale.
+    let dt = est.pose.translation - gt.translation;
+    println!(
+        "size {:.4} m (true {:.4}); translation error {:.1} mm up, {:.1} mm across; table {}",
+        est.pose.scale,
+        gt.scale,
+        dt.dot(&up) * 1e3,
+        (dt - up * dt.dot(&up)).norm() * 1e3,
+        if table.is_some() { "found" } else { "not found" }
+    );
+    if let Some(t) = &table {
+        println!(
+            "centre above the table: estimate {:.1} mm, truth {:.1} mm; table normal . up {:.4}",
+            t.distance(&est.pose.translation) * 1e3,
+            t.distance(&gt.translation) * 1e3,
+            t.normal.dot(&up)
+        );
+    }
     if std::env::var("DUMP").is_ok() {
         use transgrasp::pose::ShapePrior;
         use transgrasp::pose::freespace::ViewMap;
