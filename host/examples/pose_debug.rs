@@ -2,7 +2,8 @@
 //! SEED` renders for its object INDEX; object points by the renderer's labels, the true up):
 //! the estimate's errors (and its signed yaw error), its size against the truth and its
 //! translation error along and across the up axis, how high it and the truth put the object's
-//! origin above the table plane the pipeline's RANSAC finds, the decoder's and encoder's
+//! origin above the table plane the pipeline's RANSAC finds (and the highest observed point's),
+//! the z extent of the estimate's code against the truth's, the decoder's and encoder's
 //! timings, and the SDF and free-space costs of STEPS yaws about the true pose.
 //!
 //! `cargo run --release -p transgrasp --example pose_debug -- CATEGORY INDEX SEED`
@@ -10,7 +11,7 @@
 //! Environment: STEPS (yaws swept, 12), DUMP (free-space residuals at the truth, and
 //! /tmp/view.pgm), RUST_LOG=transgrasp=debug (every hypothesis), and PoseOptions overrides:
 //! JOINT, POSE_IT, HUBER, FIT, MARGIN (turns the depth test on), FREE_W, PRE_IT, PRE_H,
-//! REFINE_H, YAWS, SEP, PRE_FREE, PRIOR.
+//! REFINE_H, YAWS, SEP, PRE_FREE, PRIOR, SUPPORT (the support term's weight; 0 turns it off).
 use nalgebra::{Rotation3, Vector3};
 use transgrasp::nn::data::spec;
 use transgrasp::nn::io::ShapeModel;
@@ -101,6 +102,9 @@ fn main() -> anyhow::Result<()> {
     if let Some(v) = env("PRIOR") {
         opts.latent_prior = v;
     }
+    if let Some(v) = env("SUPPORT") {
+        opts.support_weight = v;
+    }
     // The table plane as the pipeline finds it (the view keeps the table's points), to say
     // how high the estimate puts the object.
     let table = transgrasp::pose::plane::find_table(
@@ -153,6 +157,7 @@ fn main() -> anyhow::Result<()> {
         &mean,
         &pts,
         Some(up),
+        table.as_ref(),
         &opts,
     )?;
     let rel = gt.rotation.transpose() * est.pose.rotation;
@@ -171,12 +176,43 @@ fn main() -> anyhow::Result<()> {
         (dt - up * dt.dot(&up)).norm() * 1e3,
         if table.is_some() { "found" } else { "not found" }
     );
+    {
+        // The z extent of the estimate's and the truth's codes (shape space): how tall a shape
+        // each describes, against the true mesh's extent printed below.
+        use transgrasp::pose::ShapePrior;
+        let extent = |code: &[f32]| {
+            let s = prior.surface_samples(code, 400);
+            let lo = s.iter().map(|m| m.point[2]).fold(f32::INFINITY, f32::min);
+            let hi = s.iter().map(|m| m.point[2]).fold(f32::NEG_INFINITY, f32::max);
+            (lo, hi)
+        };
+        let ((a, b), (c, d)) = (extent(&est.latent), extent(&z));
+        println!(
+            "surface z extent (of the size): estimate's code {a:.3} .. {b:.3}, the encoder's code \
+             at the truth {c:.3} .. {d:.3}"
+        );
+    }
     if let Some(t) = &table {
         println!(
             "centre above the table: estimate {:.1} mm, truth {:.1} mm; table normal . up {:.4}",
             t.distance(&est.pose.translation) * 1e3,
             t.distance(&gt.translation) * 1e3,
             t.normal.dot(&up)
+        );
+        let top =
+            pts.iter().map(|p| t.distance(&Vector3::from(*p))).fold(f32::NEG_INFINITY, f32::max);
+        let (zlo, zhi) = mesh
+            .vertices
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), v| (a.min(v[2]), b.max(v[2])));
+        println!(
+            "highest observed point {:.1} mm above the table; the true mesh spans z {:.1} .. {:.1} mm \
+             (object frame), {:.3} .. {:.3} of the size",
+            top * 1e3,
+            zlo * 1e3,
+            zhi * 1e3,
+            zlo / gt.scale,
+            zhi / gt.scale
         );
     }
     if std::env::var("DUMP").is_ok() {

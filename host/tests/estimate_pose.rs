@@ -36,6 +36,7 @@ fn recovers_a_known_mug_pose_with_gravity() {
             &[],
             &v.cloud.points,
             Some(up),
+            None,
             &PoseOptions::default(),
         )
         .unwrap();

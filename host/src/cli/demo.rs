@@ -572,6 +572,7 @@ fn pipeline(
         &assets.mean_code,
         &object_points,
         up,
+        table.as_ref(),
         &PoseOptions { seed, ..PoseOptions::default() },
     ) {
         Ok(p) => p,

@@ -23,6 +23,11 @@
 //!    the residuals `r_i = s sdf(x_i)` (metres, Huber weights), the code fixed at the
 //!    encoder's code of the canonicalised cloud; the winner has the least SDF + free-space
 //!    cost.
+//!    With a table plane, a support term holds the object's centre (the shape space's
+//!    origin, the middle of its bounding box) halfway between the table and the highest
+//!    observed point, in every fit: the observed points alone let a bowl seen from above
+//!    pass for a deeper, larger bowl set higher (measured: 13.7% too large, 33 mm too high),
+//!    whose inside fits the seen one as well.
 //! 4. **Joint refinement** of the best: the same with the latent code added (a latent prior
 //!    pulls it towards the encoder's code). The normal equations are dense ((7 + L)^2) and
 //!    solved by `faer`'s Cholesky; 3x3 algebra is `nalgebra`'s.
@@ -149,6 +154,12 @@ pub struct PoseOptions {
     /// Smallest yaw difference between two hypotheses refined (radians; neighbours of a good
     /// yaw are the same basin).
     pub min_yaw_separation: f32,
+    /// Weight, in observed points' worth, of the support term when the object stands on a
+    /// known table plane (0: none): the object's centre (the shape space's origin, the middle
+    /// of its bounding box) halfway between the table and the highest observed point. The
+    /// observed points alone let a bowl seen from above pass for a deeper, larger bowl set
+    /// higher, whose inside fits the seen one as well.
+    pub support_weight: f32,
     /// Seed of the point subsampling.
     pub seed: u64,
 }
@@ -173,6 +184,7 @@ impl Default for PoseOptions {
             free_space_margin: None,
             surface_samples: 250,
             min_yaw_separation: 0.8,
+            support_weight: 1.0,
             seed: 0,
         }
     }
@@ -366,7 +378,42 @@ impl FreeSpace<'_> {
     }
 }
 
-/// Levenberg-Marquardt over the pose (and the code when `latent` is set).
+/// Share of the object's points above [`Support::new`]'s top height (outliers, mixed
+/// pixels).
+const TOP_QUANTILE_SKIP: f32 = 0.005;
+
+/// The support term of [`refine`]: where the object's centre must be, from the table plane it
+/// stands on and the highest observed point (the top of an upright object on a table faces
+/// a camera above it).
+#[derive(Debug, Clone, Copy)]
+struct Support {
+    plane: plane::Plane,
+    /// Height (m) of the object's centre above the plane.
+    centre: f32,
+}
+
+impl Support {
+    /// The term for `pts` (camera frame) standing on `plane`; `None` when no point is above it.
+    fn new(plane: &plane::Plane, pts: &[Vector3<f32>]) -> Option<Self> {
+        let mut h: Vec<f32> =
+            pts.iter().map(|p| plane.distance(p)).filter(|h| h.is_finite()).collect();
+        if h.is_empty() {
+            return None;
+        }
+        h.sort_unstable_by(f32::total_cmp);
+        let skip = (h.len() as f32 * TOP_QUANTILE_SKIP) as usize;
+        let top = h.get(h.len() - 1 - skip.min(h.len() - 1)).copied()?;
+        (top > 0.0).then_some(Self { plane: *plane, centre: 0.5 * top })
+    }
+
+    /// How far (m) the centre at `st` is above where it should be.
+    fn residual(&self, st: &State) -> f32 {
+        self.plane.distance(&st.translation) - self.centre
+    }
+}
+
+/// Levenberg-Marquardt over the pose (and the code when `latent` is set), with the support
+/// term when `support` is given and the fit is upright.
 #[allow(clippy::too_many_arguments)]
 fn refine(
     prior: &dyn ShapePrior,
@@ -377,15 +424,21 @@ fn refine(
     z0: &[f32],
     iterations: usize,
     opts: &PoseOptions,
+    support: Option<&Support>,
 ) -> (State, f32) {
     let nr = if upright { 1 } else { 3 };
     let nl = if latent { prior.latent_dim() } else { 0 };
     let np = nr + 4 + nl;
     let lam_z = opts.latent_prior * pts.len() as f32;
+    let support = support.filter(|_| upright && opts.support_weight > 0.0);
+    let w_support = opts.support_weight * pts.len() as f32;
     let total_cost = |s: &State| {
         let mut c = s.cost(prior, pts, opts.huber) * pts.len() as f32;
         if latent {
             c += 0.5 * lam_z * s.latent.iter().zip(z0).map(|(a, b)| (a - b) * (a - b)).sum::<f32>();
+        }
+        if let Some(sup) = support {
+            c += 0.5 * w_support * sup.residual(s).powi(2);
         }
         c
     };
@@ -443,6 +496,19 @@ fn refine(
                 let k = nr + 4 + j;
                 jtj[(k, k)] += f64::from(lam_z);
                 jtr[(k, 0)] += f64::from(lam_z * (st.latent[j] - z0[j]));
+            }
+        }
+        if let Some(sup) = support {
+            // The centre's height above the plane depends on the translation only (d/dt = n).
+            let n = sup.plane.normal;
+            let r = f64::from(sup.residual(&st));
+            let w = f64::from(w_support);
+            let dn = [f64::from(n.x), f64::from(n.y), f64::from(n.z)];
+            for a in 0..3 {
+                jtr[(nr + a, 0)] += w * dn[a] * r;
+                for b in a..3 {
+                    jtj[(nr + a, nr + b)] += w * dn[a] * dn[b];
+                }
             }
         }
         for a in 0..np {
@@ -534,13 +600,15 @@ pub const MIN_POINTS: usize = 30;
 
 /// Estimates the pose, size and code of the object seen as `cloud` (camera frame, metres;
 /// finite points of the object only). `up` is the camera-frame up direction (minus gravity),
-/// when known.
+/// when known; `table` the plane the object stands on, when found (its normal should be `up`):
+/// it places the object's centre ([`PoseOptions::support_weight`]).
 pub fn estimate_pose(
     prior: &dyn ShapePrior,
     init: &dyn LatentInit,
     mean_code: &[f32],
     cloud: &[[f32; 3]],
     up: Option<Vector3<f32>>,
+    table: Option<&plane::Plane>,
     opts: &PoseOptions,
 ) -> Result<PoseEstimate, PoseError> {
     let pts: Vec<Vector3<f32>> =
@@ -558,6 +626,8 @@ pub fn estimate_pose(
         }
         None => None,
     };
+    let support = table.and_then(|plane| Support::new(plane, &pts));
+    let support = support.as_ref();
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let score_pts = subsample(&pts, opts.score_points, &mut rng);
     let fit_pts = subsample(&pts, opts.fit_points, &mut rng);
@@ -607,6 +677,7 @@ pub fn estimate_pose(
                 &[],
                 opts.prealign_iterations,
                 opts,
+                support,
             );
             let mut st = st;
             if opts.prealign_encode {
@@ -661,6 +732,7 @@ pub fn estimate_pose(
             &[],
             opts.pose_iterations / 2,
             opts,
+            support,
         );
         st = s1;
         let z = init.code(&st.canonical(&pts));
@@ -676,6 +748,7 @@ pub fn estimate_pose(
             &[],
             opts.pose_iterations - opts.pose_iterations / 2,
             opts,
+            support,
         );
         let c = free.score(&s2, prior, &fit_pts);
         tracing::debug!(
@@ -691,7 +764,7 @@ pub fn estimate_pose(
     }
     let (_, st, z0) = best.ok_or(PoseError::NoHypothesis)?;
     let (st, c) = if opts.joint_iterations > 0 && prior.latent_dim() > 0 {
-        refine(prior, &fit_pts, st, upright, true, &z0, opts.joint_iterations, opts)
+        refine(prior, &fit_pts, st, upright, true, &z0, opts.joint_iterations, opts, support)
     } else {
         let c = st.cost(prior, &fit_pts, opts.huber);
         (st, c)
@@ -703,6 +776,82 @@ pub fn estimate_pose(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A vertical cylinder of radius 0.3 in shape space, endless along z: observed points fit
+    /// it at any height, as a bowl's inside fits a deeper bowl set higher.
+    struct Column;
+
+    impl ShapePrior for Column {
+        fn latent_dim(&self) -> usize {
+            0
+        }
+        fn sdf(&self, _z: &[f32], points: &[[f32; 3]]) -> Vec<f32> {
+            points.iter().map(|p| p[0].hypot(p[1]) - 0.3).collect()
+        }
+        fn sdf_grad(&self, z: &[f32], points: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
+            let g = points
+                .iter()
+                .map(|p| {
+                    let r = p[0].hypot(p[1]).max(1e-9);
+                    [p[0] / r, p[1] / r, 0.0]
+                })
+                .collect();
+            (self.sdf(z, points), g)
+        }
+        fn sdf_grad_latent(
+            &self,
+            z: &[f32],
+            points: &[[f32; 3]],
+        ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>) {
+            let (d, g) = self.sdf_grad(z, points);
+            (d, g, Vec::new())
+        }
+    }
+
+    #[test]
+    fn the_support_centre_is_half_the_top_height_without_the_highest_outliers() {
+        let plane = plane::Plane { normal: Vector3::new(0.0, 0.0, 1.0), offset: 0.1 };
+        // 1000 points 0..40 mm above the plane z = -0.1, and 3 stray points 0.5 m above it.
+        let mut pts: Vec<Vector3<f32>> =
+            (0..1000).map(|i| Vector3::new(0.0, 0.0, -0.1 + 0.04 * i as f32 / 999.0)).collect();
+        pts.extend((0..3).map(|_| Vector3::new(0.0, 0.0, 0.4)));
+        let s = Support::new(&plane, &pts).unwrap();
+        assert!((s.centre - 0.02).abs() < 2e-4, "{s:?}");
+        // Nothing above the plane: no term.
+        assert!(Support::new(&plane, &[Vector3::new(0.0, 0.0, -0.2)]).is_none());
+    }
+
+    #[test]
+    fn the_support_term_places_a_fit_that_the_points_leave_free_along_up() {
+        // Points on a 3 cm radius ring of a cylinder of size 0.1 m (radius 0.3 of it), 1 to 5 cm
+        // above the table z = 0, seen in a frame where up is +z; the state starts 4 cm high.
+        let plane = plane::Plane { normal: Vector3::new(0.0, 0.0, 1.0), offset: 0.0 };
+        let pts: Vec<Vector3<f32>> = (0..200)
+            .map(|i| {
+                let a = i as f32 * 0.7;
+                Vector3::new(0.03 * a.cos(), 0.03 * a.sin(), 0.01 + 0.04 * (i % 10) as f32 / 9.0)
+            })
+            .collect();
+        let start = State {
+            rotation: Matrix3::identity(),
+            translation: Vector3::new(0.002, -0.001, 0.07),
+            log_scale: 0.1f32.ln(),
+            latent: Vec::new(),
+        };
+        let opts = PoseOptions::default();
+        let support = Support::new(&plane, &pts).unwrap();
+        let (free, _) = refine(&Column, &pts, start.clone(), true, false, &[], 10, &opts, None);
+        let (held, _) = refine(&Column, &pts, start, true, false, &[], 10, &opts, Some(&support));
+        // Without the term the height stays where it started; with it, the centre goes halfway
+        // to the top (2.5 cm).
+        assert!((free.translation.z - 0.07).abs() < 1e-3, "{:?}", free.translation);
+        assert!((held.translation.z - 0.025).abs() < 1e-3, "{:?}", held.translation);
+        // Across up, both fit the ring.
+        for st in [&free, &held] {
+            assert!(st.translation.xy().norm() < 1e-3, "{:?}", st.translation);
+            assert!((st.scale() - 0.1).abs() < 2e-3, "{}", st.scale());
+        }
+    }
 
     #[test]
     fn upright_frame_is_a_rotation_with_up_as_z() {

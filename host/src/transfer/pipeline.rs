@@ -759,6 +759,7 @@ pub fn estimate(
         &assets.mean_code,
         &object_points,
         up,
+        table.as_ref(),
         &PoseOptions { seed: opts.seed, ..opts.pose },
     )
     .map_err(|e| stage("pose")(e.to_string()))?;
