@@ -72,3 +72,44 @@ fn the_table_plane_gives_the_up_direction() {
     // The whole estimate path accepts the prior by name.
     assert!(matches!(UpPrior::TableAuto, UpPrior::TableAuto));
 }
+
+#[test]
+fn recovers_a_known_bowl_pose_standing_on_the_found_table() {
+    // The pipeline's path with a table: RANSAC plane, the points above it, the plane as the
+    // support of the fit (the bowl's centre halfway between it and the highest point).
+    let shape = GeneratedShape::sample(Category::Bowl, 3).unwrap();
+    let mesh = shape.mesh(64).unwrap();
+    let options = RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        table: true,
+        keep_table: true,
+        ..RenderOptions::default()
+    };
+    let renderer = Renderer::new(&mesh, shape.size(), options).unwrap();
+    let prior = ExactPrior::new(shape);
+    for view in 0..2 {
+        let v = renderer.render_view(view, 5);
+        let gt = ObjectPose::of_view(&v.meta);
+        let fit = transgrasp::pose::plane::find_table(
+            &v.cloud.points,
+            &transgrasp::pose::plane::RansacOptions::default(),
+        )
+        .expect("a table plane");
+        let object = fit.points_above(&v.cloud.points);
+        let est = estimate_pose(
+            &prior,
+            &FixedCode(vec![]),
+            &[],
+            &object,
+            Some(fit.plane.normal),
+            Some(&fit.plane),
+            &PoseOptions::default(),
+        )
+        .unwrap();
+        let e = pose_errors(&est.pose, &gt, true);
+        assert!(e.rotation_deg < MAX_ROTATION_DEG, "view {view}: {e:?}");
+        assert!(e.translation_m < MAX_TRANSLATION_M, "view {view}: {e:?}");
+        assert!(e.scale_rel < MAX_SCALE_REL, "view {view}: {e:?}");
+    }
+}

@@ -25,9 +25,10 @@
 //!    cost.
 //!    With a table plane, a support term holds the object's centre (the shape space's
 //!    origin, the middle of its bounding box) halfway between the table and the highest
-//!    observed point, in every fit: the observed points alone let a bowl seen from above
-//!    pass for a deeper, larger bowl set higher (measured: 13.7% too large, 33 mm too high),
-//!    whose inside fits the seen one as well.
+//!    observed point, in every fit, and every hypothesis starts there, sized with the
+//!    observed height: the observed points alone let a bowl seen from above pass for a
+//!    deeper, larger bowl set higher (measured: 13.7% too large, 33 mm too high), whose
+//!    inside fits the seen one as well.
 //! 4. **Joint refinement** of the best: the same with the latent code added (a latent prior
 //!    pulls it towards the encoder's code). The normal equations are dense ((7 + L)^2) and
 //!    solved by `faer`'s Cholesky; 3x3 algebra is `nalgebra`'s.
@@ -266,6 +267,26 @@ fn initial_translation_scale(pts: &[Vector3<f32>], rotation: &Matrix3<f32>) -> (
     let scale = (h * h + 2.0 * w * w).sqrt().max(1e-3);
     let base = c - up * (up.dot(&c) - 0.5 * (hmin + hmax));
     (base + away * (0.2 * w), scale)
+}
+
+/// The cloud's extent along the up axis of `rotation` and twice the square of its extent
+/// across the view (the terms of [`initial_translation_scale`]'s size).
+fn initial_extent(pts: &[Vector3<f32>], rotation: &Matrix3<f32>) -> (f32, f32) {
+    let up: Vector3<f32> = rotation.column(2).into_owned();
+    let n = pts.len().max(1) as f32;
+    let c = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / n;
+    let view = c.normalize();
+    let away = (view - up * up.dot(&view)).try_normalize(1e-6).unwrap_or_else(Vector3::zeros);
+    let side = up.cross(&away).try_normalize(1e-6).unwrap_or_else(Vector3::x);
+    let span = |axis: &Vector3<f32>| {
+        let (lo, hi) = pts.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
+            let v = axis.dot(p);
+            (lo.min(v), hi.max(v))
+        });
+        hi - lo
+    };
+    let w = span(&side);
+    (span(&up), 2.0 * w * w)
 }
 
 /// Fibonacci sphere directions.
@@ -651,7 +672,15 @@ pub fn estimate_pose(
         let base = upright_frame(u, &centroid);
         for k in 0..yaws {
             let rotation = base * rot_z(std::f32::consts::TAU * k as f32 / yaws as f32);
-            let (translation, scale) = initial_translation_scale(&pts, &rotation);
+            let (mut translation, mut scale) = initial_translation_scale(&pts, &rotation);
+            if let Some(sup) = support {
+                // Start where the support term holds the centre, with the observed height.
+                let n = sup.plane.normal;
+                translation += n * (sup.centre - sup.plane.distance(&translation));
+                let (h, w2) = initial_extent(&pts, &rotation);
+                let h = h.max(2.0 * sup.centre);
+                scale = (h * h + w2).sqrt().max(1e-3);
+            }
             let st =
                 State { rotation, translation, log_scale: scale.ln(), latent: mean_code.to_vec() };
             let c = st.cost(prior, &score_pts, opts.huber);
