@@ -3,6 +3,7 @@
 //! table plane.
 
 use transgrasp::pose::metrics::pose_errors;
+use transgrasp::pose::plane::{RansacOptions, TableFit, find_table};
 use transgrasp::pose::{ExactPrior, FixedCode, ObjectPose, PoseOptions, estimate_pose};
 use transgrasp::render::{Intrinsics, PixelLabel, RenderOptions, Renderer};
 use transgrasp::shapes::{Category, GeneratedShape};
@@ -14,6 +15,22 @@ const MAX_ROTATION_DEG: f32 = 5.0;
 const MAX_TRANSLATION_M: f32 = 0.01;
 /// Largest relative scale error accepted.
 const MAX_SCALE_REL: f32 = 0.05;
+
+/// The paper's camera over a table whose points the view keeps (as the pipeline sees it).
+fn on_a_table() -> RenderOptions {
+    RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        table: true,
+        keep_table: true,
+        ..RenderOptions::default()
+    }
+}
+
+/// The table plane RANSAC finds in `points`.
+fn found_table(points: &[[f32; 3]]) -> TableFit {
+    find_table(points, &RansacOptions::default()).expect("a table plane")
+}
 
 #[test]
 fn recovers_a_known_mug_pose_with_gravity() {
@@ -51,20 +68,9 @@ fn recovers_a_known_mug_pose_with_gravity() {
 fn the_table_plane_gives_the_up_direction() {
     let shape = GeneratedShape::sample(Category::Bottle, 2).unwrap();
     let mesh = shape.mesh(64).unwrap();
-    let options = RenderOptions {
-        intrinsics: Intrinsics::paper(),
-        camera_name: "paper".into(),
-        table: true,
-        keep_table: true,
-        ..RenderOptions::default()
-    };
-    let v = Renderer::new(&mesh, shape.size(), options).unwrap().render_view(1, 9);
+    let v = Renderer::new(&mesh, shape.size(), on_a_table()).unwrap().render_view(1, 9);
     let gt = ObjectPose::of_view(&v.meta);
-    let fit = transgrasp::pose::plane::find_table(
-        &v.cloud.points,
-        &transgrasp::pose::plane::RansacOptions::default(),
-    )
-    .expect("a table plane");
+    let fit = found_table(&v.cloud.points);
     let up = gt.rotation.column(2).into_owned();
     assert!(fit.plane.normal.dot(&up) > 0.999, "{:?} vs {up:?}", fit.plane.normal);
     let n_table = v.image.label.iter().filter(|l| **l == PixelLabel::Table).count();
@@ -79,23 +85,12 @@ fn recovers_a_known_bowl_pose_standing_on_the_found_table() {
     // support of the fit (the bowl's centre halfway between it and the highest point).
     let shape = GeneratedShape::sample(Category::Bowl, 3).unwrap();
     let mesh = shape.mesh(64).unwrap();
-    let options = RenderOptions {
-        intrinsics: Intrinsics::paper(),
-        camera_name: "paper".into(),
-        table: true,
-        keep_table: true,
-        ..RenderOptions::default()
-    };
-    let renderer = Renderer::new(&mesh, shape.size(), options).unwrap();
+    let renderer = Renderer::new(&mesh, shape.size(), on_a_table()).unwrap();
     let prior = ExactPrior::new(shape);
     for view in 0..2 {
         let v = renderer.render_view(view, 5);
         let gt = ObjectPose::of_view(&v.meta);
-        let fit = transgrasp::pose::plane::find_table(
-            &v.cloud.points,
-            &transgrasp::pose::plane::RansacOptions::default(),
-        )
-        .expect("a table plane");
+        let fit = found_table(&v.cloud.points);
         let object = fit.points_above(&v.cloud.points);
         let est = estimate_pose(
             &prior,

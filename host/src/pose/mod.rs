@@ -157,9 +157,8 @@ pub struct PoseOptions {
     pub min_yaw_separation: f32,
     /// Weight, in observed points' worth, of the support term when the object stands on a
     /// known table plane (0: none): the object's centre (the shape space's origin, the middle
-    /// of its bounding box) halfway between the table and the highest observed point. The
-    /// observed points alone let a bowl seen from above pass for a deeper, larger bowl set
-    /// higher, whose inside fits the seen one as well.
+    /// of its bounding box) halfway between the table and the highest observed point (why:
+    /// the module documentation, step 3).
     pub support_weight: f32,
     /// Seed of the point subsampling.
     pub seed: u64,
@@ -243,9 +242,15 @@ fn rot_z(a: f32) -> Matrix3<f32> {
     Rotation3::from_axis_angle(&Vector3::z_axis(), a).into_inner()
 }
 
-/// Initial translation and scale for a rotation whose third column is the up axis.
-fn initial_translation_scale(pts: &[Vector3<f32>], rotation: &Matrix3<f32>) -> (Vector3<f32>, f32) {
-    let up: Vector3<f32> = rotation.column(2).into_owned();
+/// Initial translation and scale for the up axis `up` (the same for every yaw about it): the
+/// cloud's centre pushed back along the view, its size from the cloud's extent along and
+/// across up; with `support`, the centre where the support term holds it and the height at
+/// least the observed one (the table to the highest point).
+fn initial_translation_scale(
+    pts: &[Vector3<f32>],
+    up: &Vector3<f32>,
+    support: Option<&Support>,
+) -> (Vector3<f32>, f32) {
     let n = pts.len() as f32;
     let c = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / n;
     let (mut hmin, mut hmax) = (f32::INFINITY, f32::NEG_INFINITY);
@@ -263,30 +268,16 @@ fn initial_translation_scale(pts: &[Vector3<f32>], rotation: &Matrix3<f32>) -> (
         smin = smin.min(w);
         smax = smax.max(w);
     }
-    let (h, w) = (hmax - hmin, smax - smin);
-    let scale = (h * h + 2.0 * w * w).sqrt().max(1e-3);
+    let (mut h, w) = (hmax - hmin, smax - smin);
     let base = c - up * (up.dot(&c) - 0.5 * (hmin + hmax));
-    (base + away * (0.2 * w), scale)
-}
-
-/// The cloud's extent along the up axis of `rotation` and twice the square of its extent
-/// across the view (the terms of [`initial_translation_scale`]'s size).
-fn initial_extent(pts: &[Vector3<f32>], rotation: &Matrix3<f32>) -> (f32, f32) {
-    let up: Vector3<f32> = rotation.column(2).into_owned();
-    let n = pts.len().max(1) as f32;
-    let c = pts.iter().fold(Vector3::zeros(), |a, p| a + p) / n;
-    let view = c.normalize();
-    let away = (view - up * up.dot(&view)).try_normalize(1e-6).unwrap_or_else(Vector3::zeros);
-    let side = up.cross(&away).try_normalize(1e-6).unwrap_or_else(Vector3::x);
-    let span = |axis: &Vector3<f32>| {
-        let (lo, hi) = pts.iter().fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| {
-            let v = axis.dot(p);
-            (lo.min(v), hi.max(v))
-        });
-        hi - lo
-    };
-    let w = span(&side);
-    (span(&up), 2.0 * w * w)
+    let mut translation = base + away * (0.2 * w);
+    if let Some(sup) = support {
+        let n = sup.plane.normal;
+        translation += n * (sup.centre - sup.plane.distance(&translation));
+        h = h.max(2.0 * sup.centre);
+    }
+    let scale = (h * h + 2.0 * w * w).sqrt().max(1e-3);
+    (translation, scale)
 }
 
 /// Fibonacci sphere directions.
@@ -418,12 +409,10 @@ impl Support {
     fn new(plane: &plane::Plane, pts: &[Vector3<f32>]) -> Option<Self> {
         let mut h: Vec<f32> =
             pts.iter().map(|p| plane.distance(p)).filter(|h| h.is_finite()).collect();
-        if h.is_empty() {
-            return None;
-        }
-        h.sort_unstable_by(f32::total_cmp);
+        // The highest after skipping the top share (less than all of them for any length).
         let skip = (h.len() as f32 * TOP_QUANTILE_SKIP) as usize;
-        let top = h.get(h.len() - 1 - skip.min(h.len() - 1)).copied()?;
+        let k = h.len().checked_sub(1 + skip)?;
+        let (_, &mut top, _) = h.select_nth_unstable_by(k, f32::total_cmp);
         (top > 0.0).then_some(Self { plane: *plane, centre: 0.5 * top })
     }
 
@@ -670,17 +659,10 @@ pub fn estimate_pose(
     let mut hyps: Vec<(f32, State)> = Vec::new();
     for u in &ups {
         let base = upright_frame(u, &centroid);
+        let (translation, scale) =
+            initial_translation_scale(&pts, &base.column(2).into_owned(), support);
         for k in 0..yaws {
             let rotation = base * rot_z(std::f32::consts::TAU * k as f32 / yaws as f32);
-            let (mut translation, mut scale) = initial_translation_scale(&pts, &rotation);
-            if let Some(sup) = support {
-                // Start where the support term holds the centre, with the observed height.
-                let n = sup.plane.normal;
-                translation += n * (sup.centre - sup.plane.distance(&translation));
-                let (h, w2) = initial_extent(&pts, &rotation);
-                let h = h.max(2.0 * sup.centre);
-                scale = (h * h + w2).sqrt().max(1e-3);
-            }
             let st =
                 State { rotation, translation, log_scale: scale.ln(), latent: mean_code.to_vec() };
             let c = st.cost(prior, &score_pts, opts.huber);
