@@ -1,7 +1,7 @@
 //! The value-only dense layer in fixed point: int8 weights times int16 activations, summed in
 //! i32 by pairwise multiply-adds (`i16x8::dot`: SSE2 `pmaddwd`, NEON `smull` + `addp`, a scalar
-//! loop elsewhere; AVX-512 VNNI `vpdpwssd` on 16 points at once where `isa` finds it), one
-//! multiply per output back to f32.
+//! loop elsewhere; AVX2 `vpmaddwd` on 8 points, or AVX-512 VNNI `vpdpwssd` on 16 points at
+//! once, where `isa` finds them), one multiply per output back to f32.
 //!
 //! Operands: each point's activations as int16 pairs of consecutive channels ([`Pairs`]), and
 //! each weight pair as one 32-bit word of two int16 ([`pair_word`]) that the kernel broadcasts
@@ -18,7 +18,7 @@
 //! A point with a non-finite activation gets NaN outputs (its scale is NaN); the other points
 //! of the block are unaffected.
 
-use wide::{i16x8, i32x4};
+use wide::{f32x4, i16x8, i32x4};
 
 use super::format::{MAX_WIDTH, le_f32};
 use super::kernels::Lanes;
@@ -79,7 +79,27 @@ pub fn quantize<const P: usize, const C: usize>(
     let mut max = [0.0f32; P];
     let mut probe = [0.0f32; P];
     for ch in input.iter().filter_map(|c| c.first()) {
-        for ((m, z), v) in max.iter_mut().zip(probe.iter_mut()).zip(ch) {
+        // Four lanes at a time (LLVM left the plain loop scalar), then any rest.
+        let quads = max.chunks_exact_mut(4).zip(probe.chunks_exact_mut(4)).zip(ch.chunks_exact(4));
+        for ((m4, z4), v4) in quads {
+            let (Ok(m), Ok(z), Ok(v)) =
+                (<[f32; 4]>::try_from(&*m4), <[f32; 4]>::try_from(&*z4), <[f32; 4]>::try_from(v4))
+            else {
+                continue;
+            };
+            let (m, v) = (f32x4::from(m), f32x4::from(v));
+            // `max` takes the non-NaN operand: a NaN `|v|` leaves the lane's maximum, as below.
+            let m = m.max(v.abs());
+            let z = f32x4::from(z) + v * 0.0;
+            for ((dm, dz), (xm, xz)) in
+                m4.iter_mut().zip(z4.iter_mut()).zip(m.to_array().into_iter().zip(z.to_array()))
+            {
+                *dm = xm;
+                *dz = xz;
+            }
+        }
+        let done = P / 4 * 4;
+        for ((m, z), v) in max.iter_mut().zip(probe.iter_mut()).zip(ch).skip(done) {
             let a = v.abs();
             *m = if a > *m { a } else { *m };
             // NaN for NaN or an infinity, 0 otherwise.
@@ -174,7 +194,20 @@ fn write_row<const P: usize, const C: usize>(
     point_scale: &[f32; P],
 ) {
     let Some(o) = out.first_mut() else { return };
-    for ((ov, &acc), ps) in o.iter_mut().zip(sum).zip(point_scale) {
+    // Four lanes at a time (`cvtdq2ps`: the same rounding as `as f32`); left to itself, LLVM
+    // unrolled this loop into scalar conversions, 7% of a refinement.
+    let quads = o.chunks_exact_mut(4).zip(sum.chunks_exact(4)).zip(point_scale.chunks_exact(4));
+    for ((o4, s4), p4) in quads {
+        let (Ok(s4), Ok(p4)) = (<[i32; 4]>::try_from(s4), <[f32; 4]>::try_from(p4)) else {
+            continue;
+        };
+        let v = i32x4::from(s4).round_float() * (f32x4::from(p4) * scale);
+        for (d, x) in o4.iter_mut().zip(v.to_array()) {
+            *d = x;
+        }
+    }
+    let done = P / 4 * 4;
+    for ((ov, &acc), ps) in o.iter_mut().zip(sum).zip(point_scale).skip(done) {
         *ov = acc as f32 * (scale * ps);
     }
 }
@@ -207,6 +240,15 @@ fn dot4<const P: usize>(rows: [&[u32]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]
         #[allow(unsafe_code)]
         // SAFETY: `isa::level` found AVX-512 F, BW and VNNI on this CPU at run time.
         return unsafe { vnni::dot4(rows, pairs) };
+    }
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if P.is_multiple_of(8)
+        && P <= 8 * avx2::CHUNKS
+        && super::isa::level() >= super::isa::Level::Avx2
+    {
+        #[allow(unsafe_code)]
+        // SAFETY: `isa::level` found AVX2 on this CPU at run time.
+        return unsafe { avx2::dot4(rows, pairs) };
     }
     let [r0, r1, r2, r3] = rows.map(|r| r.iter());
     let weights = r0.zip(r1).zip(r2).zip(r3);
@@ -276,6 +318,50 @@ mod vnni {
             for (row, av) in out.iter_mut().zip(a) {
                 let sums: [i32; 16] = bytemuck::cast(*av);
                 for (dst, v) in row.iter_mut().skip(16 * c).zip(sums) {
+                    *dst = v;
+                }
+            }
+        }
+        out
+    }
+}
+
+/// The same dot products with AVX2 (`vpmaddwd` on 256 bits: 8 points' pairs times a broadcast
+/// weight pair, 8 i32 sums per instruction, twice the 128-bit `i16x8::dot` of the portable
+/// path), for blocks of 8 to 32 points. One chunk of 8 points at a time through every weight
+/// pair, so that its four rows' sums, the chunk and the four broadcasts stay in registers (all
+/// four chunks at once would need 16 accumulators, all of AVX2's registers). The sums are the
+/// same integers as the portable path's.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod avx2 {
+    use core::arch::x86_64::{
+        __m256i, _mm256_add_epi32, _mm256_madd_epi16, _mm256_set1_epi32, _mm256_setzero_si256,
+    };
+
+    /// Chunks of 8 points a block may have.
+    pub const CHUNKS: usize = 4;
+
+    #[target_feature(enable = "avx2")]
+    pub fn dot4<const P: usize>(rows: [&[u32]; 4], pairs: &[[[i16; 2]; P]]) -> [[i32; P]; 4] {
+        let mut out = [[0i32; P]; 4];
+        for c in 0..P / 8 {
+            let [r0, r1, r2, r3] = rows.map(|r| r.iter());
+            let weights = r0.zip(r1).zip(r2).zip(r3);
+            let mut acc = [_mm256_setzero_si256(); 4];
+            for (pair, (((w0, w1), w2), w3)) in pairs.iter().zip(weights) {
+                let Some(Ok(lanes)) = pair.get(8 * c..8 * c + 8).map(<[[i16; 2]; 8]>::try_from)
+                else {
+                    continue;
+                };
+                let x: __m256i = bytemuck::cast(lanes);
+                for (av, &word) in acc.iter_mut().zip([w0, w1, w2, w3]) {
+                    *av =
+                        _mm256_add_epi32(*av, _mm256_madd_epi16(x, _mm256_set1_epi32(word as i32)));
+                }
+            }
+            for (row, av) in out.iter_mut().zip(acc) {
+                let sums: [i32; 8] = bytemuck::cast(av);
+                for (dst, v) in row.iter_mut().skip(8 * c).zip(sums) {
                     *dst = v;
                 }
             }
@@ -369,16 +455,10 @@ mod tests {
         }
     }
 
+    /// Checks `fast` (a SIMD `dot4` of 32 points) against the sums taken one product at a time,
+    /// and the dispatched `dot4` too.
     #[cfg(target_arch = "x86_64")]
-    #[test]
-    fn the_vnni_sums_are_the_portable_sums() {
-        let vnni = std::is_x86_feature_detected!("avx512f")
-            && std::is_x86_feature_detected!("avx512bw")
-            && std::is_x86_feature_detected!("avx512vnni");
-        if !vnni {
-            std::eprintln!("no AVX-512 VNNI on this CPU: nothing to compare");
-            return;
-        }
+    fn sums_match(fast: impl Fn([&[u32]; 4], &[[[i16; 2]; 32]]) -> [[i32; 32]; 4]) {
         for cols in [64, 33, 128] {
             let (w, stride, _) = layer(4, cols, cols as u64);
             let per_row = cols.div_ceil(2);
@@ -400,11 +480,60 @@ mod tests {
                         .sum();
                 }
             }
-            #[allow(unsafe_code)]
-            // SAFETY: AVX-512 F, BW and VNNI were detected above.
-            let fast = unsafe { vnni::dot4(rows, pairs) };
-            assert_eq!(fast, portable, "{cols} columns");
+            assert_eq!(fast(rows, pairs), portable, "{cols} columns");
             assert_eq!(dot4(rows, pairs), portable, "{cols} columns, dispatched");
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_vnni_sums_are_the_portable_sums() {
+        let vnni = std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vnni");
+        if !vnni {
+            std::eprintln!("no AVX-512 VNNI on this CPU: nothing to compare");
+            return;
+        }
+        #[allow(unsafe_code)]
+        // SAFETY: AVX-512 F, BW and VNNI were detected above.
+        sums_match(|rows, pairs| unsafe { vnni::dot4(rows, pairs) });
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn the_avx2_sums_are_the_portable_sums() {
+        if !std::is_x86_feature_detected!("avx2") {
+            std::eprintln!("no AVX2 on this CPU: nothing to compare");
+            return;
+        }
+        #[allow(unsafe_code)]
+        // SAFETY: AVX2 was detected above.
+        sums_match(|rows, pairs| unsafe { avx2::dot4(rows, pairs) });
+        // A block of 8 and one of 24 points (one and three chunks).
+        let (w, stride, _) = layer(4, 64, 9);
+        let mut words = std::vec![0u32; 4 * 32];
+        pack_rows(&w, stride, 64, &mut words);
+        let word_rows: std::vec::Vec<&[u32]> = words.chunks_exact(32).collect();
+        let rows = [word_rows[0], word_rows[1], word_rows[2], word_rows[3]];
+        let mut pairs8 = [[[0i16; 2]; 8]; MAX_WIDTH / 2];
+        quantize(&block::<8>(64, 3), &mut pairs8);
+        let mut pairs24 = [[[0i16; 2]; 24]; MAX_WIDTH / 2];
+        quantize(&block::<24>(64, 4), &mut pairs24);
+        #[allow(unsafe_code)]
+        // SAFETY: AVX2 was detected above.
+        let (fast8, fast24) =
+            unsafe { (avx2::dot4(rows, &pairs8[..32]), avx2::dot4(rows, &pairs24[..32])) };
+        let scalar = |p: &[[[i16; 2]; 1]]| {
+            dot4(rows, p)[..].iter().map(|r| r[0]).collect::<std::vec::Vec<_>>()
+        };
+        for k in 0..8 {
+            let one: std::vec::Vec<[[i16; 2]; 1]> = pairs8[..32].iter().map(|q| [q[k]]).collect();
+            assert_eq!(scalar(&one), fast8.iter().map(|r| r[k]).collect::<std::vec::Vec<_>>());
+        }
+        for k in [0, 9, 23] {
+            let one: std::vec::Vec<[[i16; 2]; 1]> = pairs24[..32].iter().map(|q| [q[k]]).collect();
+            assert_eq!(scalar(&one), fast24.iter().map(|r| r[k]).collect::<std::vec::Vec<_>>());
         }
     }
 
