@@ -255,6 +255,70 @@ fn main() -> anyhow::Result<()> {
             .collect();
         std::fs::write("/tmp/view.pgm", view.to_pgm(&marks))?;
     }
+    if std::env::var("FINE").is_ok() {
+        // Around the truth, 1-degree yaws, at the truth's translation and scale: the cost with
+        // the encoder's code at the truth, and with the estimate's code (where each one's
+        // minimum lies says whether the code and the yaw trade against each other).
+        let (ce, fe) = pose_costs(&prior, &est.latent, &pts, &est.pose, &opts);
+        println!("at the estimate: sdf {ce:.3e} free {fe:.3e}");
+        for k in -12..=12 {
+            let yaw = (k as f32).to_radians();
+            let r = gt.rotation * Rotation3::from_axis_angle(&Vector3::z_axis(), yaw).into_inner();
+            let hyp = ObjectPose { rotation: r, ..gt };
+            let (c, f) = pose_costs(&prior, &z, &pts, &hyp, &opts);
+            let hyp_e = ObjectPose { rotation: r, ..est.pose };
+            let (c2, f2) = pose_costs(&prior, &est.latent, &pts, &hyp_e, &opts);
+            // The view mirrored through the hypothesis' xz plane (a mug is mirror symmetric).
+            let mirrored: Vec<[f32; 3]> = pts
+                .iter()
+                .map(|p| {
+                    let mut o =
+                        hyp_e.rotation.transpose() * (Vector3::from(*p) - hyp_e.translation);
+                    o.y = -o.y;
+                    let w = hyp_e.rotation * o + hyp_e.translation;
+                    [w.x, w.y, w.z]
+                })
+                .collect();
+            let (cm, _) = pose_costs(&prior, &est.latent, &mirrored, &hyp_e, &opts);
+            println!(
+                "yaw {k:+3} deg: truth's code sdf {c:.3e} free {f:.3e} | estimate's code at its translation, size: sdf {c2:.3e} free {f2:.3e} mirrored sdf {cm:.3e} both {:.3e}",
+                c2 + cm
+            );
+        }
+    }
+    if std::env::var("SMOOTH").is_ok() {
+        // Yaws about the estimate (1 deg steps, +-24), the cost the fit minimises (sdf +
+        // free-space weight x free) with the estimate's code, smoothed over +-W deg; the yaw
+        // error at each smoothed cost's minimum within +-12 deg.
+        let cost: Vec<f32> = (-24..=24)
+            .map(|k: i32| {
+                let r = est.pose.rotation
+                    * Rotation3::from_axis_angle(&Vector3::z_axis(), (k as f32).to_radians())
+                        .into_inner();
+                let (c, f) = pose_costs(
+                    &prior,
+                    &est.latent,
+                    &pts,
+                    &ObjectPose { rotation: r, ..est.pose },
+                    &opts,
+                );
+                c + opts.free_space_weight * f
+            })
+            .collect();
+        let mut line = String::new();
+        for w in [0i32, 2, 4, 6, 8] {
+            let smoothed = |k: i32| -> f32 {
+                (-w..=w).map(|u| cost[(k + u + 24) as usize]).sum::<f32>() / (2 * w + 1) as f32
+            };
+            let best = (-12..=12).min_by(|a, b| smoothed(*a).total_cmp(&smoothed(*b))).unwrap_or(0);
+            let r = est.pose.rotation
+                * Rotation3::from_axis_angle(&Vector3::z_axis(), (best as f32).to_radians())
+                    .into_inner();
+            let rel = gt.rotation.transpose() * r;
+            line += &format!(" W{w}: {:+.1}", rel[(1, 0)].atan2(rel[(0, 0)]).to_degrees());
+        }
+        println!("smoothed yaw error:{line}");
+    }
     let steps: usize = std::env::var("STEPS").ok().and_then(|s| s.parse().ok()).unwrap_or(12);
     for k in 0..steps {
         let yaw = std::f32::consts::TAU * k as f32 / steps as f32;

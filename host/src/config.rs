@@ -266,9 +266,13 @@ pub struct RefineSection {
     pub collision: CollisionChoice,
     /// Finger opening of the collision points beyond the grasp width (m).
     pub opening_margin: f32,
-    /// After the last step, back the gripper off when its palm is inside the object, until the
-    /// palm clears it by this much (m; 0 turns it off, the paper's refinement has no such step).
+    /// After the last step, back the gripper off when its palm is nearer the object than
+    /// `palm_trigger`, until the palm clears it by this much (m; 0 turns it off, the paper's
+    /// refinement has no such step).
     pub palm_clearance: f32,
+    /// How near the object the palm may come before that back-off moves it (m; default 0.005,
+    /// the clearance; 0 moves only palms inside; at most `palm_clearance`).
+    pub palm_trigger: f32,
 }
 
 impl Default for RefineSection {
@@ -283,6 +287,7 @@ impl Default for RefineSection {
             collision: CollisionChoice::Mean,
             opening_margin: r.opening_margin,
             palm_clearance: r.palm_clearance,
+            palm_trigger: r.palm_trigger,
         }
     }
 }
@@ -630,6 +635,21 @@ impl PipelineConfig {
             r.palm_clearance,
             "give the palm's clearance in metres (default 0.005; 0 turns the back-off off)",
         )?;
+        c.finite_non_negative(
+            "refine.palm_trigger",
+            r.palm_trigger,
+            "give the palm distance that triggers the back-off in metres (default 0.005; 0: inside only)",
+        )?;
+        if r.palm_trigger > r.palm_clearance {
+            return Err(c.fail(
+                "refine.palm_trigger",
+                format!(
+                    "is {} m, beyond refine.palm_clearance ({} m)",
+                    r.palm_trigger, r.palm_clearance
+                ),
+                "give a trigger at most the clearance",
+            ));
+        }
         self.refine_config(0).validate().map_err(|e| {
             c.fail("refine", format!("is rejected by the onboard core: {e}"), "see the keys above")
         })?;
@@ -782,6 +802,7 @@ impl PipelineConfig {
             },
             opening_margin: r.opening_margin,
             palm_clearance: r.palm_clearance,
+            palm_trigger: r.palm_trigger,
             seed,
             ..RefineConfig::default()
         }

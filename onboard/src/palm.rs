@@ -8,8 +8,8 @@
 //! before the transfer backed them off, and the refinement put 4% back in. [`clear_palm`]
 //! moves the gripper back along its approach (a larger `d`: the contacts further out along the
 //! fingers) until the palm's face towards the fingers clears the field by a margin. The host
-//! runs it after the transfer; the refinement runs it after its last step on palms found inside
-//! the object ([`clear_palm_within`], [`crate::refine::RefineConfig::palm_clearance`]).
+//! runs it after the transfer; the refinement runs it after its last step on palms nearer the
+//! object than a trigger ([`clear_palm_within`], [`crate::refine::RefineConfig::palm_trigger`]).
 
 use transgrasp_protocol::gripper::GripperGeometry;
 

@@ -229,23 +229,29 @@ pub struct RefineConfig {
     pub point_schedule: PointSchedule,
     /// Seed of the gripper point sampling.
     pub seed: u64,
-    /// After the last step, back the gripper off along its approach when its palm's face is
-    /// inside the field, until it clears it by this much (m; [`crate::palm::clear_palm_within`]
-    /// with a trigger of 0), then take the losses there; 0 turns it off (the paper has no such
-    /// step). Default 5 mm. Measured with `transgrasp eval --objects 10 --seed 0 --refine-config
-    /// F` (`[refine] palm_clearance`), KG-2, transfer + refine: bottles 91.2 -> 92.6% (the
-    /// refinement had put palms back into the bottle), mugs 87.7 and bowls 74.8 unchanged, Table
-    /// 2 unchanged (bottle / mug / bowl 100 / 90 / 90; bowls, seed 1, 20 views: 75). Backing off
-    /// every palm nearer than 5 mm, not only those inside, gave the bottles 95.2% but the bowls'
-    /// Table 2 70% (the back-off, measured on a reconstruction at an estimated pose, moves a rim
-    /// pinch towards the fingertips, off a rim that is not where the reconstruction put it).
+    /// After the last step, back the gripper off along its approach when its palm's face comes
+    /// nearer the field than [`RefineConfig::palm_trigger`], until it clears it by this much
+    /// (m; [`crate::palm::clear_palm_within`]), then take the losses there; 0 turns it off (the
+    /// paper has no such step). Default 5 mm. Measured with `transgrasp eval --objects 10 --seed
+    /// 0 --refine-config F` (`[refine] palm_clearance`), KG-2, transfer + refine, with a trigger
+    /// of 0 (palms inside only, the 12-18 default): bottles 91.2 -> 92.6% (the refinement had
+    /// put palms back into the bottle), mugs 87.7 and bowls 74.8 unchanged, Table 2 unchanged.
     pub palm_clearance: f32,
+    /// How near the field the palm's face may come before the back-off moves it (m; 0 moves
+    /// only palms that start inside, [`crate::palm::clear_palm_within`]'s trigger). At most
+    /// `palm_clearance`; default 5 mm, the clearance: every palm nearer than 5 mm is backed off
+    /// to 5 mm. Against a trigger of 0 (`eval --refine-config F`, KG-2, 2026-12-22): Table 1
+    /// transfer + refine mug / bottle / bowl 87.6 / 92.5 / 73.9 -> 88.6 / 95.2 / 74.2 (mean
+    /// 84.7 -> 86.0), direct + refine 70.2 -> 72.3, real bottle 99.0 -> 100, Table 2 unchanged
+    /// on 210 views (seeds 0-3) and the real scans. (On 12-18 the same trigger had cost the
+    /// bowls' Table 2 two views of ten; the pose fit's support term has since moved them.)
+    pub palm_trigger: f32,
 }
 
 impl RefineConfig {
     /// The paper's settings, the exact (finite-difference Hessian) normal derivative, fixed
     /// points, a 1 cm opening margin and a 0.1 mm Hessian step (object frame in metres), and a
-    /// palm found inside the object after the last step backed off to 5 mm.
+    /// palm nearer the object than 5 mm after the last step backed off to 5 mm.
     pub const DEFAULT: RefineConfig = RefineConfig {
         weights: LossWeights::PAPER,
         learning_rate: 1e-3,
@@ -262,6 +268,7 @@ impl RefineConfig {
         point_schedule: PointSchedule::Fixed,
         seed: 0,
         palm_clearance: 0.005,
+        palm_trigger: 0.005,
     };
 }
 
@@ -433,6 +440,12 @@ impl RefineConfig {
         }
         if !(self.palm_clearance.is_finite() && self.palm_clearance >= 0.0) {
             return Err(RefineError::InvalidConfig("palm_clearance must be finite and >= 0"));
+        }
+        if !(self.palm_trigger.is_finite()
+            && self.palm_trigger >= 0.0
+            && self.palm_trigger <= self.palm_clearance)
+        {
+            return Err(RefineError::InvalidConfig("palm_trigger must be in [0, palm_clearance]"));
         }
         if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
             return Err(RefineError::InvalidConfig("epsilon must be finite and > 0"));
@@ -1015,7 +1028,13 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
     }
     if let Some((mut p, mut loss, step)) = best {
         let mut g = apply_offsets(initial, &p);
-        if crate::palm::clear_palm_within(sdf, gripper, &mut g, 0.0, config.palm_clearance) {
+        if crate::palm::clear_palm_within(
+            sdf,
+            gripper,
+            &mut g,
+            config.palm_trigger,
+            config.palm_clearance,
+        ) {
             if let Some(depth) = p.get_mut(6) {
                 *depth = g.depth - initial.depth;
             }

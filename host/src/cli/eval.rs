@@ -38,7 +38,7 @@ use super::BadInput;
 use crate::mesh::{TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
 use crate::nn::data::spec;
 use crate::pose::ObjectPose;
-use crate::pose::metrics::{PoseErrors, PoseSummary, pose_errors, symmetric_about_z};
+use crate::pose::metrics::{PoseErrors, PoseSummary, handle_seen, pose_errors, symmetric_about_z};
 use crate::pose::scene::grasp_to_object;
 use crate::render::{Intrinsics, NoiseModel, RealSenseNoise, RenderOptions, Renderer};
 use crate::shapes::Category;
@@ -124,10 +124,11 @@ pub struct Args {
     /// value layers, the default) or float (f32 activations); `onboard::quant::Arithmetic`.
     #[arg(long, default_value = "fixed", value_parser = ["fixed", "float"])]
     pub decoder_arithmetic: String,
-    /// Keep the template's closing direction for every transferred pair
-    /// (`TransferOptions::keep_closing_direction`; off by default).
-    #[arg(long)]
-    pub keep_closing_direction: bool,
+    /// The closing direction of each transferred pair: template (the template pair's
+    /// direction through the matched points' midpoint, `TransferOptions::keep_closing_direction`,
+    /// the default) or matched (the line through the two matched points, the paper's).
+    #[arg(long, default_value = "template", value_parser = ["template", "matched"])]
+    pub closing_direction: String,
     /// Clearance (m) the transfer backs the palm off the reconstruction by; 0 keeps the
     /// source's depth (the paper's).
     #[arg(long, default_value_t = 0.005)]
@@ -174,6 +175,15 @@ struct ObjectResult {
     #[serde(skip_serializing_if = "Vec::is_empty")]
     selection_study: Vec<StudyRow>,
     pose: Option<PoseErrors>,
+    /// The pose errors under NOCS's rule for mugs (symmetric when the view does not show the
+    /// handle, [`crate::pose::metrics::handle_seen`]); the same as `pose` otherwise.
+    pose_nocs: Option<PoseErrors>,
+    /// Share of the view's object points on a generated mug's handle.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    handle_share: Option<f32>,
+    /// Whether the view shows a generated mug's handle by NOCS's rule.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    handle_seen: Option<bool>,
     notes: Vec<String>,
 }
 
@@ -181,6 +191,9 @@ struct EvalObject {
     name: String,
     mesh: TriMesh,
     size: f32,
+    /// The generated shape (its parts tell whether a view shows a mug's handle); none for
+    /// meshes from files.
+    shape: Option<crate::shapes::GeneratedShape>,
 }
 
 /// Which part of the opened gripper starts in the object, at the grasp's pose without the
@@ -234,7 +247,7 @@ fn objects_of(
             let (mesh, frame) =
                 to_object_frame(&clean, UpAxis::Z, &f).map_err(|e| BadInput(e.to_string()))?;
             let name = f.file_stem().and_then(|s| s.to_str()).unwrap_or("mesh").to_string();
-            out.push(EvalObject { name, mesh, size: frame.size });
+            out.push(EvalObject { name, mesh, size: frame.size, shape: None });
         }
         return Ok(out);
     }
@@ -252,6 +265,7 @@ fn objects_of(
             name: format!("{}-test-{}", category.name(), p.index),
             mesh,
             size: shape.size(),
+            shape: Some(shape),
         });
     }
     Ok(out)
@@ -405,8 +419,10 @@ fn eval_object(
         ..EstimateOptions::default()
     };
     let t = Instant::now();
+    let mut est_pose = None;
     let (t2, perr) = match estimate(assets, cloud, &opts) {
         Ok(out) => {
+            est_pose = Some(out.pose.pose);
             timing.entry("t2 estimate total").or_default().push(t.elapsed().as_secs_f64() * 1e3);
             for (k, v) in &out.timings {
                 timing.entry(*k).or_default().push(*v);
@@ -452,6 +468,22 @@ fn eval_object(
         }
         Err(e) => return Err(e.into()),
     };
+    // NOCS's rule: a mug whose handle is not in view counts as symmetric about its axis.
+    let handle_points = obj.shape.as_ref().filter(|_| category == Category::Mug).map(|shape| {
+        object_pts
+            .iter()
+            .filter(|p| {
+                let q = gt.camera_to_object(&Vector3::new(p[0], p[1], p[2]));
+                shape.semantics(&q).0 == crate::shapes::Part::Handle
+            })
+            .count()
+    });
+    let handle_share = handle_points.map(|h| h as f32 / object_pts.len().max(1) as f32);
+    let seen = handle_points.map(|h| handle_seen(h, object_pts.len()));
+    let pose_nocs = match (&est_pose, seen) {
+        (Some(est), Some(false)) => Some(pose_errors(est, &gt, true)),
+        _ => perr,
+    };
     Ok(ObjectResult {
         category: category.name().into(),
         name: obj.name.clone(),
@@ -460,6 +492,9 @@ fn eval_object(
         table2_success: t2,
         selection_study: study,
         pose: perr,
+        pose_nocs,
+        handle_share,
+        handle_seen: seen,
         notes,
     })
 }
@@ -598,7 +633,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             a.notes.join("; ")
         );
         a.transfer_options.antipodal_snap = args.snap;
-        a.transfer_options.keep_closing_direction = args.keep_closing_direction;
+        a.transfer_options.keep_closing_direction = args.closing_direction == "template";
         a.arithmetic = match args.decoder_arithmetic.as_str() {
             "float" => transgrasp_onboard::quant::Arithmetic::Float,
             _ => transgrasp_onboard::quant::Arithmetic::FixedPointValues,
@@ -648,6 +683,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let mut table1 = serde_json::Map::new();
     let mut table2 = serde_json::Map::new();
     let mut pose_json = serde_json::Map::new();
+    let mut pose_nocs_json = serde_json::Map::new();
     let mut rates: BTreeMap<(&str, Category), f64> = BTreeMap::new();
     for (c, assets, _) in &assets_all {
         let rs: Vec<&ObjectResult> = results.iter().filter(|r| r.category == c.name()).collect();
@@ -680,6 +716,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         table2.insert(c.name().into(), serde_json::json!(r2));
         let errs: Vec<PoseErrors> = rs.iter().filter_map(|r| r.pose).collect();
         pose_json.insert(c.name().into(), serde_json::to_value(PoseSummary::of(&errs))?);
+        let nocs: Vec<PoseErrors> = rs.iter().filter_map(|r| r.pose_nocs).collect();
+        pose_nocs_json.insert(c.name().into(), serde_json::to_value(PoseSummary::of(&nocs))?);
     }
     if !args.pose_only && !args.skip_table1 {
         println!("Table 1: transfer success rate, ground-truth pose (% , Eq. 6 over objects)");
@@ -733,13 +771,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         println!();
     }
     println!("Pose (NOCS style; rotation about the axis only for bottle and bowl)");
-    for c in &categories {
-        let s: PoseSummary =
-            serde_json::from_value(pose_json[c.name()].clone()).unwrap_or_default();
-        let failed = results.iter().filter(|r| r.category == c.name() && r.pose.is_none()).count();
+    let pose_line = |label: &str, s: &PoseSummary, failed: usize| {
         println!(
-            "{:<8} n={:<3} failed {failed}  5deg5cm {:>5.1}%  10deg5cm {:>5.1}%  median rot {:>6.2} deg  trans {:>6.1} mm  scale {:>5.1}%",
-            c.name(),
+            "{label:<8} n={:<3} failed {failed}  5deg5cm {:>5.1}%  10deg5cm {:>5.1}%  median rot {:>6.2} deg  trans {:>6.1} mm  scale {:>5.1}%",
             s.n,
             100.0 * s.within_5deg_5cm,
             100.0 * s.within_10deg_5cm,
@@ -747,6 +781,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             1e3 * s.median_translation_m,
             100.0 * s.median_scale_rel
         );
+    };
+    for c in &categories {
+        let rs: Vec<&ObjectResult> = results.iter().filter(|r| r.category == c.name()).collect();
+        let summary = |json: &serde_json::Map<String, serde_json::Value>| -> PoseSummary {
+            serde_json::from_value(json[c.name()].clone()).unwrap_or_default()
+        };
+        let failed = rs.iter().filter(|r| r.pose.is_none()).count();
+        pose_line(c.name(), &summary(&pose_json), failed);
+        let judged = rs.iter().filter(|r| r.handle_seen.is_some()).count();
+        if judged > 0 {
+            let hidden = rs.iter().filter(|r| r.handle_seen == Some(false)).count();
+            println!(
+                "         NOCS's mug rule (symmetric when the view shows no handle: {hidden} of {judged} views):"
+            );
+            pose_line("", &summary(&pose_nocs_json), failed);
+        }
     }
     println!(
         "\nTime per object (ms, mean over objects; estimate stages on {} thread(s))",
@@ -778,6 +828,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "table1_mean": t1_mean,
             "table2": table2,
             "pose": pose_json,
+            "pose_nocs": pose_nocs_json,
             "timing_ms": timing_json,
             "objects": results,
             "skipped": skipped

@@ -50,6 +50,11 @@ pub struct Args {
     /// Adam learning rate of the DIF-Decoder networks (default: the config's).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Width of every hidden layer of the Template-Net and the Deform-Net (default 64, three
+    /// layers each). A narrower model costs the pose fit, the surface and the onboard
+    /// refinement about width^2 less per point.
+    #[arg(long)]
+    pub width: Option<usize>,
     /// Measure on this many held-out shapes after training (0: skip).
     #[arg(long, default_value_t = 0)]
     pub eval: usize,
@@ -81,6 +86,26 @@ pub enum GradientChoice {
     Tangent,
     /// Central finite differences.
     Fd,
+}
+
+/// The default model of `category`, its DIF-Decoder's hidden layers `width` wide if given.
+fn model_config(
+    category: &str,
+    width: Option<usize>,
+) -> anyhow::Result<crate::nn::io::ModelConfig> {
+    let mut config = default_model_config(category);
+    if let Some(w) = width {
+        if !(4..=transgrasp_onboard::quant::format::MAX_WIDTH).contains(&w) {
+            anyhow::bail!(
+                "--width {w}: give a width from 4 to {} (the onboard format's widest layer)",
+                transgrasp_onboard::quant::format::MAX_WIDTH
+            );
+        }
+        for mlp in [&mut config.template.mlp, &mut config.deform.mlp] {
+            mlp.hidden = vec![w; mlp.hidden.len()];
+        }
+    }
+    Ok(config)
 }
 
 /// Measures `model` on `n_test` held-out shapes of `dataset` and writes `<out>/<name>.eval.json`.
@@ -254,7 +279,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     };
     let mut model =
-        train_model(name, &default_model_config(name), &samples, &views, &cfg, &mut progress)
+        train_model(name, &model_config(name, args.width)?, &samples, &views, &cfg, &mut progress)
             .with_context(|| format!("training the {name} model"))?;
     dec_bar.finish();
     enc_bar.finish();

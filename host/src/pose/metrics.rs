@@ -32,6 +32,19 @@ pub fn symmetric_about_z(category: Category) -> bool {
     !matches!(category, Category::Mug)
 }
 
+/// Share of a view's object points on a mug's handle from which NOCS's rule counts the handle
+/// as seen (and at least [`MIN_HANDLE_POINTS`] points).
+pub const MIN_HANDLE_SHARE: f32 = 0.01;
+/// Fewest handle points for the handle to count as seen.
+pub const MIN_HANDLE_POINTS: usize = 10;
+
+/// NOCS's evaluation scores a mug whose handle the view does not show as symmetric about its
+/// axis (its yaw is not observable; `compute_RT_degree_cm_symmetry` with `handle_visibility ==
+/// 0`). Whether `handle` of `total` observed object points make the handle seen here.
+pub fn handle_seen(handle: usize, total: usize) -> bool {
+    handle >= MIN_HANDLE_POINTS && handle as f32 >= MIN_HANDLE_SHARE * total as f32
+}
+
 /// Angle of the rotation `a^T b` (degrees).
 pub fn rotation_angle_deg(a: &Matrix3<f32>, b: &Matrix3<f32>) -> f32 {
     let r = a.transpose() * b;
@@ -114,5 +127,14 @@ mod tests {
         assert!((s.scale_rel - 0.05).abs() < 1e-5);
         let f = pose_errors(&b, &a, false);
         assert!((f.rotation_deg - 1f32.to_degrees()).abs() < 1e-2);
+    }
+
+    #[test]
+    fn a_handle_counts_as_seen_from_a_share_and_a_count() {
+        assert!(handle_seen(40, 4000));
+        assert!(!handle_seen(39, 4000), "under 1% of the view");
+        assert!(!handle_seen(9, 100), "a share but too few points");
+        assert!(handle_seen(10, 100));
+        assert!(!handle_seen(0, 0));
     }
 }

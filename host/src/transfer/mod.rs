@@ -78,24 +78,26 @@ pub struct TransferOptions {
     /// midpoint of its two matched points, along the template pair's direction, at their
     /// distance. The matched points are vertices of the extracted surface, matched
     /// independently, millimetres apart along a thin wall, which tilts the closing line: 86% of
-    /// the bowls' raw transferred rim pinches started with a finger in the wall. Off by default:
-    /// measured with `transgrasp eval --category C --objects 10 --seed 0
-    /// [--keep-closing-direction]` (Table 1, KG-2, transfer / transfer + refine), bowls 10.2 /
-    /// 74.8 -> 60.3 / 72.4%, bottles 94.9 / 92.6 -> 95.5 / 93.7%, mugs 85.5 / 87.7 -> 87.6 /
-    /// 87.5%, Table 2 unchanged (100 / 90 / 90), but the demo lost bottle seed 0 and bowl seed
-    /// 4 under lift-and-shake (docs/MEASUREMENTS.md issue 6).
+    /// the bowls' raw transferred rim pinches started with a finger in the wall. On by default
+    /// since 2026-12-22 (with the refinement's palm back-off triggered at 5 mm): `transgrasp
+    /// eval --category all --objects 10 --seed 0 [--closing-direction matched]`, Table 1, KG-2,
+    /// transfer / transfer + refine: mugs 85.5 / 88.6 -> 87.6 / 88.3, bottles 94.9 / 95.2 ->
+    /// 95.5 / 95.6, bowls 10.2 / 74.2 -> 60.3 / 73.1 (means 63.5 / 86.0 -> 81.1 / 85.7: the
+    /// transfer above direct mapping's 77.1, the paper's order); Table 2 over the 210 views of
+    /// seeds 0-3, 202 -> 204 held; the real bowls' transfer + refine 64.8 -> 57.2
+    /// (docs/MEASUREMENTS.md issue 6).
     pub keep_closing_direction: bool,
 }
 
 impl Default for TransferOptions {
     /// 2 mm: two contacts closer than that are one point of the surface; no snap; the palm
-    /// kept 5 mm clear of the reconstruction; the matched points as they are.
+    /// kept 5 mm clear of the reconstruction; the template's closing direction kept.
     fn default() -> Self {
         Self {
             min_width: 0.002,
             antipodal_snap: false,
             palm_clearance: Some(0.005),
-            keep_closing_direction: false,
+            keep_closing_direction: true,
         }
     }
 }
@@ -441,7 +443,7 @@ pub fn snap_grasps<S: transgrasp_onboard::Sdf + ?Sized>(
 /// by `clearance` (metres) on `sdf` (shape space, an object of size `size`), or the contacts
 /// reach `transgrasp_onboard::palm::MAX_DEPTH_FRACTION` of the fingers: the onboard
 /// [`transgrasp_onboard::palm::clear_palm`]; the refinement runs the same back-off after its
-/// last step on palms inside the object (`RefineConfig::palm_clearance`). Returns how many
+/// last step on palms nearer than `RefineConfig::palm_trigger`. Returns how many
 /// grasps moved.
 ///
 /// Why: the depth is kept from the source, so on a target wider or longer than the source
@@ -676,10 +678,11 @@ mod tests {
         let (points, normals) = wall(0.004);
         let t = pinch_across_wall();
         let surface = TargetSurface::with_normals(&ShiftX(0.0), points, normals).unwrap();
-        let g = transfer(&t, &surface, 1.0, &TransferOptions::default()).unwrap().grasps[0];
+        let matched =
+            TransferOptions { keep_closing_direction: false, ..TransferOptions::default() };
+        let g = transfer(&t, &surface, 1.0, &matched).unwrap().grasps[0];
         assert!(((g.p2 - g.p1).z - 0.004).abs() < 1e-6, "the matched pair tilts: {g:?}");
-        let kept = TransferOptions { keep_closing_direction: true, ..TransferOptions::default() };
-        let g = transfer(&t, &surface, 1.0, &kept).unwrap().grasps[0];
+        let g = transfer(&t, &surface, 1.0, &TransferOptions::default()).unwrap().grasps[0];
         let d = g.p2 - g.p1;
         assert!(d.y.abs() < 1e-6 && d.z.abs() < 1e-6 && d.x < 0.0, "along the template: {g:?}");
         assert!((d.norm() - (0.01f32.powi(2) + 0.004f32.powi(2)).sqrt()).abs() < 1e-6, "{g:?}");
