@@ -271,7 +271,7 @@ pub struct RefineSection {
     /// refinement has no such step).
     pub palm_clearance: f32,
     /// How near the object the palm may come before that back-off moves it (m; default 0.005,
-    /// the clearance; 0 moves only palms inside; at most `palm_clearance`).
+    /// the clearance; 0 moves only palms inside; one larger than `palm_clearance` acts as it).
     pub palm_trigger: f32,
 }
 
@@ -640,16 +640,6 @@ impl PipelineConfig {
             r.palm_trigger,
             "give the palm distance that triggers the back-off in metres (default 0.005; 0: inside only)",
         )?;
-        if r.palm_trigger > r.palm_clearance {
-            return Err(c.fail(
-                "refine.palm_trigger",
-                format!(
-                    "is {} m, beyond refine.palm_clearance ({} m)",
-                    r.palm_trigger, r.palm_clearance
-                ),
-                "give a trigger at most the clearance",
-            ));
-        }
         self.refine_config(0).validate().map_err(|e| {
             c.fail("refine", format!("is rejected by the onboard core: {e}"), "see the keys above")
         })?;

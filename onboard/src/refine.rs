@@ -238,8 +238,8 @@ pub struct RefineConfig {
     /// put palms back into the bottle), mugs 87.7 and bowls 74.8 unchanged, Table 2 unchanged.
     pub palm_clearance: f32,
     /// How near the field the palm's face may come before the back-off moves it (m; 0 moves
-    /// only palms that start inside, [`crate::palm::clear_palm_within`]'s trigger). At most
-    /// `palm_clearance`; default 5 mm, the clearance: every palm nearer than 5 mm is backed off
+    /// only palms that start inside, [`crate::palm::clear_palm_within`]'s trigger; one larger
+    /// than `palm_clearance` acts as `palm_clearance`). Default 5 mm, the clearance: every palm nearer than 5 mm is backed off
     /// to 5 mm. Against a trigger of 0 (`eval --refine-config F`, KG-2, 2026-12-22): Table 1
     /// transfer + refine mug / bottle / bowl 87.6 / 92.5 / 73.9 -> 88.6 / 95.2 / 74.2 (mean
     /// 84.7 -> 86.0), direct + refine 70.2 -> 72.3, real bottle 99.0 -> 100, Table 2 unchanged
@@ -441,11 +441,8 @@ impl RefineConfig {
         if !(self.palm_clearance.is_finite() && self.palm_clearance >= 0.0) {
             return Err(RefineError::InvalidConfig("palm_clearance must be finite and >= 0"));
         }
-        if !(self.palm_trigger.is_finite()
-            && self.palm_trigger >= 0.0
-            && self.palm_trigger <= self.palm_clearance)
-        {
-            return Err(RefineError::InvalidConfig("palm_trigger must be in [0, palm_clearance]"));
+        if !(self.palm_trigger.is_finite() && self.palm_trigger >= 0.0) {
+            return Err(RefineError::InvalidConfig("palm_trigger must be finite and >= 0"));
         }
         if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
             return Err(RefineError::InvalidConfig("epsilon must be finite and > 0"));
