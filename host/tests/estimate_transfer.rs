@@ -68,7 +68,11 @@ fn transferred_grasps_land_on_the_same_part() {
     let tgt_pts: Vec<[f32; 3]> =
         tgt_mesh.vertices.iter().map(|v| [v[0] / s_tgt, v[1] / s_tgt, v[2] / s_tgt]).collect();
     let surface = TargetSurface::new(&BoxMap::of(&target), tgt_pts).unwrap();
-    let out = transfer(&template, &surface, s_tgt, &TransferOptions::default()).unwrap();
+    // The paper's transfer: each contact is the matched surface point itself (the default
+    // keeps the template's closing direction through the pair's midpoint instead, which moves
+    // these random, far from antipodal pairs off the surface).
+    let matched = TransferOptions { keep_closing_direction: false, ..TransferOptions::default() };
+    let out = transfer(&template, &surface, s_tgt, &matched).unwrap();
     assert!(out.grasps.len() >= 190, "kept {} of 200", out.grasps.len());
     let (mut same, mut total) = (0usize, 0usize);
     for (g, &i) in out.grasps.iter().zip(&out.source_index) {

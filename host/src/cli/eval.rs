@@ -88,6 +88,12 @@ pub struct Args {
     /// Cells along the longest side of generated meshes for physics.
     #[arg(long, default_value_t = 64)]
     pub mesh_resolution: usize,
+    /// The generated test objects are those of a dataset plan with this many training shapes
+    /// (default: the model's own). Models trained on different counts have different test
+    /// splits; this puts two models on the same objects. It must be at least the model's
+    /// count, so that no test object is one of its training shapes.
+    #[arg(long)]
+    pub plan_shapes: Option<usize>,
     /// Refinement settings from this file's `[refine]` section (the demo's config format, e.g.
     /// `collision = "sum"`); default: the paper's (the onboard defaults).
     #[arg(long)]
@@ -252,7 +258,18 @@ fn objects_of(
         return Ok(out);
     }
     let cfg = &assets.model.config;
-    let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
+    let own = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
+    let n_train = match args.plan_shapes {
+        Some(n) if n < own => {
+            return Err(BadInput(format!(
+                "--plan-shapes {n}: the {category} model was trained on {own} shapes, so the test \
+                 objects of a smaller plan are among its training shapes; give at least {own}"
+            ))
+            .into());
+        }
+        Some(n) => n,
+        None => own,
+    };
     let seed = cfg.train.as_ref().map_or(0, |t| t.seed);
     let dataset = spec(category, n_train, args.objects, seed);
     let mut out = Vec::new();

@@ -50,8 +50,8 @@ pub struct Args {
     /// Adam learning rate of the DIF-Decoder networks (default: the config's).
     #[arg(long)]
     pub lr: Option<f64>,
-    /// Width of every hidden layer of the Template-Net and the Deform-Net (default 64, three
-    /// layers each). A narrower model costs the pose fit, the surface and the onboard
+    /// Width of every hidden layer of the Template-Net and the Deform-Net (default 32, three
+    /// layers each; the models shipped before 2026-12-22 were 64 wide). A narrower model costs the pose fit, the surface and the onboard
     /// refinement about width^2 less per point.
     #[arg(long)]
     pub width: Option<usize>,

@@ -3,7 +3,7 @@
 //! REFERENCE drives a SIREN Deform-Net with a ~14M-parameter hypernetwork from a 128-d code. Here
 //! the code is concatenated to the point (DeepSDF / Deep Implicit Templates style): layer 0 takes
 //! `[x0, x1, x2, z0..z_{L-1}]`, so the latent's share of the first layer is a per-object bias,
-//! computed once per object by the onboard core. Default (3 + 32) -> 64 x 3 -> 3.
+//! computed once per object by the onboard core. Default (3 + 32) -> 32 x 3 -> 3.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -28,7 +28,7 @@ pub struct DeformNetConfig {
 
 impl Default for DeformNetConfig {
     fn default() -> Self {
-        Self { mlp: MlpConfig::siren(64, 3) }
+        Self { mlp: MlpConfig::siren(32, 3) }
     }
 }
 

@@ -15,12 +15,16 @@
 //!
 //! # Sizes and activation (what was chosen and why)
 //!
-//! The default sizes are Template-Net 3 -> 64 -> 64 -> 64 -> 1 and Deform-Net
-//! (3 + 32) -> 64 -> 64 -> 64 -> 3 with a 32-d latent: about 8.6k + 10.7k parameters, 19k
-//! multiply-adds per point for SDF and 4x that with the three gradient tangents. REFERENCE's
-//! 128-wide nets (hypernetwork-driven) cost ~4x more per point; the onboard core must answer
-//! ~150k SDF+gradient queries in ~20 ms, so 64 wide is the widest that fits (see
-//! docs/MEASUREMENTS.md for the measured quality). The latent enters Deform-Net by
+//! The default sizes are Template-Net 3 -> 32 -> 32 -> 32 -> 1 and Deform-Net
+//! (3 + 32) -> 32 -> 32 -> 32 -> 3 with a 32-d latent: about 2.3k + 3.4k parameters, 4.4k
+//! multiply-adds per point for the SDF on the onboard core (the latent's columns folded into a
+//! bias). Until 2026-12-22 they were 64 wide (8.6k + 10.7k parameters, 17k multiply-adds): on
+//! the held-out shapes the 32-wide models trained with the default budget reconstruct as well
+//! or better (Chamfer-L1 mug 0.0140 -> 0.0126, bottle 0.0106 -> 0.0089, bowl 0.0141 -> 0.0133),
+//! the bottle's part agreement rose 0.898 -> 0.967 (mug 0.950 -> 0.928, bowl 0.842 -> 0.826),
+//! and every stage that queries the decoder is 2-3x faster (docs/MEASUREMENTS.md issue 4).
+//! REFERENCE's 128-wide nets (hypernetwork-driven) cost ~16x more per point. `transgrasp train
+//! --width W` trains another width. The latent enters Deform-Net by
 //! concatenation: the latent's share of layer 0 is a per-object bias, computed once.
 //!
 //! Activation: SIREN sine with w0 = 30 and SIREN's initialisation, as REFERENCE. During training

@@ -1,7 +1,7 @@
 //! Template-Net T: R^3 -> R (paper eq. 1): the category's template SDF, shared by every instance.
 //!
-//! REFERENCE: a SIREN 3 -> 128 x 4 -> 1 (about 50k parameters). Here 3 -> 64 x 3 -> 1 by default
-//! (8.6k parameters, see the module docs of [`crate::nn`] for why).
+//! REFERENCE: a SIREN 3 -> 128 x 4 -> 1 (about 50k parameters). Here 3 -> 32 x 3 -> 1 by default
+//! (2.3k parameters, see the module docs of [`crate::nn`] for why).
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
@@ -21,7 +21,7 @@ pub struct TemplateNetConfig {
 
 impl Default for TemplateNetConfig {
     fn default() -> Self {
-        Self { mlp: MlpConfig::siren(64, 3) }
+        Self { mlp: MlpConfig::siren(32, 3) }
     }
 }
 

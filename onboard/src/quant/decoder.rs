@@ -27,8 +27,9 @@ pub const BLOCK: usize = 8;
 
 /// Weight pair words ([`super::fixed::pair_word`]) a decoder keeps, made once at setup, for
 /// the fixed-point layers: every dense layer after the first of both networks, while they fit
-/// (the shipped models' four 64 x 64 layers and two output layers need 8 320; larger models
-/// pack what fits and make the rest's words as they go, four rows at a time).
+/// (the 32-wide shipped models' four 32 x 32 layers and two output layers need 2 112, the
+/// 64-wide ones shipped before 2026-12-22 8 320; larger models pack what fits and make the
+/// rest's words as they go, four rows at a time).
 pub const PACKED_WORDS: usize = 8_448;
 
 /// Points per block of [`Sdf::distance_batch`] (value-only blocks need no tape, so they can
@@ -36,8 +37,8 @@ pub const PACKED_WORDS: usize = 8_448;
 pub const VALUE_BLOCK: usize = 32;
 
 /// Hidden activations (over both networks) whose derivatives the reverse-mode tape holds.
-/// The shipped models have 3 x 64 per network (384); REFERENCE's widths (3 x 128 each) do
-/// not fit and take the forward-mode path.
+/// The shipped models have 3 x 32 per network (192; 3 x 64, 384, before 2026-12-22);
+/// REFERENCE's widths (3 x 128 each) do not fit and take the forward-mode path.
 pub const TAPE_NEURONS: usize = 512;
 
 /// The working memory of a reverse-mode gradient block of `P` points: two activation buffers,

@@ -29,7 +29,7 @@
 //!   after every layer, and a refinement evaluates ~8 times more distances than gradients
 //!   (most gripper points are outside the object and need no gradient).
 //!
-//! Measured (docs/MEASUREMENTS.md, issue 5): on the shipped mug model the SDF and normal
+//! Measured (docs/MEASUREMENTS.md, issue 5): on the (64-wide) shipped mug model of 2026-12-21 the SDF and normal
 //! errors against the float decoder are unchanged to the digits reported (mean |dSDF| on the
 //! band 0.028% of the object size, median normal angle 0.30 deg; the activations' rounding is
 //! ~1e-5 of the int8 weights' error), and the refinement is as fast or faster than with f32
