@@ -245,6 +245,10 @@ pub struct RefineConfig {
     /// 84.7 -> 86.0), direct + refine 70.2 -> 72.3, real bottle 99.0 -> 100, Table 2 unchanged
     /// on 210 views (seeds 0-3) and the real scans. (On 12-18 the same trigger had cost the
     /// bowls' Table 2 two views of ten; the pose fit's support term has since moved them.)
+    ///
+    /// With the back-off on, a refined grasp's reported loss (taken where the back-off left
+    /// it) may exceed its initial loss: the depth offset adds to `L_reg`. Without it the
+    /// optimiser's best state never loses to the start (`onboard/tests/refine_fuzz.rs`).
     pub palm_trigger: f32,
 }
 

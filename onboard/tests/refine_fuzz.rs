@@ -63,7 +63,12 @@ fn check(out: &[RefinedGrasp], config: &RefineConfig) -> Result<(), TestCaseErro
                 "{r:?}"
             );
             prop_assert!(r.best_step <= config.steps);
-            prop_assert!(r.loss.total <= r.initial_loss.total, "{r:?}");
+            // The optimiser keeps its best state, so the loss never rises; the palm back-off
+            // after the last step may raise it (its losses are taken at the backed-off grasp,
+            // whose depth offset adds to L_reg), so the bound holds without it only.
+            if config.palm_clearance == 0.0 {
+                prop_assert!(r.loss.total <= r.initial_loss.total, "{r:?}");
+            }
         }
     }
     if let Some(i) = select_grasp(out, &config.weights) {
@@ -97,18 +102,25 @@ impl Sdf for HostileField {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig { cases: 256, ..ProptestConfig::default() })]
+    #![proptest_config(ProptestConfig {
+        cases: 256,
+        // Deterministic: the same cases every run.
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x7261_6e73),
+        ..ProptestConfig::default()
+    })]
 
     /// Arbitrary grasps on an exact field: no panic, invariants hold.
     #[test]
     fn arbitrary_grasps_never_panic(grasps in proptest::collection::vec(grasp(), 0..6)) {
         let sphere = Sphere { center: Vec3::zeros(), radius: 0.03 };
-        let config = quick_config();
-        let mut out = vec![RefinedGrasp::default(); grasps.len()];
-        let n = refine_batch(&sphere, &GripperGeometry::FRANKA, &grasps, &config, &mut out)
-            .expect("a valid config refines any grasps");
-        prop_assert_eq!(n, grasps.len());
-        check(&out, &config)?;
+        // With the palm back-off (the default) and without it (the loss bound).
+        for config in [quick_config(), RefineConfig { palm_clearance: 0.0, ..quick_config() }] {
+            let mut out = vec![RefinedGrasp::default(); grasps.len()];
+            let n = refine_batch(&sphere, &GripperGeometry::FRANKA, &grasps, &config, &mut out)
+                .expect("a valid config refines any grasps");
+            prop_assert_eq!(n, grasps.len());
+            check(&out, &config)?;
+        }
     }
 
     /// Arbitrary configuration values: either an error naming the problem, or a run whose

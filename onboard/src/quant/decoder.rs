@@ -45,29 +45,39 @@ pub const TAPE_NEURONS: usize = 512;
 /// two gradient buffers and the tape (each hidden activation's derivative, the Deform-Net's
 /// layers first). `(4 MAX_WIDTH + TAPE_NEURONS) * P * 4` bytes: 32 KiB for `P = 8`. Made once
 /// per batch and reused by its blocks ([`Decoder::distance_gradient_block_with`]).
+///
+/// `W` channels per buffer and `T` tape rows (default: any model the format allows); a model
+/// that does not fit a smaller scratch is given a full one by
+/// [`Decoder::distance_gradient_block_with`]. The batch path sizes it to the model, since it
+/// is zeroed per batch: for the 32-wide shipped models `(4 * 32 + 192) * 8 * 4` bytes, 10 KiB
+/// instead of 32.
 #[derive(Debug, Clone)]
-pub struct GradientScratch<const P: usize> {
-    a: [Lanes<P, 1>; MAX_WIDTH],
-    b: [Lanes<P, 1>; MAX_WIDTH],
-    g: [[f32; P]; MAX_WIDTH],
-    h: [[f32; P]; MAX_WIDTH],
-    tape: [[f32; P]; TAPE_NEURONS],
+pub struct GradientScratch<
+    const P: usize,
+    const W: usize = MAX_WIDTH,
+    const T: usize = TAPE_NEURONS,
+> {
+    a: [Lanes<P, 1>; W],
+    b: [Lanes<P, 1>; W],
+    g: [[f32; P]; W],
+    h: [[f32; P]; W],
+    tape: [[f32; P]; T],
 }
 
-impl<const P: usize> GradientScratch<P> {
+impl<const P: usize, const W: usize, const T: usize> GradientScratch<P, W, T> {
     /// Zeroed working memory.
     pub fn new() -> Self {
         Self {
-            a: [[[0.0; P]; 1]; MAX_WIDTH],
-            b: [[[0.0; P]; 1]; MAX_WIDTH],
-            g: [[0.0; P]; MAX_WIDTH],
-            h: [[0.0; P]; MAX_WIDTH],
-            tape: [[0.0; P]; TAPE_NEURONS],
+            a: [[[0.0; P]; 1]; W],
+            b: [[[0.0; P]; 1]; W],
+            g: [[0.0; P]; W],
+            h: [[0.0; P]; W],
+            tape: [[0.0; P]; T],
         }
     }
 }
 
-impl<const P: usize> Default for GradientScratch<P> {
+impl<const P: usize, const W: usize, const T: usize> Default for GradientScratch<P, W, T> {
     fn default() -> Self {
         Self::new()
     }
@@ -143,6 +153,11 @@ pub struct Decoder<'a> {
     deform_bias0: [f32; MAX_WIDTH],
     arithmetic: Arithmetic,
     packed: Packed,
+    /// The widest layer input or output of both networks (how many channels a block's
+    /// buffers need).
+    widest: usize,
+    /// Hidden activations of both networks (the reverse-mode tape's rows).
+    hidden: usize,
 }
 
 /// The packed weight pair words and where each layer's are (`(start, len)`, len 0: not
@@ -184,11 +199,20 @@ impl fmt::Debug for Packed {
 impl<'a> Decoder<'a> {
     /// Sets up the decoder for the object with latent code `latent`.
     pub fn new(model: Model<'a>, latent: &[f32]) -> Result<Self, SetupError> {
+        let mut widest = POINT_DIM;
+        for net in [model.deform(), model.template()] {
+            for layer in net.layers() {
+                widest = widest.max(layer.in_dim).max(layer.out_dim);
+            }
+        }
+        let hidden = hidden_neurons(model.deform()) + hidden_neurons(model.template());
         let mut decoder = Decoder {
             model,
             deform_bias0: [0.0; MAX_WIDTH],
             arithmetic: Arithmetic::default(),
             packed: Packed::new(&model),
+            widest,
+            hidden,
         };
         decoder.set_latent(latent)?;
         Ok(decoder)
@@ -275,27 +299,37 @@ impl<'a> Decoder<'a> {
     /// Signed distances and gradients (d sdf / dx, through both nets) at a block of `P`
     /// points: reverse mode when the model's hidden layers fit the tape ([`TAPE_NEURONS`];
     /// every shipped model does), else forward-mode tangents. Sets up its own
-    /// [`GradientScratch`]; batches reuse one ([`Decoder::distance_gradient_block_with`]).
+    /// [`GradientScratch`], sized to the model; batches reuse one
+    /// ([`Decoder::distance_gradient_block_with`]).
     pub fn distance_gradient_block<const P: usize>(
         &self,
         points: &[Vec3; P],
     ) -> ([f32; P], [Vec3; P]) {
-        self.distance_gradient_block_with(points, &mut GradientScratch::new())
+        if self.widest <= 32 && self.hidden <= 192 {
+            self.distance_gradient_block_with(points, &mut GradientScratch::<P, 32, 192>::new())
+        } else if self.widest <= 64 && self.hidden <= 384 {
+            self.distance_gradient_block_with(points, &mut GradientScratch::<P, 64, 384>::new())
+        } else {
+            self.distance_gradient_block_with(points, &mut GradientScratch::<P>::new())
+        }
     }
 
     /// Whether gradients take the reverse-mode path (the model's hidden activations fit
     /// [`TAPE_NEURONS`]).
     pub fn reverse_mode(&self) -> bool {
-        hidden_neurons(self.model.deform()) + hidden_neurons(self.model.template()) <= TAPE_NEURONS
+        self.hidden <= TAPE_NEURONS
     }
 
     /// [`Decoder::distance_gradient_block`] in the working memory `scratch` (whose contents
     /// on entry do not matter).
-    pub fn distance_gradient_block_with<const P: usize>(
+    pub fn distance_gradient_block_with<const P: usize, const W: usize, const T: usize>(
         &self,
         points: &[Vec3; P],
-        scratch: &mut GradientScratch<P>,
+        scratch: &mut GradientScratch<P, W, T>,
     ) -> ([f32; P], [Vec3; P]) {
+        if self.reverse_mode() && (self.widest > W || self.hidden > T) {
+            return self.distance_gradient_block_with(points, &mut GradientScratch::<P>::new());
+        }
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if super::isa::level() >= super::isa::Level::Avx2 {
             #[allow(unsafe_code)]
@@ -308,19 +342,23 @@ impl<'a> Decoder<'a> {
     /// [`Decoder::distance_gradient_block_with`] compiled for AVX2 + FMA (same bits).
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     #[target_feature(enable = "avx2,fma")]
-    pub(crate) fn distance_gradient_block_avx2<const P: usize>(
+    pub(crate) fn distance_gradient_block_avx2<const P: usize, const W: usize, const T: usize>(
         &self,
         points: &[Vec3; P],
-        scratch: &mut GradientScratch<P>,
+        scratch: &mut GradientScratch<P, W, T>,
     ) -> ([f32; P], [Vec3; P]) {
         self.distance_gradient_block_portable(points, scratch)
     }
 
     #[inline(always)]
-    pub(crate) fn distance_gradient_block_portable<const P: usize>(
+    pub(crate) fn distance_gradient_block_portable<
+        const P: usize,
+        const W: usize,
+        const T: usize,
+    >(
         &self,
         points: &[Vec3; P],
-        scratch: &mut GradientScratch<P>,
+        scratch: &mut GradientScratch<P, W, T>,
     ) -> ([f32; P], [Vec3; P]) {
         if !self.reverse_mode() {
             return self.distance_gradient_forward_mode(points);
@@ -364,8 +402,8 @@ impl<'a> Decoder<'a> {
     fn run_nets<const P: usize, const C: usize>(
         &self,
         x: [Lanes<P, C>; POINT_DIM],
-        a: &mut [Lanes<P, C>; MAX_WIDTH],
-        b: &mut [Lanes<P, C>; MAX_WIDTH],
+        a: &mut [Lanes<P, C>],
+        b: &mut [Lanes<P, C>],
         [deform, template]: [Hidden<'_, P>; 2],
     ) -> [Lanes<P, C>; 3] {
         let d = self.run_net(0, &x, a, b, deform);
@@ -382,8 +420,8 @@ impl<'a> Decoder<'a> {
         &self,
         net_index: usize,
         input: &[Lanes<P, C>; POINT_DIM],
-        a: &mut [Lanes<P, C>; MAX_WIDTH],
-        b: &mut [Lanes<P, C>; MAX_WIDTH],
+        a: &mut [Lanes<P, C>],
+        b: &mut [Lanes<P, C>],
         mut hidden: Hidden<'_, P>,
     ) -> [Lanes<P, C>; 3] {
         const { assert!(MAX_WIDTH >= 3) };
@@ -430,10 +468,26 @@ impl<'a> Decoder<'a> {
     /// derivatives in columns 1..4). Points with a non-finite coordinate get NaN in every
     /// column. The value path (`C = 1`) of [`Decoder::distance_block`]; `C = 4` is the
     /// forward-mode gradient the tests check the reverse mode against.
+    ///
+    /// The two activation buffers are zeroed per block, so they are sized to the model: 32 or
+    /// 64 channels when its layers fit, else [`MAX_WIDTH`].
     #[inline(always)]
     fn forward<const P: usize, const C: usize>(&self, points: &[Vec3; P]) -> [Lanes<P, C>; 3] {
-        let mut a = [[[0.0f32; P]; C]; MAX_WIDTH];
-        let mut b = [[[0.0f32; P]; C]; MAX_WIDTH];
+        match self.widest {
+            0..=32 => self.forward_in::<P, C, 32>(points),
+            33..=64 => self.forward_in::<P, C, 64>(points),
+            _ => self.forward_in::<P, C, MAX_WIDTH>(points),
+        }
+    }
+
+    /// [`Decoder::forward`] with activation buffers of `W` channels.
+    #[inline(always)]
+    fn forward_in<const P: usize, const C: usize, const W: usize>(
+        &self,
+        points: &[Vec3; P],
+    ) -> [Lanes<P, C>; 3] {
+        let mut a = [[[0.0f32; P]; C]; W];
+        let mut b = [[[0.0f32; P]; C]; W];
         let x = input_lanes::<P, C>(points);
         let mut out = self.run_nets(x, &mut a, &mut b, [Hidden::Activate, Hidden::Activate]);
 
@@ -509,8 +563,8 @@ fn backward_net<const P: usize>(
     net: &NetView<'_>,
     tape: &[[f32; P]],
     grad_out: &[[f32; P]; 3],
-    ga: &mut [[f32; P]; MAX_WIDTH],
-    gb: &mut [[f32; P]; MAX_WIDTH],
+    ga: &mut [[f32; P]],
+    gb: &mut [[f32; P]],
 ) -> [[f32; P]; 3] {
     let nan = [[f32::NAN; P]; 3];
     let layers = net.layers();
@@ -556,6 +610,48 @@ fn fill_block<const N: usize>(points: &[Vec3]) -> ([Vec3; N], usize) {
 /// [`BLOCK`]-point block.
 const SMALL_TAIL: usize = 4;
 
+impl Decoder<'_> {
+    /// [`Sdf::distance_gradient_batch`] with `W`-channel buffers and a `T`-row tape.
+    fn distance_gradient_batch_in<const W: usize, const T: usize>(
+        &self,
+        points: &[Vec3],
+        distances: &mut [f32],
+        gradients: &mut [Vec3],
+    ) {
+        let n = points.len().min(distances.len()).min(gradients.len());
+        let points = points.get(..n).unwrap_or(&[]);
+        let distances = distances.get_mut(..n).unwrap_or(&mut []);
+        let gradients = gradients.get_mut(..n).unwrap_or(&mut []);
+        let mut scratch: Option<GradientScratch<BLOCK, W, T>> = None;
+        let mut small: Option<GradientScratch<SMALL_TAIL, W, T>> = None;
+        for ((pc, dc), gc) in
+            points.chunks(BLOCK).zip(distances.chunks_mut(BLOCK)).zip(gradients.chunks_mut(BLOCK))
+        {
+            if pc.len() > SMALL_TAIL {
+                let (block, m) = fill_block::<BLOCK>(pc);
+                let scratch = scratch.get_or_insert_with(GradientScratch::new);
+                let (d, g) = self.distance_gradient_block_with(&block, scratch);
+                for ((dst_d, dst_g), (v, gr)) in
+                    dc.iter_mut().zip(gc.iter_mut()).zip(d.into_iter().zip(g)).take(m)
+                {
+                    *dst_d = v;
+                    *dst_g = gr;
+                }
+            } else {
+                let (block, m) = fill_block::<SMALL_TAIL>(pc);
+                let small = small.get_or_insert_with(GradientScratch::new);
+                let (d, g) = self.distance_gradient_block_with(&block, small);
+                for ((dst_d, dst_g), (v, gr)) in
+                    dc.iter_mut().zip(gc.iter_mut()).zip(d.into_iter().zip(g)).take(m)
+                {
+                    *dst_d = v;
+                    *dst_g = gr;
+                }
+            }
+        }
+    }
+}
+
 impl Sdf for Decoder<'_> {
     fn distance(&self, p: &Vec3) -> f32 {
         let [d] = self.distance_block(&[*p]);
@@ -584,40 +680,23 @@ impl Sdf for Decoder<'_> {
         }
     }
 
-    /// Blocks of [`BLOCK`] points through the blocked kernels.
+    /// Blocks of [`BLOCK`] points through the blocked kernels, in a working memory sized to
+    /// the model ([`GradientScratch`]) and made once per batch, when first needed (a batch of
+    /// two contacts zeroes only the short tail's).
     fn distance_gradient_batch(
         &self,
         points: &[Vec3],
         distances: &mut [f32],
         gradients: &mut [Vec3],
     ) {
-        let n = points.len().min(distances.len()).min(gradients.len());
-        let points = points.get(..n).unwrap_or(&[]);
-        let distances = distances.get_mut(..n).unwrap_or(&mut []);
-        let gradients = gradients.get_mut(..n).unwrap_or(&mut []);
-        let mut scratch = GradientScratch::<BLOCK>::new();
-        for ((pc, dc), gc) in
-            points.chunks(BLOCK).zip(distances.chunks_mut(BLOCK)).zip(gradients.chunks_mut(BLOCK))
-        {
-            if pc.len() > SMALL_TAIL {
-                let (block, m) = fill_block::<BLOCK>(pc);
-                let (d, g) = self.distance_gradient_block_with(&block, &mut scratch);
-                for ((dst_d, dst_g), (v, gr)) in
-                    dc.iter_mut().zip(gc.iter_mut()).zip(d.into_iter().zip(g)).take(m)
-                {
-                    *dst_d = v;
-                    *dst_g = gr;
-                }
-            } else {
-                let (block, m) = fill_block::<SMALL_TAIL>(pc);
-                let (d, g) = self.distance_gradient_block(&block);
-                for ((dst_d, dst_g), (v, gr)) in
-                    dc.iter_mut().zip(gc.iter_mut()).zip(d.into_iter().zip(g)).take(m)
-                {
-                    *dst_d = v;
-                    *dst_g = gr;
-                }
-            }
+        if self.widest <= 32 && self.hidden <= 192 {
+            self.distance_gradient_batch_in::<32, 192>(points, distances, gradients);
+        } else if self.widest <= 64 && self.hidden <= 384 {
+            self.distance_gradient_batch_in::<64, 384>(points, distances, gradients);
+        } else {
+            self.distance_gradient_batch_in::<MAX_WIDTH, TAPE_NEURONS>(
+                points, distances, gradients,
+            );
         }
     }
 }

@@ -68,13 +68,14 @@ fn round_to_i16(x: f32) -> i16 {
     ((x + MAGIC).to_bits() as i32).wrapping_sub(MAGIC.to_bits() as i32) as i16
 }
 
-/// Quantizes the channels `input` (their value column, column 0) into `pairs` (the channel past an odd count is zero) and
-/// returns each point's scale `s` (activation = `s * q`; NaN for a point with a non-finite
-/// activation, 0 for an all-zero one).
+/// Quantizes the channels `input` (their value column, column 0) into `pairs` (the channel
+/// past an odd count is zero; `pairs` needs `input.len().div_ceil(2)` entries, at most
+/// [`Pairs`]'s, and channels past its end are not quantized) and returns each point's scale `s`
+/// (activation = `s * q`; NaN for a point with a non-finite activation, 0 for an all-zero one).
 #[inline(always)]
 pub fn quantize<const P: usize, const C: usize>(
     input: &[Lanes<P, C>],
-    pairs: &mut Pairs<P>,
+    pairs: &mut [[[i16; 2]; P]],
 ) -> [f32; P] {
     let mut max = [0.0f32; P];
     let mut probe = [0.0f32; P];
@@ -148,7 +149,7 @@ pub fn dense<const P: usize, const C: usize>(
     scales: &[u8],
     packed: Option<&[u32]>,
     in_dim: usize,
-    pairs: &Pairs<P>,
+    pairs: &[[[i16; 2]; P]],
     point_scale: &[f32; P],
     out: &mut [Lanes<P, C>],
 ) {

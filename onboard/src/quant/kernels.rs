@@ -350,10 +350,17 @@ pub fn dense_i8_with<const P: usize, const C: usize>(
     out: &mut [Lanes<P, C>],
 ) {
     if C == 1 && arithmetic == Arithmetic::FixedPointValues {
-        let mut pairs = [[[0i16; 2]; P]; MAX_WIDTH / 2];
-        let point_scale = super::fixed::quantize(input, &mut pairs);
-        let n = input.len();
-        super::fixed::dense(weights, stride, scales, packed, n, &pairs, &point_scale, out);
+        // The pair buffer is zeroed per layer: no larger than the layer needs.
+        let layer = |pairs: &mut [[[i16; 2]; P]], out: &mut [Lanes<P, C>]| {
+            let point_scale = super::fixed::quantize(input, pairs);
+            let n = input.len();
+            super::fixed::dense(weights, stride, scales, packed, n, pairs, &point_scale, out);
+        };
+        match input.len().div_ceil(2) {
+            0..=16 => layer(&mut [[[0i16; 2]; P]; 16], out),
+            17..=32 => layer(&mut [[[0i16; 2]; P]; 32], out),
+            _ => layer(&mut [[[0i16; 2]; P]; MAX_WIDTH / 2], out),
+        }
     } else {
         dense_i8(weights, stride, scales, input, out);
     }

@@ -329,12 +329,12 @@ mod tests {
             let (fast, (fast_d, fast_g)) = unsafe {
                 (
                     dec.distance_block_avx2(&block),
-                    dec.distance_gradient_block_avx2(&small, &mut GradientScratch::new()),
+                    dec.distance_gradient_block_avx2(&small, &mut GradientScratch::<8>::new()),
                 )
             };
             let slow = dec.distance_block_portable(&block);
             let (slow_d, slow_g) =
-                dec.distance_gradient_block_portable(&small, &mut GradientScratch::new());
+                dec.distance_gradient_block_portable(&small, &mut GradientScratch::<8>::new());
             assert_eq!(bits(&fast), bits(&slow), "{arithmetic:?} distances");
             assert_eq!(bits(&fast_d), bits(&slow_d), "{arithmetic:?} gradient-block distances");
             let flat =
@@ -641,7 +641,11 @@ mod tests {
     }
 
     proptest! {
-        #![proptest_config(ProptestConfig { cases: 2000, ..ProptestConfig::default() })]
+        #![proptest_config(ProptestConfig {
+            cases: 2000,
+            rng_seed: proptest::test_runner::RngSeed::Fixed(0x0074_6771),
+            ..ProptestConfig::default()
+        })]
 
         #[test]
         fn parse_never_panics_on_arbitrary_bytes(bytes in proptest::collection::vec(any::<u8>(), 0..2048)) {

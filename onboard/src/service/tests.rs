@@ -599,7 +599,11 @@ fn config_and_model_are_checked() {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(48))]
+    #![proptest_config(ProptestConfig {
+        cases: 48,
+        rng_seed: proptest::test_runner::RngSeed::Fixed(0x7365_7276),
+        ..ProptestConfig::default()
+    })]
     /// Arbitrary bytes (and valid frames among them) never panic the service, and it keeps
     /// answering.
     #[test]
