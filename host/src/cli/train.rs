@@ -55,6 +55,11 @@ pub struct Args {
     /// refinement about width^2 less per point.
     #[arg(long)]
     pub width: Option<usize>,
+    /// With `--evaluate-only`: take the held-out shapes of a dataset plan with this many
+    /// training shapes (at least the model's own, so that none is a training shape), to
+    /// measure two models trained on different counts on the same shapes.
+    #[arg(long)]
+    pub plan_shapes: Option<usize>,
     /// Measure on this many held-out shapes after training (0: skip).
     #[arg(long, default_value_t = 0)]
     pub eval: usize,
@@ -237,7 +242,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if args.eval == 0 {
             return Ok(());
         }
-        return run_eval(&model, &spec(args.category, n_train, args.eval, seed), &args);
+        let plan = match args.plan_shapes {
+            Some(n) if n < n_train => {
+                return Err(BadInput(format!(
+                    "--plan-shapes {n}: the {name} model was trained on {n_train} shapes, so the \
+                     held-out shapes of a smaller plan are among its training shapes; give at \
+                     least {n_train}"
+                ))
+                .into());
+            }
+            Some(n) => n,
+            None => n_train,
+        };
+        return run_eval(&model, &spec(args.category, plan, args.eval, seed), &args);
     }
     let n_train = args.shapes.unwrap_or(if args.quick { 40 } else { 240 });
     if n_train == 0 {
