@@ -2,8 +2,9 @@
 //! against its own exact SDF (no latent), with the upright prior from gravity and from the
 //! table plane.
 
+use nalgebra::Vector3;
 use transgrasp::pose::metrics::pose_errors;
-use transgrasp::pose::plane::{RansacOptions, TableFit, find_table};
+use transgrasp::pose::plane::{Plane, RansacOptions, TableFit, find_table};
 use transgrasp::pose::{ExactPrior, FixedCode, ObjectPose, PoseOptions, estimate_pose};
 use transgrasp::render::{Intrinsics, PixelLabel, RenderOptions, Renderer};
 use transgrasp::shapes::{Category, GeneratedShape};
@@ -27,6 +28,33 @@ fn on_a_table() -> RenderOptions {
     }
 }
 
+/// Fits `prior` (no latent) to `cloud` with the up direction and, if given, the table, and
+/// checks the estimate against `truth` (the rotation about the axis only if `symmetric`).
+fn assert_recovers(
+    prior: &ExactPrior,
+    cloud: &[[f32; 3]],
+    up: Vector3<f32>,
+    table: Option<&Plane>,
+    truth: &ObjectPose,
+    symmetric: bool,
+    view: usize,
+) {
+    let est = estimate_pose(
+        prior,
+        &FixedCode(vec![]),
+        &[],
+        cloud,
+        Some(up),
+        table,
+        &PoseOptions::default(),
+    )
+    .unwrap();
+    let e = pose_errors(&est.pose, truth, symmetric);
+    assert!(e.rotation_deg < MAX_ROTATION_DEG, "view {view}: {e:?}");
+    assert!(e.translation_m < MAX_TRANSLATION_M, "view {view}: {e:?}");
+    assert!(e.scale_rel < MAX_SCALE_REL, "view {view}: {e:?}");
+}
+
 /// The table plane RANSAC finds in `points`.
 fn found_table(points: &[[f32; 3]]) -> TableFit {
     find_table(points, &RansacOptions::default()).expect("a table plane")
@@ -47,20 +75,7 @@ fn recovers_a_known_mug_pose_with_gravity() {
         let v = renderer.render_view(view, 3);
         let gt = ObjectPose::of_view(&v.meta);
         let up = gt.rotation.column(2).into_owned();
-        let est = estimate_pose(
-            &prior,
-            &FixedCode(vec![]),
-            &[],
-            &v.cloud.points,
-            Some(up),
-            None,
-            &PoseOptions::default(),
-        )
-        .unwrap();
-        let e = pose_errors(&est.pose, &gt, false);
-        assert!(e.rotation_deg < MAX_ROTATION_DEG, "view {view}: {e:?}");
-        assert!(e.translation_m < MAX_TRANSLATION_M, "view {view}: {e:?}");
-        assert!(e.scale_rel < MAX_SCALE_REL, "view {view}: {e:?}");
+        assert_recovers(&prior, &v.cloud.points, up, None, &gt, false, view);
     }
 }
 
@@ -92,19 +107,6 @@ fn recovers_a_known_bowl_pose_standing_on_the_found_table() {
         let gt = ObjectPose::of_view(&v.meta);
         let fit = found_table(&v.cloud.points);
         let object = fit.points_above(&v.cloud.points);
-        let est = estimate_pose(
-            &prior,
-            &FixedCode(vec![]),
-            &[],
-            &object,
-            Some(fit.plane.normal),
-            Some(&fit.plane),
-            &PoseOptions::default(),
-        )
-        .unwrap();
-        let e = pose_errors(&est.pose, &gt, true);
-        assert!(e.rotation_deg < MAX_ROTATION_DEG, "view {view}: {e:?}");
-        assert!(e.translation_m < MAX_TRANSLATION_M, "view {view}: {e:?}");
-        assert!(e.scale_rel < MAX_SCALE_REL, "view {view}: {e:?}");
+        assert_recovers(&prior, &object, fit.plane.normal, Some(&fit.plane), &gt, true, view);
     }
 }

@@ -36,7 +36,7 @@ use transgrasp_sim::{
 
 use super::BadInput;
 use crate::mesh::{TriMesh, UpAxis, clean_mesh, load_mesh, to_object_frame};
-use crate::nn::data::spec;
+use crate::nn::data::{spec, test_plan_shapes};
 use crate::pose::ObjectPose;
 use crate::pose::metrics::{PoseErrors, PoseSummary, handle_seen, pose_errors, symmetric_about_z};
 use crate::pose::scene::grasp_to_object;
@@ -259,17 +259,7 @@ fn objects_of(
     }
     let cfg = &assets.model.config;
     let own = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
-    let n_train = match args.plan_shapes {
-        Some(n) if n < own => {
-            return Err(BadInput(format!(
-                "--plan-shapes {n}: the {category} model was trained on {own} shapes, so the test \
-                 objects of a smaller plan are among its training shapes; give at least {own}"
-            ))
-            .into());
-        }
-        Some(n) => n,
-        None => own,
-    };
+    let n_train = test_plan_shapes(category, own, args.plan_shapes).map_err(BadInput)?;
     let seed = cfg.train.as_ref().map_or(0, |t| t.seed);
     let dataset = spec(category, n_train, args.objects, seed);
     let mut out = Vec::new();

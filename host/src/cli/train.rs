@@ -11,7 +11,7 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::BadInput;
-use crate::nn::data::{sample_mesh_folder, sample_split, spec};
+use crate::nn::data::{sample_mesh_folder, sample_split, spec, test_plan_shapes};
 use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
 use crate::nn::fit::FitConfig;
 use crate::nn::io::ShapeModel;
@@ -242,18 +242,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         if args.eval == 0 {
             return Ok(());
         }
-        let plan = match args.plan_shapes {
-            Some(n) if n < n_train => {
-                return Err(BadInput(format!(
-                    "--plan-shapes {n}: the {name} model was trained on {n_train} shapes, so the \
-                     held-out shapes of a smaller plan are among its training shapes; give at \
-                     least {n_train}"
-                ))
-                .into());
-            }
-            Some(n) => n,
-            None => n_train,
-        };
+        let plan = test_plan_shapes(args.category, n_train, args.plan_shapes).map_err(BadInput)?;
         return run_eval(&model, &spec(args.category, plan, args.eval, seed), &args);
     }
     let n_train = args.shapes.unwrap_or(if args.quick { 40 } else { 240 });

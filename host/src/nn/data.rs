@@ -85,6 +85,25 @@ pub fn spec(category: Category, n_train: usize, n_test: usize, seed: u64) -> Dat
     }
 }
 
+/// The training-set size whose plan's test split to measure a model trained on `own` shapes
+/// on: `requested` (another model's count, to put both on the same objects) or its own. Refused
+/// when `requested` is smaller than `own`: that plan's test shapes are among the model's
+/// training shapes. The error says so and names the fix.
+pub fn test_plan_shapes(
+    category: Category,
+    own: usize,
+    requested: Option<usize>,
+) -> std::result::Result<usize, String> {
+    match requested {
+        Some(n) if n < own => Err(format!(
+            "--plan-shapes {n}: the {category} model was trained on {own} shapes, so the test \
+             shapes of a smaller plan are among its training shapes; give at least {own}"
+        )),
+        Some(n) => Ok(n),
+        None => Ok(own),
+    }
+}
+
 /// Generates, meshes, samples and renders (`n_views` views) the shapes of `split`, in parallel;
 /// `progress` is called once per finished shape, from worker threads.
 pub fn sample_split(

@@ -41,6 +41,13 @@ pub const VALUE_BLOCK: usize = 32;
 /// REFERENCE's widths (3 x 128 each) do not fit and take the forward-mode path.
 pub const TAPE_NEURONS: usize = 512;
 
+/// The smaller working memories a model may fit, channels and tape rows (three hidden layers
+/// of that width per network): the 32-wide shipped models, and the 64-wide ones before them.
+const NARROW_WIDTH: usize = 32;
+const NARROW_TAPE: usize = 6 * NARROW_WIDTH;
+const MEDIUM_WIDTH: usize = 64;
+const MEDIUM_TAPE: usize = 6 * MEDIUM_WIDTH;
+
 /// The working memory of a reverse-mode gradient block of `P` points: two activation buffers,
 /// two gradient buffers and the tape (each hidden activation's derivative, the Deform-Net's
 /// layers first). `(4 MAX_WIDTH + TAPE_NEURONS) * P * 4` bytes: 32 KiB for `P = 8`. Made once
@@ -305,10 +312,12 @@ impl<'a> Decoder<'a> {
         &self,
         points: &[Vec3; P],
     ) -> ([f32; P], [Vec3; P]) {
-        if self.widest <= 32 && self.hidden <= 192 {
-            self.distance_gradient_block_with(points, &mut GradientScratch::<P, 32, 192>::new())
-        } else if self.widest <= 64 && self.hidden <= 384 {
-            self.distance_gradient_block_with(points, &mut GradientScratch::<P, 64, 384>::new())
+        if self.fits(NARROW_WIDTH, NARROW_TAPE) {
+            let mut scratch = GradientScratch::<P, NARROW_WIDTH, NARROW_TAPE>::new();
+            self.distance_gradient_block_with(points, &mut scratch)
+        } else if self.fits(MEDIUM_WIDTH, MEDIUM_TAPE) {
+            let mut scratch = GradientScratch::<P, MEDIUM_WIDTH, MEDIUM_TAPE>::new();
+            self.distance_gradient_block_with(points, &mut scratch)
         } else {
             self.distance_gradient_block_with(points, &mut GradientScratch::<P>::new())
         }
@@ -320,6 +329,11 @@ impl<'a> Decoder<'a> {
         self.hidden <= TAPE_NEURONS
     }
 
+    /// Whether the model's layers fit buffers of `width` channels and a tape of `tape` rows.
+    fn fits(&self, width: usize, tape: usize) -> bool {
+        self.widest <= width && self.hidden <= tape
+    }
+
     /// [`Decoder::distance_gradient_block`] in the working memory `scratch` (whose contents
     /// on entry do not matter).
     pub fn distance_gradient_block_with<const P: usize, const W: usize, const T: usize>(
@@ -327,7 +341,7 @@ impl<'a> Decoder<'a> {
         points: &[Vec3; P],
         scratch: &mut GradientScratch<P, W, T>,
     ) -> ([f32; P], [Vec3; P]) {
-        if self.reverse_mode() && (self.widest > W || self.hidden > T) {
+        if self.reverse_mode() && !self.fits(W, T) {
             return self.distance_gradient_block_with(points, &mut GradientScratch::<P>::new());
         }
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -473,10 +487,12 @@ impl<'a> Decoder<'a> {
     /// 64 channels when its layers fit, else [`MAX_WIDTH`].
     #[inline(always)]
     fn forward<const P: usize, const C: usize>(&self, points: &[Vec3; P]) -> [Lanes<P, C>; 3] {
-        match self.widest {
-            0..=32 => self.forward_in::<P, C, 32>(points),
-            33..=64 => self.forward_in::<P, C, 64>(points),
-            _ => self.forward_in::<P, C, MAX_WIDTH>(points),
+        if self.widest <= NARROW_WIDTH {
+            self.forward_in::<P, C, NARROW_WIDTH>(points)
+        } else if self.widest <= MEDIUM_WIDTH {
+            self.forward_in::<P, C, MEDIUM_WIDTH>(points)
+        } else {
+            self.forward_in::<P, C, MAX_WIDTH>(points)
         }
     }
 
@@ -689,10 +705,14 @@ impl Sdf for Decoder<'_> {
         distances: &mut [f32],
         gradients: &mut [Vec3],
     ) {
-        if self.widest <= 32 && self.hidden <= 192 {
-            self.distance_gradient_batch_in::<32, 192>(points, distances, gradients);
-        } else if self.widest <= 64 && self.hidden <= 384 {
-            self.distance_gradient_batch_in::<64, 384>(points, distances, gradients);
+        if self.fits(NARROW_WIDTH, NARROW_TAPE) {
+            self.distance_gradient_batch_in::<NARROW_WIDTH, NARROW_TAPE>(
+                points, distances, gradients,
+            );
+        } else if self.fits(MEDIUM_WIDTH, MEDIUM_TAPE) {
+            self.distance_gradient_batch_in::<MEDIUM_WIDTH, MEDIUM_TAPE>(
+                points, distances, gradients,
+            );
         } else {
             self.distance_gradient_batch_in::<MAX_WIDTH, TAPE_NEURONS>(
                 points, distances, gradients,
