@@ -3,7 +3,10 @@
 //! Weights are those of the model files (`[out, in]`, SIREN's w0 folded into W and b). A
 //! [`Decoder`] is the decoder of one object: its code's share of Deform-Net's first layer is
 //! folded into that layer's bias once, so a query costs the two MLPs on the 3-d point only. The
-//! gradient comes from three forward tangents (exact). [`Decoder`] implements
+//! exact gradients (in the point, and in the code for the pose estimator's joint fit) come in
+//! reverse mode: a value pass recording each activation's derivative, then the transposed
+//! layers, one GEMM per layer each way (the single-point [`Sdf::distance_gradient`] keeps
+//! three forward tangents). [`Decoder`] implements
 //! [`transgrasp_onboard::Sdf`] in shape space; batched calls run in blocks on rayon's pool.
 
 use rayon::prelude::*;
@@ -32,61 +35,94 @@ impl FloatLayer {
     }
 
     /// `out = a W^T + b` for the `n` rows of `a` (`[n, n_in]` row-major): one GEMM
-    /// ([`KernelLayer::apply`]; the transpose is a copy of the weights, for batches).
+    /// ([`KernelLayer::apply`]).
     pub(crate) fn forward_rows(&self, a: &[f32], n: usize, out: &mut Vec<f32>) {
-        self.kernel().apply(a, n, true, out);
+        affine(&self.weight, &self.bias, self.n_in, self.n_out, a, n, true, out);
     }
 
-    /// The layer with its weight transposed to `[n_in, n_out]`.
+    /// The layer in kernel form (a copy: [`affine`] reads the weights transposed in place).
     fn kernel(&self) -> KernelLayer {
-        let mut wt = vec![0.0; self.n_in * self.n_out];
-        for o in 0..self.n_out {
-            for i in 0..self.n_in {
-                wt[i * self.n_out + o] = self.weight[o * self.n_in + i];
-            }
+        KernelLayer {
+            w: self.weight.clone(),
+            bias: self.bias.clone(),
+            n_in: self.n_in,
+            n_out: self.n_out,
         }
-        KernelLayer { wt, bias: self.bias.clone(), n_in: self.n_in, n_out: self.n_out }
     }
 }
 
-/// A layer in kernel form: `wt` is `W^T`, `[n_in, n_out]` row-major (the decoder's basis
-/// tangents are its rows).
+/// A layer in kernel form: `w` is `W`, `[n_out, n_in]` row-major, as in the model files.
 #[derive(Debug, Clone, PartialEq)]
 struct KernelLayer {
-    wt: Vec<f32>,
+    w: Vec<f32>,
     bias: Vec<f32>,
     n_in: usize,
     n_out: usize,
+}
+
+/// `out[p] = a[p] W^T (+ b)` for `n` rows of `a`, `w` being `W` (`[no, ni]` row-major):
+/// faer's blocked, register-tiled GEMM (with its own run-time SIMD dispatch) reads `W^T` as a
+/// transposed view, so no layer is ever transposed in memory (building a decoder was 10% of
+/// the pose search when it was). The plain accumulate loop was bound by loading and storing
+/// the outputs per input.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+fn affine(
+    w: &[f32],
+    bias: &[f32],
+    ni: usize,
+    no: usize,
+    a: &[f32],
+    n: usize,
+    with_bias: bool,
+    out: &mut Vec<f32>,
+) {
+    out.clear();
+    out.resize(n * no, 0.0);
+    if with_bias {
+        for dst in out.chunks_exact_mut(no) {
+            dst.copy_from_slice(bias);
+        }
+    }
+    if n == 0 || ni == 0 || no == 0 {
+        return;
+    }
+    let lhs = faer::MatRef::from_row_major_slice(&a[..n * ni], n, ni);
+    let rhs = faer::MatRef::from_row_major_slice(&w[..no * ni], no, ni).transpose();
+    let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, no);
+    faer::linalg::matmul::matmul(
+        dst,
+        if with_bias { faer::Accum::Add } else { faer::Accum::Replace },
+        lhs,
+        rhs,
+        1.0f32,
+        faer::Par::Seq,
+    );
 }
 
 impl KernelLayer {
     /// `out[p] = a[p] W^T (+ b)` for `n` rows of `a`.
     #[inline(always)]
     fn apply(&self, a: &[f32], n: usize, with_bias: bool, out: &mut Vec<f32>) {
+        affine(&self.w, &self.bias, self.n_in, self.n_out, a, n, with_bias, out);
+    }
+}
+
+impl KernelLayer {
+    /// `out[p] = g[p] W` for `n` rows of `g` (`[n, n_out]`): the vector-Jacobian product of
+    /// the affine map, `[n, n_in]` (one GEMM).
+    #[inline(always)]
+    fn apply_transposed(&self, g: &[f32], n: usize, out: &mut Vec<f32>) {
         let (ni, no) = (self.n_in, self.n_out);
         out.clear();
-        out.resize(n * no, 0.0);
-        if with_bias {
-            for dst in out.chunks_exact_mut(no) {
-                dst.copy_from_slice(&self.bias);
-            }
-        }
+        out.resize(n * ni, 0.0);
         if n == 0 || ni == 0 || no == 0 {
             return;
         }
-        // faer's blocked, register-tiled GEMM (with its own run-time SIMD dispatch): the
-        // plain accumulate loop was bound by loading and storing the outputs per input.
-        let lhs = faer::MatRef::from_row_major_slice(&a[..n * ni], n, ni);
-        let rhs = faer::MatRef::from_row_major_slice(&self.wt, ni, no);
-        let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, no);
-        faer::linalg::matmul::matmul(
-            dst,
-            if with_bias { faer::Accum::Add } else { faer::Accum::Replace },
-            lhs,
-            rhs,
-            1.0f32,
-            faer::Par::Seq,
-        );
+        let lhs = faer::MatRef::from_row_major_slice(&g[..n * no], n, no);
+        let rhs = faer::MatRef::from_row_major_slice(&self.w[..no * ni], no, ni);
+        let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, ni);
+        faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0f32, faer::Par::Seq);
     }
 }
 
@@ -114,6 +150,8 @@ struct Scratch {
     t: Vec<f32>,
     tz: Vec<f32>,
     d: Vec<f32>,
+    /// Reverse mode: each hidden layer's activation derivatives, per network.
+    tape: [Vec<Vec<f32>>; 2],
 }
 
 impl FloatMlp {
@@ -151,13 +189,13 @@ impl KernelMlp {
             let no = layer.n_out;
             if want_t {
                 if l == 0 {
-                    // Basis tangents: d z / d a_j is row j of W^T, the same for every point.
+                    // Basis tangents: d z / d a_j is column j of W, the same for every point.
                     s.tz.clear();
                     s.tz.resize(3 * n * no, 0.0);
                     for j in 0..3 {
-                        let row = &layer.wt[j * no..(j + 1) * no];
+                        let col: Vec<f32> = (0..no).map(|o| layer.w[o * layer.n_in + j]).collect();
                         for dst in s.tz[j * n * no..(j + 1) * n * no].chunks_exact_mut(no) {
-                            dst.copy_from_slice(row);
+                            dst.copy_from_slice(&col);
                         }
                     }
                 } else {
@@ -206,6 +244,62 @@ impl KernelMlp {
     }
 }
 
+impl KernelMlp {
+    /// The output (`[n, out]`) at `n` rows of `input`, recording each hidden layer's
+    /// activation derivative on `tape` (`[n, n_out]` per hidden layer) for [`Self::backward`].
+    #[inline(always)]
+    fn eval_taped(
+        &self,
+        input: &[f32],
+        n: usize,
+        tape: &mut Vec<Vec<f32>>,
+        s: &mut Scratch,
+    ) -> Vec<f32> {
+        let last = self.layers.len().saturating_sub(1);
+        tape.resize_with(last, Vec::new);
+        s.a.clear();
+        s.a.extend_from_slice(input);
+        let act = self.activation;
+        for (l, layer) in self.layers.iter().enumerate() {
+            layer.apply(&s.a, n, true, &mut s.z);
+            if let Some(d) = tape.get_mut(l) {
+                d.clear();
+                d.resize(s.z.len(), 0.0);
+                if act.kind == ActivationKind::Sine {
+                    for (zv, dv) in s.z.iter_mut().zip(d.iter_mut()) {
+                        (*zv, *dv) = sincos(*zv);
+                    }
+                } else {
+                    for (zv, dv) in s.z.iter_mut().zip(d.iter_mut()) {
+                        (*zv, *dv) = act.eval_folded(*zv);
+                    }
+                }
+            }
+            std::mem::swap(&mut s.a, &mut s.z);
+        }
+        s.a.clone()
+    }
+
+    /// Reverse mode from the output gradient `gout` (`[n, out]`) back through the layers of
+    /// the last [`Self::eval_taped`]: returns the gradient with respect to the first layer's
+    /// pre-activation (`[n, n_out]` of layer 0; times layer 0's weights it is the input's).
+    #[inline(always)]
+    fn backward(&self, gout: &[f32], n: usize, tape: &[Vec<f32>], s: &mut Scratch) -> Vec<f32> {
+        s.t.clear();
+        s.t.extend_from_slice(gout);
+        for (l, layer) in self.layers.iter().enumerate().skip(1).rev() {
+            layer.apply_transposed(&s.t, n, &mut s.tz);
+            if let Some(d) = tape.get(l - 1) {
+                for (g, dv) in s.tz.iter_mut().zip(d) {
+                    *g *= dv;
+                }
+            }
+            std::mem::swap(&mut s.t, &mut s.tz);
+        }
+        s.t.clone()
+    }
+}
+
 /// Template-Net and Deform-Net of a category, in model-file form.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DifWeights {
@@ -240,9 +334,18 @@ impl DifWeights {
             weight.extend_from_slice(&row[..3]);
             bias[o] += row[3..].iter().zip(z).map(|(w, c)| w * c).sum::<f32>();
         }
+        // The code's columns, for the gradient with respect to the code.
+        let latent_weight: Vec<f32> = (0..first.n_out)
+            .flat_map(|o| first.weight[o * first.n_in + 3..(o + 1) * first.n_in].iter().copied())
+            .collect();
         let mut deform = self.deform.clone();
         deform.layers[0] = FloatLayer { weight, bias, n_in: 3, n_out: first.n_out };
-        Ok(Decoder { template: self.template.kernel(), deform: deform.kernel(), code: z.to_vec() })
+        Ok(Decoder {
+            template: self.template.kernel(),
+            deform: deform.kernel(),
+            code: z.to_vec(),
+            latent_weight,
+        })
     }
 }
 
@@ -256,6 +359,16 @@ pub struct Decoder {
     /// Deform-Net with the code folded into layer 0 (input 3).
     deform: KernelMlp,
     code: Vec<f32>,
+    /// Deform-Net layer 0's code columns, `[n_out, latent]` row-major.
+    latent_weight: Vec<f32>,
+}
+
+/// One block's outputs of a reverse-mode evaluation: SDF, gradient in x, and (when asked)
+/// the gradient in the code, `[n, latent]` row-major.
+struct ReverseOut {
+    sdf: Vec<f32>,
+    grad: Vec<[f32; 3]>,
+    latent: Vec<f32>,
 }
 
 /// One block's outputs.
@@ -305,6 +418,98 @@ impl Decoder {
         BlockOut { sdf, grad, offset }
     }
 
+    /// One block in reverse mode: a value pass through both networks recording the activation
+    /// derivatives, then the transposed layers from the SDF back to the point (and the code).
+    #[inline(always)]
+    fn reverse_block_impl(
+        &self,
+        pts: &[[f32; 3]],
+        want_latent: bool,
+        s: &mut Scratch,
+    ) -> ReverseOut {
+        let n = pts.len();
+        let (Some(t0), Some(d0)) = (self.template.layers.first(), self.deform.layers.first())
+        else {
+            return ReverseOut {
+                sdf: vec![f32::NAN; n],
+                grad: vec![[f32::NAN; 3]; n],
+                latent: Vec::new(),
+            };
+        };
+        let mut tape_d = std::mem::take(&mut s.tape[0]);
+        let mut tape_t = std::mem::take(&mut s.tape[1]);
+        let x: Vec<f32> = pts.iter().flat_map(|p| p.iter().copied()).collect();
+        let dx = self.deform.eval_taped(&x, n, &mut tape_d, s);
+        let y: Vec<f32> = x.iter().zip(&dx).map(|(a, b)| a + b).collect();
+        let out = self.template.eval_taped(&y, n, &mut tape_t, s);
+        let no = self.template.layers.last().map_or(1, |l| l.n_out).max(1);
+        // d sdf / d out: the first output channel is the SDF.
+        let mut seed = vec![0.0f32; n * no];
+        seed.iter_mut().step_by(no).for_each(|v| *v = 1.0);
+        let gt = self.template.backward(&seed, n, &tape_t, s);
+        let mut gy = Vec::new();
+        t0.apply_transposed(&gt, n, &mut gy);
+        // d sdf / dx = g_y + (dD/dx)^T g_y.
+        let gd = self.deform.backward(&gy, n, &tape_d, s);
+        let mut gx = Vec::new();
+        d0.apply_transposed(&gd, n, &mut gx);
+        let grad = (0..n).map(|p| [0, 1, 2].map(|k| gy[3 * p + k] + gx[3 * p + k])).collect();
+        let latent = if want_latent && !self.code.is_empty() {
+            let (h, l) = (d0.n_out, self.code.len());
+            let mut gz = vec![0.0f32; n * l];
+            let lhs = faer::MatRef::from_row_major_slice(&gd[..n * h], n, h);
+            let rhs = faer::MatRef::from_row_major_slice(&self.latent_weight, h, l);
+            let dst = faer::MatMut::from_row_major_slice_mut(&mut gz[..], n, l);
+            faer::linalg::matmul::matmul(
+                dst,
+                faer::Accum::Replace,
+                lhs,
+                rhs,
+                1.0f32,
+                faer::Par::Seq,
+            );
+            gz
+        } else {
+            Vec::new()
+        };
+        s.tape = [tape_d, tape_t];
+        ReverseOut { sdf: out.into_iter().step_by(no).collect(), grad, latent }
+    }
+
+    /// SDF, exact gradient and the gradient with respect to the code (`[n, latent]`
+    /// row-major) at many points, in reverse mode.
+    pub fn sdf_gradient_latent_many(
+        &self,
+        points: &[[f32; 3]],
+    ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>) {
+        self.reverse_many(points, true)
+    }
+
+    fn reverse_many(
+        &self,
+        points: &[[f32; 3]],
+        want_latent: bool,
+    ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>) {
+        let blocks: Vec<ReverseOut> = if points.len() <= BLOCK {
+            vec![reverse_block_dispatch(self, points, want_latent, &mut Scratch::default())]
+        } else {
+            points
+                .par_chunks(BLOCK)
+                .map_init(Scratch::default, |s, c| reverse_block_dispatch(self, c, want_latent, s))
+                .collect()
+        };
+        let mut sdf = Vec::with_capacity(points.len());
+        let mut grad = Vec::with_capacity(points.len());
+        let mut latent =
+            Vec::with_capacity(if want_latent { points.len() * self.code.len() } else { 0 });
+        for b in blocks {
+            sdf.extend(b.sdf);
+            grad.extend(b.grad);
+            latent.extend(b.latent);
+        }
+        (sdf, grad, latent)
+    }
+
     fn run(&self, points: &[[f32; 3]], want_grad: bool) -> Vec<BlockOut> {
         if points.len() <= BLOCK {
             return vec![self.eval_block(points, want_grad, &mut Scratch::default())];
@@ -320,8 +525,15 @@ impl Decoder {
         self.run(points, false).into_iter().flat_map(|b| b.sdf).collect()
     }
 
-    /// SDF and exact gradient at many points.
+    /// SDF and exact gradient at many points (reverse mode).
     pub fn sdf_gradient_many(&self, points: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
+        let (sdf, grad, _) = self.reverse_many(points, false);
+        (sdf, grad)
+    }
+
+    /// [`Decoder::sdf_gradient_many`] by three forward tangents (the tests' second opinion).
+    #[cfg(test)]
+    fn sdf_gradient_tangents(&self, points: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
         let mut sdf = Vec::with_capacity(points.len());
         let mut grad = Vec::with_capacity(points.len());
         for b in self.run(points, true) {
@@ -350,6 +562,17 @@ fn eval_block_dispatch(
     s: &mut Scratch,
 ) -> BlockOut {
     dec.eval_block_impl(pts, want_grad, s)
+}
+
+/// [`Decoder::reverse_block_impl`], compiled like [`eval_block_dispatch`].
+#[multiversion::multiversion(targets("x86_64+avx2+fma", "aarch64+neon"))]
+fn reverse_block_dispatch(
+    dec: &Decoder,
+    pts: &[[f32; 3]],
+    want_latent: bool,
+    s: &mut Scratch,
+) -> ReverseOut {
+    dec.reverse_block_impl(pts, want_latent, s)
 }
 
 impl Sdf for Decoder {
@@ -381,6 +604,85 @@ impl Sdf for Decoder {
         for ((o, v), (og, vg)) in distances.iter_mut().zip(d).zip(gradients.iter_mut().zip(g)) {
             *o = v;
             *og = Vec3::new(vg[0], vg[1], vg[2]);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::nn::ActivationKind;
+
+    fn layer(n_in: usize, n_out: usize, seed: u32) -> FloatLayer {
+        let mut x = seed;
+        let mut next = || {
+            x = x.wrapping_mul(1_103_515_245).wrapping_add(12_345);
+            ((x >> 8) as f32 / (1u32 << 24) as f32 - 0.5) * 1.5
+        };
+        FloatLayer {
+            weight: (0..n_in * n_out).map(|_| next()).collect(),
+            bias: (0..n_out).map(|_| next()).collect(),
+            n_in,
+            n_out,
+        }
+    }
+
+    /// A small SIREN DIF-Decoder (latent 4) and 300 points (three blocks, the last short).
+    fn decoder_and_points(kind: ActivationKind) -> (DifWeights, Vec<f32>, Vec<[f32; 3]>) {
+        let act = Activation { kind, w0: 30.0, beta: 100.0 };
+        let l = 4;
+        let dif = DifWeights {
+            latent_dim: l,
+            template: FloatMlp {
+                layers: vec![layer(3, 16, 1), layer(16, 16, 5), layer(16, 1, 2)],
+                activation: act,
+            },
+            deform: FloatMlp {
+                layers: vec![layer(3 + l, 16, 3), layer(16, 16, 6), layer(16, 3, 4)],
+                activation: act,
+            },
+        };
+        let z = vec![0.1, -0.2, 0.05, 0.3];
+        let pts = (0..300)
+            .map(|i| {
+                let t = i as f32 * 0.37;
+                [0.3 * t.sin(), 0.3 * (1.3 * t).cos(), 0.25 * (0.7 * t).sin()]
+            })
+            .collect();
+        (dif, z, pts)
+    }
+
+    #[test]
+    fn reverse_mode_agrees_with_forward_tangents_and_finite_differences_in_the_code() {
+        for kind in [ActivationKind::Sine, ActivationKind::Softplus] {
+            let (dif, z, pts) = decoder_and_points(kind);
+            let dec = dif.decoder(&z).unwrap();
+            let (s_f, g_f) = dec.sdf_gradient_tangents(&pts);
+            let (s_r, g_r, gz) = dec.sdf_gradient_latent_many(&pts);
+            assert_eq!((s_r.len(), g_r.len(), gz.len()), (300, 300, 300 * 4));
+            for p in 0..pts.len() {
+                assert!((s_f[p] - s_r[p]).abs() <= 1e-5 * (1.0 + s_f[p].abs()), "{kind:?} {p}");
+                for k in 0..3 {
+                    let tol = 1e-4 * (1.0 + g_f[p][k].abs());
+                    assert!((g_f[p][k] - g_r[p][k]).abs() <= tol, "{kind:?} {p} {k}");
+                }
+            }
+            // d sdf / dz by central differences at a few points.
+            let h = 1e-3f32;
+            for p in [0usize, 150, 299] {
+                for j in 0..4 {
+                    let (mut zp, mut zm) = (z.clone(), z.clone());
+                    zp[j] += h;
+                    zm[j] -= h;
+                    let at = |z: &[f32]| dif.decoder(z).unwrap().sdf_many(&pts[p..p + 1])[0];
+                    let fd = (at(&zp) - at(&zm)) / (2.0 * h);
+                    let g = gz[p * 4 + j];
+                    assert!(
+                        (fd - g).abs() <= 2e-3 * (1.0 + fd.abs()),
+                        "{kind:?} {p} {j}: {fd} {g}"
+                    );
+                }
+            }
         }
     }
 }

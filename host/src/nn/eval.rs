@@ -65,10 +65,16 @@ where
         ]
     };
     let mut values = vec![f32::NAN; dims[0] * dims[1] * dims[2]];
+    // Vertices already asked for: each is evaluated once, in the order first asked (marking
+    // them instead of sorting and deduplicating the list was 20% of an estimate's time).
+    let mut queued = vec![false; values.len()];
     let mut evaluate = |ids: &mut Vec<[usize; 3]>, values: &mut Vec<f32>| {
-        ids.retain(|&[i, j, k]| values[id(i, j, k)].is_nan());
-        ids.sort_unstable();
-        ids.dedup();
+        ids.retain(|&[i, j, k]| {
+            let v = id(i, j, k);
+            let fresh = values[v].is_nan() && !queued[v];
+            queued[v] = true;
+            fresh
+        });
         let pts: Vec<[f32; 3]> = ids.iter().map(|&[i, j, k]| pos(i, j, k)).collect();
         let v = field(&pts);
         for (&[i, j, k], x) in ids.iter().zip(v) {

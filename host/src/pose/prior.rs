@@ -12,7 +12,7 @@ use transgrasp_onboard::{Sdf, Vec3};
 
 use super::freespace::SurfaceSample;
 use crate::mesh::marching::Grid;
-use crate::nn::decoder::{DifWeights, FloatMlp};
+use crate::nn::decoder::DifWeights;
 use crate::nn::eval::{DECODER_LIPSCHITZ, march_values, sparse_values};
 use crate::shapes::GeneratedShape;
 
@@ -127,59 +127,6 @@ impl DifPrior {
     }
 }
 
-/// Forward pass storing the activation derivatives of the hidden layers.
-fn forward(mlp: &FloatMlp, input: &[f32], tape: &mut Vec<Vec<f32>>) -> Vec<f32> {
-    tape.clear();
-    let mut a = input.to_vec();
-    let last = mlp.layers.len().saturating_sub(1);
-    for (l, layer) in mlp.layers.iter().enumerate() {
-        let mut z = layer.bias.clone();
-        for (o, zo) in z.iter_mut().enumerate() {
-            let row = &layer.weight[o * layer.n_in..(o + 1) * layer.n_in];
-            let mut acc = 0.0f32;
-            for (w, x) in row.iter().zip(&a) {
-                acc += w * x;
-            }
-            *zo += acc;
-        }
-        if l == last {
-            a = z;
-        } else {
-            let mut d = Vec::with_capacity(z.len());
-            for zv in z.iter_mut() {
-                let (h, dh) = mlp.activation.eval_folded(*zv);
-                *zv = h;
-                d.push(dh);
-            }
-            tape.push(d);
-            a = z;
-        }
-    }
-    a
-}
-
-/// Gradient of `gout . mlp(input)` with respect to the input, from the forward tape.
-fn backward(mlp: &FloatMlp, tape: &[Vec<f32>], gout: &[f32]) -> Vec<f32> {
-    let mut g = gout.to_vec();
-    let last = mlp.layers.len().saturating_sub(1);
-    for (l, layer) in mlp.layers.iter().enumerate().rev() {
-        if l != last {
-            for (gv, d) in g.iter_mut().zip(&tape[l]) {
-                *gv *= d;
-            }
-        }
-        let mut gin = vec![0.0f32; layer.n_in];
-        for (o, go) in g.iter().enumerate() {
-            let row = &layer.weight[o * layer.n_in..(o + 1) * layer.n_in];
-            for (gi, w) in gin.iter_mut().zip(row) {
-                *gi += go * w;
-            }
-        }
-        g = gin;
-    }
-    g
-}
-
 impl ShapePrior for DifPrior {
     fn latent_dim(&self) -> usize {
         self.dif.latent_dim
@@ -204,25 +151,14 @@ impl ShapePrior for DifPrior {
         z: &[f32],
         points: &[[f32; 3]],
     ) -> (Vec<f32>, Vec<[f32; 3]>, Vec<f32>) {
-        let l = self.dif.latent_dim;
-        let mut sdf = Vec::with_capacity(points.len());
-        let mut gx = Vec::with_capacity(points.len());
-        let mut gz = Vec::with_capacity(points.len() * l);
-        let (mut tape_d, mut tape_t) = (Vec::new(), Vec::new());
-        let mut input = vec![0.0f32; 3 + l];
-        input[3..].copy_from_slice(&z[..l.min(z.len())]);
-        for p in points {
-            input[..3].copy_from_slice(p);
-            let dx = forward(&self.dif.deform, &input, &mut tape_d);
-            let y = [p[0] + dx[0], p[1] + dx[1], p[2] + dx[2]];
-            let s = forward(&self.dif.template, &y, &mut tape_t);
-            let gy = backward(&self.dif.template, &tape_t, &[1.0]);
-            let gin = backward(&self.dif.deform, &tape_d, &gy);
-            sdf.push(s[0]);
-            gx.push([gy[0] + gin[0], gy[1] + gin[1], gy[2] + gin[2]]);
-            gz.extend_from_slice(&gin[3..]);
+        match self.decoder(z) {
+            Some(d) => d.sdf_gradient_latent_many(points),
+            None => (
+                vec![f32::NAN; points.len()],
+                vec![[f32::NAN; 3]; points.len()],
+                vec![f32::NAN; points.len() * self.dif.latent_dim],
+            ),
         }
-        (sdf, gx, gz)
     }
 
     fn surface_samples(&self, z: &[f32], n: usize) -> Vec<SurfaceSample> {
@@ -291,7 +227,7 @@ impl ShapePrior for ExactPrior {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::decoder::FloatLayer;
+    use crate::nn::decoder::{FloatLayer, FloatMlp};
     use crate::nn::{Activation, ActivationKind};
 
     /// Agreement of the reverse-mode gradients with central differences.

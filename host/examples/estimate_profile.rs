@@ -1,0 +1,99 @@
+//! The per-cloud time of `transgrasp estimate`, stage by stage, over many runs in one process
+//! (for `perf record` and for A/B timing of a change): the first OBJECTS generated test objects
+//! of the shipped model's test split, one view each as `transgrasp eval --seed SEED` renders
+//! it (table kept, so the RANSAC prior runs), each estimated REPEAT times on one thread.
+//!
+//! `cargo run --release -p transgrasp --example estimate_profile -- [CATEGORY] [OBJECTS]
+//! [REPEAT] [SEED]` (defaults mug 10 3 0). Prints the mean per stage over all runs (and the mean
+//! of each object's fastest run), and the mean, minimum and median of the total; the first run of each object is timed too (the prior's
+//! surface samples are cached after the first cloud, as in `eval`).
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use transgrasp::gripper;
+use transgrasp::nn::data::spec;
+use transgrasp::render::{Intrinsics, RenderOptions, Renderer};
+use transgrasp::shapes::Category;
+use transgrasp::shapes::dataset::{Split, build, plan};
+use transgrasp::transfer::pipeline::{CategoryAssets, EstimateOptions, UpPrior, estimate};
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    let category: Category =
+        a.get(1).map_or("mug", |s| s.as_str()).parse().map_err(anyhow::Error::msg)?;
+    let objects: usize = a.get(2).map_or(Ok(10), |s| s.parse())?;
+    let repeat: usize = a.get(3).map_or(Ok(3), |s| s.parse())?;
+    let seed: u64 = a.get(4).map_or(Ok(0), |s| s.parse())?;
+    let g = gripper::load("jaco2-2f")?;
+    let labels = transgrasp::transfer::pipeline::labels_dir_for(
+        Path::new("assets/labels"),
+        &g.name,
+        category,
+    );
+    let assets = CategoryAssets::load(
+        category,
+        Path::new("assets/models"),
+        &labels,
+        Path::new("assets/onboard"),
+        g.geometry,
+    )?;
+    let cfg = &assets.model.config;
+    let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
+    let tseed = cfg.train.as_ref().map_or(0, |t| t.seed);
+    let mut clouds = Vec::new();
+    let test = plan(&spec(category, n_train, objects, tseed))
+        .into_iter()
+        .filter(|p| p.split == Split::Test)
+        .take(objects);
+    for (k, p) in test.enumerate() {
+        let shape = build(category, &p)?;
+        let mesh = shape.mesh(shape.recommended_resolution(64))?;
+        let options = RenderOptions {
+            intrinsics: Intrinsics::paper(),
+            camera_name: "paper".into(),
+            table: true,
+            keep_table: true,
+            ..RenderOptions::default()
+        };
+        let view_seed = seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
+        let view = Renderer::new(&mesh, shape.size(), options)?.render_view(0, view_seed);
+        clouds.push((view.cloud.points.clone(), view_seed));
+    }
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(1).build()?;
+    let mut stages: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
+    let mut totals = Vec::new();
+    for (cloud, view_seed) in &clouds {
+        let opts = EstimateOptions {
+            up: UpPrior::TableAuto,
+            seed: *view_seed,
+            ..EstimateOptions::default()
+        };
+        for _ in 0..repeat {
+            let t = Instant::now();
+            let out = pool.install(|| estimate(&assets, cloud, &opts))?;
+            totals.push(t.elapsed().as_secs_f64() * 1e3);
+            for (s, ms) in out.timings {
+                stages.entry(s).or_default().push(ms);
+            }
+        }
+    }
+    println!("{} on {} clouds x {repeat} runs, one thread (ms):", category.name(), clouds.len());
+    // Per stage: the mean, and the mean over objects of each object's fastest run (steadier
+    // on a shared machine).
+    for (s, v) in &stages {
+        let mean = v.iter().sum::<f64>() / v.len().max(1) as f64;
+        let fastest: f64 = v
+            .chunks(repeat.max(1))
+            .map(|runs| runs.iter().copied().fold(f64::INFINITY, f64::min))
+            .sum::<f64>()
+            / clouds.len().max(1) as f64;
+        println!("  {s:<14} {mean:8.2}  (fastest {fastest:.2})");
+    }
+    let mean = totals.iter().sum::<f64>() / totals.len().max(1) as f64;
+    totals.sort_by(f64::total_cmp);
+    let median = totals.get(totals.len() / 2).copied().unwrap_or(f64::NAN);
+    let min = totals.first().copied().unwrap_or(f64::NAN);
+    println!("  {:<14} {mean:8.2} (min {min:.2}, median {median:.2})", "total");
+    Ok(())
+}
