@@ -6,7 +6,8 @@
 //! `cargo run --release -p transgrasp --example estimate_profile -- [CATEGORY] [OBJECTS]
 //! [REPEAT] [SEED]` (defaults mug 10 3 0). Prints the mean per stage over all runs (and the mean
 //! of each object's fastest run), and the mean, minimum and median of the total; the first run of each object is timed too (the prior's
-//! surface samples are cached after the first cloud, as in `eval`).
+//! surface samples are cached after the first cloud, as in `eval`). `NOPALM=1` turns the
+//! refinement's palm back-off off (`RefineConfig::palm_clearance = 0`), to see its cost.
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
@@ -64,11 +65,14 @@ fn main() -> anyhow::Result<()> {
     let mut stages: BTreeMap<&'static str, Vec<f64>> = BTreeMap::new();
     let mut totals = Vec::new();
     for (cloud, view_seed) in &clouds {
-        let opts = EstimateOptions {
+        let mut opts = EstimateOptions {
             up: UpPrior::TableAuto,
             seed: *view_seed,
             ..EstimateOptions::default()
         };
+        if std::env::var_os("NOPALM").is_some() {
+            opts.refine.palm_clearance = 0.0;
+        }
         for _ in 0..repeat {
             let t = Instant::now();
             let out = pool.install(|| estimate(&assets, cloud, &opts))?;

@@ -10,7 +10,7 @@
 //! [`transgrasp_onboard::Sdf`] in shape space; batched calls run in blocks on rayon's pool.
 
 use rayon::prelude::*;
-use transgrasp_onboard::quant::kernels::sincos;
+use transgrasp_onboard::quant::kernels::{sin, sincos};
 use transgrasp_onboard::sdf::{Sdf, Vec3};
 
 use super::{Activation, ActivationKind, NnError, Result};
@@ -77,27 +77,27 @@ fn affine(
     with_bias: bool,
     out: &mut Vec<f32>,
 ) {
-    out.clear();
+    // Every output is overwritten (the GEMM replaces), so a buffer of the right length is not
+    // cleared first.
     out.resize(n * no, 0.0);
-    if with_bias {
-        for dst in out.chunks_exact_mut(no) {
-            dst.copy_from_slice(bias);
-        }
-    }
-    if n == 0 || ni == 0 || no == 0 {
+    if n == 0 || no == 0 {
         return;
     }
-    let lhs = faer::MatRef::from_row_major_slice(&a[..n * ni], n, ni);
-    let rhs = faer::MatRef::from_row_major_slice(&w[..no * ni], no, ni).transpose();
-    let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, no);
-    faer::linalg::matmul::matmul(
-        dst,
-        if with_bias { faer::Accum::Add } else { faer::Accum::Replace },
-        lhs,
-        rhs,
-        1.0f32,
-        faer::Par::Seq,
-    );
+    if ni == 0 {
+        out.fill(0.0);
+    } else {
+        let lhs = faer::MatRef::from_row_major_slice(&a[..n * ni], n, ni);
+        let rhs = faer::MatRef::from_row_major_slice(&w[..no * ni], no, ni).transpose();
+        let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, no);
+        faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0f32, faer::Par::Seq);
+    }
+    if with_bias {
+        for row in out.chunks_exact_mut(no) {
+            for (v, b) in row.iter_mut().zip(bias) {
+                *v += b;
+            }
+        }
+    }
 }
 
 impl KernelLayer {
@@ -114,9 +114,12 @@ impl KernelLayer {
     #[inline(always)]
     fn apply_transposed(&self, g: &[f32], n: usize, out: &mut Vec<f32>) {
         let (ni, no) = (self.n_in, self.n_out);
-        out.clear();
         out.resize(n * ni, 0.0);
-        if n == 0 || ni == 0 || no == 0 {
+        if n == 0 || ni == 0 {
+            return;
+        }
+        if no == 0 {
+            out.fill(0.0);
             return;
         }
         let lhs = faer::MatRef::from_row_major_slice(&g[..n * no], n, no);
@@ -230,7 +233,7 @@ impl KernelMlp {
             } else {
                 if act.kind == ActivationKind::Sine {
                     for zv in s.z.iter_mut() {
-                        *zv = sincos(*zv).0;
+                        *zv = sin(*zv);
                     }
                 } else {
                     for zv in s.z.iter_mut() {

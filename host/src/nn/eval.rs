@@ -45,8 +45,9 @@ pub fn extract_surface(decoder: &Decoder, resolution: usize) -> Result<TriMesh> 
 const COARSE_FACTOR: usize = 8;
 
 /// The field at every vertex of `grid` (x fastest), evaluated coarse to fine: cells of 8, 4, 2
-/// and 1 grid cells a side are refined only where a corner is within `lipschitz` times the cell
-/// diagonal of zero (only there can the surface pass); elsewhere the value is interpolated
+/// and 1 grid cells a side are refined only where a corner is within `lipschitz` times half the
+/// cell's diagonal of zero (only there can the surface pass; the bound was the whole diagonal
+/// before 2026-12-22, a band twice as wide as needed); elsewhere the value is interpolated
 /// trilinearly from the enclosing refined cell, whose corners then all share one sign, so the
 /// sign (all marching needs away from the surface) is right. With an L-Lipschitz field the
 /// result classifies every vertex as a full evaluation does and is exact near the surface.
@@ -115,14 +116,19 @@ where
         for &c in &cells {
             let h = hi(c);
             let ext = [(h[0] - c[0]) as f32, (h[1] - c[1]) as f32, (h[2] - c[2]) as f32];
-            let diag = grid.cell * (ext[0] * ext[0] + ext[1] * ext[1] + ext[2] * ext[2]).sqrt();
+            // Every point of the cell is within half its diagonal of a corner, so a cell all of
+            // whose corners are farther than `lipschitz` times that from zero holds no surface
+            // (and its corners share one sign: two of opposite signs an edge apart would put one
+            // within half the edge of zero).
+            let half_diag =
+                0.5 * grid.cell * (ext[0] * ext[0] + ext[1] * ext[1] + ext[2] * ext[2]).sqrt();
             let near = (0..8).any(|corner| {
                 let v = values[id(
                     if corner & 1 == 0 { c[0] } else { h[0] },
                     if corner & 2 == 0 { c[1] } else { h[1] },
                     if corner & 4 == 0 { c[2] } else { h[2] },
                 )];
-                v.abs() <= lipschitz * diag * 1.001 + 1.0e-6
+                v.abs() <= lipschitz * half_diag * 1.001 + 1.0e-6
             });
             if near {
                 let g = f / 2;

@@ -419,6 +419,9 @@ impl CategoryAssets {
         decoder: &S,
         check: &SceneCheck,
     ) -> Vec<RankedGrasp> {
+        let valid: Vec<GraspPoints> =
+            refined.iter().filter(|r| r.is_valid()).map(|r| r.grasp).collect();
+        let mut clearances = open_clearances(decoder, est.scale, &self.gripper, &valid).into_iter();
         refined
             .iter()
             .zip(source_index)
@@ -429,7 +432,7 @@ impl CategoryAssets {
                     _ => SceneVerdict::Clear,
                 };
                 let clearance = if r.is_valid() {
-                    open_clearance(decoder, est.scale, &self.gripper, &r.grasp)
+                    clearances.next().unwrap_or(f32::NEG_INFINITY)
                 } else {
                     f32::NEG_INFINITY
                 };
@@ -452,6 +455,22 @@ impl CategoryAssets {
         self.model.dif.decoder(z).map_err(|e| PipelineError::Asset(e.to_string()))
     }
 
+    /// The quantized decoder of code `z` in this category's arithmetic, when the category has
+    /// one.
+    pub fn quantized_decoder(
+        &self,
+        z: &[f32],
+    ) -> Result<Option<transgrasp_onboard::quant::Decoder<'_>>, PipelineError> {
+        let Some(bytes) = &self.quantized else { return Ok(None) };
+        let err = stage("refine");
+        let model = transgrasp_onboard::quant::format::Model::parse(bytes)
+            .map_err(|e| err(format!("{e:?}")))?;
+        let mut dec = transgrasp_onboard::quant::decoder::Decoder::new(model, z)
+            .map_err(|e| err(format!("{e:?}")))?;
+        dec.set_arithmetic(self.arithmetic);
+        Ok(Some(dec))
+    }
+
     /// Refines `grasps` (object frame, metres, an object of size `size` with code `z`) with the
     /// onboard refinement, on the quantized decoder when present, else on the float decoder.
     pub fn refine(
@@ -463,13 +482,8 @@ impl CategoryAssets {
     ) -> Result<Vec<RefinedGrasp>, PipelineError> {
         let mut out = vec![RefinedGrasp::default(); grasps.len()];
         let err = stage("refine");
-        match &self.quantized {
-            Some(bytes) => {
-                let model = transgrasp_onboard::quant::format::Model::parse(bytes)
-                    .map_err(|e| err(format!("{e:?}")))?;
-                let mut dec = transgrasp_onboard::quant::decoder::Decoder::new(model, z)
-                    .map_err(|e| err(format!("{e:?}")))?;
-                dec.set_arithmetic(self.arithmetic);
+        match self.quantized_decoder(z)? {
+            Some(dec) => {
                 let sdf = MetricSdf { inner: dec, scale: size };
                 for (c_in, c_out) in grasps.chunks(256).zip(out.chunks_mut(256)) {
                     refine_batch(&sdf, &self.gripper, c_in, config, c_out)
@@ -656,17 +670,43 @@ pub fn open_clearance<S: Sdf + ?Sized>(
     gripper: &GripperGeometry,
     grasp: &GraspPoints,
 ) -> f32 {
-    let Ok(pose) = grasp.to_pose() else {
-        return f32::NEG_INFINITY;
-    };
-    let opening = gripper.approach_opening(pose.width);
-    let Ok(points) = GripperPoints::<512>::sample(gripper, opening, CLEARANCE_POINTS, 0) else {
-        return f32::NEG_INFINITY;
-    };
-    let x: Vec<Vec3> = points.points().iter().map(|q| pose.transform_point(q) / size).collect();
+    open_clearances(decoder, size, gripper, core::slice::from_ref(grasp))
+        .first()
+        .copied()
+        .unwrap_or(f32::NEG_INFINITY)
+}
+
+/// [`open_clearance`] of each of `grasps`, with every grasp's points in one batch (one call per
+/// grasp was a third of the scene stage).
+pub fn open_clearances<S: Sdf + ?Sized>(
+    decoder: &S,
+    size: f32,
+    gripper: &GripperGeometry,
+    grasps: &[GraspPoints],
+) -> Vec<f32> {
+    // Per grasp, the range of its points in `x` (empty: no pose or no gripper points).
+    let mut spans = Vec::with_capacity(grasps.len());
+    let mut x: Vec<Vec3> = Vec::new();
+    for grasp in grasps {
+        let start = x.len();
+        if let Ok(pose) = grasp.to_pose() {
+            let opening = gripper.approach_opening(pose.width);
+            if let Ok(points) = GripperPoints::<512>::sample(gripper, opening, CLEARANCE_POINTS, 0)
+            {
+                x.extend(points.points().iter().map(|q| pose.transform_point(q) / size));
+            }
+        }
+        spans.push(start..x.len());
+    }
     let mut d = vec![0.0f32; x.len()];
     decoder.distance_batch(&x, &mut d);
-    d.into_iter().fold(f32::INFINITY, f32::min) * size
+    spans
+        .into_iter()
+        .map(|r| match d.get(r) {
+            Some(v) if !v.is_empty() => v.iter().copied().fold(f32::INFINITY, f32::min) * size,
+            _ => f32::NEG_INFINITY,
+        })
+        .collect()
 }
 
 /// The output of [`estimate`].

@@ -46,6 +46,31 @@ pub fn sincos(x: f32) -> (f32, f32) {
     (s0 * sin_sign + bad, c0 * cos_sign + bad)
 }
 
+/// sin of `x` alone, without branches, about half the work of [`sincos`] (the value-only
+/// blocks of a SIREN are two-thirds sines): reduction by pi to [-pi/2, pi/2] (Cody-Waite, the
+/// same three-part constant as [`sincos`], doubled) and one odd minimax polynomial of degree 9
+/// (fitted by Lawson's iteration, max error 4.6e-9 in exact arithmetic; rounding dominates);
+/// absolute error <= 3e-7 for |x| <= 1000. NaN, infinities and |x| > [`MAX_SINE_ARG`] give NaN.
+#[inline(always)]
+pub fn sin(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    const FRAC_1_PI: f32 = core::f32::consts::FRAC_1_PI;
+    const PI_1: f32 = 3.140_625;
+    const PI_2: f32 = 9.675_026e-4; // exactly 0x3A7D_A000
+    const PI_3: f32 = 1.509_958e-7;
+    let t = x * FRAC_1_PI + MAGIC;
+    let k = t - MAGIC;
+    // sin(x) = (-1)^k sin(r): k's low bit, from the mantissa of `t`, into the sign bit.
+    let sign = (t.to_bits() & 1) << 31;
+    let r = ((x - k * PI_1) - k * PI_2) - k * PI_3;
+    let r2 = r * r;
+    let p = r + r
+        * r2
+        * (-1.666_665_7e-1 + r2 * (8.333_017e-3 + r2 * (-1.980_661_5e-4 + r2 * 2.600_054_7e-6)));
+    let bad = if x.abs() <= MAX_SINE_ARG { 0.0 } else { f32::NAN };
+    f32::from_bits(p.to_bits() ^ sign) + bad
+}
+
 /// [`sincos`] of every lane, as a chain of element-wise passes (selects as bit operations), so
 /// that short blocks vectorise too (a loop of 8 calls is unrolled before it is vectorised and
 /// then stays scalar). The same operations as [`sincos`], so the same bits (a test checks it).
@@ -508,6 +533,29 @@ mod tests {
             let (es, ec) = sincos(*v);
             assert!(same(s, es) && same(c, ec), "at {v}: {s}, {c} vs {es}, {ec}");
         }
+    }
+
+    #[test]
+    fn sin_matches_libm_and_sincos() {
+        let mut worst = 0.0f32;
+        for i in -200_000..=200_000 {
+            let x = i as f32 * 0.005;
+            let s = sin(x);
+            worst = worst.max((s - libm::sinf(x)).abs());
+            assert!((s - sincos(x).0).abs() <= 2.0 * SINCOS_TOL, "{x}");
+        }
+        assert!(worst <= 3e-7, "worst error {worst}");
+        for x in [MAX_SINE_ARG * 0.99, -MAX_SINE_ARG * 0.7, 12345.678] {
+            assert!((sin(x) - libm::sinf(x)).abs() < 1e-4, "{x}");
+        }
+        for x in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e9, -MAX_SINE_ARG * 2.0] {
+            assert!(sin(x).is_nan(), "{x}");
+        }
+        // Odd.
+        for x in [0.1f32, 1.0, 2.5, 100.0] {
+            assert_eq!(sin(-x).to_bits(), (-sin(x)).to_bits());
+        }
+        assert_eq!(sin(0.0), 0.0);
     }
 
     #[test]
