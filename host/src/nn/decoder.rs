@@ -266,7 +266,7 @@ impl KernelMlp {
         for (l, layer) in self.layers.iter().enumerate() {
             layer.apply(&s.a, n, true, &mut s.z);
             if let Some(d) = tape.get_mut(l) {
-                d.clear();
+                // Every entry is written below.
                 d.resize(s.z.len(), 0.0);
                 if act.kind == ActivationKind::Sine {
                     for (zv, dv) in s.z.iter_mut().zip(d.iter_mut()) {

@@ -135,6 +135,14 @@ pub fn activate<const P: usize, const C: usize>(
     channels: &mut [Lanes<P, C>],
 ) {
     match act {
+        // Value-only blocks need no derivative: sin alone, about half the work.
+        super::Activation::Sine if C == 1 => {
+            for v in channels.iter_mut().filter_map(|ch| ch.first_mut()) {
+                for x in v.iter_mut() {
+                    *x = sin(*x);
+                }
+            }
+        }
         super::Activation::Sine => {
             for ch in channels.iter_mut() {
                 activate_channel(ch, sincos);
