@@ -374,6 +374,17 @@ struct ReverseOut {
     latent: Vec<f32>,
 }
 
+/// What a forward block computes.
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum Pass {
+    /// The SDF.
+    Value,
+    /// The SDF and its gradient by three forward tangents.
+    Tangents,
+    /// The Deform-Net's offsets only (the Template-Net is not run).
+    Offsets,
+}
+
 /// One block's outputs.
 struct BlockOut {
     sdf: Vec<f32>,
@@ -388,20 +399,24 @@ impl Decoder {
     }
 
     /// One block, on the widest vector unit the CPU has (see [`eval_block_dispatch`]).
-    fn eval_block(&self, pts: &[[f32; 3]], want_grad: bool, s: &mut Scratch) -> BlockOut {
-        eval_block_dispatch(self, pts, want_grad, s)
+    fn eval_block(&self, pts: &[[f32; 3]], pass: Pass, s: &mut Scratch) -> BlockOut {
+        eval_block_dispatch(self, pts, pass, s)
     }
 
     #[inline(always)]
-    fn eval_block_impl(&self, pts: &[[f32; 3]], want_grad: bool, s: &mut Scratch) -> BlockOut {
+    fn eval_block_impl(&self, pts: &[[f32; 3]], pass: Pass, s: &mut Scratch) -> BlockOut {
         let n = pts.len();
+        let want_grad = pass == Pass::Tangents;
         let x: Vec<f32> = pts.iter().flat_map(|p| p.iter().copied()).collect();
         let mut jac = Vec::new();
         let dx = self.deform.eval(&x, n, want_grad.then_some(&mut jac), s);
+        let offset = (0..n).map(|p| [dx[3 * p], dx[3 * p + 1], dx[3 * p + 2]]).collect();
+        if pass == Pass::Offsets {
+            return BlockOut { sdf: Vec::new(), grad: Vec::new(), offset };
+        }
         let y: Vec<f32> = x.iter().zip(&dx).map(|(a, b)| a + b).collect();
         let mut gt = Vec::new();
         let sdf = self.template.eval(&y, n, want_grad.then_some(&mut gt), s);
-        let offset = (0..n).map(|p| [dx[3 * p], dx[3 * p + 1], dx[3 * p + 2]]).collect();
         let grad = if want_grad {
             (0..n)
                 .map(|p| {
@@ -513,19 +528,19 @@ impl Decoder {
         (sdf, grad, latent)
     }
 
-    fn run(&self, points: &[[f32; 3]], want_grad: bool) -> Vec<BlockOut> {
+    fn run(&self, points: &[[f32; 3]], pass: Pass) -> Vec<BlockOut> {
         if points.len() <= BLOCK {
-            return vec![self.eval_block(points, want_grad, &mut Scratch::default())];
+            return vec![self.eval_block(points, pass, &mut Scratch::default())];
         }
         points
             .par_chunks(BLOCK)
-            .map_init(Scratch::default, |s, c| self.eval_block(c, want_grad, s))
+            .map_init(Scratch::default, |s, c| self.eval_block(c, pass, s))
             .collect()
     }
 
     /// SDF at many points.
     pub fn sdf_many(&self, points: &[[f32; 3]]) -> Vec<f32> {
-        self.run(points, false).into_iter().flat_map(|b| b.sdf).collect()
+        self.run(points, Pass::Value).into_iter().flat_map(|b| b.sdf).collect()
     }
 
     /// SDF and exact gradient at many points (reverse mode).
@@ -539,17 +554,18 @@ impl Decoder {
     fn sdf_gradient_tangents(&self, points: &[[f32; 3]]) -> (Vec<f32>, Vec<[f32; 3]>) {
         let mut sdf = Vec::with_capacity(points.len());
         let mut grad = Vec::with_capacity(points.len());
-        for b in self.run(points, true) {
+        for b in self.run(points, Pass::Tangents) {
             sdf.extend(b.sdf);
             grad.extend(b.grad);
         }
         (sdf, grad)
     }
 
-    /// Points mapped into template space, x + D(z, x) (for correspondence and grasp transfer).
+    /// Points mapped into template space, x + D(z, x) (for correspondence and grasp transfer;
+    /// the Deform-Net only).
     pub fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
         let offs: Vec<[f32; 3]> =
-            self.run(points, false).into_iter().flat_map(|b| b.offset).collect();
+            self.run(points, Pass::Offsets).into_iter().flat_map(|b| b.offset).collect();
         points.iter().zip(offs).map(|(p, d)| [p[0] + d[0], p[1] + d[1], p[2] + d[2]]).collect()
     }
 }
@@ -558,13 +574,8 @@ impl Decoder {
 /// with AVX2 and FMA the layer products and the sine run 8 lanes wide, about 2x the baseline
 /// x86-64 build (SSE2) on this machine's decoder.
 #[multiversion::multiversion(targets("x86_64+avx2+fma", "aarch64+neon"))]
-fn eval_block_dispatch(
-    dec: &Decoder,
-    pts: &[[f32; 3]],
-    want_grad: bool,
-    s: &mut Scratch,
-) -> BlockOut {
-    dec.eval_block_impl(pts, want_grad, s)
+fn eval_block_dispatch(dec: &Decoder, pts: &[[f32; 3]], pass: Pass, s: &mut Scratch) -> BlockOut {
+    dec.eval_block_impl(pts, pass, s)
 }
 
 /// [`Decoder::reverse_block_impl`], compiled like [`eval_block_dispatch`].
@@ -580,11 +591,11 @@ fn reverse_block_dispatch(
 
 impl Sdf for Decoder {
     fn distance(&self, p: &Vec3) -> f32 {
-        self.eval_block(&[[p.x, p.y, p.z]], false, &mut Scratch::default()).sdf[0]
+        self.eval_block(&[[p.x, p.y, p.z]], Pass::Value, &mut Scratch::default()).sdf[0]
     }
 
     fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
-        let b = self.eval_block(&[[p.x, p.y, p.z]], true, &mut Scratch::default());
+        let b = self.eval_block(&[[p.x, p.y, p.z]], Pass::Tangents, &mut Scratch::default());
         let g = b.grad[0];
         (b.sdf[0], Vec3::new(g[0], g[1], g[2]))
     }
