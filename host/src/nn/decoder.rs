@@ -623,11 +623,13 @@ impl Sdf for Decoder {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::nn::ActivationKind;
 
-    fn layer(n_in: usize, n_out: usize, seed: u32) -> FloatLayer {
+    /// A layer of weights and biases in [-0.75, 0.75) from an LCG of `seed` (shared by the
+    /// decoder tests of other modules).
+    pub(crate) fn layer(n_in: usize, n_out: usize, seed: u32) -> FloatLayer {
         let mut x = seed;
         let mut next = || {
             x = x.wrapping_mul(1_103_515_245).wrapping_add(12_345);

@@ -227,25 +227,12 @@ impl ShapePrior for ExactPrior {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::nn::decoder::{FloatLayer, FloatMlp};
+    use crate::nn::decoder::FloatMlp;
+    use crate::nn::decoder::tests::layer;
     use crate::nn::{Activation, ActivationKind};
 
     /// Agreement of the reverse-mode gradients with central differences.
     const GRADIENT_TOLERANCE: f32 = 2e-3;
-
-    fn layer(n_in: usize, n_out: usize, seed: u32) -> FloatLayer {
-        let mut x = seed;
-        let mut next = || {
-            x = x.wrapping_mul(1_103_515_245).wrapping_add(12_345);
-            ((x >> 8) as f32 / (1u32 << 24) as f32 - 0.5) * 1.5
-        };
-        FloatLayer {
-            weight: (0..n_in * n_out).map(|_| next()).collect(),
-            bias: (0..n_out).map(|_| next()).collect(),
-            n_in,
-            n_out,
-        }
-    }
 
     #[test]
     fn reverse_mode_gradients_match_finite_differences() {
