@@ -12,9 +12,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
 
+use transgrasp::cli::eval::{view_options, view_seed};
 use transgrasp::gripper;
 use transgrasp::nn::data::spec;
-use transgrasp::render::{Intrinsics, RenderOptions, Renderer};
+use transgrasp::render::{NoiseModel, Renderer};
 use transgrasp::shapes::Category;
 use transgrasp::shapes::dataset::{Split, build, plan};
 use transgrasp::transfer::pipeline::{CategoryAssets, EstimateOptions, UpPrior, estimate};
@@ -50,14 +51,8 @@ fn main() -> anyhow::Result<()> {
     for (k, p) in test.enumerate() {
         let shape = build(category, &p)?;
         let mesh = shape.mesh(shape.recommended_resolution(64))?;
-        let options = RenderOptions {
-            intrinsics: Intrinsics::paper(),
-            camera_name: "paper".into(),
-            table: true,
-            keep_table: true,
-            ..RenderOptions::default()
-        };
-        let view_seed = seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
+        let view_seed = view_seed(seed, k);
+        let options = view_options(NoiseModel::None);
         let view = Renderer::new(&mesh, shape.size(), options)?.render_view(0, view_seed);
         clouds.push((view.cloud.points.clone(), view_seed));
     }

@@ -13,11 +13,12 @@
 //! JOINT, POSE_IT, HUBER, FIT, MARGIN (turns the depth test on), FREE_W, PRE_IT, PRE_H,
 //! REFINE_H, YAWS, SEP, PRE_FREE, PRIOR, SUPPORT (the support term's weight; 0 turns it off).
 use nalgebra::{Rotation3, Vector3};
+use transgrasp::cli::eval::{view_options, view_seed};
 use transgrasp::nn::data::spec;
 use transgrasp::nn::io::ShapeModel;
 use transgrasp::pose::metrics::pose_errors;
 use transgrasp::pose::{DifPrior, ObjectPose, PoseOptions, pose_costs};
-use transgrasp::render::{Intrinsics, RenderOptions, Renderer};
+use transgrasp::render::{NoiseModel, Renderer};
 use transgrasp::shapes::Category;
 use transgrasp::shapes::dataset::{Split, build, plan};
 
@@ -38,16 +39,10 @@ fn main() -> anyhow::Result<()> {
         .ok_or_else(|| anyhow::anyhow!("no test shape {index}"))?;
     let shape = build(category, &p)?;
     let mesh = shape.mesh(shape.recommended_resolution(64))?;
-    let options = RenderOptions {
-        intrinsics: Intrinsics::paper(),
-        camera_name: "paper".into(),
-        table: true,
-        keep_table: true,
-        ..RenderOptions::default()
-    };
     // The view `transgrasp eval --seed SEED` renders for its object `index`.
-    let seed = seed ^ (index as u64).wrapping_mul(0x9E37_79B9);
-    let view = Renderer::new(&mesh, shape.size(), options)?.render_view(0, seed);
+    let seed = view_seed(seed, index);
+    let view =
+        Renderer::new(&mesh, shape.size(), view_options(NoiseModel::None))?.render_view(0, seed);
     let pts = view.object_points();
     let gt = ObjectPose::of_view(&view.meta);
     let encoder = model.encoder.as_ref().ok_or_else(|| anyhow::anyhow!("no encoder"))?;

@@ -278,6 +278,25 @@ fn objects_of(
     Ok(out)
 }
 
+/// The seed of the view `eval --seed seed` renders of its object `k` (also the seed of that
+/// object's estimate).
+pub fn view_seed(seed: u64, k: usize) -> u64 {
+    seed ^ (k as u64).wrapping_mul(0x9E37_79B9)
+}
+
+/// The camera of `eval`'s views: the paper's (192 x 192, 20 degrees), the table rendered and
+/// kept in the cloud (so the RANSAC prior finds it), depth noise `noise`.
+pub fn view_options(noise: NoiseModel) -> RenderOptions {
+    RenderOptions {
+        intrinsics: Intrinsics::paper(),
+        camera_name: "paper".into(),
+        noise,
+        table: true,
+        keep_table: true,
+        ..RenderOptions::default()
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn eval_object(
     k: usize,
@@ -290,7 +309,7 @@ fn eval_object(
     cache: &DecompositionCache,
     timing: &mut BTreeMap<&'static str, Vec<f64>>,
 ) -> anyhow::Result<ObjectResult> {
-    let seed = args.seed ^ (k as u64).wrapping_mul(0x9E37_79B9);
+    let seed = view_seed(args.seed, k);
     let mut notes = Vec::new();
     let mut study = Vec::new();
     let prepared = if args.pose_only {
@@ -310,16 +329,8 @@ fn eval_object(
     } else {
         NoiseModel::None
     };
-    let options = RenderOptions {
-        intrinsics: Intrinsics::paper(),
-        camera_name: "paper".into(),
-        noise,
-        table: true,
-        keep_table: true,
-        ..RenderOptions::default()
-    };
-    let renderer =
-        Renderer::new(&obj.mesh, obj.size, options).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let renderer = Renderer::new(&obj.mesh, obj.size, view_options(noise))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     let view = renderer.render_view(0, seed);
     let object_pts = view.object_points();
     let gt = ObjectPose::of_view(&view.meta);
