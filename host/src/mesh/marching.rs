@@ -22,6 +22,8 @@
 
 use std::collections::HashMap;
 
+use rustc_hash::FxHashMap;
+
 use transgrasp_onboard::{Sdf, Vec3};
 
 use super::TriMesh;
@@ -159,7 +161,7 @@ struct Builder<'g> {
     grid: &'g Grid,
     dims: [usize; 3],
     values: Vec<f32>,
-    edge_vertex: HashMap<u64, u32>,
+    edge_vertex: FxHashMap<u64, u32>,
     mesh: TriMesh,
 }
 
@@ -351,10 +353,40 @@ where
             i == 0 || j == 0 || k == 0 || i + 1 == dims[0] || j + 1 == dims[1] || k + 1 == dims[2];
         values[id] = if on_boundary { v.max(boundary_value) } else { v };
     }
+    Ok(build(grid, values, &active))
+}
+
+/// The blocks of `BLOCK` cells a side of `grid`, x fastest (the order every cell is marched in).
+fn block_ranges(grid: &Grid) -> impl Iterator<Item = ([usize; 3], [usize; 3])> + '_ {
+    let n = grid.cells;
+    let blocks = [n[0].div_ceil(BLOCK), n[1].div_ceil(BLOCK), n[2].div_ceil(BLOCK)];
+    (0..blocks[2]).flat_map(move |bz| {
+        (0..blocks[1]).flat_map(move |by| {
+            (0..blocks[0]).map(move |bx| {
+                let lo = [bx * BLOCK, by * BLOCK, bz * BLOCK];
+                let hi = [
+                    (lo[0] + BLOCK).min(n[0]),
+                    (lo[1] + BLOCK).min(n[1]),
+                    (lo[2] + BLOCK).min(n[2]),
+                ];
+                (lo, hi)
+            })
+        })
+    })
+}
+
+/// Marches the cells of the blocks `active` (block coordinates) over vertex `values`.
+fn build(grid: &Grid, values: Vec<f32>, active: &[[usize; 3]]) -> TriMesh {
+    let dims = grid.vertex_dims();
     let mut builder =
-        Builder { grid, dims, values, edge_vertex: HashMap::new(), mesh: TriMesh::default() };
-    for &b in &active {
-        let (lo, hi) = block_range(b);
+        Builder { grid, dims, values, edge_vertex: FxHashMap::default(), mesh: TriMesh::default() };
+    for &b in active {
+        let lo = [b[0] * BLOCK, b[1] * BLOCK, b[2] * BLOCK];
+        let hi = [
+            (lo[0] + BLOCK).min(grid.cells[0]),
+            (lo[1] + BLOCK).min(grid.cells[1]),
+            (lo[2] + BLOCK).min(grid.cells[2]),
+        ];
         for k in lo[2]..hi[2] {
             for j in lo[1]..hi[1] {
                 for i in lo[0]..hi[0] {
@@ -363,7 +395,43 @@ where
             }
         }
     }
-    Ok(builder.mesh)
+    builder.mesh
+}
+
+/// [`march`] over field values already known at every vertex of `grid` (x fastest), without
+/// a narrow band: the same mesh as `march` with a field that returns them, without the round
+/// trip through vertex positions. A NaN value is an error, as `march` makes it.
+pub fn march_precomputed(grid: &Grid, mut values: Vec<f32>) -> Result<TriMesh, MarchError> {
+    let dims = grid.vertex_dims();
+    let expected = dims[0] * dims[1] * dims[2];
+    if values.len() != expected {
+        return Err(MarchError::FieldLength { expected, got: values.len() });
+    }
+    if let Some(id) = values.iter().position(|v| v.is_nan()) {
+        let (i, j, k) = (id % dims[0], (id / dims[0]) % dims[1], id / (dims[0] * dims[1]));
+        let p = grid.position(i, j, k);
+        return Err(MarchError::NotANumber(p[0], p[1], p[2]));
+    }
+    let boundary_value = 1.0e-3 * grid.cell;
+    for k in 0..dims[2] {
+        for j in 0..dims[1] {
+            for i in 0..dims[0] {
+                let on_boundary = i == 0
+                    || j == 0
+                    || k == 0
+                    || i + 1 == dims[0]
+                    || j + 1 == dims[1]
+                    || k + 1 == dims[2];
+                if on_boundary {
+                    let v = &mut values[(k * dims[1] + j) * dims[0] + i];
+                    *v = v.max(boundary_value);
+                }
+            }
+        }
+    }
+    let blocks: Vec<[usize; 3]> =
+        block_ranges(grid).map(|(lo, _)| [lo[0] / BLOCK, lo[1] / BLOCK, lo[2] / BLOCK]).collect();
+    Ok(build(grid, values, &blocks))
 }
 
 /// [`march`] over an [`Sdf`].

@@ -22,7 +22,7 @@ use super::io::ShapeModel;
 use super::train::random_view;
 use super::{NnError, Result};
 use crate::mesh::TriMesh;
-use crate::mesh::marching::{Grid, march};
+use crate::mesh::marching::{Grid, march_precomputed};
 use crate::samples::{ShapeSamples, SurfaceSampler};
 
 /// Points per surface in the Chamfer and normal-consistency measures.
@@ -194,19 +194,8 @@ where
 
 /// Marches precomputed vertex `values` of `grid` (x fastest, as [`sparse_values`] returns them).
 pub fn march_values(grid: &Grid, values: &[f32]) -> Result<TriMesh> {
-    let dims = [grid.cells[0] + 1, grid.cells[1] + 1, grid.cells[2] + 1];
-    let lookup = |pts: &[[f32; 3]]| -> Vec<f32> {
-        pts.iter()
-            .map(|p| {
-                let idx = |a: usize| {
-                    (((p[a] - grid.origin[a]) / grid.cell).round().max(0.0) as usize)
-                        .min(dims[a] - 1)
-                };
-                values[(idx(2) * dims[1] + idx(1)) * dims[0] + idx(0)]
-            })
-            .collect()
-    };
-    march(lookup, grid, None).map_err(|e| NnError::Data(format!("surface extraction: {e}")))
+    march_precomputed(grid, values.to_vec())
+        .map_err(|e| NnError::Data(format!("surface extraction: {e}")))
 }
 
 /// Nearest neighbour of every point of `a` among `b`: `(index, distance)`.
@@ -542,6 +531,7 @@ pub fn evaluate_meshes(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::mesh::marching::march;
 
     /// A thin spherical shell (radius 0.3, half-thickness 0.01) plus a small ball: a 1-Lipschitz
     /// field with thin walls and a separate component, the cases a sparse evaluation could miss.
