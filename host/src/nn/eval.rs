@@ -69,13 +69,7 @@ where
     // Vertices already asked for: each is evaluated once, in the order first asked (marking
     // them instead of sorting and deduplicating the list was 20% of an estimate's time).
     let mut queued = vec![false; values.len()];
-    let mut evaluate = |ids: &mut Vec<[usize; 3]>, values: &mut Vec<f32>| {
-        ids.retain(|&[i, j, k]| {
-            let v = id(i, j, k);
-            let fresh = values[v].is_nan() && !queued[v];
-            queued[v] = true;
-            fresh
-        });
+    let mut evaluate = |ids: &Vec<[usize; 3]>, values: &mut Vec<f32>| {
         let pts: Vec<[f32; 3]> = ids.iter().map(|&[i, j, k]| pos(i, j, k)).collect();
         let v = field(&pts);
         for (&[i, j, k], x) in ids.iter().zip(v) {
@@ -97,18 +91,24 @@ where
     let mut far: Vec<([usize; 3], [usize; 3])> = Vec::new();
     loop {
         let hi = |c: [usize; 3]| [(c[0] + f).min(n[0]), (c[1] + f).min(n[1]), (c[2] + f).min(n[2])];
-        let mut ids = Vec::with_capacity(cells.len() * 8);
+        // The corners not yet evaluated nor queued, each once.
+        let mut ids = Vec::with_capacity(cells.len() * 2);
         for &c in &cells {
             let h = hi(c);
             for corner in 0..8 {
-                ids.push([
+                let q = [
                     if corner & 1 == 0 { c[0] } else { h[0] },
                     if corner & 2 == 0 { c[1] } else { h[1] },
                     if corner & 4 == 0 { c[2] } else { h[2] },
-                ]);
+                ];
+                let v = id(q[0], q[1], q[2]);
+                if values[v].is_nan() && !queued[v] {
+                    queued[v] = true;
+                    ids.push(q);
+                }
             }
         }
-        evaluate(&mut ids, &mut values);
+        evaluate(&ids, &mut values);
         if f == 1 {
             break;
         }
