@@ -10,7 +10,6 @@
 //! [`transgrasp_onboard::Sdf`] in shape space; batched calls run in blocks on rayon's pool.
 
 use rayon::prelude::*;
-use transgrasp_onboard::quant::kernels::{sin, sincos};
 use transgrasp_onboard::sdf::{Sdf, Vec3};
 
 use super::{Activation, ActivationKind, NnError, Result};
@@ -217,7 +216,7 @@ impl KernelMlp {
                 s.d.resize(n * no, 0.0);
                 if act.kind == ActivationKind::Sine {
                     for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
-                        (*zv, *dv) = sincos(*zv);
+                        (*zv, *dv) = sincos_fma(*zv);
                     }
                 } else {
                     for (zv, dv) in s.z.iter_mut().zip(s.d.iter_mut()) {
@@ -233,7 +232,7 @@ impl KernelMlp {
             } else {
                 if act.kind == ActivationKind::Sine {
                     for zv in s.z.iter_mut() {
-                        *zv = sin(*zv);
+                        *zv = sin_fma(*zv);
                     }
                 } else {
                     for zv in s.z.iter_mut() {
@@ -270,7 +269,7 @@ impl KernelMlp {
                 d.resize(s.z.len(), 0.0);
                 if act.kind == ActivationKind::Sine {
                     for (zv, dv) in s.z.iter_mut().zip(d.iter_mut()) {
-                        (*zv, *dv) = sincos(*zv);
+                        (*zv, *dv) = sincos_fma(*zv);
                     }
                 } else {
                     for (zv, dv) in s.z.iter_mut().zip(d.iter_mut()) {
@@ -570,6 +569,57 @@ impl Decoder {
     }
 }
 
+/// [`transgrasp_onboard::quant::kernels::sin`] with fused multiply-adds (the same reduction and
+/// polynomial in 11 operations instead of 19): the host's value passes run it in the AVX2 + FMA
+/// (or NEON) copy of [`eval_block_dispatch`], where `mul_add` is one instruction; a CPU
+/// without FMA gets libm's exact software `fmaf`, slow but the same values.
+#[inline(always)]
+fn sin_fma(x: f32) -> f32 {
+    const MAGIC: f32 = 12_582_912.0;
+    const PI_1: f32 = 3.140_625;
+    const PI_2: f32 = 9.675_026e-4;
+    const PI_3: f32 = 1.509_958e-7;
+    let t = x.mul_add(std::f32::consts::FRAC_1_PI, MAGIC);
+    let k = t - MAGIC;
+    let sign = (t.to_bits() & 1) << 31;
+    let r = (-k).mul_add(PI_3, (-k).mul_add(PI_2, (-k).mul_add(PI_1, x)));
+    let r2 = r * r;
+    let p = 2.600_054_7e-6f32
+        .mul_add(r2, -1.980_661_5e-4)
+        .mul_add(r2, 8.333_017e-3)
+        .mul_add(r2, -1.666_665_7e-1);
+    let v = (r * r2).mul_add(p, r);
+    let bad =
+        if x.abs() <= transgrasp_onboard::quant::kernels::MAX_SINE_ARG { 0.0 } else { f32::NAN };
+    f32::from_bits(v.to_bits() ^ sign) + bad
+}
+
+/// [`transgrasp_onboard::quant::kernels::sincos`] with fused multiply-adds, for the host's
+/// taped passes (as [`sin_fma`]).
+#[inline(always)]
+fn sincos_fma(x: f32) -> (f32, f32) {
+    const MAGIC: f32 = 12_582_912.0;
+    const PIO2_1: f32 = 1.570_312_5;
+    const PIO2_2: f32 = 4.837_513e-4;
+    const PIO2_3: f32 = 7.549_79e-8;
+    let t = x.mul_add(std::f32::consts::FRAC_2_PI, MAGIC);
+    let k = t - MAGIC;
+    let q = t.to_bits();
+    let r = (-k).mul_add(PIO2_3, (-k).mul_add(PIO2_2, (-k).mul_add(PIO2_1, x)));
+    let r2 = r * r;
+    let ps = (-1.951_529_6e-4f32).mul_add(r2, 8.332_161e-3).mul_add(r2, -1.666_665_5e-1);
+    let s = (r * r2).mul_add(ps, r);
+    let pc = 2.443_315_7e-5f32.mul_add(r2, -1.388_731_6e-3).mul_add(r2, 4.166_664_6e-2);
+    let c = (r2 * r2).mul_add(pc, (-0.5f32).mul_add(r2, 1.0));
+    let swap = q & 1 != 0;
+    let (s0, c0) = if swap { (c, s) } else { (s, c) };
+    let sin_sign = (q & 2) << 30;
+    let cos_sign = (q.wrapping_add(1) & 2) << 30;
+    let bad =
+        if x.abs() <= transgrasp_onboard::quant::kernels::MAX_SINE_ARG { 0.0 } else { f32::NAN };
+    (f32::from_bits(s0.to_bits() ^ sin_sign) + bad, f32::from_bits(c0.to_bits() ^ cos_sign) + bad)
+}
+
 /// [`Decoder::eval_block`] compiled once per target and chosen at run time (`multiversion`):
 /// with AVX2 and FMA the layer products and the sine run 8 lanes wide, about 2x the baseline
 /// x86-64 build (SSE2) on this machine's decoder.
@@ -666,6 +716,35 @@ pub(crate) mod tests {
             })
             .collect();
         (dif, z, pts)
+    }
+
+    #[test]
+    fn the_fused_sine_is_the_onboard_sine_to_rounding() {
+        use transgrasp_onboard::quant::kernels::{MAX_SINE_ARG, sin};
+        for i in -100_000..=100_000 {
+            let x = i as f32 * 0.01;
+            assert!((sin_fma(x) - sin(x)).abs() <= 3e-7, "{x}");
+            assert!((sin_fma(x) - (x as f64).sin() as f32).abs() <= 3e-7, "{x}");
+        }
+        for x in [f32::NAN, f32::INFINITY, -MAX_SINE_ARG * 2.0] {
+            assert!(sin_fma(x).is_nan());
+        }
+    }
+
+    #[test]
+    fn the_fused_sincos_is_the_onboard_sincos_to_rounding() {
+        use transgrasp_onboard::quant::kernels::{MAX_SINE_ARG, sincos};
+        for i in -100_000..=100_000 {
+            let x = i as f32 * 0.01;
+            let ((s, c), (es, ec)) = (sincos_fma(x), sincos(x));
+            assert!((s - es).abs() <= 3e-7 && (c - ec).abs() <= 3e-7, "{x}");
+            let (xs, xc) = (x as f64).sin_cos();
+            assert!((s - xs as f32).abs() <= 5e-7 && (c - xc as f32).abs() <= 5e-7, "{x}");
+        }
+        for x in [f32::NAN, f32::INFINITY, -MAX_SINE_ARG * 2.0] {
+            let (s, c) = sincos_fma(x);
+            assert!(s.is_nan() && c.is_nan());
+        }
     }
 
     #[test]
