@@ -257,28 +257,8 @@ where
 {
     let dims = grid.vertex_dims();
     let n_vertices = dims[0] * dims[1] * dims[2];
-    let blocks = [
-        grid.cells[0].div_ceil(BLOCK),
-        grid.cells[1].div_ceil(BLOCK),
-        grid.cells[2].div_ceil(BLOCK),
-    ];
-    let block_range = |b: [usize; 3]| -> ([usize; 3], [usize; 3]) {
-        let lo = [b[0] * BLOCK, b[1] * BLOCK, b[2] * BLOCK];
-        let hi = [
-            (lo[0] + BLOCK).min(grid.cells[0]),
-            (lo[1] + BLOCK).min(grid.cells[1]),
-            (lo[2] + BLOCK).min(grid.cells[2]),
-        ];
-        (lo, hi)
-    };
-    let mut all_blocks = Vec::with_capacity(blocks[0] * blocks[1] * blocks[2]);
-    for bz in 0..blocks[2] {
-        for by in 0..blocks[1] {
-            for bx in 0..blocks[0] {
-                all_blocks.push([bx, by, bz]);
-            }
-        }
-    }
+    let block_range = |b: [usize; 3]| block_range(grid, b);
+    let all_blocks = all_blocks(grid);
     let mut call = |points: &[[f32; 3]]| -> Result<Vec<f32>, MarchError> {
         let mut out = Vec::with_capacity(points.len());
         for chunk in points.chunks(BATCH) {
@@ -344,35 +324,51 @@ where
         }
     }
     let evaluated = call(&positions)?;
-    let boundary_value = 1.0e-3 * grid.cell;
     for (&id, &v) in order.iter().zip(&evaluated) {
-        let i = id % dims[0];
-        let j = (id / dims[0]) % dims[1];
-        let k = id / (dims[0] * dims[1]);
-        let on_boundary =
-            i == 0 || j == 0 || k == 0 || i + 1 == dims[0] || j + 1 == dims[1] || k + 1 == dims[2];
-        values[id] = if on_boundary { v.max(boundary_value) } else { v };
+        values[id] = v;
     }
+    let at = |id: usize| [id % dims[0], (id / dims[0]) % dims[1], id / (dims[0] * dims[1])];
+    keep_boundary_outside(grid, &mut values, order.iter().map(|&id| at(id)));
     Ok(build(grid, values, &active))
 }
 
-/// The blocks of `BLOCK` cells a side of `grid`, x fastest (the order every cell is marched in).
-fn block_ranges(grid: &Grid) -> impl Iterator<Item = ([usize; 3], [usize; 3])> + '_ {
-    let n = grid.cells;
-    let blocks = [n[0].div_ceil(BLOCK), n[1].div_ceil(BLOCK), n[2].div_ceil(BLOCK)];
-    (0..blocks[2]).flat_map(move |bz| {
-        (0..blocks[1]).flat_map(move |by| {
-            (0..blocks[0]).map(move |bx| {
-                let lo = [bx * BLOCK, by * BLOCK, bz * BLOCK];
-                let hi = [
-                    (lo[0] + BLOCK).min(n[0]),
-                    (lo[1] + BLOCK).min(n[1]),
-                    (lo[2] + BLOCK).min(n[2]),
-                ];
-                (lo, hi)
-            })
-        })
-    })
+/// The cells `[lo, hi)` of block `b` (block coordinates: blocks of `BLOCK` cells a side).
+fn block_range(grid: &Grid, b: [usize; 3]) -> ([usize; 3], [usize; 3]) {
+    let lo = [b[0] * BLOCK, b[1] * BLOCK, b[2] * BLOCK];
+    let hi = [
+        (lo[0] + BLOCK).min(grid.cells[0]),
+        (lo[1] + BLOCK).min(grid.cells[1]),
+        (lo[2] + BLOCK).min(grid.cells[2]),
+    ];
+    (lo, hi)
+}
+
+/// Every block of `grid`, x fastest (the order the cells are marched in).
+fn all_blocks(grid: &Grid) -> Vec<[usize; 3]> {
+    let n = grid.cells.map(|c| c.div_ceil(BLOCK));
+    let mut blocks = Vec::with_capacity(n[0] * n[1] * n[2]);
+    for bz in 0..n[2] {
+        for by in 0..n[1] {
+            for bx in 0..n[0] {
+                blocks.push([bx, by, bz]);
+            }
+        }
+    }
+    blocks
+}
+
+/// Raises the values of those of the vertices `at` (grid indices) that lie on the grid's outer
+/// faces to at least a thousandth of a cell outside, so that every mesh closes at the box.
+fn keep_boundary_outside(grid: &Grid, values: &mut [f32], at: impl Iterator<Item = [usize; 3]>) {
+    let dims = grid.vertex_dims();
+    let boundary_value = 1.0e-3 * grid.cell;
+    for [i, j, k] in at {
+        let on_boundary =
+            i == 0 || j == 0 || k == 0 || i + 1 == dims[0] || j + 1 == dims[1] || k + 1 == dims[2];
+        if let Some(v) = values.get_mut((k * dims[1] + j) * dims[0] + i).filter(|_| on_boundary) {
+            *v = v.max(boundary_value);
+        }
+    }
 }
 
 /// Marches the cells of the blocks `active` (block coordinates) over vertex `values`.
@@ -381,12 +377,7 @@ fn build(grid: &Grid, values: Vec<f32>, active: &[[usize; 3]]) -> TriMesh {
     let mut builder =
         Builder { grid, dims, values, edge_vertex: FxHashMap::default(), mesh: TriMesh::default() };
     for &b in active {
-        let lo = [b[0] * BLOCK, b[1] * BLOCK, b[2] * BLOCK];
-        let hi = [
-            (lo[0] + BLOCK).min(grid.cells[0]),
-            (lo[1] + BLOCK).min(grid.cells[1]),
-            (lo[2] + BLOCK).min(grid.cells[2]),
-        ];
+        let (lo, hi) = block_range(grid, b);
         for k in lo[2]..hi[2] {
             for j in lo[1]..hi[1] {
                 for i in lo[0]..hi[0] {
@@ -412,26 +403,11 @@ pub fn march_precomputed(grid: &Grid, mut values: Vec<f32>) -> Result<TriMesh, M
         let p = grid.position(i, j, k);
         return Err(MarchError::NotANumber(p[0], p[1], p[2]));
     }
-    let boundary_value = 1.0e-3 * grid.cell;
-    for k in 0..dims[2] {
-        for j in 0..dims[1] {
-            for i in 0..dims[0] {
-                let on_boundary = i == 0
-                    || j == 0
-                    || k == 0
-                    || i + 1 == dims[0]
-                    || j + 1 == dims[1]
-                    || k + 1 == dims[2];
-                if on_boundary {
-                    let v = &mut values[(k * dims[1] + j) * dims[0] + i];
-                    *v = v.max(boundary_value);
-                }
-            }
-        }
-    }
-    let blocks: Vec<[usize; 3]> =
-        block_ranges(grid).map(|(lo, _)| [lo[0] / BLOCK, lo[1] / BLOCK, lo[2] / BLOCK]).collect();
-    Ok(build(grid, values, &blocks))
+    let [nx, ny, nz] = dims;
+    let every =
+        (0..nz).flat_map(move |k| (0..ny).flat_map(move |j| (0..nx).map(move |i| [i, j, k])));
+    keep_boundary_outside(grid, &mut values, every);
+    Ok(build(grid, values, &all_blocks(grid)))
 }
 
 /// [`march`] over an [`Sdf`].

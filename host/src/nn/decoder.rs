@@ -10,6 +10,7 @@
 //! [`transgrasp_onboard::Sdf`] in shape space; batched calls run in blocks on rayon's pool.
 
 use rayon::prelude::*;
+use transgrasp_onboard::quant::kernels;
 use transgrasp_onboard::sdf::{Sdf, Vec3};
 
 use super::{Activation, ActivationKind, NnError, Result};
@@ -33,81 +34,32 @@ impl FloatLayer {
         self.weight.len() + self.bias.len()
     }
 
-    /// `out = a W^T + b` for the `n` rows of `a` (`[n, n_in]` row-major): one GEMM
-    /// ([`KernelLayer::apply`]).
+    /// `out = a W^T + b` for the `n` rows of `a` (`[n, n_in]` row-major): one GEMM.
     pub(crate) fn forward_rows(&self, a: &[f32], n: usize, out: &mut Vec<f32>) {
-        affine(&self.weight, &self.bias, self.n_in, self.n_out, a, n, true, out);
+        self.apply(a, n, true, out);
     }
 
-    /// The layer in kernel form (a copy: [`affine`] reads the weights transposed in place).
-    fn kernel(&self) -> KernelLayer {
-        KernelLayer {
-            w: self.weight.clone(),
-            bias: self.bias.clone(),
-            n_in: self.n_in,
-            n_out: self.n_out,
+    /// `out[p] = a[p] W^T (+ b)` for `n` rows of `a` (`[n, n_in]`): `W^T` is read as a
+    /// transposed view of the model-file layout, so no layer is ever transposed in memory
+    /// (copying every layer transposed per decoder was 10% of the pose search).
+    #[inline(always)]
+    fn apply(&self, a: &[f32], n: usize, with_bias: bool, out: &mut Vec<f32>) {
+        let (ni, no) = (self.n_in, self.n_out);
+        out.resize(n * no, 0.0);
+        if n == 0 || no == 0 {
+            return;
         }
-    }
-}
-
-/// A layer in kernel form: `w` is `W`, `[n_out, n_in]` row-major, as in the model files.
-#[derive(Debug, Clone, PartialEq)]
-struct KernelLayer {
-    w: Vec<f32>,
-    bias: Vec<f32>,
-    n_in: usize,
-    n_out: usize,
-}
-
-/// `out[p] = a[p] W^T (+ b)` for `n` rows of `a`, `w` being `W` (`[no, ni]` row-major):
-/// faer's blocked, register-tiled GEMM (with its own run-time SIMD dispatch) reads `W^T` as a
-/// transposed view, so no layer is ever transposed in memory (building a decoder was 10% of
-/// the pose search when it was). The plain accumulate loop was bound by loading and storing
-/// the outputs per input.
-#[inline(always)]
-#[allow(clippy::too_many_arguments)]
-fn affine(
-    w: &[f32],
-    bias: &[f32],
-    ni: usize,
-    no: usize,
-    a: &[f32],
-    n: usize,
-    with_bias: bool,
-    out: &mut Vec<f32>,
-) {
-    // Every output is overwritten (the GEMM replaces), so a buffer of the right length is not
-    // cleared first.
-    out.resize(n * no, 0.0);
-    if n == 0 || no == 0 {
-        return;
-    }
-    if ni == 0 {
-        out.fill(0.0);
-    } else {
-        let lhs = faer::MatRef::from_row_major_slice(&a[..n * ni], n, ni);
-        let rhs = faer::MatRef::from_row_major_slice(&w[..no * ni], no, ni).transpose();
-        let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, no);
-        faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0f32, faer::Par::Seq);
-    }
-    if with_bias {
-        for row in out.chunks_exact_mut(no) {
-            for (v, b) in row.iter_mut().zip(bias) {
-                *v += b;
+        let w = faer::MatRef::from_row_major_slice(&self.weight[..no * ni], no, ni);
+        gemm(out, faer::MatRef::from_row_major_slice(&a[..n * ni], n, ni), w.transpose());
+        if with_bias {
+            for row in out.chunks_exact_mut(no) {
+                for (v, b) in row.iter_mut().zip(&self.bias) {
+                    *v += b;
+                }
             }
         }
     }
-}
 
-impl KernelLayer {
-    /// `out[p] = a[p] W^T (+ b)` for `n` rows of `a`.
-    #[inline(always)]
-    fn apply(&self, a: &[f32], n: usize, with_bias: bool, out: &mut Vec<f32>) {
-        affine(&self.w, &self.bias, self.n_in, self.n_out, a, n, with_bias, out);
-    }
-}
-
-impl KernelLayer {
     /// `out[p] = g[p] W` for `n` rows of `g` (`[n, n_out]`): the vector-Jacobian product of
     /// the affine map, `[n, n_in]` (one GEMM).
     #[inline(always)]
@@ -117,22 +69,24 @@ impl KernelLayer {
         if n == 0 || ni == 0 {
             return;
         }
-        if no == 0 {
-            out.fill(0.0);
-            return;
-        }
-        let lhs = faer::MatRef::from_row_major_slice(&g[..n * no], n, no);
-        let rhs = faer::MatRef::from_row_major_slice(&self.w[..no * ni], no, ni);
-        let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..], n, ni);
-        faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0f32, faer::Par::Seq);
+        let w = faer::MatRef::from_row_major_slice(&self.weight[..no * ni], no, ni);
+        gemm(out, faer::MatRef::from_row_major_slice(&g[..n * no], n, no), w);
     }
 }
 
-/// An MLP in kernel form.
-#[derive(Debug, Clone, PartialEq)]
-struct KernelMlp {
-    layers: Vec<KernelLayer>,
-    activation: Activation,
+/// `out = lhs rhs` (row-major, `lhs.nrows() x rhs.ncols()`, overwritten: a buffer of the right
+/// length needs no clearing first): faer's blocked, register-tiled GEMM with its own run-time
+/// SIMD dispatch (the plain accumulate loop was bound by loading and storing the outputs per
+/// input). An empty inner dimension gives zeros.
+#[inline(always)]
+fn gemm(out: &mut [f32], lhs: faer::MatRef<'_, f32>, rhs: faer::MatRef<'_, f32>) {
+    let (n, m) = (lhs.nrows(), rhs.ncols());
+    if lhs.ncols() == 0 {
+        out.fill(0.0);
+        return;
+    }
+    let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..n * m], n, m);
+    faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0f32, faer::Par::Seq);
 }
 
 /// An MLP in model-file form: hidden layers apply `activation`, the last is linear.
@@ -162,15 +116,6 @@ impl FloatMlp {
         self.layers.iter().map(FloatLayer::n_params).sum()
     }
 
-    fn kernel(&self) -> KernelMlp {
-        KernelMlp {
-            layers: self.layers.iter().map(FloatLayer::kernel).collect(),
-            activation: self.activation,
-        }
-    }
-}
-
-impl KernelMlp {
     /// Output (`[n, out]`) at `n` rows of `input` (`[n, in]`), and, when `tangents` is given,
     /// the derivatives with respect to the first 3 input columns as `[3][n, out]` blocks.
     #[inline(always)]
@@ -195,7 +140,8 @@ impl KernelMlp {
                     s.tz.clear();
                     s.tz.resize(3 * n * no, 0.0);
                     for j in 0..3 {
-                        let col: Vec<f32> = (0..no).map(|o| layer.w[o * layer.n_in + j]).collect();
+                        let col: Vec<f32> =
+                            (0..no).map(|o| layer.weight[o * layer.n_in + j]).collect();
                         for dst in s.tz[j * n * no..(j + 1) * n * no].chunks_exact_mut(no) {
                             dst.copy_from_slice(&col);
                         }
@@ -244,9 +190,7 @@ impl KernelMlp {
         }
         s.a.clone()
     }
-}
 
-impl KernelMlp {
     /// The output (`[n, out]`) at `n` rows of `input`, recording each hidden layer's
     /// activation derivative on `tape` (`[n, n_out]` per hidden layer) for [`Self::backward`].
     #[inline(always)]
@@ -342,12 +286,7 @@ impl DifWeights {
             .collect();
         let mut deform = self.deform.clone();
         deform.layers[0] = FloatLayer { weight, bias, n_in: 3, n_out: first.n_out };
-        Ok(Decoder {
-            template: self.template.kernel(),
-            deform: deform.kernel(),
-            code: z.to_vec(),
-            latent_weight,
-        })
+        Ok(Decoder { template: self.template.clone(), deform, code: z.to_vec(), latent_weight })
     }
 }
 
@@ -357,9 +296,9 @@ const BLOCK: usize = 128;
 /// The float decoder of one object (shape space): sdf(x) = T(x + D(z, x)).
 #[derive(Debug, Clone, PartialEq)]
 pub struct Decoder {
-    template: KernelMlp,
+    template: FloatMlp,
     /// Deform-Net with the code folded into layer 0 (input 3).
-    deform: KernelMlp,
+    deform: FloatMlp,
     code: Vec<f32>,
     /// Deform-Net layer 0's code columns, `[n_out, latent]` row-major.
     latent_weight: Vec<f32>,
@@ -474,16 +413,10 @@ impl Decoder {
         let latent = if want_latent && !self.code.is_empty() {
             let (h, l) = (d0.n_out, self.code.len());
             let mut gz = vec![0.0f32; n * l];
-            let lhs = faer::MatRef::from_row_major_slice(&gd[..n * h], n, h);
-            let rhs = faer::MatRef::from_row_major_slice(&self.latent_weight, h, l);
-            let dst = faer::MatMut::from_row_major_slice_mut(&mut gz[..], n, l);
-            faer::linalg::matmul::matmul(
-                dst,
-                faer::Accum::Replace,
-                lhs,
-                rhs,
-                1.0f32,
-                faer::Par::Seq,
+            gemm(
+                &mut gz,
+                faer::MatRef::from_row_major_slice(&gd[..n * h], n, h),
+                faer::MatRef::from_row_major_slice(&self.latent_weight, h, l),
             );
             gz
         } else {
@@ -569,55 +502,50 @@ impl Decoder {
     }
 }
 
-/// [`transgrasp_onboard::quant::kernels::sin`] with fused multiply-adds (the same reduction and
-/// polynomial in 11 operations instead of 19): the host's value passes run it in the AVX2 + FMA
+/// [`kernels::sin`] with fused multiply-adds (its reduction and polynomial, the same
+/// constants, in 11 operations instead of 19): the host's value passes run it in the AVX2 + FMA
 /// (or NEON) copy of [`eval_block_dispatch`], where `mul_add` is one instruction; a CPU
 /// without FMA gets libm's exact software `fmaf`, slow but the same values.
 #[inline(always)]
 fn sin_fma(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0;
-    const PI_1: f32 = 3.140_625;
-    const PI_2: f32 = 9.675_026e-4;
-    const PI_3: f32 = 1.509_958e-7;
-    let t = x.mul_add(std::f32::consts::FRAC_1_PI, MAGIC);
-    let k = t - MAGIC;
+    let [pi_1, pi_2, pi_3] = kernels::PIO2_PARTS.map(|c| 2.0 * c);
+    let [p0, p1, p2, p3] = kernels::SIN_HALF;
+    let t = x.mul_add(std::f32::consts::FRAC_1_PI, kernels::ROUND_MAGIC);
+    let k = t - kernels::ROUND_MAGIC;
     let sign = (t.to_bits() & 1) << 31;
-    let r = (-k).mul_add(PI_3, (-k).mul_add(PI_2, (-k).mul_add(PI_1, x)));
+    let r = (-k).mul_add(pi_3, (-k).mul_add(pi_2, (-k).mul_add(pi_1, x)));
     let r2 = r * r;
-    let p = 2.600_054_7e-6f32
-        .mul_add(r2, -1.980_661_5e-4)
-        .mul_add(r2, 8.333_017e-3)
-        .mul_add(r2, -1.666_665_7e-1);
+    let p = p3.mul_add(r2, p2).mul_add(r2, p1).mul_add(r2, p0);
     let v = (r * r2).mul_add(p, r);
-    let bad =
-        if x.abs() <= transgrasp_onboard::quant::kernels::MAX_SINE_ARG { 0.0 } else { f32::NAN };
-    f32::from_bits(v.to_bits() ^ sign) + bad
+    f32::from_bits(v.to_bits() ^ sign) + out_of_range(x)
 }
 
-/// [`transgrasp_onboard::quant::kernels::sincos`] with fused multiply-adds, for the host's
-/// taped passes (as [`sin_fma`]).
+/// [`kernels::sincos`] with fused multiply-adds, for the host's taped passes (as
+/// [`sin_fma`]).
 #[inline(always)]
 fn sincos_fma(x: f32) -> (f32, f32) {
-    const MAGIC: f32 = 12_582_912.0;
-    const PIO2_1: f32 = 1.570_312_5;
-    const PIO2_2: f32 = 4.837_513e-4;
-    const PIO2_3: f32 = 7.549_79e-8;
-    let t = x.mul_add(std::f32::consts::FRAC_2_PI, MAGIC);
-    let k = t - MAGIC;
+    let [pio2_1, pio2_2, pio2_3] = kernels::PIO2_PARTS;
+    let ([a0, a1, a2], [b0, b1, b2]) = (kernels::SIN_QUARTER, kernels::COS_QUARTER);
+    let t = x.mul_add(std::f32::consts::FRAC_2_PI, kernels::ROUND_MAGIC);
+    let k = t - kernels::ROUND_MAGIC;
     let q = t.to_bits();
-    let r = (-k).mul_add(PIO2_3, (-k).mul_add(PIO2_2, (-k).mul_add(PIO2_1, x)));
+    let r = (-k).mul_add(pio2_3, (-k).mul_add(pio2_2, (-k).mul_add(pio2_1, x)));
     let r2 = r * r;
-    let ps = (-1.951_529_6e-4f32).mul_add(r2, 8.332_161e-3).mul_add(r2, -1.666_665_5e-1);
-    let s = (r * r2).mul_add(ps, r);
-    let pc = 2.443_315_7e-5f32.mul_add(r2, -1.388_731_6e-3).mul_add(r2, 4.166_664_6e-2);
-    let c = (r2 * r2).mul_add(pc, (-0.5f32).mul_add(r2, 1.0));
-    let swap = q & 1 != 0;
-    let (s0, c0) = if swap { (c, s) } else { (s, c) };
+    let s = (r * r2).mul_add(a2.mul_add(r2, a1).mul_add(r2, a0), r);
+    let c = (r2 * r2).mul_add(b2.mul_add(r2, b1).mul_add(r2, b0), (-0.5f32).mul_add(r2, 1.0));
+    let (s0, c0) = if q & 1 != 0 { (c, s) } else { (s, c) };
+    // sin changes sign in quadrants 2, 3; cos in quadrants 1, 2.
     let sin_sign = (q & 2) << 30;
     let cos_sign = (q.wrapping_add(1) & 2) << 30;
-    let bad =
-        if x.abs() <= transgrasp_onboard::quant::kernels::MAX_SINE_ARG { 0.0 } else { f32::NAN };
+    let bad = out_of_range(x);
     (f32::from_bits(s0.to_bits() ^ sin_sign) + bad, f32::from_bits(c0.to_bits() ^ cos_sign) + bad)
+}
+
+/// NaN beyond [`kernels::MAX_SINE_ARG`] (and for NaN), else 0: added to a sine, as the
+/// onboard functions do.
+#[inline(always)]
+fn out_of_range(x: f32) -> f32 {
+    if x.abs() <= kernels::MAX_SINE_ARG { 0.0 } else { f32::NAN }
 }
 
 /// [`Decoder::eval_block`] compiled once per target and chosen at run time (`multiversion`):

@@ -69,7 +69,7 @@ where
     // Vertices already asked for: each is evaluated once, in the order first asked (marking
     // them instead of sorting and deduplicating the list was 20% of an estimate's time).
     let mut queued = vec![false; values.len()];
-    let mut evaluate = |ids: &Vec<[usize; 3]>, values: &mut Vec<f32>| {
+    let mut evaluate = |ids: &[[usize; 3]], values: &mut Vec<f32>| {
         let pts: Vec<[f32; 3]> = ids.iter().map(|&[i, j, k]| pos(i, j, k)).collect();
         let v = field(&pts);
         for (&[i, j, k], x) in ids.iter().zip(v) {

@@ -457,7 +457,7 @@ impl CategoryAssets {
 
     /// The quantized decoder of code `z` in this category's arithmetic, when the category has
     /// one.
-    pub fn quantized_decoder(
+    fn quantized_decoder(
         &self,
         z: &[f32],
     ) -> Result<Option<transgrasp_onboard::quant::Decoder<'_>>, PipelineError> {
@@ -676,8 +676,7 @@ pub fn open_clearance<S: Sdf + ?Sized>(
         .unwrap_or(f32::NEG_INFINITY)
 }
 
-/// [`open_clearance`] of each of `grasps`, with every grasp's points in one batch (one call per
-/// grasp was a third of the scene stage).
+/// [`open_clearance`] of each of `grasps`, with every grasp's points in one decoder batch.
 pub fn open_clearances<S: Sdf + ?Sized>(
     decoder: &S,
     size: f32,

@@ -644,26 +644,30 @@ impl Decoder<'_> {
             points.chunks(BLOCK).zip(distances.chunks_mut(BLOCK)).zip(gradients.chunks_mut(BLOCK))
         {
             if pc.len() > SMALL_TAIL {
-                let (block, m) = fill_block::<BLOCK>(pc);
-                let scratch = scratch.get_or_insert_with(GradientScratch::new);
-                let (d, g) = self.distance_gradient_block_with(&block, scratch);
-                for ((dst_d, dst_g), (v, gr)) in
-                    dc.iter_mut().zip(gc.iter_mut()).zip(d.into_iter().zip(g)).take(m)
-                {
-                    *dst_d = v;
-                    *dst_g = gr;
-                }
+                self.gradient_chunk(pc, dc, gc, &mut scratch);
             } else {
-                let (block, m) = fill_block::<SMALL_TAIL>(pc);
-                let small = small.get_or_insert_with(GradientScratch::new);
-                let (d, g) = self.distance_gradient_block_with(&block, small);
-                for ((dst_d, dst_g), (v, gr)) in
-                    dc.iter_mut().zip(gc.iter_mut()).zip(d.into_iter().zip(g)).take(m)
-                {
-                    *dst_d = v;
-                    *dst_g = gr;
-                }
+                self.gradient_chunk(pc, dc, gc, &mut small);
             }
+        }
+    }
+
+    /// Distances and gradients of up to `N` points through one `N`-point block, in `scratch`
+    /// (made on first use).
+    fn gradient_chunk<const N: usize, const W: usize, const T: usize>(
+        &self,
+        points: &[Vec3],
+        distances: &mut [f32],
+        gradients: &mut [Vec3],
+        scratch: &mut Option<GradientScratch<N, W, T>>,
+    ) {
+        let (block, m) = fill_block::<N>(points);
+        let scratch = scratch.get_or_insert_with(GradientScratch::new);
+        let (d, g) = self.distance_gradient_block_with(&block, scratch);
+        for ((dst_d, dst_g), (v, gr)) in
+            distances.iter_mut().zip(gradients.iter_mut()).zip(d.into_iter().zip(g)).take(m)
+        {
+            *dst_d = v;
+            *dst_g = gr;
         }
     }
 }

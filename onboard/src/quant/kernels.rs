@@ -17,26 +17,41 @@ use super::format::MAX_WIDTH;
 /// tens inside the shape box.
 pub const MAX_SINE_ARG: f32 = 65_536.0;
 
+/// 1.5 * 2^23: `x + ROUND_MAGIC` (|x| < 2^22) rounds x to an integer k whose two's complement
+/// is in the low mantissa bits of the sum, and `(x + ROUND_MAGIC) - ROUND_MAGIC` is k.
+pub const ROUND_MAGIC: f32 = 12_582_912.0;
+
+/// pi/2 in three parts for the Cody-Waite reduction (Cephes' sinf: the first two have few
+/// significant bits, so k times them is exact for the k of |x| <= [`MAX_SINE_ARG`]). Doubled,
+/// exactly, they split pi.
+pub const PIO2_PARTS: [f32; 3] = [1.570_312_5, 4.837_513e-4, 7.549_79e-8];
+
+/// Cephes' minimax polynomials on [-pi/4, pi/4]: sin r = r + r^3 (S0 + r^2 (S1 + r^2 S2)).
+pub const SIN_QUARTER: [f32; 3] = [-1.666_665_5e-1, 8.332_161e-3, -1.951_529_6e-4];
+/// cos r = 1 - r^2 / 2 + r^4 (C0 + r^2 (C1 + r^2 C2)).
+pub const COS_QUARTER: [f32; 3] = [4.166_664_6e-2, -1.388_731_6e-3, 2.443_315_7e-5];
+/// The odd degree-9 polynomial of [`sin`] on [-pi/2, pi/2]: sin r = r + r^3 (P0 + r^2 (P1 +
+/// r^2 (P2 + r^2 P3))) (fitted by Lawson's iteration, max error 4.6e-9 in exact arithmetic).
+pub const SIN_HALF: [f32; 4] = [-1.666_665_7e-1, 8.333_017e-3, -1.980_661_5e-4, 2.600_054_7e-6];
+
 /// sin and cos of `x` without branches (so that a loop over lanes vectorises): reduction to
 /// [-pi/4, pi/4] and Cephes' minimax polynomials; absolute error <= 2e-7 for
 /// |x| <= [`MAX_SINE_ARG`]. NaN, infinities and |x| > [`MAX_SINE_ARG`] give NaN.
 #[inline(always)]
 pub fn sincos(x: f32) -> (f32, f32) {
-    // Round x * 2/pi to an integer by the 1.5 * 2^23 trick: the low mantissa bits of `t`
-    // then hold k (two's complement), so k mod 4 is the quadrant.
-    const MAGIC: f32 = 12_582_912.0;
+    // Round x * 2/pi to an integer k: the low mantissa bits of `t` then hold k (two's
+    // complement), so k mod 4 is the quadrant.
     const FRAC_2_PI: f32 = core::f32::consts::FRAC_2_PI;
-    const PIO2_1: f32 = 1.570_312_5;
-    const PIO2_2: f32 = 4.837_513e-4; // exactly 0x39FD_A000
-    const PIO2_3: f32 = 7.549_79e-8;
+    const MAGIC: f32 = ROUND_MAGIC;
+    let [pio2_1, pio2_2, pio2_3] = PIO2_PARTS;
+    let ([a0, a1, a2], [b0, b1, b2]) = (SIN_QUARTER, COS_QUARTER);
     let t = x * FRAC_2_PI + MAGIC;
     let k = t - MAGIC;
     let q = t.to_bits();
-    let r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3;
+    let r = ((x - k * pio2_1) - k * pio2_2) - k * pio2_3;
     let r2 = r * r;
-    let s = r + r * r2 * (-1.666_665_5e-1 + r2 * (8.332_161e-3 + r2 * -1.951_529_6e-4));
-    let c =
-        1.0 - 0.5 * r2 + r2 * r2 * (4.166_664_6e-2 + r2 * (-1.388_731_6e-3 + r2 * 2.443_315_7e-5));
+    let s = r + r * r2 * (a0 + r2 * (a1 + r2 * a2));
+    let c = 1.0 - 0.5 * r2 + r2 * r2 * (b0 + r2 * (b1 + r2 * b2));
     let swap = q & 1 != 0;
     let (s0, c0) = if swap { (c, s) } else { (s, c) };
     // sin changes sign in quadrants 2, 3; cos in quadrants 1, 2.
@@ -47,26 +62,22 @@ pub fn sincos(x: f32) -> (f32, f32) {
 }
 
 /// sin of `x` alone, without branches, about half the work of [`sincos`] (the value-only
-/// blocks of a SIREN are two-thirds sines): reduction by pi to [-pi/2, pi/2] (Cody-Waite, the
-/// same three-part constant as [`sincos`], doubled) and one odd minimax polynomial of degree 9
-/// (fitted by Lawson's iteration, max error 4.6e-9 in exact arithmetic; rounding dominates);
+/// blocks of a SIREN are two-thirds sines): reduction by pi to [-pi/2, pi/2] (Cody-Waite,
+/// [`PIO2_PARTS`] doubled) and the odd polynomial [`SIN_HALF`] (rounding dominates its error);
 /// absolute error <= 3e-7 for |x| <= 1000. NaN, infinities and |x| > [`MAX_SINE_ARG`] give NaN.
 #[inline(always)]
 pub fn sin(x: f32) -> f32 {
-    const MAGIC: f32 = 12_582_912.0;
     const FRAC_1_PI: f32 = core::f32::consts::FRAC_1_PI;
-    const PI_1: f32 = 3.140_625;
-    const PI_2: f32 = 9.675_026e-4; // exactly 0x3A7D_A000
-    const PI_3: f32 = 1.509_958e-7;
+    const MAGIC: f32 = ROUND_MAGIC;
+    let [pi_1, pi_2, pi_3] = PIO2_PARTS.map(|c| 2.0 * c);
+    let [p0, p1, p2, p3] = SIN_HALF;
     let t = x * FRAC_1_PI + MAGIC;
     let k = t - MAGIC;
     // sin(x) = (-1)^k sin(r): k's low bit, from the mantissa of `t`, into the sign bit.
     let sign = (t.to_bits() & 1) << 31;
-    let r = ((x - k * PI_1) - k * PI_2) - k * PI_3;
+    let r = ((x - k * pi_1) - k * pi_2) - k * pi_3;
     let r2 = r * r;
-    let p = r + r
-        * r2
-        * (-1.666_665_7e-1 + r2 * (8.333_017e-3 + r2 * (-1.980_661_5e-4 + r2 * 2.600_054_7e-6)));
+    let p = r + r * r2 * (p0 + r2 * (p1 + r2 * (p2 + r2 * p3)));
     let bad = if x.abs() <= MAX_SINE_ARG { 0.0 } else { f32::NAN };
     f32::from_bits(p.to_bits() ^ sign) + bad
 }
@@ -76,26 +87,24 @@ pub fn sin(x: f32) -> f32 {
 /// then stays scalar). The same operations as [`sincos`], so the same bits (a test checks it).
 #[inline(always)]
 pub fn sincos_lanes<const P: usize>(x: &[f32; P]) -> ([f32; P], [f32; P]) {
-    const MAGIC: f32 = 12_582_912.0;
     const FRAC_2_PI: f32 = core::f32::consts::FRAC_2_PI;
-    const PIO2_1: f32 = 1.570_312_5;
-    const PIO2_2: f32 = 4.837_513e-4;
-    const PIO2_3: f32 = 7.549_79e-8;
+    const MAGIC: f32 = ROUND_MAGIC;
+    let [pio2_1, pio2_2, pio2_3] = PIO2_PARTS;
+    let ([a0, a1, a2], [b0, b1, b2]) = (SIN_QUARTER, COS_QUARTER);
     let mut q = [0u32; P];
     let mut r = [0.0f32; P];
     for ((q, r), &x) in q.iter_mut().zip(r.iter_mut()).zip(x) {
         let t = x * FRAC_2_PI + MAGIC;
         let k = t - MAGIC;
         *q = t.to_bits();
-        *r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3;
+        *r = ((x - k * pio2_1) - k * pio2_2) - k * pio2_3;
     }
     let mut s = [0.0f32; P];
     let mut c = [0.0f32; P];
     for ((s, c), &r) in s.iter_mut().zip(c.iter_mut()).zip(&r) {
         let r2 = r * r;
-        *s = r + r * r2 * (-1.666_665_5e-1 + r2 * (8.332_161e-3 + r2 * -1.951_529_6e-4));
-        *c = 1.0 - 0.5 * r2
-            + r2 * r2 * (4.166_664_6e-2 + r2 * (-1.388_731_6e-3 + r2 * 2.443_315_7e-5));
+        *s = r + r * r2 * (a0 + r2 * (a1 + r2 * a2));
+        *c = 1.0 - 0.5 * r2 + r2 * r2 * (b0 + r2 * (b1 + r2 * b2));
     }
     let one = 1.0f32.to_bits();
     for (((s, c), &q), &x) in s.iter_mut().zip(c.iter_mut()).zip(&q).zip(x) {
