@@ -12,7 +12,8 @@
 //!    above what friction x grip force can hold (2 fingers x 1.0 x 70 N = 140 N);
 //! 4. the labelled grasps as they are.
 //!
-//! Run: `cargo run --release -p transgrasp --example discrimination -- MESH LABELS [N] [SEED]`.
+//! Run: `cargo run --release -p transgrasp --example discrimination -- MESH LABELS [N] [SEED]`
+//! (`STAB=N` sets the physics' stabilization iterations).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -62,7 +63,11 @@ fn main() -> anyhow::Result<()> {
     let object =
         PreparedObject::new(mesh, &VhacdSettings::default(), &DecompositionCache::in_memory())?;
     let protocol = Protocol::reference();
-    let settings = TrialSettings::default();
+    let mut settings = TrialSettings::default();
+    // STAB=N: the physics' stabilization iterations (to compare with rapier's default, 1).
+    if let Some(n) = std::env::var("STAB").ok().and_then(|v| v.parse().ok()) {
+        settings.physics.stabilization_iterations = n;
+    }
 
     // 1. Random orientations aimed at the centre.
     let mut rng = ChaCha8Rng::seed_from_u64(seed);

@@ -68,6 +68,9 @@ pub struct Args {
     /// rapier's CCD substeps per step (default 0: no CCD sweeps; 1 is rapier's default).
     #[arg(long)]
     pub ccd_substeps: Option<usize>,
+    /// Stabilization iterations per solver iteration (default 4; 1 is rapier's default).
+    #[arg(long, value_parser = clap::value_parser!(u16).range(1..))]
+    pub stabilization_iterations: Option<u16>,
     /// What the physics collides the object through: auto (the mesh when the convex
     /// decomposition fills a cavity, as in a bowl; else the decomposition), convex or mesh.
     #[arg(long, default_value = "auto", value_parser = ["auto", "convex", "mesh"])]
@@ -192,6 +195,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     settings.early_exit = !args.full_length;
     if let Some(n) = args.ccd_substeps {
         settings.physics.ccd_substeps = n;
+    }
+    if let Some(n) = args.stabilization_iterations {
+        settings.physics.stabilization_iterations = usize::from(n);
     }
 
     let grasps: Vec<transgrasp_sim::GraspPose> = file

@@ -241,10 +241,26 @@ pub struct PhysicsSettings {
     /// outcomes changed (the fingers close at 0.25 m/s, 1 mm a step at 1/240 s, against 4 mm walls).
     #[serde(default = "default_ccd_substeps")]
     pub ccd_substeps: usize,
+    /// Stabilization iterations inside each solver iteration (rapier's
+    /// `IntegrationParameters::num_internal_stabilization_iterations`, whose default is 1): the
+    /// passes that remove the remaining penetration without adding velocity. Default 4. With
+    /// rapier's 1, a bowl pinched across its 4 mm rim chattered against the stiff contacts (at
+    /// 50-120 mm/s, sub-millimetre amplitude) for the whole load, so its trials could not end
+    /// early; with 4 it comes to rest. Measured on the shipped KG-2 labels, reference protocol,
+    /// seed 7 (`transgrasp trial --mesh M --grasps G --seed 7 --stabilization-iterations N
+    /// --json`, with and without `--full-length`): the bowl's 800 labels 5.5 -> 31.7 trials/s
+    /// (796 -> 800 held; mean simulated time 9.5 -> 1.3 s), the same outcomes with the early exit
+    /// as over the full load on every set compared (docs/MEASUREMENTS.md, issue 3).
+    #[serde(default = "default_stabilization_iterations")]
+    pub stabilization_iterations: usize,
 }
 
 fn default_ccd_substeps() -> usize {
     0
+}
+
+fn default_stabilization_iterations() -> usize {
+    4
 }
 
 fn default_drive_mass() -> f32 {
@@ -262,6 +278,7 @@ impl Default for PhysicsSettings {
             close_timeout_s: 1.0,
             drive_mass_kg: default_drive_mass(),
             ccd_substeps: default_ccd_substeps(),
+            stabilization_iterations: default_stabilization_iterations(),
         }
     }
 }
@@ -321,6 +338,11 @@ impl TrialSettings {
         }
         if p.solver_iterations == 0 {
             return Err(SimError::InvalidSettings("solver_iterations must be >= 1".to_string()));
+        }
+        if p.stabilization_iterations == 0 {
+            return Err(SimError::InvalidSettings(
+                "stabilization_iterations must be >= 1".to_string(),
+            ));
         }
         Ok(())
     }

@@ -80,6 +80,7 @@ impl Scene {
         params.num_solver_iterations = physics.solver_iterations;
         params.contact_softness.natural_frequency = physics.contact_natural_frequency_hz;
         params.max_ccd_substeps = physics.ccd_substeps;
+        params.num_internal_stabilization_iterations = physics.stabilization_iterations;
 
         let gripper_groups =
             InteractionGroups::new(GRIPPER_GROUP, OBJECT_GROUP, InteractionTestMode::And);
