@@ -604,12 +604,17 @@ fn pipeline(
     // Transfer (and the reconstruction it extracts).
     let idx = assets.candidate_indices(cfg.grasps.candidates, seed);
     let resolution = crate::transfer::pipeline::EstimateOptions::default().resolution;
-    let transferred = match assets.transfer(&idx, &pose.latent, est.scale, resolution) {
-        Ok((tr, surface_ms, transfer_ms)) => {
-            report.timed("surface", surface_ms, format!("decoder surface at {resolution}^3"));
+    let (transferred, field) = match assets.transfer(&idx, &pose.latent, est.scale, resolution) {
+        Ok(stage) => {
+            let tr = stage.transferred;
+            report.timed(
+                "surface",
+                stage.surface_ms,
+                format!("decoder surface at {resolution}^3"),
+            );
             report.timed(
                 "transfer",
-                transfer_ms,
+                stage.transfer_ms,
                 format!(
                     "{} of {} source grasps transferred ({} dropped)",
                     tr.grasps.len(),
@@ -617,7 +622,7 @@ fn pipeline(
                     tr.dropped.total()
                 ),
             );
-            tr
+            (tr, stage.field)
         }
         Err(e) => {
             report.failed("transfer", None, e.to_string());
@@ -701,7 +706,14 @@ fn pipeline(
         }
     };
     let check = SceneCheck::new(table, &[]);
-    let mut ranked = assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
+    let mut ranked = assets.candidates(
+        &refined,
+        &transferred.source_index,
+        &est,
+        &decoder,
+        Some(&field),
+        &check,
+    );
     crate::transfer::pipeline::set_observed_gaps(&mut ranked, &object_points);
     rank(&mut ranked, &refine_cfg, &crate::transfer::pipeline::Selection::default());
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();

@@ -387,8 +387,10 @@ fn eval_object(
         let idx = assets.candidate_indices(args.candidates, seed);
         let src: Vec<GraspPoints> = idx.iter().map(|&i| assets.labels[i]).collect();
         let direct = direct_mapping(&src, assets.source_size, size, &TransferOptions::default())?;
-        let (transferred, _, _) =
-            assets.transfer(&idx, &z, size, args.resolution).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let transferred = assets
+            .transfer(&idx, &z, size, args.resolution)
+            .map_err(|e| anyhow::anyhow!("{e}"))?
+            .transferred;
         let t = Instant::now();
         let refine = |g: &[GraspPoints]| -> anyhow::Result<Vec<GraspPoints>> {
             let r = assets.refine(g, &z, size, refine_cfg).map_err(|e| anyhow::anyhow!("{e}"))?;

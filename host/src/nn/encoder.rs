@@ -149,10 +149,25 @@ fn dense_relu(layer: &FloatLayer, a: &[f32], relu: bool) -> Vec<f32> {
     (0..layer.n_out)
         .map(|o| {
             let w = &layer.weight[o * layer.n_in..(o + 1) * layer.n_in];
-            let v = layer.bias[o] + w.iter().zip(a).map(|(x, y)| x * y).sum::<f32>();
+            let v = layer.bias[o] + dot(w, a);
             if relu { v.max(0.0) } else { v }
         })
         .collect()
+}
+
+/// `sum_i w_i a_i` in eight interleaved partial sums (one running sum is a chain of dependent
+/// additions that LLVM may not reorder; eight are vector lanes: the head's matrix-vector
+/// products were 3% of an estimate).
+fn dot(w: &[f32], a: &[f32]) -> f32 {
+    let mut acc = [0.0f32; 8];
+    let (w8, a8) = (w.chunks_exact(8), a.chunks_exact(8));
+    let rest: f32 = w8.remainder().iter().zip(a8.remainder()).map(|(x, y)| x * y).sum();
+    for (wc, ac) in w8.zip(a8) {
+        for ((s, x), y) in acc.iter_mut().zip(wc).zip(ac) {
+            *s += x * y;
+        }
+    }
+    acc.iter().sum::<f32>() + rest
 }
 
 impl EncoderWeights {

@@ -35,10 +35,91 @@ pub const DECODER_LIPSCHITZ: f32 = 2.0;
 
 /// Zero level set of a decoder on the shape-space box [-0.5, 0.5]^3 with `resolution` cells a side.
 pub fn extract_surface(decoder: &Decoder, resolution: usize) -> Result<TriMesh> {
+    extract_surface_and_field(decoder, resolution).map(|(mesh, _)| mesh)
+}
+
+/// [`extract_surface`], keeping the sampled field: its [`SparseField::bounds`] bound the
+/// decoder's SDF anywhere from the values the extraction computed anyway.
+pub fn extract_surface_and_field(
+    decoder: &Decoder,
+    resolution: usize,
+) -> Result<(TriMesh, SparseField)> {
     let grid = Grid::new([-0.5; 3], [0.5; 3], resolution)
         .map_err(|e| NnError::Data(format!("surface grid: {e}")))?;
-    let values = sparse_values(|pts: &[[f32; 3]]| decoder.sdf_many(pts), &grid, DECODER_LIPSCHITZ);
-    march_values(&grid, &values)
+    let field =
+        sparse_field(|pts: &[[f32; 3]]| decoder.sdf_many(pts), &grid, DECODER_LIPSCHITZ);
+    let mesh = march_values(&field.grid, &field.values)?;
+    Ok((mesh, field))
+}
+
+/// A field sampled by [`sparse_field`]: every grid vertex's value, which of them were evaluated
+/// exactly, and the Lipschitz bound that makes those values bound the field everywhere.
+#[derive(Debug, Clone)]
+pub struct SparseField {
+    /// The grid.
+    pub grid: Grid,
+    /// Every vertex's value (x fastest): exact where evaluated, interpolated elsewhere.
+    pub values: Vec<f32>,
+    exact: Vec<bool>,
+    lipschitz: f32,
+}
+
+impl SparseField {
+    /// Bounds `(lo, hi)` of the field at `p`: `v - L d` and `v + L d` over the exactly evaluated
+    /// corners (value `v`, distance `d` from `p`) of the cell of 1, 2, 4 or 8 grid cells that
+    /// holds `p` (the finest with an evaluated corner; `p` clamped into the grid to find it, the
+    /// distance measured from `p` itself). With an L-Lipschitz field the value at `p` lies
+    /// between them; `(-inf, inf)` for a non-finite `p` or a grid without an evaluated vertex.
+    pub fn bounds(&self, p: &[f32; 3]) -> (f32, f32) {
+        let n = self.grid.cells;
+        let dims = [n[0] + 1, n[1] + 1];
+        let (mut lo, mut hi) = (f32::NEG_INFINITY, f32::INFINITY);
+        if !p.iter().all(|c| c.is_finite()) {
+            return (lo, hi);
+        }
+        let g = &self.grid;
+        let cell = |a: usize| {
+            let t = ((p[a] - g.origin[a]) / g.cell).floor();
+            (t.max(0.0) as usize).min(n[a].saturating_sub(1))
+        };
+        let base = [cell(0), cell(1), cell(2)];
+        // Levels 1, 2, 4, 8 (the sampling's cell sides, aligned on their multiples).
+        for level in 0..=COARSE_FACTOR.trailing_zeros() {
+            let f = 1usize << level;
+            let mut span = [[0usize; 2]; 3];
+            for a in 0..3 {
+                let c0 = base[a] >> level << level;
+                span[a] = [c0, (c0 + f).min(n[a])];
+            }
+            for &k in &span[2] {
+                for &j in &span[1] {
+                    for &i in &span[0] {
+                        let id = (k * dims[1] + j) * dims[0] + i;
+                        if !self.exact.get(id).copied().unwrap_or(false) {
+                            continue;
+                        }
+                        let v = self.values.get(id).copied().unwrap_or(f32::MAX);
+                        if v == f32::MAX {
+                            // The decoder gave NaN there: no bound.
+                            continue;
+                        }
+                        let e = [
+                            p[0] - (g.origin[0] + i as f32 * g.cell),
+                            p[1] - (g.origin[1] + j as f32 * g.cell),
+                            p[2] - (g.origin[2] + k as f32 * g.cell),
+                        ];
+                        let r = self.lipschitz * (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]).sqrt();
+                        lo = lo.max(v - r);
+                        hi = hi.min(v + r);
+                    }
+                }
+            }
+            if lo > f32::NEG_INFINITY {
+                break;
+            }
+        }
+        (lo, hi)
+    }
 }
 
 /// Coarsest level of [`sparse_values`]: cells of this many grid cells a side.
@@ -51,7 +132,15 @@ const COARSE_FACTOR: usize = 8;
 /// trilinearly from the enclosing refined cell, whose corners then all share one sign, so the
 /// sign (all marching needs away from the surface) is right. With an L-Lipschitz field the
 /// result classifies every vertex as a full evaluation does and is exact near the surface.
-pub fn sparse_values<F>(mut field: F, grid: &Grid, lipschitz: f32) -> Vec<f32>
+pub fn sparse_values<F>(field: F, grid: &Grid, lipschitz: f32) -> Vec<f32>
+where
+    F: FnMut(&[[f32; 3]]) -> Vec<f32>,
+{
+    sparse_field(field, grid, lipschitz).values
+}
+
+/// [`sparse_values`], with which vertices were evaluated exactly (for [`SparseField::bounds`]).
+pub fn sparse_field<F>(mut field: F, grid: &Grid, lipschitz: f32) -> SparseField
 where
     F: FnMut(&[[f32; 3]]) -> Vec<f32>,
 {
@@ -189,7 +278,8 @@ where
             }
         }
     }
-    values
+    // Every queued vertex was evaluated.
+    SparseField { grid: *grid, values, exact: queued, lipschitz }
 }
 
 /// Marches precomputed vertex `values` of `grid` (x fastest, as [`sparse_values`] returns them).
@@ -541,6 +631,29 @@ mod tests {
         let q = [p[0] - 0.05, p[1] + 0.02, p[2] - 0.04];
         let b = (q[0] * q[0] + q[1] * q[1] + q[2] * q[2]).sqrt() - 0.04;
         s.min(b)
+    }
+
+    #[test]
+    fn the_sampled_fields_bounds_hold_the_field_everywhere() {
+        let grid = Grid::new([-0.5; 3], [0.5; 3], 40).unwrap();
+        let field = sparse_field(|pts: &[[f32; 3]]| pts.iter().map(shell).collect(), &grid, 1.0);
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(5);
+        let mut widths = Vec::new();
+        for _ in 0..20_000 {
+            // Inside the grid and up to 0.2 beyond it.
+            let p: [f32; 3] = core::array::from_fn(|_| rand::RngExt::random_range(&mut rng, -0.7..0.7));
+            let (lo, hi) = field.bounds(&p);
+            let v = shell(&p);
+            assert!(lo <= v + 1e-5 && v <= hi + 1e-5, "{p:?}: {lo} <= {v} <= {hi}");
+            if v.abs() < 0.02 {
+                widths.push(hi - lo);
+            }
+        }
+        // Near the surface the bounds come from the finest cells: within 2 L half a diagonal.
+        widths.sort_by(f32::total_cmp);
+        let median = widths[widths.len() / 2];
+        assert!(median <= 2.0 * 0.5 * grid.cell * 3f32.sqrt(), "{median}");
+        assert_eq!(field.bounds(&[f32::NAN, 0.0, 0.0]), (f32::NEG_INFINITY, f32::INFINITY));
     }
 
     #[test]

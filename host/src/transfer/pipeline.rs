@@ -30,7 +30,7 @@ use crate::grasps_file::{Frame, GraspsFile};
 use crate::mesh::TriMesh;
 use crate::nn::decoder::Decoder;
 use crate::nn::encoder::EncoderWeights;
-use crate::nn::eval::extract_surface;
+use crate::nn::eval::{SparseField, extract_surface_and_field};
 use crate::nn::fit::{FitConfig, FitTarget, FrozenDecoder};
 use crate::nn::io::ShapeModel;
 use crate::pose::plane::{Plane, RansacOptions, find_table};
@@ -417,11 +417,13 @@ impl CategoryAssets {
         source_index: &[usize],
         est: &ObjectPose,
         decoder: &S,
+        field: Option<&SparseField>,
         check: &SceneCheck,
     ) -> Vec<RankedGrasp> {
         let valid: Vec<GraspPoints> =
             refined.iter().filter(|r| r.is_valid()).map(|r| r.grasp).collect();
-        let mut clearances = open_clearances(decoder, est.scale, &self.gripper, &valid).into_iter();
+        let mut clearances =
+            open_clearances(decoder, field, est.scale, &self.gripper, &valid).into_iter();
         refined
             .iter()
             .zip(source_index)
@@ -509,11 +511,11 @@ impl CategoryAssets {
         z: &[f32],
         size: f32,
         resolution: usize,
-    ) -> Result<(Transferred, f64, f64), PipelineError> {
+    ) -> Result<TransferStage, PipelineError> {
         let t0 = Instant::now();
         let dec = self.decoder(z)?;
-        let mesh =
-            extract_surface(&dec, resolution).map_err(|e| stage("surface")(e.to_string()))?;
+        let (mesh, field) = extract_surface_and_field(&dec, resolution)
+            .map_err(|e| stage("surface")(e.to_string()))?;
         let t1 = Instant::now();
         let normals = mesh.vertex_normals();
         let surface = TargetSurface::with_normals(&dec, mesh.vertices, normals)
@@ -528,8 +530,27 @@ impl CategoryAssets {
         }
         out.source_index = out.source_index.iter().map(|&k| idx[k]).collect();
         let t2 = Instant::now();
-        Ok((out, (t1 - t0).as_secs_f64() * 1e3, (t2 - t1).as_secs_f64() * 1e3))
+        Ok(TransferStage {
+            transferred: out,
+            field,
+            surface_ms: (t1 - t0).as_secs_f64() * 1e3,
+            transfer_ms: (t2 - t1).as_secs_f64() * 1e3,
+        })
     }
+}
+
+/// What [`CategoryAssets::transfer`] gives.
+#[derive(Debug, Clone)]
+pub struct TransferStage {
+    /// The transferred grasps.
+    pub transferred: Transferred,
+    /// The decoder's field as the surface extraction sampled it: its bounds spare later queries
+    /// at the same code (the clearance check, the clutter test).
+    pub field: SparseField,
+    /// Time of the surface extraction (ms).
+    pub surface_ms: f64,
+    /// Time of the transfer proper (ms).
+    pub transfer_ms: f64,
 }
 
 /// The encoder as the pose estimator's code initialisation.
@@ -670,15 +691,20 @@ pub fn open_clearance<S: Sdf + ?Sized>(
     gripper: &GripperGeometry,
     grasp: &GraspPoints,
 ) -> f32 {
-    open_clearances(decoder, size, gripper, core::slice::from_ref(grasp))
+    open_clearances(decoder, None, size, gripper, core::slice::from_ref(grasp))
         .first()
         .copied()
         .unwrap_or(f32::NEG_INFINITY)
 }
 
 /// [`open_clearance`] of each of `grasps`, with every grasp's points in one decoder batch.
+/// With `field` (the same decoder's field, sampled by the surface extraction) only the points
+/// whose lower bound is below the least upper bound of their grasp's points are evaluated: the
+/// nearest point is always among them, so each minimum is the same (measured: MEASUREMENTS
+/// issue 6), for a fraction of the queries.
 pub fn open_clearances<S: Sdf + ?Sized>(
     decoder: &S,
+    field: Option<&SparseField>,
     size: f32,
     gripper: &GripperGeometry,
     grasps: &[GraspPoints],
@@ -695,6 +721,16 @@ pub fn open_clearances<S: Sdf + ?Sized>(
                 x.extend(points.points().iter().map(|q| pose.transform_point(q) / size));
             }
         }
+        if let Some(field) = field {
+            // Keep the points that may be the nearest.
+            let points: Vec<Vec3> = x.drain(start..).collect();
+            let bounds: Vec<(f32, f32)> =
+                points.iter().map(|q| field.bounds(&[q.x, q.y, q.z])).collect();
+            let least_hi = bounds.iter().map(|b| b.1).fold(f32::INFINITY, f32::min);
+            x.extend(
+                points.into_iter().zip(bounds).filter(|(_, b)| !(b.0 > least_hi)).map(|(q, _)| q),
+            );
+        }
         spans.push(start..x.len());
     }
     let mut d = vec![0.0f32; x.len()];
@@ -706,6 +742,29 @@ pub fn open_clearances<S: Sdf + ?Sized>(
             _ => f32::NEG_INFINITY,
         })
         .collect()
+}
+
+/// Observed points farther than this (m) from the fitted surface are clutter.
+const CLUTTER_DISTANCE: f32 = 0.015;
+
+/// Whether `|sdf| > threshold` at each of `points`, from `field`'s bounds where they decide it
+/// and from `decoder` (the field's decoder) elsewhere.
+fn sdf_beyond(decoder: &Decoder, field: &SparseField, points: &[[f32; 3]], threshold: f32) -> Vec<bool> {
+    let mut out = vec![false; points.len()];
+    let mut open = Vec::new();
+    for (i, p) in points.iter().enumerate() {
+        let (lo, hi) = field.bounds(p);
+        if lo > threshold || hi < -threshold {
+            out[i] = true;
+        } else if !(lo >= -threshold && hi <= threshold) {
+            open.push(i);
+        }
+    }
+    let x: Vec<[f32; 3]> = open.iter().map(|&i| points[i]).collect();
+    for (&i, v) in open.iter().zip(decoder.sdf_many(&x)) {
+        out[i] = v.abs() > threshold;
+    }
+    out
 }
 
 /// The output of [`estimate`].
@@ -805,10 +864,10 @@ pub fn estimate(
     timings.push(("pose+latent", t.elapsed().as_secs_f64() * 1e3));
 
     let idx = assets.candidate_indices(opts.candidates, opts.seed);
-    let (transferred, t_surface, t_transfer) =
-        assets.transfer(&idx, &pose.latent, pose.pose.scale, opts.resolution)?;
-    timings.push(("surface", t_surface));
-    timings.push(("transfer", t_transfer));
+    let stage = assets.transfer(&idx, &pose.latent, pose.pose.scale, opts.resolution)?;
+    let transferred = &stage.transferred;
+    timings.push(("surface", stage.surface_ms));
+    timings.push(("transfer", stage.transfer_ms));
 
     let t = Instant::now();
     let refined =
@@ -827,18 +886,21 @@ pub fn estimate(
                 [q.x, q.y, q.z]
             })
             .collect();
-        let d = decoder.sdf_many(&x);
-        let clutter: Vec<[f32; 3]> = object_points
-            .iter()
-            .zip(&d)
-            .filter(|(_, v)| (*v * est.scale).abs() > 0.015)
-            .map(|(p, _)| *p)
-            .collect();
+        let d = sdf_beyond(&decoder, &stage.field, &x, CLUTTER_DISTANCE / est.scale);
+        let clutter: Vec<[f32; 3]> =
+            object_points.iter().zip(&d).filter(|(_, far)| **far).map(|(p, _)| *p).collect();
         SceneCheck::new(table, &clutter)
     } else {
         SceneCheck::new(None, &[])
     };
-    let mut grasps = assets.candidates(&refined, &transferred.source_index, &est, &decoder, &check);
+    let mut grasps = assets.candidates(
+        &refined,
+        &transferred.source_index,
+        &est,
+        &decoder,
+        Some(&stage.field),
+        &check,
+    );
     set_observed_gaps(&mut grasps, &object_points);
     let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
@@ -968,6 +1030,54 @@ mod tests {
         let scaled = Cylinder { radius: 0.2, half_height: 0.5, ..cyl };
         let s = open_clearance(&scaled, 0.1, &franka, &across(franka.tcp_z));
         assert!((s - c).abs() < 1e-4, "{s} vs {c}");
+    }
+
+    #[test]
+    fn the_fields_bounds_spare_queries_and_keep_every_clearance() {
+        // A cylinder in shape units (size 0.1 m), its field sampled as the surface extraction
+        // samples the decoder's; grasps across it at depths from clear to the palm inside.
+        let cyl =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.2, half_height: 0.4 };
+        let grid = crate::mesh::marching::Grid::new([-0.5; 3], [0.5; 3], 40).unwrap();
+        let field = crate::nn::eval::sparse_field(
+            |pts: &[[f32; 3]]| {
+                let x: Vec<Vec3> = pts.iter().map(|p| Vec3::new(p[0], p[1], p[2])).collect();
+                let mut d = vec![0.0; x.len()];
+                cyl.distance_batch(&x, &mut d);
+                d
+            },
+            &grid,
+            1.0,
+        );
+        let gripper = GripperGeometry::JACO2_2F;
+        let grasps: Vec<GraspPoints> = (0..24)
+            .map(|i| {
+                let a = i as f32 * 0.7;
+                let mut g = across(gripper.tcp_z - 0.015 * (i % 6) as f32);
+                g.approach = Vec3::new(a.cos(), a.sin(), 0.0);
+                g.p1 = Vec3::new(a.sin() * 0.02, -a.cos() * 0.02, 0.001 * i as f32);
+                g.p2 = -g.p1;
+                g
+            })
+            .collect();
+        let counted = std::cell::Cell::new(0usize);
+        struct Counting<'a>(&'a Cylinder, &'a std::cell::Cell<usize>);
+        impl Sdf for Counting<'_> {
+            fn distance(&self, p: &Vec3) -> f32 {
+                self.1.set(self.1.get() + 1);
+                self.0.distance(p)
+            }
+            fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+                self.0.distance_gradient(p)
+            }
+        }
+        let all = open_clearances(&Counting(&cyl, &counted), None, 0.1, &gripper, &grasps);
+        let queried_all = counted.replace(0);
+        let bounded =
+            open_clearances(&Counting(&cyl, &counted), Some(&field), 0.1, &gripper, &grasps);
+        assert_eq!(all, bounded);
+        assert!(all.iter().any(|c| *c < 0.0) && all.iter().any(|c| *c > 0.0), "{all:?}");
+        assert!(counted.get() * 2 < queried_all, "{} of {queried_all} points", counted.get());
     }
 
     fn candidate(
