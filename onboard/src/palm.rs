@@ -20,12 +20,28 @@ use crate::sdf::Sdf;
 /// Samples of the palm's face across its x and y extents.
 pub const FACE_SAMPLES: (usize, usize) = (7, 11);
 /// `FACE_SAMPLES.0 x FACE_SAMPLES.1`.
-const FACE_POINTS: usize = FACE_SAMPLES.0 * FACE_SAMPLES.1;
+pub const FACE_POINTS: usize = FACE_SAMPLES.0 * FACE_SAMPLES.1;
 /// Rounds of the depth correction (each moves by the clearance still missing).
 pub const ROUNDS: usize = 3;
 /// Farthest along the fingers the contacts may move, as a fraction of the finger length from
 /// its base (labels lie within 0.2-0.8).
 pub const MAX_DEPTH_FRACTION: f32 = 0.85;
+
+/// The points of the palm's face towards the fingers (gripper frame) that [`clear_palm`]
+/// measures: [`FACE_SAMPLES`] across its extents.
+pub fn palm_face(gripper: &GripperGeometry) -> [Vec3; FACE_POINTS] {
+    let [_, _, centre_z] = gripper.palm.center;
+    let [hx, hy, hz] = gripper.palm.half_extents;
+    let face_z = centre_z + hz;
+    let (nx, ny) = FACE_SAMPLES;
+    let mut face = [Vec3::zeros(); FACE_POINTS];
+    for (k, f) in face.iter_mut().enumerate() {
+        let u = (k / ny) as f32 / (nx - 1) as f32 * 2.0 - 1.0;
+        let w = (k % ny) as f32 / (ny - 1) as f32 * 2.0 - 1.0;
+        *f = Vec3::new(u * hx, w * hy, face_z);
+    }
+    face
+}
 
 /// Moves `grasp` back along its approach until the palm's face towards the fingers is at least
 /// `clearance` (m) outside `sdf` (a field in metres, in the grasp's frame), or the contacts
@@ -54,16 +70,7 @@ pub fn clear_palm_within<S: Sdf + ?Sized>(
     if !(clearance.is_finite() && clearance > 0.0 && trigger.is_finite() && trigger <= clearance) {
         return false;
     }
-    let [_, _, centre_z] = gripper.palm.center;
-    let [hx, hy, hz] = gripper.palm.half_extents;
-    let face_z = centre_z + hz;
-    let (nx, ny) = FACE_SAMPLES;
-    let mut face = [Vec3::zeros(); FACE_POINTS];
-    for (k, f) in face.iter_mut().enumerate() {
-        let u = (k / ny) as f32 / (nx - 1) as f32 * 2.0 - 1.0;
-        let w = (k % ny) as f32 / (ny - 1) as f32 * 2.0 - 1.0;
-        *f = Vec3::new(u * hx, w * hy, face_z);
-    }
+    let face = palm_face(gripper);
     let max_depth = gripper.finger_base_z + MAX_DEPTH_FRACTION * gripper.finger_length();
     let start = grasp.depth;
     let mut world = [Vec3::zeros(); FACE_POINTS];

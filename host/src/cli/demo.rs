@@ -607,11 +607,7 @@ fn pipeline(
     let (transferred, field) = match assets.transfer(&idx, &pose.latent, est.scale, resolution) {
         Ok(stage) => {
             let tr = stage.transferred;
-            report.timed(
-                "surface",
-                stage.surface_ms,
-                format!("decoder surface at {resolution}^3"),
-            );
+            report.timed("surface", stage.surface_ms, format!("decoder surface at {resolution}^3"));
             report.timed(
                 "transfer",
                 stage.transfer_ms,

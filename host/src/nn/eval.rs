@@ -46,8 +46,7 @@ pub fn extract_surface_and_field(
 ) -> Result<(TriMesh, SparseField)> {
     let grid = Grid::new([-0.5; 3], [0.5; 3], resolution)
         .map_err(|e| NnError::Data(format!("surface grid: {e}")))?;
-    let field =
-        sparse_field(|pts: &[[f32; 3]]| decoder.sdf_many(pts), &grid, DECODER_LIPSCHITZ);
+    let field = sparse_field(|pts: &[[f32; 3]]| decoder.sdf_many(pts), &grid, DECODER_LIPSCHITZ);
     let mesh = march_values(&field.grid, &field.values)?;
     Ok((mesh, field))
 }
@@ -641,7 +640,8 @@ mod tests {
         let mut widths = Vec::new();
         for _ in 0..20_000 {
             // Inside the grid and up to 0.2 beyond it.
-            let p: [f32; 3] = core::array::from_fn(|_| rand::RngExt::random_range(&mut rng, -0.7..0.7));
+            let p: [f32; 3] =
+                core::array::from_fn(|_| rand::RngExt::random_range(&mut rng, -0.7..0.7));
             let (lo, hi) = field.bounds(&p);
             let v = shell(&p);
             assert!(lo <= v + 1e-5 && v <= hi + 1e-5, "{p:?}: {lo} <= {v} <= {hi}");

@@ -453,13 +453,25 @@ pub fn snap_grasps<S: transgrasp_onboard::Sdf + ?Sized>(
 pub fn clear_palm<S: transgrasp_onboard::Sdf + ?Sized>(
     grasps: &mut [GraspPoints],
     sdf: &S,
+    field: Option<&crate::nn::eval::SparseField>,
     size: f32,
     gripper: &transgrasp_protocol::gripper::GripperGeometry,
     clearance: f32,
 ) -> usize {
     let metric = pipeline::MetricSdf { inner: sdf, scale: size };
+    let face = transgrasp_onboard::palm::palm_face(gripper);
     let mut moved = 0;
     for g in grasps.iter_mut() {
+        // A palm whose face the field's bounds (shape units) put `clearance` clear is left as
+        // it is without a query: its first measurement would find it clear.
+        if let (Some(field), Ok(pose)) = (field, g.to_pose())
+            && face.iter().all(|q| {
+                let w = pose.transform_point(q) / size;
+                field.bounds(&[w.x, w.y, w.z]).0 * size >= clearance
+            })
+        {
+            continue;
+        }
         if transgrasp_onboard::palm::clear_palm(&metric, gripper, g, clearance) {
             moved += 1;
         }
@@ -610,7 +622,7 @@ mod tests {
         };
         // The palm face 15 mm above the contact line: 25 mm inside the cube.
         let mut grasps = [grasp(gripper.finger_base_z + 0.015), grasp(0.18)];
-        let moved = clear_palm(&mut grasps, &cube, 1.0, &gripper, 0.005);
+        let moved = clear_palm(&mut grasps, &cube, None, 1.0, &gripper, 0.005);
         assert_eq!(moved, 1, "the clear grasp stays");
         let needed = gripper.finger_base_z + 0.04 + 0.005;
         assert!((grasps[0].depth - needed).abs() < 1e-4, "{} vs {needed}", grasps[0].depth);
@@ -619,9 +631,25 @@ mod tests {
         // A cube too tall to clear: the contacts stop at 85% of the fingers.
         let tall = Field(|p: Vec3| p.x.abs().max(p.y.abs()).max(p.z.abs() - 0.06) - 0.04);
         let mut grasps = [grasp(gripper.finger_base_z + 0.015)];
-        clear_palm(&mut grasps, &tall, 1.0, &gripper, 0.005);
+        clear_palm(&mut grasps, &tall, None, 1.0, &gripper, 0.005);
         let cap = gripper.finger_base_z + 0.85 * gripper.finger_length();
         assert!((grasps[0].depth - cap).abs() < 1e-6, "{}", grasps[0].depth);
+        // With the cube's field sampled as the surface extraction samples a decoder (a 0.2 m
+        // cube in shape units, size 0.4: the same cube in metres), the same depths.
+        let unit = Field(|p: Vec3| p.x.abs().max(p.y.abs()).max(p.z.abs()) - 0.1);
+        let grid = crate::mesh::marching::Grid::new([-0.5; 3], [0.5; 3], 40).unwrap();
+        let field = crate::nn::eval::sparse_field(
+            |pts: &[[f32; 3]]| pts.iter().map(|p| (unit.0)(Vec3::new(p[0], p[1], p[2]))).collect(),
+            &grid,
+            1.0,
+        );
+        let depths = [0.015, 0.03, 0.06, 0.1, 0.14, 0.18, 0.25].map(|d| gripper.finger_base_z + d);
+        let mut plain = depths.map(grasp);
+        let mut bounded = plain;
+        let moved = clear_palm(&mut plain, &unit, None, 0.4, &gripper, 0.005);
+        assert_eq!(clear_palm(&mut bounded, &unit, Some(&field), 0.4, &gripper, 0.005), moved);
+        assert!(moved > 0 && moved < depths.len(), "{moved}");
+        assert_eq!(plain.map(|g| g.depth), bounded.map(|g| g.depth));
     }
 
     /// A 10 mm wall in shape space: its outer face x = +0.005 (normal +x) and its inner face

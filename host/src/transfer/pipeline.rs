@@ -526,7 +526,7 @@ impl CategoryAssets {
             snap_grasps(&mut out.grasps, &dec, size);
         }
         if let Some(c) = self.transfer_options.palm_clearance {
-            clear_palm(&mut out.grasps, &dec, size, &self.gripper, c);
+            clear_palm(&mut out.grasps, &dec, Some(&field), size, &self.gripper, c);
         }
         out.source_index = out.source_index.iter().map(|&k| idx[k]).collect();
         let t2 = Instant::now();
@@ -749,7 +749,12 @@ const CLUTTER_DISTANCE: f32 = 0.015;
 
 /// Whether `|sdf| > threshold` at each of `points`, from `field`'s bounds where they decide it
 /// and from `decoder` (the field's decoder) elsewhere.
-fn sdf_beyond(decoder: &Decoder, field: &SparseField, points: &[[f32; 3]], threshold: f32) -> Vec<bool> {
+fn sdf_beyond(
+    decoder: &Decoder,
+    field: &SparseField,
+    points: &[[f32; 3]],
+    threshold: f32,
+) -> Vec<bool> {
     let mut out = vec![false; points.len()];
     let mut open = Vec::new();
     for (i, p) in points.iter().enumerate() {
