@@ -124,7 +124,9 @@ pub struct PoseOptions {
     pub fit_points: usize,
     /// Hypotheses (best by the raw score) given a short pose fit at the mean code on the
     /// score points before they are ranked: the raw score of a hypothesis is dominated by
-    /// its initial translation and scale, not by its yaw.
+    /// its initial translation and scale, not by its yaw. Default 8 of the 12 yaws (12 until
+    /// 2026-12-22: the mug within 5 deg on seeds 0-2's 120 views 57.5% -> 58.3%, by NOCS's rule
+    /// 79.2% -> 80.0%, the pose stage about 20% faster; MEASUREMENTS issue 6).
     pub prealign_hypotheses: usize,
     /// Levenberg-Marquardt iterations of that short fit.
     pub prealign_iterations: usize,
@@ -171,7 +173,7 @@ impl Default for PoseOptions {
             up_hypotheses: 30,
             score_points: 64,
             fit_points: 160,
-            prealign_hypotheses: 12,
+            prealign_hypotheses: 8,
             prealign_iterations: 3,
             prealign_encode: true,
             prealign_free_space: true,
