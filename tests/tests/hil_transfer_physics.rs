@@ -91,7 +91,7 @@ fn a_transferred_refined_grasp_on_an_unseen_mug_is_held_over_the_whole_chain() {
 
     // Transfer, then the in-process refinement the runner will repeat.
     let idx = assets.candidate_indices(CANDIDATES, SEED);
-    let (transferred, _, _) = assets.transfer(&idx, &z, size, 40).unwrap();
+    let transferred = assets.transfer(&idx, &z, size, 40).unwrap().transferred;
     let refine_cfg = ServiceConfig::DEFAULT.refine;
     let refined = assets.refine(&transferred.grasps, &z, size, &refine_cfg).unwrap();
     let chosen = select_grasp(&refined, &refine_cfg.weights).expect("a valid refined grasp");

@@ -722,13 +722,14 @@ pub fn open_clearances<S: Sdf + ?Sized>(
             }
         }
         if let Some(field) = field {
-            // Keep the points that may be the nearest.
+            // Keep the points that may be the nearest (and any whose bound is not a number).
             let points: Vec<Vec3> = x.drain(start..).collect();
             let bounds: Vec<(f32, f32)> =
                 points.iter().map(|q| field.bounds(&[q.x, q.y, q.z])).collect();
             let least_hi = bounds.iter().map(|b| b.1).fold(f32::INFINITY, f32::min);
+            let may_be_nearest = |lo: f32| lo <= least_hi || lo.is_nan();
             x.extend(
-                points.into_iter().zip(bounds).filter(|(_, b)| !(b.0 > least_hi)).map(|(q, _)| q),
+                points.into_iter().zip(bounds).filter(|(_, b)| may_be_nearest(b.0)).map(|(q, _)| q),
             );
         }
         spans.push(start..x.len());
