@@ -86,6 +86,34 @@ fn bring_up_close_on_object_and_open() {
     }
 }
 
+/// Walls thinner than the service's smallest close target (a bowl's 4 mm rim) are pinched with
+/// the fingers commanded fully closed. Near the closed end the KG-2's gap changes steeply with
+/// the finger angle, so the fingers stop only 50-150 units short of the command, where the
+/// blocked current is lowest: the driver must still report the object, not a stuck finger
+/// (demo `--category bowl --seed 3` and `--seed 8` were faulted this way with a 0.5 A
+/// threshold while physics held the bowl).
+#[test]
+fn a_thin_wall_pinched_fully_closed_is_an_object() {
+    use transgrasp_onboard::service::ServiceConfig;
+    for wall in [0.002f32, 0.003, 0.004, 0.006] {
+        let target = ServiceConfig::DEFAULT.close_target(wall);
+        assert_eq!(target, 0.0, "a {wall} m wall is pinched fully closed");
+        for transport in Transport::ALL {
+            let mut bench = Bench::new(transport, Box::new(ObjectBetweenFingers::new(wall)), 1);
+            bench.bring_up().expect("bring-up");
+            let now = bench.now();
+            bench.driver.close_to_width(target, now).unwrap();
+            bench.run_until(2_000_000, |s| s != State::Closing).expect("closing must end");
+            let status = bench.driver.status();
+            assert_eq!(status.state, State::ObjectDetected, "{wall} m, {transport:?}: {status:?}");
+            assert!(status.faults.is_empty(), "{:?}", status.faults);
+            for f in status.fingers() {
+                assert!((f.width_m - wall).abs() < 1e-3, "{wall} m: {f:?}");
+            }
+        }
+    }
+}
+
 #[test]
 fn close_without_object_reaches_target() {
     for transport in Transport::ALL {

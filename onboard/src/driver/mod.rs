@@ -94,7 +94,11 @@ pub struct DriverConfig {
     /// Current limit while closing and holding (A): above it the push past the fingers'
     /// position is halved.
     pub current_limit_a: f32,
-    /// Current (A) above which a finger is pressing on something.
+    /// Current (A) above which a finger is pressing on something. It must lie above a freely
+    /// moving finger's current and below a blocked one's at the smallest shortfall a grasp
+    /// leaves: a wall thinner than the service's smallest close target is pinched with the
+    /// fingers commanded fully closed, and near the closed end the KG-2's gap changes so
+    /// steeply with the angle that a 2 mm wall stops them only 57 units short of the command.
     pub contact_current_a: f32,
     /// No progress for this long, after contact current, is a stall (µs).
     pub stall_window_us: u64,
@@ -121,7 +125,10 @@ impl DriverConfig {
         max_fault_clears: 2,
         watchdog_us: 250_000,
         current_limit_a: 1.0,
-        contact_current_a: 0.5,
+        // Free motion draws 0.2 A and a finger blocked 57 units short (a 2 mm wall, fully
+        // closed) 0.31 A in the simulated bus's current model (`transgrasp_sim::bus::ArmConfig`,
+        // 0.2 A + 2 mA per unit of shortfall); 0.5 A called a 4 mm bowl rim a stuck finger.
+        contact_current_a: 0.27,
         stall_window_us: 30_000,
         stall_motion_units: 15.0,
         position_tolerance_units: 40.0,
