@@ -573,7 +573,7 @@ fn pipeline(
         &object_points,
         up,
         table.as_ref(),
-        &PoseOptions { seed, ..PoseOptions::default() },
+        &PoseOptions { seed, ..PoseOptions::default() }.for_category(args.category),
     ) {
         Ok(p) => p,
         Err(e) => {

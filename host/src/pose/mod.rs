@@ -162,8 +162,31 @@ pub struct PoseOptions {
     /// of its bounding box) halfway between the table and the highest observed point (why:
     /// the module documentation, step 3).
     pub support_weight: f32,
+    /// Split a double well in yaw (0: off). A mug's learned handle is not quite the handle
+    /// seen, so the fit's score often has two minima a few degrees either side of the true
+    /// yaw, one on each face of the seen handle, and a local maximum between them; the fit
+    /// ends in one. When the score at 1-degree yaws about the fit has a second minimum 4-16
+    /// deg away at least this deep relative to the fit's (down from the highest score between
+    /// them), the yaw is set halfway between the two. Default 0.3: the mug within 5 deg on
+    /// seeds 0-2's 120 views 58.3% -> 63.3% (NOCS's rule 80.0% -> 85.8%), the same for any
+    /// depth in 0.15-0.6 (MEASUREMENTS issue 6).
+    pub yaw_well_depth: f32,
     /// Seed of the point subsampling.
     pub seed: u64,
+}
+
+impl PoseOptions {
+    /// These options for a category: no yaw double-well split
+    /// ([`PoseOptions::yaw_well_depth`]) on one symmetric about its axis, whose yaw is not
+    /// observed (its profile's wells are noise; on seed 2's 30 bowls the split cost one
+    /// selected grasp).
+    pub fn for_category(self, category: crate::shapes::Category) -> Self {
+        if metrics::symmetric_about_z(category) {
+            Self { yaw_well_depth: 0.0, ..self }
+        } else {
+            self
+        }
+    }
 }
 
 impl Default for PoseOptions {
@@ -187,6 +210,7 @@ impl Default for PoseOptions {
             surface_samples: 250,
             min_yaw_separation: 0.8,
             support_weight: 1.0,
+            yaw_well_depth: 0.3,
             seed: 0,
         }
     }
@@ -782,8 +806,93 @@ pub fn estimate_pose(
         let c = st.cost(prior, &fit_pts, opts.huber);
         (st, c)
     };
+    let st = if opts.yaw_well_depth > 0.0 {
+        split_yaw_wells(st, prior, &free, &fit_pts, opts.yaw_well_depth)
+    } else {
+        st
+    };
     let pose = ObjectPose { rotation: st.rotation, translation: st.translation, scale: st.scale() };
     Ok(PoseEstimate { pose, latent: st.latent, residual: (2.0 * c).sqrt(), hypotheses: n_hyp })
+}
+
+/// Yaw profile half-width (degrees) of [`split_yaw_wells`].
+const WELL_SPAN_DEG: i32 = 16;
+
+/// The fit's score at 1-degree yaws about the object's up axis; when it has a second minimum
+/// 4-16 deg from the fit's, at least `depth` as deep as the fit's (both measured down from the
+/// highest score between them), the yaw halfway between the two (why:
+/// [`PoseOptions::yaw_well_depth`]). The code, translation and size are kept.
+fn split_yaw_wells(
+    st: State,
+    prior: &dyn ShapePrior,
+    free: &FreeSpace<'_>,
+    pts: &[Vector3<f32>],
+    depth: f32,
+) -> State {
+    let opts = free.opts;
+    let model = if opts.free_space_weight > 0.0 && free.view.is_some() && !free.model.is_empty() {
+        prior.project_samples(&st.latent, &free.model)
+    } else {
+        Vec::new()
+    };
+    let turned = |k: i32| {
+        let r = Rotation3::from_axis_angle(&Vector3::z_axis(), (k as f32).to_radians());
+        State { rotation: st.rotation * r.into_inner(), ..st.clone() }
+    };
+    let profile: Vec<f32> = (-WELL_SPAN_DEG..=WELL_SPAN_DEG)
+        .map(|k| {
+            let t = turned(k);
+            let mut c = t.cost(prior, pts, opts.huber);
+            if !model.is_empty() {
+                c += opts.free_space_weight
+                    * t.free_space_cost(
+                        free.view.as_ref(),
+                        &model,
+                        opts.free_space_margin,
+                        opts.huber,
+                    );
+            }
+            c
+        })
+        .collect();
+    match well_midpoint(&profile, depth) {
+        Some(yaw) => {
+            let r = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw.to_radians());
+            State { rotation: st.rotation * r.into_inner(), ..st }
+        }
+        None => st,
+    }
+}
+
+/// Of a yaw profile (scores at -span..=span whole degrees, `profile.len() == 2 span + 1`): the
+/// fit's minimum (the lowest within 3 deg of 0) and, when there is one, the other local minimum
+/// at least 4 deg from it whose depth below the highest score between the two is at least
+/// `depth` times the fit's (the deepest such); the yaw (degrees) halfway between them.
+fn well_midpoint(profile: &[f32], depth: f32) -> Option<f32> {
+    let span = i32::try_from(profile.len() / 2).ok()?;
+    if profile.len() != 2 * span as usize + 1 || span < 4 {
+        return None;
+    }
+    let at = |k: i32| profile[(k + span) as usize];
+    let m0 = (-3.min(span)..=3.min(span)).min_by(|a, b| at(*a).total_cmp(&at(*b)))?;
+    let local_min = |k: i32| at(k) <= at(k - 1) && at(k) <= at(k + 1);
+    let mut best: Option<(f32, i32)> = None;
+    for k in -span + 1..span {
+        if (k - m0).abs() < 4 || !local_min(k) {
+            continue;
+        }
+        let barrier = (k.min(m0)..=k.max(m0)).map(at).fold(f32::MIN, f32::max);
+        let wall = barrier - at(m0);
+        // No barrier (or a NaN score): one well, not two.
+        if wall.is_nan() || wall <= 0.0 {
+            continue;
+        }
+        let rel = (barrier - at(k)) / wall;
+        if rel >= depth && best.is_none_or(|(b, _)| rel > b) {
+            best = Some((rel, k));
+        }
+    }
+    best.map(|(_, k)| 0.5 * (k + m0) as f32)
 }
 
 #[cfg(test)]
@@ -819,6 +928,30 @@ mod tests {
             let (d, g) = self.sdf_grad(z, points);
             (d, g, Vec::new())
         }
+    }
+
+    /// A profile of -16..=16 deg from a function of the yaw.
+    fn profile(f: impl Fn(f32) -> f32) -> Vec<f32> {
+        (-WELL_SPAN_DEG..=WELL_SPAN_DEG).map(|k| f(k as f32)).collect()
+    }
+
+    #[test]
+    fn a_double_well_in_yaw_is_split_and_a_single_one_kept() {
+        // Two equal wells at -1 and +11 deg (the truth at +5), the fit in the first.
+        let double = profile(|y| ((y - 5.0).powi(2) - 36.0).powi(2));
+        assert_eq!(well_midpoint(&double, 0.3), Some(5.0));
+        // The second well shallower than asked for: kept.
+        let shallow = profile(|y| ((y - 5.0).powi(2) - 36.0).powi(2) + 400.0 * y.max(0.0));
+        assert_eq!(well_midpoint(&shallow, 0.3), None);
+        // One well, and a flat (symmetric object's) profile: nothing to split.
+        assert_eq!(well_midpoint(&profile(|y| y * y), 0.3), None);
+        assert_eq!(well_midpoint(&profile(|_| 1.0), 0.3), None);
+        // A second well only 2 deg away is the same well.
+        let near = profile(|y| ((y - 1.0).powi(2) - 1.0).powi(2));
+        assert_eq!(well_midpoint(&near, 0.3), None);
+        // Malformed profiles are no split, not a panic.
+        assert_eq!(well_midpoint(&[], 0.3), None);
+        assert_eq!(well_midpoint(&[1.0, 0.0], 0.3), None);
     }
 
     #[test]

@@ -864,7 +864,7 @@ pub fn estimate(
         &object_points,
         up,
         table.as_ref(),
-        &PoseOptions { seed: opts.seed, ..opts.pose },
+        &PoseOptions { seed: opts.seed, ..opts.pose }.for_category(assets.category),
     )
     .map_err(|e| stage("pose")(e.to_string()))?;
     timings.push(("pose+latent", t.elapsed().as_secs_f64() * 1e3));
