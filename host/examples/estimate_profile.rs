@@ -7,7 +7,8 @@
 //! [REPEAT] [SEED]` (defaults mug 10 3 0). Prints the mean per stage over all runs (and the mean
 //! of each object's fastest run), and the mean, minimum and median of the total; the first run of each object is timed too (the prior's
 //! surface samples are cached after the first cloud, as in `eval`). `NOPALM=1` turns the
-//! refinement's palm back-off off (`RefineConfig::palm_clearance = 0`), to see its cost.
+//! refinement's palm back-off off (`RefineConfig::palm_clearance = 0`), `NOSPLIT=1` the pose's
+//! yaw double-well split (`PoseOptions::yaw_well_depth = 0`), to see their costs.
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::time::Instant;
@@ -67,6 +68,9 @@ fn main() -> anyhow::Result<()> {
         };
         if std::env::var_os("NOPALM").is_some() {
             opts.refine.palm_clearance = 0.0;
+        }
+        if std::env::var_os("NOSPLIT").is_some() {
+            opts.pose.yaw_well_depth = 0.0;
         }
         for _ in 0..repeat {
             let t = Instant::now();
