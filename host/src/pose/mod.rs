@@ -855,7 +855,13 @@ fn split_yaw_wells(
             c
         })
         .collect();
-    match well_midpoint(&profile, depth) {
+    let split = well_midpoint(&profile, depth);
+    tracing::debug!(
+        profile = ?profile.iter().map(|c| c / profile[WELL_SPAN_DEG as usize]).collect::<Vec<_>>(),
+        split_deg = ?split,
+        "yaw profile about the fit (relative to the fit's score)"
+    );
+    match split {
         Some(yaw) => {
             let r = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw.to_radians());
             State { rotation: st.rotation * r.into_inner(), ..st }
