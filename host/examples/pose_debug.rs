@@ -1,6 +1,7 @@
 //! Diagnosis of the pose search on one generated test view (the view `transgrasp eval --seed
 //! SEED` renders for its object INDEX; object points by the renderer's labels, the true up):
-//! the estimate's errors (and its signed yaw error), its size against the truth and its
+//! the estimate's errors (and its signed yaw error, and the camera's azimuth about the axis
+//! from the handle: which side of the handle the view sees), its size against the truth and its
 //! translation error along and across the up axis, how high it and the truth put the object's
 //! origin above the table plane the pipeline's RANSAC finds (and the highest observed point's),
 //! the z extent of the estimate's code against the truth's, the decoder's and encoder's
@@ -161,6 +162,10 @@ fn main() -> anyhow::Result<()> {
         pose_errors(&est.pose, &gt, false),
         rel[(1, 0)].atan2(rel[(0, 0)]).to_degrees()
     );
+    // Where the camera is about the object's axis, from the handle's side (+x): which face of
+    // the handle it sees.
+    let cam = gt.rotation.transpose() * -gt.translation;
+    println!("camera azimuth from the handle {:+.1} deg", cam.y.atan2(cam.x).to_degrees());
     // Where the error lies: along the up axis or across it, and the scale.
     let dt = est.pose.translation - gt.translation;
     println!(
