@@ -701,7 +701,7 @@ fn pipeline(
             return Ok(());
         }
     };
-    let check = SceneCheck::new(table, &[]);
+    let check = SceneCheck::new(table, &[]).with_object(&object_points);
     let mut ranked = assets.candidates(
         &refined,
         &transferred.source_index,
@@ -714,11 +714,17 @@ fn pipeline(
     rank(&mut ranked, &refine_cfg, &crate::transfer::pipeline::Selection::default());
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
+    let below = ranked.iter().filter(|g| matches!(g.scene, SceneVerdict::BelowTable(_))).count();
     let rejected = ranked.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
+    let rejected = format!(
+        "{rejected} rejected by the scene ({below} through the table, {} through observed object \
+         points)",
+        rejected - below
+    );
     let detail = if session.is_some() {
         format!(
             "{} grasps x {} steps (quantized, on the onboard runner over the link): {valid} \
-             valid; {rejected} rejected by the table",
+             valid; {rejected}",
             refined.len(),
             transgrasp_onboard::service::ServiceConfig::DEFAULT.refine.steps,
         )
@@ -727,7 +733,7 @@ fn pipeline(
             refined.iter().filter(|r| r.is_valid() && r.loss.total < r.initial_loss.total).count();
         format!(
             "{} grasps x {} steps ({}, in process): {valid} valid, {improved} lowered their loss; \
-             {rejected} rejected by the table",
+             {rejected}",
             refined.len(),
             refine_cfg.steps,
             if assets.refines_quantized() { "quantized" } else { "float" },

@@ -22,6 +22,9 @@ pub enum SceneVerdict {
     BelowTable(f32),
     /// A gripper point is this close (m) to a non-object point.
     HitsClutter(f32),
+    /// An observed object point lies this deep (m) inside the opened gripper's palm or a
+    /// finger: the reconstruction put the object elsewhere, the camera saw it there.
+    HitsObject(f32),
 }
 
 /// The scene around the object, camera frame.
@@ -36,13 +39,23 @@ pub struct SceneCheck {
     pub opening_margin: f32,
     /// Gripper points sampled.
     pub counts: PointCounts,
+    /// Observed object points (camera frame; at most [`MAX_OBJECT_POINTS`], evenly strided).
+    object: Vec<Vec3>,
+    /// An observed object point deeper than this inside a gripper box rejects the grasp (m):
+    /// the depth noise of the view's surface points.
+    pub object_margin: f32,
 }
+
+/// Observed object points [`SceneCheck::with_object`] keeps (evenly strided): about 1 ms for
+/// 100 grasps.
+pub const MAX_OBJECT_POINTS: usize = 1024;
 
 impl std::fmt::Debug for SceneCheck {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SceneCheck")
             .field("table", &self.table)
             .field("clutter", &self.clutter.is_some())
+            .field("object_points", &self.object.len())
             .finish()
     }
 }
@@ -62,12 +75,50 @@ impl SceneCheck {
             clutter_radius: 0.005,
             opening_margin: 0.01,
             counts: PointCounts::PAPER,
+            object: Vec::new(),
+            object_margin: 0.002,
         }
+    }
+
+    /// Also rejects grasps whose opened gripper holds observed object points (camera frame;
+    /// non-finite points are skipped, at most [`MAX_OBJECT_POINTS`] kept, evenly strided).
+    pub fn with_object(mut self, points: &[[f32; 3]]) -> Self {
+        let finite: Vec<Vec3> = points
+            .iter()
+            .filter(|p| p.iter().all(|c| c.is_finite()))
+            .map(|p| Vec3::new(p[0], p[1], p[2]))
+            .collect();
+        let stride = finite.len().div_ceil(MAX_OBJECT_POINTS).max(1);
+        self.object = finite.into_iter().step_by(stride).collect();
+        self
     }
 
     /// True when there is nothing to check against.
     pub fn is_empty(&self) -> bool {
-        self.table.is_none() && self.clutter.is_none()
+        self.table.is_none() && self.clutter.is_none() && self.object.is_empty()
+    }
+
+    /// How deep (m) the deepest observed object point lies inside the palm or a finger of the
+    /// gripper at `pose` opened to `opening` (0 when none is inside).
+    fn object_depth(&self, pose: &GraspPose, gripper: &GripperGeometry, opening: f32) -> f32 {
+        use transgrasp_protocol::gripper::Finger;
+        let boxes = [
+            gripper.palm,
+            gripper.finger_box(Finger::Negative, opening),
+            gripper.finger_box(Finger::Positive, opening),
+        ];
+        let rt = pose.rotation.transpose();
+        let mut deepest = 0.0f32;
+        for p in &self.object {
+            let q = rt * (p - pose.translation);
+            for b in &boxes {
+                let depth = (0..3)
+                    .map(|k| b.half_extents[k] - (q[k] - b.center[k]).abs())
+                    .fold(f32::INFINITY, f32::min);
+                deepest = deepest.max(depth);
+            }
+        }
+        deepest
     }
 
     /// Checks a camera-frame gripper pose.
@@ -97,10 +148,14 @@ impl SceneCheck {
                 nearest = nearest.min(r.distance.sqrt());
             }
         }
+        let inside =
+            if self.object.is_empty() { 0.0 } else { self.object_depth(pose, gripper, opening) };
         if worst_table < -self.table_clearance {
             SceneVerdict::BelowTable(-worst_table)
         } else if nearest < self.clutter_radius {
             SceneVerdict::HitsClutter(nearest)
+        } else if inside > self.object_margin {
+            SceneVerdict::HitsObject(inside)
         } else {
             SceneVerdict::Clear
         }
@@ -164,5 +219,37 @@ mod tests {
             clutter.check(&high.to_pose().unwrap(), &gripper),
             SceneVerdict::HitsClutter(_)
         ));
+    }
+
+    #[test]
+    fn observed_object_points_inside_the_open_gripper_reject_it_and_the_grasped_part_does_not() {
+        let gripper = GripperGeometry::FRANKA;
+        let grasp = GraspPoints {
+            p1: Vec3::new(-0.03, 0.0, 0.8),
+            p2: Vec3::new(0.03, 0.0, 0.8),
+            depth: 0.5 * (gripper.finger_base_z + gripper.finger_tip_z),
+            approach: Vec3::new(0.0, 1.0, 0.0),
+        };
+        let pose = grasp.to_pose().unwrap();
+        // The part being grasped, between the pads (and its contacts, within the margin).
+        let between: Vec<[f32; 3]> =
+            (-6..=6).map(|k| [0.005 * k as f32, 0.0, 0.8 + 0.002 * k as f32]).collect();
+        let check = SceneCheck::new(None, &[]).with_object(&between);
+        assert!(!check.is_empty());
+        assert_eq!(check.check(&pose, &gripper), SceneVerdict::Clear);
+        // A wall the reconstruction missed, through the middle of the +y finger.
+        let opening = gripper
+            .clamp_opening(pose.width + check.opening_margin)
+            .max(gripper.approach_opening(pose.width));
+        let [x, y, z] =
+            gripper.finger_box(transgrasp_protocol::gripper::Finger::Positive, opening).center;
+        let inside = pose.transform_point(&Vec3::new(x, y, z));
+        let mut seen = between.clone();
+        seen.push([inside.x, inside.y, inside.z]);
+        let check = SceneCheck::new(None, &[]).with_object(&seen);
+        assert!(matches!(check.check(&pose, &gripper), SceneVerdict::HitsObject(d) if d > 0.002));
+        // Non-finite points are ignored, not a rejection.
+        let check = SceneCheck::new(None, &[]).with_object(&[[f32::NAN, 0.0, 0.8]]);
+        assert!(check.is_empty());
     }
 }

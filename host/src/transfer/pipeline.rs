@@ -895,7 +895,7 @@ pub fn estimate(
         let d = sdf_beyond(&decoder, &stage.field, &x, CLUTTER_DISTANCE / est.scale);
         let clutter: Vec<[f32; 3]> =
             object_points.iter().zip(&d).filter(|(_, far)| **far).map(|(p, _)| *p).collect();
-        SceneCheck::new(table, &clutter)
+        SceneCheck::new(table, &clutter).with_object(&object_points)
     } else {
         SceneCheck::new(None, &[])
     };
