@@ -714,12 +714,12 @@ fn pipeline(
     rank(&mut ranked, &refine_cfg, &crate::transfer::pipeline::Selection::default());
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
-    let below = ranked.iter().filter(|g| matches!(g.scene, SceneVerdict::BelowTable(_))).count();
-    let rejected = ranked.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
+    let count = |f: fn(&SceneVerdict) -> bool| ranked.iter().filter(|g| f(&g.scene)).count();
     let rejected = format!(
-        "{rejected} rejected by the scene ({below} through the table, {} through observed object \
-         points)",
-        rejected - below
+        "{} rejected by the scene ({} through the table, {} through observed object points)",
+        count(|v| *v != SceneVerdict::Clear),
+        count(|v| matches!(v, SceneVerdict::BelowTable(_))),
+        count(|v| matches!(v, SceneVerdict::HitsObject(_))),
     );
     let detail = if session.is_some() {
         format!(

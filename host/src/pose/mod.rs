@@ -400,19 +400,38 @@ impl FreeSpace<'_> {
     /// state's own code (the mean shape's samples projected onto it: the mean shape is too
     /// far from a particular mug to say where its handle may be).
     fn score(&self, st: &State, prior: &dyn ShapePrior, pts: &[Vector3<f32>]) -> f32 {
-        let c = st.cost(prior, pts, self.opts.huber);
+        self.score_projected(st, prior, pts, &self.project(prior, &st.latent))
+    }
+
+    /// The model's surface samples projected onto the shape of code `latent` (none when the
+    /// term is off).
+    fn project(&self, prior: &dyn ShapePrior, latent: &[f32]) -> Vec<SurfaceSample> {
         if self.opts.free_space_weight > 0.0 && self.view.is_some() && !self.model.is_empty() {
-            let model = prior.project_samples(&st.latent, &self.model);
-            c + self.opts.free_space_weight
-                * st.free_space_cost(
-                    self.view.as_ref(),
-                    &model,
-                    self.opts.free_space_margin,
-                    self.opts.huber,
-                )
+            prior.project_samples(latent, &self.model)
         } else {
-            c
+            Vec::new()
         }
+    }
+
+    /// [`FreeSpace::score`] with the samples already projected at the state's code.
+    fn score_projected(
+        &self,
+        st: &State,
+        prior: &dyn ShapePrior,
+        pts: &[Vector3<f32>],
+        model: &[SurfaceSample],
+    ) -> f32 {
+        let c = st.cost(prior, pts, self.opts.huber);
+        if model.is_empty() {
+            return c;
+        }
+        c + self.opts.free_space_weight
+            * st.free_space_cost(
+                self.view.as_ref(),
+                model,
+                self.opts.free_space_margin,
+                self.opts.huber,
+            )
     }
 }
 
@@ -829,30 +848,13 @@ fn split_yaw_wells(
     pts: &[Vector3<f32>],
     depth: f32,
 ) -> State {
-    let opts = free.opts;
-    let model = if opts.free_space_weight > 0.0 && free.view.is_some() && !free.model.is_empty() {
-        prior.project_samples(&st.latent, &free.model)
-    } else {
-        Vec::new()
-    };
-    let turned = |k: i32| {
-        let r = Rotation3::from_axis_angle(&Vector3::z_axis(), (k as f32).to_radians());
-        State { rotation: st.rotation * r.into_inner(), ..st.clone() }
-    };
+    // One state turned to each yaw: the code (and so the projected samples) stays the fit's.
+    let model = free.project(prior, &st.latent);
+    let mut turned = st.clone();
     let profile: Vec<f32> = (-WELL_SPAN_DEG..=WELL_SPAN_DEG)
         .map(|k| {
-            let t = turned(k);
-            let mut c = t.cost(prior, pts, opts.huber);
-            if !model.is_empty() {
-                c += opts.free_space_weight
-                    * t.free_space_cost(
-                        free.view.as_ref(),
-                        &model,
-                        opts.free_space_margin,
-                        opts.huber,
-                    );
-            }
-            c
+            turned.rotation = yawed(&st.rotation, k as f32);
+            free.score_projected(&turned, prior, pts, &model)
         })
         .collect();
     let split = well_midpoint(&profile, depth);
@@ -862,12 +864,14 @@ fn split_yaw_wells(
         "yaw profile about the fit (relative to the fit's score)"
     );
     match split {
-        Some(yaw) => {
-            let r = Rotation3::from_axis_angle(&Vector3::z_axis(), yaw.to_radians());
-            State { rotation: st.rotation * r.into_inner(), ..st }
-        }
+        Some(yaw) => State { rotation: yawed(&st.rotation, yaw), ..st },
         None => st,
     }
+}
+
+/// `rotation` turned by `deg` degrees about the object's up (z) axis.
+fn yawed(rotation: &Matrix3<f32>, deg: f32) -> Matrix3<f32> {
+    rotation * Rotation3::from_axis_angle(&Vector3::z_axis(), deg.to_radians()).into_inner()
 }
 
 /// Of a yaw profile (scores at -span..=span whole degrees, `profile.len() == 2 span + 1`): the
@@ -880,7 +884,7 @@ fn well_midpoint(profile: &[f32], depth: f32) -> Option<f32> {
         return None;
     }
     let at = |k: i32| profile[(k + span) as usize];
-    let m0 = (-3.min(span)..=3.min(span)).min_by(|a, b| at(*a).total_cmp(&at(*b)))?;
+    let m0 = (-3..=3).min_by(|a, b| at(*a).total_cmp(&at(*b)))?;
     let local_min = |k: i32| at(k) <= at(k - 1) && at(k) <= at(k + 1);
     let mut best: Option<(f32, i32)> = None;
     for k in -span + 1..span {

@@ -8,6 +8,8 @@ use nalgebra::Vector3;
 use transgrasp_onboard::Vec3;
 use transgrasp_onboard::grasp::{GraspPoints, GraspPose};
 use transgrasp_onboard::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts};
+use transgrasp_onboard::sdf::Sdf;
+use transgrasp_onboard::shapes::Cuboid;
 use transgrasp_protocol::gripper::GripperGeometry;
 
 use super::ObjectPose;
@@ -101,21 +103,20 @@ impl SceneCheck {
     /// How deep (m) the deepest observed object point lies inside the palm or a finger of the
     /// gripper at `pose` opened to `opening` (0 when none is inside).
     fn object_depth(&self, pose: &GraspPose, gripper: &GripperGeometry, opening: f32) -> f32 {
-        use transgrasp_protocol::gripper::Finger;
+        use transgrasp_protocol::gripper::{BoxShape, Finger};
+        let cuboid =
+            |b: BoxShape| Cuboid { center: b.center.into(), half_extents: b.half_extents.into() };
         let boxes = [
-            gripper.palm,
-            gripper.finger_box(Finger::Negative, opening),
-            gripper.finger_box(Finger::Positive, opening),
+            cuboid(gripper.palm),
+            cuboid(gripper.finger_box(Finger::Negative, opening)),
+            cuboid(gripper.finger_box(Finger::Positive, opening)),
         ];
         let rt = pose.rotation.transpose();
         let mut deepest = 0.0f32;
         for p in &self.object {
             let q = rt * (p - pose.translation);
             for b in &boxes {
-                let depth = (0..3)
-                    .map(|k| b.half_extents[k] - (q[k] - b.center[k]).abs())
-                    .fold(f32::INFINITY, f32::min);
-                deepest = deepest.max(depth);
+                deepest = deepest.max(-b.distance(&q));
             }
         }
         deepest
@@ -148,13 +149,15 @@ impl SceneCheck {
                 nearest = nearest.min(r.distance.sqrt());
             }
         }
-        let inside =
-            if self.object.is_empty() { 0.0 } else { self.object_depth(pose, gripper, opening) };
         if worst_table < -self.table_clearance {
-            SceneVerdict::BelowTable(-worst_table)
-        } else if nearest < self.clutter_radius {
-            SceneVerdict::HitsClutter(nearest)
-        } else if inside > self.object_margin {
+            return SceneVerdict::BelowTable(-worst_table);
+        }
+        if nearest < self.clutter_radius {
+            return SceneVerdict::HitsClutter(nearest);
+        }
+        // Only for grasps the table and the clutter let through.
+        let inside = self.object_depth(pose, gripper, opening);
+        if inside > self.object_margin {
             SceneVerdict::HitsObject(inside)
         } else {
             SceneVerdict::Clear
