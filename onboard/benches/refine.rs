@@ -80,6 +80,12 @@ fn refine_benches(c: &mut Criterion) {
     let (field, grasps) = support::field_and_grasps(model, synthetic);
     assert_eq!(grasps.len(), support::GRASPS, "chord grasps on the model");
     bench_on(c, "quant", &field, &grasps, Some(model.macs_per_point()));
+    if field.inner.point_major() {
+        // The same arithmetic through the blocked kernels (what the point-major ones bought).
+        let mut blocked = field.clone();
+        blocked.inner.set_point_major(false);
+        bench_on(c, "quant_blocked", &blocked, &grasps, Some(model.macs_per_point()));
+    }
     let mut float = field.clone();
     float.inner.set_arithmetic(Arithmetic::Float);
     bench_on(c, "quant_f32", &float, &grasps, Some(model.macs_per_point()));

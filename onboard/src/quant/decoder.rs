@@ -165,6 +165,11 @@ pub struct Decoder<'a> {
     widest: usize,
     /// Hidden activations of both networks (the reverse-mode tape's rows).
     hidden: usize,
+    /// The point-major tables of a model at most 32 wide ([`super::narrow`]), which the
+    /// batched queries use with AVX2 unless [`Decoder::set_point_major`] turned them off.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    narrow: Option<super::narrow::Narrow>,
+    point_major: bool,
 }
 
 /// The packed weight pair words and where each layer's are (`(start, len)`, len 0: not
@@ -220,8 +225,15 @@ impl<'a> Decoder<'a> {
             packed: Packed::new(&model),
             widest,
             hidden,
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            narrow: None,
+            point_major: true,
         };
         decoder.set_latent(latent)?;
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        {
+            decoder.narrow = super::narrow::Narrow::new(&decoder.model, &decoder.deform_bias0);
+        }
         Ok(decoder)
     }
 
@@ -245,7 +257,33 @@ impl<'a> Decoder<'a> {
             *b = b0 + scale * dot;
         }
         self.deform_bias0 = bias;
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if let Some(narrow) = &mut self.narrow {
+            narrow.set_deform_bias(&self.deform_bias0);
+        }
         Ok(())
+    }
+
+    /// Whether the batched queries ([`Sdf::distance_batch`], [`Sdf::distance_gradient_batch`]
+    /// and the single-point ones) take the point-major kernels ([`super::narrow`]: a model
+    /// at most 32 wide, fixed-point value layers, AVX2 on x86-64 with `std`); they give the
+    /// blocked kernels' bits.
+    pub fn point_major(&self) -> bool {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if self.point_major
+            && self.narrow.is_some()
+            && self.arithmetic == Arithmetic::FixedPointValues
+            && super::isa::level() >= super::isa::Level::Avx2
+        {
+            return true;
+        }
+        false
+    }
+
+    /// Turns the point-major kernels off (`false`: every query through the blocked kernels,
+    /// to measure one against the other) or back on where they apply (the default).
+    pub fn set_point_major(&mut self, on: bool) {
+        self.point_major = on;
     }
 
     /// Dense layers whose weight pair words were packed at setup ([`PACKED_WORDS`]).
@@ -674,11 +712,23 @@ impl Decoder<'_> {
 
 impl Sdf for Decoder<'_> {
     fn distance(&self, p: &Vec3) -> f32 {
+        if self.point_major() {
+            let mut d = [0.0];
+            self.distance_batch(&[*p], &mut d);
+            let [d] = d;
+            return d;
+        }
         let [d] = self.distance_block(&[*p]);
         d
     }
 
     fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+        if self.point_major() {
+            let (mut d, mut g) = ([0.0], [Vec3::zeros()]);
+            self.distance_gradient_batch(&[*p], &mut d, &mut g);
+            let ([d], [g]) = (d, g);
+            return (d, g);
+        }
         let ([d], [g]) = self.distance_gradient_block(&[*p]);
         (d, g)
     }
@@ -687,6 +737,15 @@ impl Sdf for Decoder<'_> {
     /// out of registers beyond; a tail in the smallest block of 4, 8, 16 or 32 points that
     /// holds it) through the blocked kernels.
     fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if let (true, Some(narrow)) = (self.point_major(), &self.narrow) {
+            #[allow(unsafe_code)]
+            // SAFETY: `point_major` found AVX2 and FMA on this CPU (`isa::level`).
+            unsafe {
+                super::narrow::distances(narrow, points, out)
+            };
+            return;
+        }
         let n = points.len().min(out.len());
         let (points, out) = (points.get(..n).unwrap_or(&[]), out.get_mut(..n).unwrap_or(&mut []));
         let block = if self.arithmetic == Arithmetic::Float { 16 } else { VALUE_BLOCK };
@@ -709,6 +768,15 @@ impl Sdf for Decoder<'_> {
         distances: &mut [f32],
         gradients: &mut [Vec3],
     ) {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if let (true, Some(narrow)) = (self.point_major(), &self.narrow) {
+            #[allow(unsafe_code)]
+            // SAFETY: `point_major` found AVX2 and FMA on this CPU (`isa::level`).
+            unsafe {
+                super::narrow::distances_gradients(narrow, points, distances, gradients)
+            };
+            return;
+        }
         if self.fits(NARROW_WIDTH, NARROW_TAPE) {
             self.distance_gradient_batch_in::<NARROW_WIDTH, NARROW_TAPE>(
                 points, distances, gradients,

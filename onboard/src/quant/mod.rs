@@ -5,6 +5,9 @@
 //!   `&[u8]` ([`Model::parse`]) and written by [`emit`] (the host's `export-onboard` uses it).
 //! - [`kernels`]: the blocked int8 x f32 kernels, the branchless sine, the activations.
 //! - [`fixed`]: the int8 x int16 value layers.
+//! - `narrow` (feature `std`, x86-64 with AVX2): the same arithmetic point-major, one point's
+//!   channels in the lanes, for models at most 32 wide (the shipped ones): the batched
+//!   queries' default there.
 //! - `isa` (feature `std`, x86-64): which compiled copy of the kernels this CPU runs.
 //! - [`decoder`]: per-object setup ([`Decoder::new`] folds the latent code into the
 //!   Deform-Net's first-layer bias once) and the [`crate::Sdf`] implementation.
@@ -51,6 +54,8 @@ pub mod format;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub mod isa;
 pub mod kernels;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub mod narrow;
 #[cfg(feature = "std")]
 pub mod synth;
 

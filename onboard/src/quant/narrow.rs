@@ -1,0 +1,739 @@
+//! Point-major AVX2 kernels for narrow models (every layer at most [`WIDTH`] = 32 channels
+//! wide, sine activations: the shipped models), with `std` on x86-64.
+//!
+//! The blocked kernels ([`super::kernels`], [`super::fixed`]) keep a block's activations per
+//! channel, `P` points in the lanes: right for wide layers, where each weight is used on many
+//! points, but a refinement asks for ~18 distances and ~6 gradients at a time, so the blocks
+//! of 4 to 32 points run part empty, and at 32 channels the per-channel loops and buffers
+//! cost more than the multiply-adds. Here one point's 32 channels are the lanes (four 256-bit
+//! vectors), two points go through each layer together so that every weight vector loaded
+//! serves both, and nothing is padded but the last point of an odd batch.
+//!
+//! The arithmetic is the blocked path's, operation for operation, so the results are the same
+//! bits (tests `the_narrow_kernels_give_the_blocked_bits`): layer 0 in f32 (`((wx x + wy y) +
+//! wz z) + b`), the dense layers in fixed point (each point's activations to int16 with its
+//! largest |a| at 32 767, exact i32 sums of weight pairs by `vpmaddwd`, `sum * (s_point *
+//! s_row) + b`), the sine of [`super::kernels::sin`] (value passes) or
+//! [`super::kernels::sincos`] (the taped forward pass of a gradient), and the reverse-mode
+//! backward pass in f32 with the blocked path's grouping of rows (four at a time, then one by
+//! one), from zero.
+//!
+//! Tables ([`Narrow`], made once per decoder, 38 KiB): per dense layer the weight pair words
+//! transposed (input pair `k`, then the rows: one vector holds eight rows' words for one
+//! pair) for the forward pass, and the int8 rows as f32 for the backward pass.
+
+use core::arch::x86_64::{
+    __m256, __m256i, _CMP_LE_OQ, _mm256_add_epi32, _mm256_add_ps, _mm256_and_ps, _mm256_and_si256,
+    _mm256_andnot_ps, _mm256_andnot_si256, _mm256_castps_si256, _mm256_castsi256_ps, _mm256_cmp_ps,
+    _mm256_cvtepi32_ps, _mm256_cvtss_f32, _mm256_madd_epi16, _mm256_max_ps, _mm256_mul_ps,
+    _mm256_or_si256, _mm256_packs_epi32, _mm256_permute_ps, _mm256_permute2f128_ps,
+    _mm256_permute4x64_epi64, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps,
+    _mm256_setzero_si256, _mm256_slli_epi32, _mm256_sub_epi32, _mm256_sub_ps, _mm256_xor_si256,
+};
+
+use super::fixed::pair_word;
+use super::format::{Activation, DEFORM_OUT, MAX_WIDTH, Model, NetView, POINT_DIM};
+use super::kernels::{COS_QUARTER, MAX_SINE_ARG, PIO2_PARTS, ROUND_MAGIC, SIN_HALF, SIN_QUARTER};
+use crate::sdf::Vec3;
+
+/// Channels of every layer of a narrow model (narrower layers are padded with zero weights,
+/// which leave the sums, the scales and the sines unchanged: sin 0 = 0).
+pub const WIDTH: usize = 32;
+/// Input pairs of a dense layer.
+const PAIRS: usize = WIDTH / 2;
+/// 8-lane vectors per layer.
+const BLOCKS: usize = WIDTH / 8;
+/// Dense layers (after layer 0) per network the tables hold: the shipped models have three
+/// (two hidden and the output).
+pub const DENSE_LAYERS: usize = 3;
+/// Hidden layers per network (layer 0 and every dense layer but the last).
+const HIDDEN: usize = DENSE_LAYERS;
+
+/// The largest quantized activation (as [`super::fixed`]).
+const Q_MAX: f32 = 32_767.0;
+
+/// [`WIDTH`] f32 values as the four vectors a point's channels are.
+type Row = [[f32; 8]; BLOCKS];
+
+/// Value `i` of a [`Row`].
+#[inline(always)]
+fn at(row: &mut Row, i: usize) -> Option<&mut f32> {
+    row.get_mut(i / 8).and_then(|b| b.get_mut(i % 8))
+}
+
+/// One dense layer laid out for the point-major kernels.
+#[derive(Clone)]
+struct Dense {
+    /// `words[k][b]`: the weight pair words ([`pair_word`]) of input pair `k` for rows
+    /// `8 b .. 8 b + 8`; zero past the layer's shape.
+    words: [[[u32; 8]; BLOCKS]; PAIRS],
+    /// The int8 rows as f32 (`rows_f32[r]`: row `r`, eight inputs per vector), for the
+    /// backward pass.
+    rows_f32: [Row; WIDTH],
+    scales: Row,
+    biases: Row,
+    /// Output rows (the backward pass groups them as the blocked path does).
+    rows: usize,
+}
+
+/// One network: layer 0's point columns and bias, then its dense layers.
+#[derive(Clone)]
+struct Net {
+    /// `point[k]`: layer 0's weights of point coordinate `k`, per row.
+    point: [Row; POINT_DIM],
+    /// Layer 0's bias (the Deform-Net's includes the latent code's columns).
+    bias0: Row,
+    /// Layer 0's rows (its backward pass sums them in order).
+    rows0: usize,
+    dense: [Dense; DENSE_LAYERS],
+    /// Dense layers in use (the last is the output layer, at most 8 rows).
+    count: usize,
+}
+
+/// The point-major tables of a narrow model (the Deform-Net first).
+#[derive(Clone)]
+pub struct Narrow {
+    nets: [Net; 2],
+}
+
+impl core::fmt::Debug for Narrow {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("Narrow").field("dense", &[self.nets[0].count, self.nets[1].count]).finish()
+    }
+}
+
+impl Narrow {
+    /// The tables of `model` with the Deform-Net's layer-0 bias `deform_bias0`, if it is
+    /// narrow: sine activations, every layer at most [`WIDTH`] wide, an output layer of at
+    /// most 8 rows, 2 to [`DENSE_LAYERS`] + 1 layers per network.
+    pub fn new(model: &Model<'_>, deform_bias0: &[f32; MAX_WIDTH]) -> Option<Self> {
+        let deform = Net::new(model.deform(), Some(deform_bias0))?;
+        let template = Net::new(model.template(), None)?;
+        Some(Narrow { nets: [deform, template] })
+    }
+
+    /// Replaces the Deform-Net's layer-0 bias (a new latent code).
+    pub fn set_deform_bias(&mut self, bias: &[f32; MAX_WIDTH]) {
+        let [deform, _] = &mut self.nets;
+        for (i, b) in bias.iter().enumerate().take(deform.rows0) {
+            if let Some(dst) = at(&mut deform.bias0, i) {
+                *dst = *b;
+            }
+        }
+    }
+}
+
+impl Net {
+    fn new(net: &NetView<'_>, bias0: Option<&[f32; MAX_WIDTH]>) -> Option<Self> {
+        let layers = net.layers();
+        let (first, dense) = layers.split_first()?;
+        if net.activation != Activation::Sine
+            || dense.is_empty()
+            || dense.len() > DENSE_LAYERS
+            || first.out_dim > WIDTH
+        {
+            return None;
+        }
+        let mut out = Net {
+            point: [[[0.0; 8]; BLOCKS]; POINT_DIM],
+            bias0: [[0.0; 8]; BLOCKS],
+            rows0: first.out_dim,
+            dense: core::array::from_fn(|_| Dense::zero()),
+            count: dense.len(),
+        };
+        for (r, w) in first.point_rows().enumerate().take(WIDTH) {
+            for (col, wk) in out.point.iter_mut().zip(w) {
+                if let Some(dst) = at(col, r) {
+                    *dst = wk;
+                }
+            }
+        }
+        let biases: &mut dyn Iterator<Item = f32> = match bias0 {
+            Some(b) => &mut b.iter().copied().take(first.out_dim),
+            None => &mut first.biases(),
+        };
+        for (r, b) in biases.enumerate().take(WIDTH) {
+            if let Some(dst) = at(&mut out.bias0, r) {
+                *dst = b;
+            }
+        }
+        for (i, (dst, layer)) in out.dense.iter_mut().zip(dense).enumerate() {
+            let last = i + 1 == dense.len();
+            if layer.in_dim > WIDTH || layer.out_dim > if last { 8 } else { WIDTH } {
+                return None;
+            }
+            dst.rows = layer.out_dim;
+            for (r, row) in layer.rows().enumerate().take(layer.out_dim) {
+                let row = row.get(..layer.in_dim).unwrap_or(&[]);
+                for (j, &q) in row.iter().enumerate() {
+                    if let Some(v) = dst.rows_f32.get_mut(r).and_then(|w| at(w, j)) {
+                        *v = f32::from(q as i8);
+                    }
+                }
+                for (k, pair) in row.chunks(2).enumerate() {
+                    let word = match *pair {
+                        [a, b] => pair_word(a, b),
+                        [a] => pair_word(a, 0),
+                        _ => 0,
+                    };
+                    let slot = dst.words.get_mut(k).and_then(|b| b.get_mut(r / 8));
+                    if let Some(w) = slot.and_then(|b| b.get_mut(r % 8)) {
+                        *w = word;
+                    }
+                }
+            }
+            for (r, (sc, b)) in layer.row_scales().zip(layer.biases()).enumerate().take(WIDTH) {
+                if let (Some(ds), Some(db)) = (at(&mut dst.scales, r), at(&mut dst.biases, r)) {
+                    (*ds, *db) = (sc, b);
+                }
+            }
+        }
+        Some(out)
+    }
+}
+
+impl Dense {
+    fn zero() -> Self {
+        Dense {
+            words: [[[0; 8]; BLOCKS]; PAIRS],
+            rows_f32: [[[0.0; 8]; BLOCKS]; WIDTH],
+            scales: [[0.0; 8]; BLOCKS],
+            biases: [[0.0; 8]; BLOCKS],
+            rows: 0,
+        }
+    }
+}
+
+/// One point's channels (four vectors of eight).
+type Channels = [__m256; BLOCKS];
+
+/// `c` in every lane (a plain function, so that `map` takes it).
+#[inline(always)]
+fn splat(c: f32) -> __m256 {
+    bytemuck::cast([c; 8])
+}
+
+#[inline(always)]
+fn load(v: &[f32; 8]) -> __m256 {
+    bytemuck::cast(*v)
+}
+
+#[inline(always)]
+fn load_blocks(v: &Row) -> Channels {
+    v.each_ref().map(load)
+}
+
+#[inline(always)]
+fn store(v: Channels) -> Row {
+    v.map(bytemuck::cast::<__m256, [f32; 8]>)
+}
+
+/// The sine of [`super::kernels::sin`] on eight lanes (the same operations: the same bits).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sin8(x: __m256) -> __m256 {
+    let [pi_1, pi_2, pi_3] = PIO2_PARTS.map(|c| _mm256_set1_ps(2.0 * c));
+    let [p0, p1, p2, p3] = SIN_HALF.map(splat);
+    let magic = _mm256_set1_ps(ROUND_MAGIC);
+    let t = _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(core::f32::consts::FRAC_1_PI)), magic);
+    let k = _mm256_sub_ps(t, magic);
+    let sign = _mm256_slli_epi32::<31>(_mm256_and_si256(_mm256_castps_si256(t), one_bit()));
+    let r =
+        _mm256_sub_ps(_mm256_sub_ps(_mm256_sub_ps(x, mul(k, pi_1)), mul(k, pi_2)), mul(k, pi_3));
+    let r2 = mul(r, r);
+    let poly = add(p0, mul(r2, add(p1, mul(r2, add(p2, mul(r2, p3))))));
+    let p = add(r, mul(mul(r, r2), poly));
+    let flipped = _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(p), sign));
+    add(flipped, out_of_range(x))
+}
+
+/// [`super::kernels::sincos`] on eight lanes (the operations of `sincos_lanes`: the same bits).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sincos8(x: __m256) -> (__m256, __m256) {
+    let [pio2_1, pio2_2, pio2_3] = PIO2_PARTS.map(splat);
+    let [a0, a1, a2] = SIN_QUARTER.map(splat);
+    let [b0, b1, b2] = COS_QUARTER.map(splat);
+    let magic = _mm256_set1_ps(ROUND_MAGIC);
+    let t = add(mul(x, _mm256_set1_ps(core::f32::consts::FRAC_2_PI)), magic);
+    let k = _mm256_sub_ps(t, magic);
+    let q = _mm256_castps_si256(t);
+    let r = _mm256_sub_ps(
+        _mm256_sub_ps(_mm256_sub_ps(x, mul(k, pio2_1)), mul(k, pio2_2)),
+        mul(k, pio2_3),
+    );
+    let r2 = mul(r, r);
+    let s = add(r, mul(mul(r, r2), add(a0, mul(r2, add(a1, mul(r2, a2))))));
+    let c = add(
+        _mm256_sub_ps(_mm256_set1_ps(1.0), mul(_mm256_set1_ps(0.5), r2)),
+        mul(mul(r2, r2), add(b0, mul(r2, add(b1, mul(r2, b2))))),
+    );
+    let swap = _mm256_sub_epi32(_mm256_setzero_si256(), _mm256_and_si256(q, one_bit()));
+    let (sb, cb) = (_mm256_castps_si256(s), _mm256_castps_si256(c));
+    let s0 = _mm256_or_si256(_mm256_andnot_si256(swap, sb), _mm256_and_si256(cb, swap));
+    let c0 = _mm256_or_si256(_mm256_andnot_si256(swap, cb), _mm256_and_si256(sb, swap));
+    let one = _mm256_set1_epi32(1.0f32.to_bits() as i32);
+    let two = _mm256_set1_epi32(2);
+    let sin_sign = _mm256_or_si256(one, _mm256_slli_epi32::<30>(_mm256_and_si256(q, two)));
+    let q1 = _mm256_add_epi32(q, one_bit());
+    let cos_sign = _mm256_or_si256(one, _mm256_slli_epi32::<30>(_mm256_and_si256(q1, two)));
+    let bad = out_of_range(x);
+    let sin = add(mul(_mm256_castsi256_ps(s0), _mm256_castsi256_ps(sin_sign)), bad);
+    let cos = add(mul(_mm256_castsi256_ps(c0), _mm256_castsi256_ps(cos_sign)), bad);
+    (sin, cos)
+}
+
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn one_bit() -> __m256i {
+    _mm256_set1_epi32(1)
+}
+
+/// 0 where `|x| <= MAX_SINE_ARG`, NaN elsewhere (and for NaN).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn out_of_range(x: __m256) -> __m256 {
+    let abs = _mm256_and_ps(x, _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff)));
+    let ok = _mm256_cmp_ps::<_CMP_LE_OQ>(abs, _mm256_set1_ps(MAX_SINE_ARG));
+    _mm256_andnot_ps(ok, _mm256_set1_ps(f32::NAN))
+}
+
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn mul(a: __m256, b: __m256) -> __m256 {
+    _mm256_mul_ps(a, b)
+}
+
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn add(a: __m256, b: __m256) -> __m256 {
+    _mm256_add_ps(a, b)
+}
+
+/// Layer 0 of `net` at a point: `((wx x + wy y) + wz z) + b` per row.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn point_layer(net: &Net, p: &[f32; POINT_DIM]) -> Channels {
+    let [x, y, z] = p.map(splat);
+    let [wx, wy, wz] = net.point.each_ref().map(load_blocks);
+    let b = load_blocks(&net.bias0);
+    let mut h = [_mm256_setzero_ps(); BLOCKS];
+    for ((((hv, wx), wy), wz), b) in h.iter_mut().zip(wx).zip(wy).zip(wz).zip(b) {
+        *hv = add(add(add(mul(wx, x), mul(wy, y)), mul(wz, z)), b);
+    }
+    h
+}
+
+/// The largest lane of `v` (NaN lanes aside: any NaN is the probe's business).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn max_lane(v: __m256) -> f32 {
+    let m = _mm256_max_ps(v, _mm256_permute2f128_ps::<1>(v, v));
+    let m = _mm256_max_ps(m, _mm256_permute_ps::<0b01_00_11_10>(m));
+    let m = _mm256_max_ps(m, _mm256_permute_ps::<0b10_11_00_01>(m));
+    _mm256_cvtss_f32(m)
+}
+
+/// The sum of the lanes of `v`, in some order (only whether it is NaN matters here).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sum_lanes(v: __m256) -> f32 {
+    let s = add(v, _mm256_permute2f128_ps::<1>(v, v));
+    let s = add(s, _mm256_permute_ps::<0b01_00_11_10>(s));
+    let s = add(s, _mm256_permute_ps::<0b10_11_00_01>(s));
+    _mm256_cvtss_f32(s)
+}
+
+/// A point's activations quantized as in [`super::fixed::quantize`]: the int16 pair words
+/// (channels `2k`, `2k + 1` in word `k`) and the point's scale. The scale is NaN if an
+/// activation is not finite (the probe, a sum of `a * 0`), as there; the largest |a| is the
+/// same number whatever the order of the comparisons.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn quantize(a: &Channels) -> ([u32; PAIRS], f32) {
+    let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
+    let zero = _mm256_setzero_ps();
+    let mut m = zero;
+    let mut probe = zero;
+    for v in a {
+        m = _mm256_max_ps(m, _mm256_and_ps(*v, abs_mask));
+        probe = add(probe, mul(*v, zero));
+    }
+    let max = max_lane(m);
+    let inv = if max > 0.0 && max.is_finite() { Q_MAX / max } else { 0.0 };
+    let scale = max / Q_MAX + sum_lanes(probe);
+    let (inv, magic) = (splat(inv), splat(ROUND_MAGIC));
+    let magic_bits = _mm256_set1_epi32(ROUND_MAGIC.to_bits() as i32);
+    let mut q = [_mm256_setzero_si256(); BLOCKS];
+    for (qv, v) in q.iter_mut().zip(a) {
+        *qv = _mm256_sub_epi32(_mm256_castps_si256(add(mul(*v, inv), magic)), magic_bits);
+    }
+    let [q0, q1, q2, q3] = q;
+    // packs interleaves 128-bit halves; the permutation restores the channel order.
+    let lo = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packs_epi32(q0, q1));
+    let hi = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packs_epi32(q2, q3));
+    (bytemuck::cast([lo, hi]), scale)
+}
+
+/// `sum * (s_point * s_row) + b` for the first `N` vectors of rows (the rest zero).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn finish<const N: usize>(layer: &Dense, acc: &[__m256i; N], point_scale: f32) -> Channels {
+    let ps = splat(point_scale);
+    let mut out = [_mm256_setzero_ps(); BLOCKS];
+    let rows = out.iter_mut().zip(acc).zip(&layer.scales).zip(&layer.biases);
+    for (((o, a), sc), b) in rows {
+        *o = add(mul(_mm256_cvtepi32_ps(*a), mul(ps, load(sc))), load(b));
+    }
+    out
+}
+
+/// A dense layer at two points: `sum * (s_point * s_row) + b` in the first `N` vectors of
+/// rows (the rest left zero).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn dense2<const N: usize>(layer: &Dense, a: [&Channels; 2]) -> [Channels; 2] {
+    let [a0, a1] = a;
+    let ((w0, s0), (w1, s1)) = (quantize(a0), quantize(a1));
+    let mut acc0 = [_mm256_setzero_si256(); N];
+    let mut acc1 = [_mm256_setzero_si256(); N];
+    for ((words, &x0), &x1) in layer.words.iter().zip(&w0).zip(&w1) {
+        let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
+        for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
+            let w: __m256i = bytemuck::cast(*w);
+            *a0 = _mm256_add_epi32(*a0, _mm256_madd_epi16(b0, w));
+            *a1 = _mm256_add_epi32(*a1, _mm256_madd_epi16(b1, w));
+        }
+    }
+    [finish(layer, &acc0, s0), finish(layer, &acc1, s1)]
+}
+
+/// The sine of both points' channels.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn activate(h: &mut [Channels; 2]) {
+    for v in h.iter_mut().flatten() {
+        *v = sin8(*v);
+    }
+}
+
+/// The sine of both points' channels, the derivatives (cosines) into `tape`.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn activate_taped(h: &mut [Channels; 2], tape: [&mut Channels; 2]) {
+    for (hp, tp) in h.iter_mut().zip(tape) {
+        for (v, d) in hp.iter_mut().zip(tp.iter_mut()) {
+            (*v, *d) = sincos8(*v);
+        }
+    }
+}
+
+/// Per point, the derivatives of a network's hidden layers (layer 0 first).
+type Tape = [Channels; HIDDEN];
+
+/// Runs `net` at two points; returns each point's first eight outputs. With `tape`, the
+/// hidden layers' sine derivatives are recorded (hidden layer `i`'s in `tape[point][i]`).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -> [[f32; 8]; 2] {
+    let [x0, x1] = &x;
+    let mut h = [point_layer(net, x0), point_layer(net, x1)];
+    let layers = net.dense.get(..net.count).unwrap_or(&[]);
+    let Some((last, inner)) = layers.split_last() else { return [[f32::NAN; 8]; 2] };
+    for hidden in 0..=inner.len() {
+        match tape.as_deref_mut() {
+            Some([t0, t1]) => match (t0.get_mut(hidden), t1.get_mut(hidden)) {
+                (Some(d0), Some(d1)) => activate_taped(&mut h, [d0, d1]),
+                _ => return [[f32::NAN; 8]; 2],
+            },
+            None => activate(&mut h),
+        }
+        if let Some(layer) = inner.get(hidden) {
+            let [h0, h1] = &h;
+            h = dense2::<BLOCKS>(layer, [h0, h1]);
+        }
+    }
+    let [h0, h1] = &h;
+    let [[o0, ..], [o1, ..]] = dense2::<1>(last, [h0, h1]);
+    [bytemuck::cast(o0), bytemuck::cast(o1)]
+}
+
+/// y = x + D(z, x) for a point, from the Deform-Net's outputs.
+#[inline(always)]
+fn displaced(x: &[f32; POINT_DIM], d: &[f32; 8]) -> [f32; POINT_DIM] {
+    let mut y = *x;
+    for (yv, dv) in y.iter_mut().zip(d.iter().take(DEFORM_OUT)) {
+        *yv += dv;
+    }
+    y
+}
+
+#[inline(always)]
+fn coords(p: &Vec3) -> [f32; POINT_DIM] {
+    [p.x, p.y, p.z]
+}
+
+/// The signed distances of `points` into `out` (up to the shorter), two points at a time.
+/// Callers check AVX2 and FMA first (`isa::level`).
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn distances(narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
+    let [deform, template] = &narrow.nets;
+    for (pc, oc) in points.chunks(2).zip(out.chunks_mut(2)) {
+        let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
+        let x = [coords(p0), coords(p1)];
+        let [d0, d1] = run2(deform, x, None);
+        let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
+        let [[t0, ..], [t1, ..]] = run2(template, y, None);
+        for ((o, t), p) in oc.iter_mut().zip([t0, t1]).zip([p0, p1]).take(pc.len()) {
+            *o = if p.iter().all(|c| c.is_finite()) { t } else { f32::NAN };
+        }
+    }
+}
+
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn mul_blocks(a: Channels, b: &Channels) -> Channels {
+    let mut out = a;
+    for (o, v) in out.iter_mut().zip(b) {
+        *o = mul(*o, *v);
+    }
+    out
+}
+
+/// The backward pass of `net` at one point: from the gradient with respect to its first
+/// three outputs to the gradient with respect to its point input, through the sine
+/// derivatives on `tape` (the blocked path's `backward_net`: the same products, summed in
+/// the same order).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn backward(net: &Net, tape: &Tape, grad_out: [f32; 3]) -> [f32; POINT_DIM] {
+    let layers = net.dense.get(..net.count).unwrap_or(&[]);
+    // The gradient at the current layer's output, per row.
+    let mut g: Row = [[0.0; 8]; BLOCKS];
+    let outputs = layers.last().map_or(0, |l| l.rows).min(3);
+    for (i, o) in grad_out.into_iter().enumerate().take(outputs) {
+        if let Some(v) = at(&mut g, i) {
+            *v = o;
+        }
+    }
+    // Dense layer i (the network's layer i + 1) outputs hidden layer i + 1, but for the last.
+    for (i, layer) in layers.iter().enumerate().rev() {
+        if let (true, Some(d)) = (i + 1 < layers.len(), tape.get(i + 1)) {
+            g = store(mul_blocks(load_blocks(&g), d));
+        }
+        g = dense_backward(layer, &g);
+    }
+    // Through layer 0's sine, then its point columns, summed over the rows in order.
+    if let Some(d) = tape.first() {
+        g = store(mul_blocks(load_blocks(&g), d));
+    }
+    let mut grad_in = [0.0f32; POINT_DIM];
+    let [gx, gy, gz] = &mut grad_in;
+    let flat = |r: &Row| -> [f32; WIDTH] { bytemuck::cast(*r) };
+    let (g, [px, py, pz]) = (flat(&g), net.point.each_ref().map(flat));
+    let rows = g.iter().zip(&px).zip(&py).zip(&pz).take(net.rows0);
+    for (((gv, wx), wy), wz) in rows {
+        *gx += wx * gv;
+        *gy += wy * gv;
+        *gz += wz * gv;
+    }
+    grad_in
+}
+
+/// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows: four rows at a time
+/// (`gi + (((w0 u0 + w1 u1) + w2 u2) + w3 u3)`, `u = g s`), then the rest one by one, from
+/// zero: the blocked path's `dense_i8_backward`.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn dense_backward(layer: &Dense, g: &Row) -> Row {
+    let mut gi = [_mm256_setzero_ps(); BLOCKS];
+    let u: [f32; WIDTH] =
+        bytemuck::cast(store(mul_blocks(load_blocks(g), &load_blocks(&layer.scales))));
+    let rows = layer.rows.min(WIDTH);
+    let groups = rows / 4;
+    let quads = layer.rows_f32.chunks_exact(4).zip(u.chunks_exact(4)).take(groups);
+    for (w4, u4) in quads {
+        let (Ok([w0, w1, w2, w3]), Ok(u4)) = (<&[Row; 4]>::try_from(w4), <[f32; 4]>::try_from(u4))
+        else {
+            continue;
+        };
+        let [u0, u1, u2, u3] = u4.map(splat);
+        let [w0, w1, w2, w3] = [w0, w1, w2, w3].map(load_blocks);
+        for ((((gv, a), b), c), d) in gi.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
+            *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
+        }
+    }
+    let tail = layer.rows_f32.iter().zip(&u).take(rows).skip(4 * groups);
+    for (w, &ur) in tail {
+        let uv = splat(ur);
+        for (gv, wv) in gi.iter_mut().zip(load_blocks(w)) {
+            *gv = add(*gv, mul(wv, uv));
+        }
+    }
+    store(gi)
+}
+
+/// Signed distances and gradients (d sdf / dx) of `points`, two at a time: the taped forward
+/// pass of both networks, then the backward passes (template, then deform). Callers check
+/// AVX2 and FMA first (`isa::level`).
+#[target_feature(enable = "avx2,fma")]
+pub(crate) fn distances_gradients(
+    narrow: &Narrow,
+    points: &[Vec3],
+    distances: &mut [f32],
+    gradients: &mut [Vec3],
+) {
+    let [deform, template] = &narrow.nets;
+    let chunks = points.chunks(2).zip(distances.chunks_mut(2)).zip(gradients.chunks_mut(2));
+    for ((pc, dc), gc) in chunks {
+        let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
+        let x = [coords(p0), coords(p1)];
+        let mut deform_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
+        let mut template_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
+        let [d0, d1] = run2(deform, x, Some(&mut deform_tape));
+        let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
+        let [[t0, ..], [t1, ..]] = run2(template, y, Some(&mut template_tape));
+        let points = [(t0, p0), (t1, p1)].into_iter().zip(deform_tape.iter().zip(&template_tape));
+        let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(points).take(pc.len());
+        for ((d, g), ((value, p), (dt, tt))) in outputs {
+            let g_y = backward(template, tt, [1.0, 0.0, 0.0]);
+            let g_d = backward(deform, dt, g_y);
+            let mut grad = Vec3::zeros();
+            for ((c, a), b) in grad.iter_mut().zip(g_y).zip(g_d) {
+                *c = a + b;
+            }
+            (*d, *g) = if p.iter().all(|c| c.is_finite()) {
+                (value, grad)
+            } else {
+                (f32::NAN, Vec3::repeat(f32::NAN))
+            };
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::synth::{SynthShape, random_latent, random_model};
+    use super::super::{Decoder, Model};
+    use super::*;
+    use crate::sdf::Sdf;
+    use std::vec::Vec;
+
+    fn points(seed: u64, n: usize, half: f32) -> Vec<Vec3> {
+        let mut rng = super::super::synth::SplitMix64::new(seed);
+        (0..n).map(|_| Vec3::new(rng.uniform(half), rng.uniform(half), rng.uniform(half))).collect()
+    }
+
+    /// The same number, or NaN for both.
+    fn same(a: f32, b: f32) -> bool {
+        a.to_bits() == b.to_bits() || (a.is_nan() && b.is_nan())
+    }
+
+    /// Point-major against blocked (`set_point_major(false)`), distances and gradients, over
+    /// batches of every length up to 19 (odd tails, single points) and some awkward points.
+    fn check(bytes: &[u8], latents: &[Vec<f32>]) {
+        let Some(first) = latents.first() else { return };
+        let model = Model::parse(bytes).expect("parse");
+        let mut fast = Decoder::new(model, first).expect("setup");
+        let mut slow = fast.clone();
+        slow.set_point_major(false);
+        assert!(fast.point_major(), "the model should take the point-major kernels");
+        assert!(!slow.point_major());
+        let mut pts = points(5, 17, 0.6);
+        pts.extend([
+            Vec3::new(f32::NAN, 0.0, 0.0),
+            Vec3::new(0.1, f32::INFINITY, 0.0),
+            Vec3::new(3.0e4, -2.0e4, 1.0),
+            Vec3::zeros(),
+            Vec3::new(-0.0, 0.0, -0.0),
+        ]);
+        pts.extend(points(6, 13, 2.0));
+        for z in latents {
+            fast.set_latent(z).expect("latent");
+            slow.set_latent(z).expect("latent");
+            for n in 0..=19usize.min(pts.len()) {
+                for start in [0, pts.len() - n] {
+                    let p = &pts[start..start + n];
+                    let (mut df, mut ds) = (std::vec![9.0f32; n], std::vec![9.0f32; n]);
+                    fast.distance_batch(p, &mut df);
+                    slow.distance_batch(p, &mut ds);
+                    for (i, (a, b)) in df.iter().zip(&ds).enumerate() {
+                        assert!(same(*a, *b), "distance {i} of {n} at {:?}: {a} vs {b}", p[i]);
+                    }
+                    let mut gf = std::vec![Vec3::zeros(); n];
+                    let mut gs = std::vec![Vec3::zeros(); n];
+                    fast.distance_gradient_batch(p, &mut df, &mut gf);
+                    slow.distance_gradient_batch(p, &mut ds, &mut gs);
+                    for (i, ((a, b), (ga, gb))) in
+                        df.iter().zip(&ds).zip(gf.iter().zip(&gs)).enumerate()
+                    {
+                        assert!(same(*a, *b), "gradient-pass distance {i} of {n}: {a} vs {b}");
+                        for k in 0..3 {
+                            assert!(
+                                same(ga[k], gb[k]),
+                                "gradient {i}[{k}] of {n}: {ga:?} vs {gb:?}"
+                            );
+                        }
+                    }
+                }
+            }
+            for p in &pts {
+                assert!(same(fast.distance(p), slow.distance(p)));
+                let ((a, ga), (b, gb)) = (fast.distance_gradient(p), slow.distance_gradient(p));
+                assert!(same(a, b) && (0..3).all(|k| same(ga[k], gb[k])));
+            }
+        }
+        // A batch writes only its own entries.
+        let mut out = [7.0f32; 5];
+        let mut grads = [Vec3::repeat(7.0); 5];
+        fast.distance_batch(&pts[..3], &mut out);
+        assert_eq!(out[3..], [7.0, 7.0]);
+        fast.distance_gradient_batch(&pts[..3], &mut out, &mut grads);
+        assert_eq!(out[3..], [7.0, 7.0]);
+        assert_eq!(grads[3..], [Vec3::repeat(7.0); 2]);
+    }
+
+    #[test]
+    fn the_narrow_kernels_give_the_blocked_bits() {
+        if crate::quant::isa::level() < crate::quant::isa::Level::Avx2 {
+            std::eprintln!("no AVX2 + FMA on this CPU: the point-major kernels do not run");
+            return;
+        }
+        // The shipped models' shape (32 wide, three hidden layers, latent 32) ...
+        let bytes = random_model(11, &SynthShape::siren(32, 32)).expect("emit");
+        check(&bytes, &[random_latent(11, 32), random_latent(12, 32)]);
+        // ... narrower and odd widths (padding, an odd input pair), two hidden layers ...
+        let odd = SynthShape {
+            latent_dim: 3,
+            template_hidden: std::vec![20, 17],
+            deform_hidden: std::vec![9, 31],
+            activation: Activation::Sine,
+        };
+        let bytes = random_model(13, &odd).expect("emit");
+        check(&bytes, &[random_latent(13, 3)]);
+        // ... and the shipped mug decoder with a latent code of its scale.
+        let bytes =
+            std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/onboard/mug.tgq"))
+                .expect("assets/onboard/mug.tgq");
+        let dim = Model::parse(&bytes).expect("parse").latent_dim();
+        check(&bytes, &[std::vec![0.0; dim], random_latent(14, dim)]);
+    }
+
+    #[test]
+    fn only_narrow_sine_models_get_the_tables() {
+        let narrow = |shape: &SynthShape| {
+            let bytes = random_model(3, shape).expect("emit");
+            let model = Model::parse(&bytes).expect("parse");
+            let z = random_latent(3, shape.latent_dim);
+            Decoder::new(model, &z).expect("setup").point_major()
+        };
+        let avx2 = crate::quant::isa::level() >= crate::quant::isa::Level::Avx2;
+        assert_eq!(narrow(&SynthShape::siren(32, 8)), avx2);
+        assert!(!narrow(&SynthShape::siren(33, 8)), "33 wide");
+        assert!(!narrow(&SynthShape::siren(64, 8)), "64 wide");
+        let deep = SynthShape { template_hidden: std::vec![16; 4], ..SynthShape::siren(16, 4) };
+        assert!(!narrow(&deep), "five dense layers");
+        let relu = SynthShape { activation: Activation::Relu, ..SynthShape::siren(16, 4) };
+        assert!(!narrow(&relu), "ReLU");
+    }
+}
