@@ -733,9 +733,11 @@ impl Sdf for Decoder<'_> {
         (d, g)
     }
 
-    /// Blocks of [`VALUE_BLOCK`] points (16 in [`Arithmetic::Float`], whose f32 kernels run
-    /// out of registers beyond; a tail in the smallest block of 4, 8, 16 or 32 points that
-    /// holds it) through the blocked kernels.
+    /// Two points at a time through the point-major kernels where they apply
+    /// ([`Decoder::point_major`]); else blocks of [`VALUE_BLOCK`] points (16 in
+    /// [`Arithmetic::Float`], whose f32 kernels run out of registers beyond; a tail in the
+    /// smallest block of 4, 8, 16 or 32 points that holds it) through the blocked kernels.
+    /// The same bits either way.
     fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if let (true, Some(narrow)) = (self.point_major(), &self.narrow) {
@@ -759,9 +761,10 @@ impl Sdf for Decoder<'_> {
         }
     }
 
-    /// Blocks of [`BLOCK`] points through the blocked kernels, in a working memory sized to
-    /// the model ([`GradientScratch`]) and made once per batch, when first needed (a batch of
-    /// two contacts zeroes only the short tail's).
+    /// Two points at a time through the point-major kernels where they apply
+    /// ([`Decoder::point_major`]); else blocks of [`BLOCK`] points through the blocked
+    /// kernels, in a working memory sized to the model ([`GradientScratch`]) and made once per
+    /// batch, when first needed (a batch of two contacts zeroes only the short tail's).
     fn distance_gradient_batch(
         &self,
         points: &[Vec3],

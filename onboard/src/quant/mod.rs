@@ -38,7 +38,9 @@
 //! ~1e-5 of the int8 weights' error), and the refinement is as fast or faster than with f32
 //! activations at every kernel level (`onboard/examples/refine_profile.rs`), so fixed point is
 //! the default. With `std` on x86-64 the blocks run a copy compiled for AVX2 + FMA when the CPU
-//! has them (`isa`); every level gives the same bits.
+//! has them (`isa`), and models at most 32 wide take the point-major kernels (`narrow`: one
+//! point's channels in the lanes, 1.5x on the refine bench); every level and layout gives the
+//! same bits.
 //!
 //! # Non-finite and out-of-range input
 //!
