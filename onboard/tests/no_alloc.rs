@@ -73,8 +73,10 @@ fn the_counter_sees_allocations() {
 
 #[test]
 fn decoder_setup_and_queries_allocate_nothing() {
-    for (seed, act) in [(1, Activation::Sine), (2, Activation::Softplus { beta: 100.0 })] {
-        let shape = SynthShape { activation: act, ..SynthShape::siren(64, 32) };
+    // 64 wide: the blocked kernels; 32 wide: the point-major ones (with AVX2, x86-64).
+    let cases = [(1, Activation::Sine, 64), (2, Activation::Softplus { beta: 100.0 }, 64)];
+    for (seed, act, width) in cases.into_iter().chain([(3, Activation::Sine, 32)]) {
+        let shape = SynthShape { activation: act, ..SynthShape::siren(width, 32) };
         // Building the image and the inputs may allocate (host side); what follows may not.
         let image = random_model(seed, &shape).expect("model");
         let latent = random_latent(seed, 32);
@@ -100,7 +102,7 @@ fn decoder_setup_and_queries_allocate_nothing() {
             assert!(decoder.set_latent(&[f32::NAN; 32]).is_err());
             sum
         });
-        assert_eq!(count, 0, "{act:?}: the decoder allocated {count} times");
+        assert_eq!(count, 0, "{act:?}, {width} wide: the decoder allocated {count} times");
         assert!(checksum.is_finite());
         assert!(distances.iter().all(|d| d.is_finite()));
     }
