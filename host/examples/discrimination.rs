@@ -13,7 +13,8 @@
 //! 4. the labelled grasps as they are.
 //!
 //! Run: `cargo run --release -p transgrasp --example discrimination -- MESH LABELS [N] [SEED]`
-//! (`STAB=N` sets the physics' stabilization iterations).
+//! (`STAB=N` sets the physics' stabilization iterations; `PROTOCOL=lift-shake` runs the
+//! stricter protocol instead of the reference one).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -62,7 +63,11 @@ fn main() -> anyhow::Result<()> {
     let centre = [0, 1, 2].map(|i| 0.5 * (lo[i] + hi[i]));
     let object =
         PreparedObject::new(mesh, &VhacdSettings::default(), &DecompositionCache::in_memory())?;
-    let protocol = Protocol::reference();
+    let protocol = match std::env::var("PROTOCOL").as_deref() {
+        Ok("lift-shake") => Protocol::lift_shake(),
+        Ok("reference") | Err(_) => Protocol::reference(),
+        Ok(other) => anyhow::bail!("PROTOCOL={other}: expected reference or lift-shake"),
+    };
     let mut settings = TrialSettings::default();
     // STAB=N: the physics' stabilization iterations (to compare with rapier's default, 1).
     if let Some(n) = std::env::var("STAB").ok().and_then(|v| v.parse().ok()) {
