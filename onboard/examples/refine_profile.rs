@@ -11,8 +11,8 @@
 //! Instructions per grasp-step = the reported total / 1000. The example prints the field
 //! points evaluated per grasp-step and the multiply-accumulates they cost; `nopalm` turns off
 //! the palm back-off after the last step (`RefineConfig::palm_clearance = 0`). Model and object
-//! size as in the `refine` bench (`$TGQ_MODEL`, `$TGQ_SCALE`); `$TGQ_ARITHMETIC` and
-//! `$TGQ_LAYOUT=blocked` (the blocked kernels instead of the point-major ones) as there.
+//! size as in the `refine` bench (`$TGQ_MODEL`, `$TGQ_SCALE`, `$TGQ_ARITHMETIC`);
+//! `TRANSGRASP_LAYOUT=blocked` for the blocked kernels instead of the point-major ones.
 
 use transgrasp_onboard::quant::Model;
 use transgrasp_onboard::refine::{

@@ -50,25 +50,14 @@ pub fn arithmetic() -> Arithmetic {
     }
 }
 
-/// Whether the decoder may take the point-major kernels: `$TGQ_LAYOUT` = `point` (default:
-/// where they apply) or `blocked` (every query through the blocked kernels).
-pub fn point_major() -> bool {
-    match std::env::var("TGQ_LAYOUT").as_deref() {
-        Ok("blocked") => false,
-        Ok("point") | Err(_) => true,
-        Ok(other) => panic!("TGQ_LAYOUT={other}: expected point or blocked"),
-    }
-}
-
 /// The decoder of a model with a zero latent code (the category's mean shape for codes
-/// regularised towards zero; a synthetic model gets a random code), in [`arithmetic`] and
-/// the layout of [`point_major`].
+/// regularised towards zero; a synthetic model gets a random code), in [`arithmetic`]
+/// (the kernels' layout: `TRANSGRASP_LAYOUT`, the decoder's own switch).
 pub fn decoder<'a>(model: Model<'a>, synthetic: bool) -> Decoder<'a> {
     let l = model.latent_dim();
     let z = if synthetic { random_latent(7, l) } else { vec![0.0; l] };
     let mut decoder = Decoder::new(model, &z).expect("latent");
     decoder.set_arithmetic(arithmetic());
-    decoder.set_point_major(point_major());
     decoder
 }
 

@@ -266,11 +266,13 @@ impl<'a> Decoder<'a> {
 
     /// Whether the batched queries ([`Sdf::distance_batch`], [`Sdf::distance_gradient_batch`]
     /// and the single-point ones) take the point-major kernels ([`super::narrow`]: a model
-    /// at most 32 wide, fixed-point value layers, AVX2 on x86-64 with `std`); they give the
+    /// at most 32 wide, fixed-point value layers, AVX2 on x86-64 with `std`, and neither
+    /// [`Decoder::set_point_major`]`(false)` nor `TRANSGRASP_LAYOUT=blocked`); they give the
     /// blocked kernels' bits.
     pub fn point_major(&self) -> bool {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if self.point_major
+            && super::isa::point_major()
             && self.narrow.is_some()
             && self.arithmetic == Arithmetic::FixedPointValues
             && super::isa::level() >= super::isa::Level::Avx2

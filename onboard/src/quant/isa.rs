@@ -9,7 +9,8 @@
 //! into an FMA, so wider f32 lanes change nothing but the speed (a test checks it).
 //!
 //! `TRANSGRASP_KERNELS=portable|avx2|avx512` caps the level (to measure one against another);
-//! the default is the best the CPU has. The level is read once, at the first decoder query of
+//! the default is the best the CPU has. `TRANSGRASP_LAYOUT=blocked` keeps every decoder on the
+//! blocked kernels where the point-major ones (`super::narrow`) would apply ([`point_major`]). The level is read once, at the first decoder query of
 //! the process; that reads the environment, which allocates nothing unless the variable is set
 //! (the no-allocation tests run without it).
 //!
@@ -52,4 +53,11 @@ pub fn level() -> Level {
         };
         detected.min(cap)
     })
+}
+
+/// Whether decoders may take the point-major kernels (read once: `TRANSGRASP_LAYOUT=blocked`
+/// says no, anything else or nothing yes).
+pub fn point_major() -> bool {
+    static POINT_MAJOR: OnceLock<bool> = OnceLock::new();
+    *POINT_MAJOR.get_or_init(|| std::env::var("TRANSGRASP_LAYOUT").as_deref() != Ok("blocked"))
 }

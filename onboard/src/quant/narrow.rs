@@ -695,8 +695,10 @@ mod tests {
 
     #[test]
     fn the_narrow_kernels_give_the_blocked_bits() {
-        if crate::quant::isa::level() < crate::quant::isa::Level::Avx2 {
-            std::eprintln!("no AVX2 + FMA on this CPU: the point-major kernels do not run");
+        if crate::quant::isa::level() < crate::quant::isa::Level::Avx2
+            || !crate::quant::isa::point_major()
+        {
+            std::eprintln!("no AVX2 + FMA, or TRANSGRASP_LAYOUT=blocked: nothing to compare");
             return;
         }
         // The shipped models' shape (32 wide, three hidden layers, latent 32) ...
@@ -727,8 +729,9 @@ mod tests {
             let z = random_latent(3, shape.latent_dim);
             Decoder::new(model, &z).expect("setup").point_major()
         };
-        let avx2 = crate::quant::isa::level() >= crate::quant::isa::Level::Avx2;
-        assert_eq!(narrow(&SynthShape::siren(32, 8)), avx2);
+        let available = crate::quant::isa::level() >= crate::quant::isa::Level::Avx2
+            && crate::quant::isa::point_major();
+        assert_eq!(narrow(&SynthShape::siren(32, 8)), available);
         assert!(!narrow(&SynthShape::siren(33, 8)), "33 wide");
         assert!(!narrow(&SynthShape::siren(64, 8)), "64 wide");
         let deep = SynthShape { template_hidden: std::vec![16; 4], ..SynthShape::siren(16, 4) };
