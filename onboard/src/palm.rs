@@ -23,6 +23,12 @@ pub const FACE_SAMPLES: (usize, usize) = (7, 11);
 pub const FACE_POINTS: usize = FACE_SAMPLES.0 * FACE_SAMPLES.1;
 /// Rounds of the depth correction (each moves by the clearance still missing).
 pub const ROUNDS: usize = 3;
+/// The Lipschitz bound by which a later round skips the face points an earlier one measured
+/// far enough away: a point at distance `s` is still at least `s - 2 m` away after the face
+/// moved by `m` (the refinement's culling constant, [`crate::refine::Culling::DEFAULT`]: a
+/// learned field's gradient norm may exceed 1). Exact where the bound holds; the rounds after
+/// the first then measure only the few points near the object.
+pub const FACE_LIPSCHITZ: f32 = 2.0;
 /// Farthest along the fingers the contacts may move, as a fraction of the finger length from
 /// its base (labels lie within 0.2-0.8).
 pub const MAX_DEPTH_FRACTION: f32 = 0.85;
@@ -73,20 +79,47 @@ pub fn clear_palm_within<S: Sdf + ?Sized>(
     let face = palm_face(gripper);
     let max_depth = gripper.finger_base_z + MAX_DEPTH_FRACTION * gripper.finger_length();
     let start = grasp.depth;
+    // Each face point's distance at the last round (a lower bound once it is skipped).
+    let mut distance = [f32::NEG_INFINITY; FACE_POINTS];
+    // The points measured this round, compacted: their index and where they are.
+    let mut which = [0usize; FACE_POINTS];
     let mut world = [Vec3::zeros(); FACE_POINTS];
-    let mut distance = [0.0f32; FACE_POINTS];
+    let mut measured = [0.0f32; FACE_POINTS];
+    let mut moved = 0.0f32;
     for round in 0..ROUNDS {
         let Ok(pose) = grasp.to_pose() else { break };
-        for (w, q) in world.iter_mut().zip(&face) {
-            *w = pose.transform_point(q);
-        }
-        sdf.distance_batch(&world, &mut distance);
-        let nearest = distance.iter().fold(f32::INFINITY, |m, &v| m.min(v));
         let limit = if round == 0 { trigger } else { clearance };
-        if !nearest.is_finite() || nearest >= limit || grasp.depth >= max_depth {
+        // The face moved `moved` along the approach since the last round: a point that was
+        // farther than `limit + FACE_LIPSCHITZ * moved` is still clear of `limit`.
+        let mut n = 0;
+        for (k, (q, d)) in face.iter().zip(distance.iter_mut()).enumerate() {
+            *d -= FACE_LIPSCHITZ * moved;
+            // NaN (never here) and NEG_INFINITY (not yet measured) are measured.
+            if !(*d >= limit) {
+                if let (Some(w), Some(i)) = (world.get_mut(n), which.get_mut(n)) {
+                    (*w, *i) = (pose.transform_point(q), k);
+                    n += 1;
+                }
+            }
+        }
+        let (Some(pts), Some(out)) = (world.get(..n), measured.get_mut(..n)) else { break };
+        sdf.distance_batch(pts, out);
+        for (&k, &v) in which.iter().zip(out.iter()) {
+            if let Some(d) = distance.get_mut(k) {
+                *d = v;
+            }
+        }
+        // The nearest measured point; the skipped ones are all at least `limit` away.
+        let nearest = out.iter().fold(f32::INFINITY, |m, &v| m.min(v));
+        if n > 0 && !nearest.is_finite() {
             break;
         }
-        grasp.depth = (grasp.depth + clearance - nearest).min(max_depth);
+        if nearest >= limit || grasp.depth >= max_depth {
+            break;
+        }
+        let depth = (grasp.depth + clearance - nearest).min(max_depth);
+        moved = depth - grasp.depth;
+        grasp.depth = depth;
     }
     grasp.depth != start
 }
@@ -172,5 +205,76 @@ mod tests {
         let before = degenerate;
         assert!(!clear_palm(&wide, &kg2, &mut degenerate, 0.005));
         assert_eq!(degenerate, before);
+    }
+
+    /// An `Sdf` that counts the points it is asked about.
+    struct Counting<'a, S> {
+        inner: &'a S,
+        points: core::cell::Cell<usize>,
+    }
+
+    impl<S: Sdf> Sdf for Counting<'_, S> {
+        fn distance(&self, p: &Vec3) -> f32 {
+            self.points.set(self.points.get() + 1);
+            self.inner.distance(p)
+        }
+        fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+            self.points.set(self.points.get() + 1);
+            self.inner.distance_gradient(p)
+        }
+    }
+
+    /// The back-off measuring every face point in every round; returns the points measured.
+    fn every_point_every_round<S: Sdf>(
+        sdf: &S,
+        gripper: &GripperGeometry,
+        grasp: &mut GraspPoints,
+        trigger: f32,
+        clearance: f32,
+    ) -> usize {
+        let mut measured = 0;
+        let face = palm_face(gripper);
+        let max_depth = gripper.finger_base_z + MAX_DEPTH_FRACTION * gripper.finger_length();
+        for round in 0..ROUNDS {
+            let pose = grasp.to_pose().unwrap();
+            measured += FACE_POINTS;
+            let nearest = face
+                .iter()
+                .map(|q| sdf.distance(&pose.transform_point(q)))
+                .fold(f32::INFINITY, f32::min);
+            let limit = if round == 0 { trigger } else { clearance };
+            if nearest >= limit || grasp.depth >= max_depth {
+                break;
+            }
+            grasp.depth = (grasp.depth + clearance - nearest).min(max_depth);
+        }
+        measured
+    }
+
+    #[test]
+    fn later_rounds_measure_only_the_points_near_the_object_and_end_where_all_would() {
+        let kg2 = GripperGeometry::JACO2_2F;
+        // A cylinder seen at a slant, so that the face's points are at many distances.
+        let cyl = Cylinder {
+            center: Vec3::zeros(),
+            axis: Vec3::new(0.3, 0.0, 1.0).normalize(),
+            radius: 0.04,
+            half_height: 0.1,
+        };
+        let (mut all, mut bounded) = (0, 0);
+        for (k, (depth, tilt)) in
+            [(0.0, 0.0), (0.004, 0.3), (0.012, -0.5), (0.02, 0.8), (-0.01, 0.2)].iter().enumerate()
+        {
+            let mut g = across(0.04, kg2.finger_base_z + depth);
+            g.approach = Vec3::new(1.0, 0.0, *tilt).normalize();
+            let mut reference = g;
+            all += every_point_every_round(&cyl, &kg2, &mut reference, 0.005, 0.005);
+            let counting = Counting { inner: &cyl, points: core::cell::Cell::new(0) };
+            let moved = clear_palm(&counting, &kg2, &mut g, 0.005);
+            assert_eq!(g, reference, "case {k}");
+            assert_eq!(moved, reference.depth != kg2.finger_base_z + depth, "case {k}");
+            bounded += counting.points.get();
+        }
+        assert!(bounded < all, "the later rounds measured {bounded} points, every point {all}");
     }
 }
