@@ -94,12 +94,11 @@ pub fn clear_palm_within<S: Sdf + ?Sized>(
         let mut n = 0;
         for (k, (q, d)) in face.iter().zip(distance.iter_mut()).enumerate() {
             *d -= FACE_LIPSCHITZ * moved;
-            // NaN (never here) and NEG_INFINITY (not yet measured) are measured.
-            if !(*d >= limit) {
-                if let (Some(w), Some(i)) = (world.get_mut(n), which.get_mut(n)) {
-                    (*w, *i) = (pose.transform_point(q), k);
-                    n += 1;
-                }
+            // Measured unless proven clear (NEG_INFINITY: not yet measured; NaN: never here).
+            let clear = *d >= limit;
+            if !clear && let (Some(w), Some(i)) = (world.get_mut(n), which.get_mut(n)) {
+                (*w, *i) = (pose.transform_point(q), k);
+                n += 1;
             }
         }
         let (Some(pts), Some(out)) = (world.get(..n), measured.get_mut(..n)) else { break };
