@@ -6,6 +6,12 @@
 //! Chamfer-L1 (shape-space units): the mean of the two directed mean nearest-neighbour Euclidean
 //! distances between 4000 area-weighted points of the reconstruction and 4000 of the ground-truth
 //! mesh. Normal consistency: the mean |n_a . n_b| over the same nearest-neighbour pairs, both ways.
+//!
+//! Correspondence: the first test shape is the source; each other one's first 2000 surface
+//! samples are mapped into template space at its fitted code, and each takes the generator's
+//! part label (and height fraction) of the nearest of 16 000 source surface points mapped at
+//! the source's code ([`CORRESPONDENCE_SOURCE_POINTS`]: with 2000, as until 2026-12-22, the
+//! sampling alone capped a bowl's agreement at 0.86).
 
 use std::time::Instant;
 
@@ -287,6 +293,31 @@ pub fn march_values(grid: &Grid, values: &[f32]) -> Result<TriMesh> {
         .map_err(|e| NnError::Data(format!("surface extraction: {e}")))
 }
 
+/// Surface points of the correspondence measure's source shape (shape space).
+///
+/// Why this many: each target point takes the part of its nearest source point, so a source
+/// sampled sparsely mislabels targets on a thin wall whatever the correspondence: with the
+/// exact correspondence (a shape against a second sample of itself, `cargo run --release -p
+/// transgrasp --example part_ceiling -- C`), 2000 source points agree on 0.861 of a bowl's
+/// target points, 0.878 of a mug's, 0.982 of a bottle's; 16 000 on 0.988, 0.991 and 0.994.
+pub const CORRESPONDENCE_SOURCE_POINTS: usize = 16_000;
+/// Target points per target shape of the correspondence measure.
+pub const CORRESPONDENCE_TARGET_POINTS: usize = 2000;
+
+/// [`CORRESPONDENCE_SOURCE_POINTS`] area-weighted points of `src`'s generated surface
+/// (meshed as for its samples), in shape space, and their outward normals.
+#[allow(clippy::type_complexity)]
+fn correspondence_source(src: &SampledShape, seed: u64) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+    let res = src.shape.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
+    let mesh = src.shape.mesh(res).map_err(|e| NnError::Data(format!("source shape: {e}")))?;
+    let sampler = SurfaceSampler::new(&mesh)
+        .map_err(|e| NnError::Data(format!("source shape's surface: {e}")))?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC0_44E5);
+    let (points, normals) = sampler.sample_n(CORRESPONDENCE_SOURCE_POINTS, &mut rng);
+    let inv = 1.0 / src.shape.size();
+    Ok((points.into_iter().map(|p| p.map(|c| c * inv)).collect(), normals))
+}
+
 /// Nearest neighbour of every point of `a` among `b`: `(index, distance)`.
 fn nearest(a: &[[f32; 3]], b: &[[f32; 3]]) -> Vec<(usize, f32)> {
     a.par_iter()
@@ -369,6 +400,12 @@ pub struct EvalReport {
     pub fitted_partial: ReconstructionReport,
     /// Part-label agreement through the template (mean over test pairs).
     pub part_agreement: Stats,
+    /// The same with the transfer's matching (`transfer::TargetSurface::nearest_facing`):
+    /// among the 32 nearest source points in template space, the nearest whose normal has a
+    /// positive component along the target point's (both shapes stand upright in their own
+    /// frames), else the nearest.
+    #[serde(default)]
+    pub part_agreement_facing: Stats,
     /// Height-fraction error of the matched points (mean over test pairs of the mean).
     pub height_error: Stats,
     /// Encoder + surface extraction per object (ms): mean and p90.
@@ -476,30 +513,45 @@ pub fn evaluate(
         progress();
     }
     // Correspondence: shape 0 of the test split is the source; every other one a target.
-    let (mut agree, mut height) = (Vec::new(), Vec::new());
+    let (mut agree, mut agree_facing, mut height) = (Vec::new(), Vec::new(), Vec::new());
     if let (Some(src), Some(zs)) = (shapes.first(), codes.first()) {
-        let n = 2000.min(src.samples.surface.len());
-        let src_pts = &src.samples.surface[..n];
+        let (src_pts, src_normals) = correspondence_source(src, seed)?;
+        let src_pts = &src_pts[..];
         let src_tmpl = model.dif.decoder(zs)?.to_template(src_pts);
+        let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&src_tmpl)
+            .map_err(|e| NnError::Data(format!("kd-tree of the source: {e:?}")))?;
+        let k = std::num::NonZeroUsize::new(crate::transfer::FACING_CANDIDATES)
+            .unwrap_or(std::num::NonZeroUsize::MIN);
         let label = |s: &SampledShape, p: [f32; 3]| {
             let size = s.shape.size();
             s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size))
         };
         let src_sem: Vec<_> = src_pts.iter().map(|p| label(src, *p)).collect();
         for (t, zt) in shapes.iter().zip(&codes).skip(1) {
-            let m = 2000.min(t.samples.surface.len());
+            let m = CORRESPONDENCE_TARGET_POINTS.min(t.samples.surface.len());
             let tgt_pts = &t.samples.surface[..m];
             let tgt_tmpl = model.dif.decoder(zt)?.to_template(tgt_pts);
             let nn = nearest(&tgt_tmpl, &src_tmpl);
-            let mut same = 0usize;
+            let (mut same, mut same_facing) = (0usize, 0usize);
             let mut herr = 0.0f32;
-            for (p, (j, _)) in tgt_pts.iter().zip(&nn) {
+            let normals = t.samples.normals.iter().map(Some).chain(std::iter::repeat(None));
+            for (((p, q), (j, _)), n) in tgt_pts.iter().zip(&tgt_tmpl).zip(&nn).zip(normals) {
                 let (part_t, c_t) = label(t, *p);
                 let (part_s, c_s) = src_sem[*j];
                 same += usize::from(part_t == part_s);
                 herr += (c_t.height - c_s.height).abs();
+                // The transfer's matching: the nearest whose normal faces the target's way.
+                let found = tree.query(q).nearest_n::<kiddo::SquaredEuclidean<f32>>(k).execute();
+                let faces = |i: usize| {
+                    let (a, b) = (src_normals[i], n.copied().unwrap_or([0.0; 3]));
+                    a[0] * b[0] + a[1] * b[1] + a[2] * b[2] > 0.0
+                };
+                let facing =
+                    found.iter().map(|r| r.item as usize).find(|&i| faces(i)).unwrap_or(*j);
+                same_facing += usize::from(part_t == src_sem[facing].0);
             }
             agree.push(same as f32 / m.max(1) as f32);
+            agree_facing.push(same_facing as f32 / m.max(1) as f32);
             height.push(herr / m.max(1) as f32);
         }
     }
@@ -530,6 +582,7 @@ pub fn evaluate(
         encoder: report(&enc),
         fitted_partial: report(&partial),
         part_agreement: Stats::of(&agree),
+        part_agreement_facing: Stats::of(&agree_facing),
         height_error: Stats::of(&height),
         encode_and_extract_ms: Stats::of(&t_enc),
         extract_ms: Stats::of(&t_ext),
