@@ -206,23 +206,6 @@ mod tests {
         assert_eq!(degenerate, before);
     }
 
-    /// An `Sdf` that counts the points it is asked about.
-    struct Counting<'a, S> {
-        inner: &'a S,
-        points: core::cell::Cell<usize>,
-    }
-
-    impl<S: Sdf> Sdf for Counting<'_, S> {
-        fn distance(&self, p: &Vec3) -> f32 {
-            self.points.set(self.points.get() + 1);
-            self.inner.distance(p)
-        }
-        fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
-            self.points.set(self.points.get() + 1);
-            self.inner.distance_gradient(p)
-        }
-    }
-
     /// The back-off measuring every face point in every round; returns the points measured.
     fn every_point_every_round<S: Sdf>(
         sdf: &S,
@@ -268,7 +251,7 @@ mod tests {
             g.approach = Vec3::new(1.0, 0.0, *tilt).normalize();
             let mut reference = g;
             all += every_point_every_round(&cyl, &kg2, &mut reference, 0.005, 0.005);
-            let counting = Counting { inner: &cyl, points: core::cell::Cell::new(0) };
+            let counting = crate::sdf::Counting::new(&cyl);
             let moved = clear_palm(&counting, &kg2, &mut g, 0.005);
             assert_eq!(g, reference, "case {k}");
             assert_eq!(moved, reference.depth != kg2.finger_base_z + depth, "case {k}");

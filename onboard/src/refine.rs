@@ -1381,23 +1381,6 @@ mod tests {
         assert_eq!(approx.best_step, 0, "{approx:?}");
     }
 
-    /// Counts the points a field is asked about.
-    struct Counting<S> {
-        inner: S,
-        points: core::cell::Cell<usize>,
-    }
-
-    impl<S: Sdf> Sdf for Counting<S> {
-        fn distance(&self, p: &Vec3) -> f32 {
-            self.points.set(self.points.get() + 1);
-            self.inner.distance(p)
-        }
-        fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
-            self.points.set(self.points.get() + 1);
-            self.inner.distance_gradient(p)
-        }
-    }
-
     /// Culling changes the cost, not the result: refined grasps are identical with and without
     /// it, while far fewer points are evaluated.
     #[test]
@@ -1421,7 +1404,7 @@ mod tests {
         ];
         for (case, (sdf, g, config)) in cases.into_iter().enumerate() {
             let count = |culling: Culling| {
-                let field = Counting { inner: sdf, points: core::cell::Cell::new(0) };
+                let field = crate::sdf::Counting::new(sdf);
                 let r = refine_grasp_with(&field, &franka(), &g, &config, culling).unwrap();
                 (r, field.points.get())
             };

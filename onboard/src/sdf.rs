@@ -84,6 +84,32 @@ impl Sdf for Sphere {
     }
 }
 
+/// A field that counts the points it is asked about (the unit tests' measure of work).
+#[cfg(test)]
+pub(crate) struct Counting<S> {
+    pub inner: S,
+    pub points: core::cell::Cell<usize>,
+}
+
+#[cfg(test)]
+impl<S> Counting<S> {
+    pub fn new(inner: S) -> Self {
+        Counting { inner, points: core::cell::Cell::new(0) }
+    }
+}
+
+#[cfg(test)]
+impl<S: Sdf> Sdf for Counting<S> {
+    fn distance(&self, p: &Vec3) -> f32 {
+        self.points.set(self.points.get() + 1);
+        self.inner.distance(p)
+    }
+    fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
+        self.points.set(self.points.get() + 1);
+        self.inner.distance_gradient(p)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -50,6 +50,15 @@ pub struct Args {
     /// Adam learning rate of the DIF-Decoder networks (default: the config's).
     #[arg(long)]
     pub lr: Option<f64>,
+    /// Weight of the template normal consistency term, 1 - cos(grad T(x + D), n) on the
+    /// surface (default 100, REFERENCE's): what keeps each face of a thin wall on its own
+    /// face of the template.
+    #[arg(long)]
+    pub template_normal_weight: Option<f32>,
+    /// Weight of the deformation smoothness term, the norm of D's Jacobian (default 5, 4 for
+    /// bowls: REFERENCE's).
+    #[arg(long)]
+    pub deform_smooth_weight: Option<f32>,
     /// Width of every hidden layer of the Template-Net and the Deform-Net (default 32, three
     /// layers each; the models shipped before 2026-12-22 were 64 wide). A narrower model costs the pose fit, the surface and the onboard
     /// refinement about width^2 less per point.
@@ -220,6 +229,25 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.category == Category::Bowl {
         // REFERENCE: deformation smoothness 4 for bowls, 5 otherwise.
         cfg.weights.deform_smooth = 4.0;
+    }
+    for (flag, weight, slot, default) in [
+        (
+            "--template-normal-weight",
+            args.template_normal_weight,
+            &mut cfg.weights.template_normal,
+            "100",
+        ),
+        ("--deform-smooth-weight", args.deform_smooth_weight, &mut cfg.weights.deform_smooth, "5"),
+    ] {
+        if let Some(w) = weight {
+            if !(w.is_finite() && w >= 0.0) {
+                return Err(BadInput(format!(
+                    "{flag} {w}: give a finite weight >= 0 ({default} is the default)"
+                ))
+                .into());
+            }
+            *slot = w;
+        }
     }
     if args.evaluate_only {
         if args.eval == 0 && args.meshes.is_none() {
