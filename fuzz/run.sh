@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Fuzzes one target until it has run `runs` inputs or for `seconds`, whichever comes first, at a
 # low CPU priority (nice 10, one job), and prints libFuzzer's final statistics (executions;
-# crashes go to fuzz/artifacts/<target>/). No sanitizer (`-s none`): every crate fuzzed here denies
-# `unsafe_code`, so a sanitizer adds little over the panic check and costs executions.
+# crashes go to fuzz/artifacts/<target>/). No sanitizer (`-s none`): the crates fuzzed here deny
+# `unsafe_code` but for calls of the decoder's `#[target_feature]` kernels after the CPU check
+# (no raw pointers), so a sanitizer adds little over the panic check and costs executions.
 #
 #   fuzz/run.sh <target> [seconds] [runs]
 #   targets: link_frame actuator_parse can_reassembly service_loop

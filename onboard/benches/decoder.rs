@@ -200,11 +200,18 @@ fn blocks<const P: usize>(dec: &Decoder<'_>, pts: &[Vec3], grad: bool) -> f32 {
 
 fn bench(c: &mut Criterion) {
     let pts = points(1);
-    for width in [64usize, 128] {
+    // 32: the shipped width (the point-major kernels, where the CPU has AVX2).
+    for width in [32usize, 64, 128] {
         let bytes = random_model(width as u64, &SynthShape::siren(width, LATENT)).expect("model");
         let model = Model::parse(&bytes).expect("parse");
         let z = random_latent(3, LATENT);
         let dec = Decoder::new(model, &z).expect("setup");
+        // The same decoder through the blocked kernels, where the point-major ones apply.
+        let blocked = dec.point_major().then(|| {
+            let mut d = dec.clone();
+            d.set_point_major(false);
+            d
+        });
         let reference = FloatReference::new(&model, &z);
 
         let mut g = c.benchmark_group(format!("sdf_grad_w{width}"));
@@ -221,14 +228,18 @@ fn bench(c: &mut Criterion) {
         g.bench_function(BenchmarkId::new("quant_block", 16), |b| {
             b.iter(|| blocks::<16>(&dec, &pts, true))
         });
-        g.bench_function("quant_batch_api", |b| {
-            let mut d = vec![0.0; POINTS];
-            let mut gr = vec![Vec3::zeros(); POINTS];
-            b.iter(|| {
-                dec.distance_gradient_batch(black_box(&pts), &mut d, &mut gr);
-                d[0]
-            })
-        });
+        for (name, dec) in [("quant_batch_api", Some(&dec)), ("quant_batch_blocked", blocked.as_ref())]
+        {
+            let Some(dec) = dec else { continue };
+            g.bench_function(name, |b| {
+                let mut d = vec![0.0; POINTS];
+                let mut gr = vec![Vec3::zeros(); POINTS];
+                b.iter(|| {
+                    dec.distance_gradient_batch(black_box(&pts), &mut d, &mut gr);
+                    d[0]
+                })
+            });
+        }
         g.bench_function("f32_reference", |b| {
             b.iter(|| pts.iter().map(|p| reference.sdf_gradient(black_box(p)).0).sum::<f32>())
         });
@@ -245,6 +256,17 @@ fn bench(c: &mut Criterion) {
         g.bench_function(BenchmarkId::new("quant_block", 16), |b| {
             b.iter(|| blocks::<16>(&dec, &pts, false))
         });
+        for (name, dec) in [("quant_batch_api", Some(&dec)), ("quant_batch_blocked", blocked.as_ref())]
+        {
+            let Some(dec) = dec else { continue };
+            g.bench_function(name, |b| {
+                let mut d = vec![0.0; POINTS];
+                b.iter(|| {
+                    dec.distance_batch(black_box(&pts), &mut d);
+                    d[0]
+                })
+            });
+        }
         g.finish();
     }
 }
