@@ -228,7 +228,8 @@ fn bench(c: &mut Criterion) {
         g.bench_function(BenchmarkId::new("quant_block", 16), |b| {
             b.iter(|| blocks::<16>(&dec, &pts, true))
         });
-        for (name, dec) in [("quant_batch_api", Some(&dec)), ("quant_batch_blocked", blocked.as_ref())]
+        for (name, dec) in
+            [("quant_batch_api", Some(&dec)), ("quant_batch_blocked", blocked.as_ref())]
         {
             let Some(dec) = dec else { continue };
             g.bench_function(name, |b| {
@@ -256,7 +257,8 @@ fn bench(c: &mut Criterion) {
         g.bench_function(BenchmarkId::new("quant_block", 16), |b| {
             b.iter(|| blocks::<16>(&dec, &pts, false))
         });
-        for (name, dec) in [("quant_batch_api", Some(&dec)), ("quant_batch_blocked", blocked.as_ref())]
+        for (name, dec) in
+            [("quant_batch_api", Some(&dec)), ("quant_batch_blocked", blocked.as_ref())]
         {
             let Some(dec) = dec else { continue };
             g.bench_function(name, |b| {
