@@ -11,7 +11,8 @@
 //! samples are mapped into template space at its fitted code, and each takes the generator's
 //! part label (and height fraction) of the nearest of 16 000 source surface points mapped at
 //! the source's code ([`CORRESPONDENCE_SOURCE_POINTS`]: with 2000, as until 2026-12-22, the
-//! sampling alone capped a bowl's agreement at 0.86).
+//! sampling alone capped a bowl's agreement at 0.86). The same over every ordered pair of test
+//! shapes is reported too (`part_agreement_all_pairs`).
 
 use std::time::Instant;
 
@@ -318,6 +319,74 @@ fn correspondence_source(src: &SampledShape, seed: u64) -> Result<(Vec<[f32; 3]>
     Ok((points.into_iter().map(|p| p.map(|c| c * inv)).collect(), normals))
 }
 
+/// One source shape of the correspondence measure: its dense surface points mapped into
+/// template space (a kd-tree), their part labels and normals.
+struct CorrespondenceSource {
+    tree: kiddo::ImmutableKdTree<f32, 3>,
+    parts: Vec<(crate::shapes::Part, crate::shapes::CanonicalCoords)>,
+    normals: Vec<[f32; 3]>,
+}
+
+/// Agreement of one (source, target) pair.
+struct PairAgreement {
+    /// Same part as the nearest mapped source point.
+    agreement: f32,
+    /// Same part as the nearest facing one (the transfer's matching).
+    facing: f32,
+    /// Mean height-fraction difference to the nearest one.
+    height_error: f32,
+}
+
+impl CorrespondenceSource {
+    fn new(model: &ShapeModel, src: &SampledShape, z: &[f32], seed: u64) -> Result<Self> {
+        let (points, normals) = correspondence_source(src, seed)?;
+        let mapped = model.dif.decoder(z)?.to_template(&points);
+        let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&mapped)
+            .map_err(|e| NnError::Data(format!("kd-tree of the source: {e:?}")))?;
+        let parts = points.iter().map(|p| semantics(src, p)).collect();
+        Ok(Self { tree, parts, normals })
+    }
+
+    /// The target `t`'s first surface samples, mapped into template space as `mapped`.
+    fn agreement(&self, t: &SampledShape, mapped: &[[f32; 3]]) -> PairAgreement {
+        let k = std::num::NonZeroUsize::new(crate::transfer::FACING_CANDIDATES)
+            .unwrap_or(std::num::NonZeroUsize::MIN);
+        let (mut same, mut same_facing, mut herr) = (0usize, 0usize, 0.0f32);
+        let normals = t.samples.normals.iter().map(Some).chain(std::iter::repeat(None));
+        for ((p, q), n) in t.samples.surface.iter().zip(mapped).zip(normals) {
+            let (part_t, c_t) = semantics(t, p);
+            let found = self.tree.query(q).nearest_n::<kiddo::SquaredEuclidean<f32>>(k).execute();
+            let Some(nearest) = found.first().map(|r| r.item as usize) else { continue };
+            let (part_s, c_s) = self.parts[nearest];
+            same += usize::from(part_t == part_s);
+            herr += (c_t.height - c_s.height).abs();
+            // The transfer's matching: the nearest whose normal faces the target point's way.
+            let faces = |i: usize| {
+                let (a, b) = (self.normals[i], n.copied().unwrap_or([0.0; 3]));
+                a[0] * b[0] + a[1] * b[1] + a[2] * b[2] > 0.0
+            };
+            let facing =
+                found.iter().map(|r| r.item as usize).find(|&i| faces(i)).unwrap_or(nearest);
+            same_facing += usize::from(part_t == self.parts[facing].0);
+        }
+        let m = mapped.len().max(1) as f32;
+        PairAgreement {
+            agreement: same as f32 / m,
+            facing: same_facing as f32 / m,
+            height_error: herr / m,
+        }
+    }
+}
+
+/// The generator's part label and canonical coordinates of a shape-space point of `s`.
+fn semantics(
+    s: &SampledShape,
+    p: &[f32; 3],
+) -> (crate::shapes::Part, crate::shapes::CanonicalCoords) {
+    let size = s.shape.size();
+    s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size))
+}
+
 /// Nearest neighbour of every point of `a` among `b`: `(index, distance)`.
 fn nearest(a: &[[f32; 3]], b: &[[f32; 3]]) -> Vec<(usize, f32)> {
     a.par_iter()
@@ -406,6 +475,9 @@ pub struct EvalReport {
     /// frames), else the nearest.
     #[serde(default)]
     pub part_agreement_facing: Stats,
+    /// Part-label agreement over every ordered pair of test shapes (each in turn the source).
+    #[serde(default)]
+    pub part_agreement_all_pairs: Stats,
     /// Height-fraction error of the matched points (mean over test pairs of the mean).
     pub height_error: Stats,
     /// Encoder + surface extraction per object (ms): mean and p90.
@@ -512,47 +584,31 @@ pub fn evaluate(
         codes.push(z);
         progress();
     }
-    // Correspondence: shape 0 of the test split is the source; every other one a target.
+    // Correspondence: shape 0 of the test split as the source of every other one (the
+    // measure's figures since 2026-12-16), and every ordered pair of test shapes.
     let (mut agree, mut agree_facing, mut height) = (Vec::new(), Vec::new(), Vec::new());
-    if let (Some(src), Some(zs)) = (shapes.first(), codes.first()) {
-        let (src_pts, src_normals) = correspondence_source(src, seed)?;
-        let src_pts = &src_pts[..];
-        let src_tmpl = model.dif.decoder(zs)?.to_template(src_pts);
-        let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&src_tmpl)
-            .map_err(|e| NnError::Data(format!("kd-tree of the source: {e:?}")))?;
-        let k = std::num::NonZeroUsize::new(crate::transfer::FACING_CANDIDATES)
-            .unwrap_or(std::num::NonZeroUsize::MIN);
-        let label = |s: &SampledShape, p: [f32; 3]| {
-            let size = s.shape.size();
-            s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size))
-        };
-        let src_sem: Vec<_> = src_pts.iter().map(|p| label(src, *p)).collect();
-        for (t, zt) in shapes.iter().zip(&codes).skip(1) {
+    let mut agree_all = Vec::new();
+    let mapped: Vec<Vec<[f32; 3]>> = shapes
+        .iter()
+        .zip(&codes)
+        .map(|(t, z)| {
             let m = CORRESPONDENCE_TARGET_POINTS.min(t.samples.surface.len());
-            let tgt_pts = &t.samples.surface[..m];
-            let tgt_tmpl = model.dif.decoder(zt)?.to_template(tgt_pts);
-            let nn = nearest(&tgt_tmpl, &src_tmpl);
-            let (mut same, mut same_facing) = (0usize, 0usize);
-            let mut herr = 0.0f32;
-            let normals = t.samples.normals.iter().map(Some).chain(std::iter::repeat(None));
-            for (((p, q), (j, _)), n) in tgt_pts.iter().zip(&tgt_tmpl).zip(&nn).zip(normals) {
-                let (part_t, c_t) = label(t, *p);
-                let (part_s, c_s) = src_sem[*j];
-                same += usize::from(part_t == part_s);
-                herr += (c_t.height - c_s.height).abs();
-                // The transfer's matching: the nearest whose normal faces the target's way.
-                let found = tree.query(q).nearest_n::<kiddo::SquaredEuclidean<f32>>(k).execute();
-                let faces = |i: usize| {
-                    let (a, b) = (src_normals[i], n.copied().unwrap_or([0.0; 3]));
-                    a[0] * b[0] + a[1] * b[1] + a[2] * b[2] > 0.0
-                };
-                let facing =
-                    found.iter().map(|r| r.item as usize).find(|&i| faces(i)).unwrap_or(*j);
-                same_facing += usize::from(part_t == src_sem[facing].0);
+            model.dif.decoder(z).map(|d| d.to_template(&t.samples.surface[..m]))
+        })
+        .collect::<Result<_>>()?;
+    for (i, (src, zs)) in shapes.iter().zip(&codes).enumerate() {
+        let source = CorrespondenceSource::new(model, src, zs, seed)?;
+        for (j, (t, tmpl)) in shapes.iter().zip(&mapped).enumerate() {
+            if i == j {
+                continue;
             }
-            agree.push(same as f32 / m.max(1) as f32);
-            agree_facing.push(same_facing as f32 / m.max(1) as f32);
-            height.push(herr / m.max(1) as f32);
+            let pair = source.agreement(t, tmpl);
+            agree_all.push(pair.agreement);
+            if i == 0 {
+                agree.push(pair.agreement);
+                agree_facing.push(pair.facing);
+                height.push(pair.height_error);
+            }
         }
     }
     // Throughput: 150k SDF+gradient queries (the onboard refinement's budget) near the surface.
@@ -583,6 +639,7 @@ pub fn evaluate(
         fitted_partial: report(&partial),
         part_agreement: Stats::of(&agree),
         part_agreement_facing: Stats::of(&agree_facing),
+        part_agreement_all_pairs: Stats::of(&agree_all),
         height_error: Stats::of(&height),
         encode_and_extract_ms: Stats::of(&t_enc),
         extract_ms: Stats::of(&t_ext),
