@@ -305,16 +305,20 @@ pub const CORRESPONDENCE_SOURCE_POINTS: usize = 16_000;
 /// Target points per target shape of the correspondence measure.
 pub const CORRESPONDENCE_TARGET_POINTS: usize = 2000;
 
-/// [`CORRESPONDENCE_SOURCE_POINTS`] area-weighted points of `src`'s generated surface
-/// (meshed as for its samples), in shape space, and their outward normals.
+/// `n` area-weighted points of `src`'s generated surface (meshed as for its samples), in
+/// shape space, and their outward normals.
 #[allow(clippy::type_complexity)]
-fn correspondence_source(src: &SampledShape, seed: u64) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
+fn correspondence_source(
+    src: &SampledShape,
+    n: usize,
+    seed: u64,
+) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
     let res = src.shape.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
     let mesh = src.shape.mesh(res).map_err(|e| NnError::Data(format!("source shape: {e}")))?;
     let sampler = SurfaceSampler::new(&mesh)
         .map_err(|e| NnError::Data(format!("source shape's surface: {e}")))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC0_44E5);
-    let (points, normals) = sampler.sample_n(CORRESPONDENCE_SOURCE_POINTS, &mut rng);
+    let (points, normals) = sampler.sample_n(n, &mut rng);
     let inv = 1.0 / src.shape.size();
     Ok((points.into_iter().map(|p| p.map(|c| c * inv)).collect(), normals))
 }
@@ -338,9 +342,15 @@ struct PairAgreement {
 }
 
 impl CorrespondenceSource {
-    fn new(model: &ShapeModel, src: &SampledShape, z: &[f32], seed: u64) -> Result<Self> {
-        let (points, normals) = correspondence_source(src, seed)?;
-        let mapped = model.dif.decoder(z)?.to_template(&points);
+    /// `n` points of `src` mapped into template space by `map`.
+    fn new(
+        map: &dyn crate::transfer::TemplateMap,
+        src: &SampledShape,
+        n: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        let (points, normals) = correspondence_source(src, n, seed)?;
+        let mapped = map.to_template(&points);
         let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&mapped)
             .map_err(|e| NnError::Data(format!("kd-tree of the source: {e:?}")))?;
         let parts = points.iter().map(|p| semantics(src, p)).collect();
@@ -597,7 +607,8 @@ pub fn evaluate(
         })
         .collect::<Result<_>>()?;
     for (i, (src, zs)) in shapes.iter().zip(&codes).enumerate() {
-        let source = CorrespondenceSource::new(model, src, zs, seed)?;
+        let map = model.dif.decoder(zs)?;
+        let source = CorrespondenceSource::new(&map, src, CORRESPONDENCE_SOURCE_POINTS, seed)?;
         for (j, (t, tmpl)) in shapes.iter().zip(&mapped).enumerate() {
             if i == j {
                 continue;
@@ -731,6 +742,53 @@ pub fn evaluate_meshes(
 mod tests {
     use super::*;
     use crate::mesh::marching::march;
+
+    /// The identity: every instance is its own template (the exact correspondence of a shape
+    /// with itself).
+    struct Identity;
+
+    impl crate::transfer::TemplateMap for Identity {
+        fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+            points.to_vec()
+        }
+    }
+
+    #[test]
+    fn the_correspondence_measure_is_near_one_for_the_exact_correspondence_with_a_dense_source() {
+        // A generated bowl (4 mm walls) against its own samples, mapped by the identity.
+        let spec = crate::nn::data::spec(crate::shapes::Category::Bowl, 4, 1, 0);
+        let counts = crate::samples::SampleCounts {
+            surface: CORRESPONDENCE_TARGET_POINTS,
+            near: 10,
+            uniform: 10,
+            ..Default::default()
+        };
+        let shapes = super::super::data::sample_split(
+            &spec,
+            crate::shapes::dataset::Split::Test,
+            &counts,
+            0,
+            &|| {},
+        )
+        .unwrap();
+        let bowl = &shapes[0];
+        let target = &bowl.samples.surface;
+        let dense = CorrespondenceSource::new(&Identity, bowl, CORRESPONDENCE_SOURCE_POINTS, 1)
+            .unwrap()
+            .agreement(bowl, target);
+        assert!(dense.agreement > 0.97, "16 000 source points: {}", dense.agreement);
+        assert!(dense.facing >= dense.agreement - 0.005, "facing {}", dense.facing);
+        assert!(dense.height_error < 0.01, "height error {}", dense.height_error);
+        // The measure of before (2000 source points) loses a tenth of the bowl to the sampling.
+        let sparse =
+            CorrespondenceSource::new(&Identity, bowl, 2000, 1).unwrap().agreement(bowl, target);
+        assert!(
+            sparse.agreement < dense.agreement - 0.03,
+            "{} vs {}",
+            sparse.agreement,
+            dense.agreement
+        );
+    }
 
     /// A thin spherical shell (radius 0.3, half-thickness 0.01) plus a small ball: a 1-Lipschitz
     /// field with thin walls and a separate component, the cases a sparse evaluation could miss.
