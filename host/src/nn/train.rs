@@ -11,8 +11,8 @@
 //!   (so it never fights the ground truth). No derivative.
 //! - normal, x100: 1 - cos(grad sdf, n) on the surface. Exact gradient by forward tangents.
 //! - eikonal, x50: | |grad sdf| - 1 | on all points. Exact, tangents.
-//! - template normal consistency, x100: 1 - cos(grad T(x + dx), n) on the surface. Exact,
-//!   tangents through Template-Net.
+//! - template normal consistency, x100 (bowl 30, measured: `cli::train`): 1 - cos(grad
+//!   T(x + dx), n) on the surface. Exact, tangents through Template-Net.
 //! - deformation smoothness, x5 (bowl 4): sum over the three components of D of the norm of their
 //!   gradient with respect to x (DIF-Net's form), on all points. Exact, tangents through
 //!   Deform-Net.
