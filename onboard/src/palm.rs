@@ -108,12 +108,10 @@ pub fn clear_palm_within<S: Sdf + ?Sized>(
                 *d = v;
             }
         }
-        // The nearest measured point; the skipped ones are all at least `limit` away.
+        // The nearest measured point (infinite when none was: all are clear); the skipped
+        // ones are all at least `limit` away.
         let nearest = out.iter().fold(f32::INFINITY, |m, &v| m.min(v));
-        if n > 0 && !nearest.is_finite() {
-            break;
-        }
-        if nearest >= limit || grasp.depth >= max_depth {
+        if !nearest.is_finite() || nearest >= limit || grasp.depth >= max_depth {
             break;
         }
         let depth = (grasp.depth + clearance - nearest).min(max_depth);

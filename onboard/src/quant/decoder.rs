@@ -271,15 +271,19 @@ impl<'a> Decoder<'a> {
     /// blocked kernels' bits.
     pub fn point_major(&self) -> bool {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if self.point_major
-            && super::isa::point_major()
-            && self.narrow.is_some()
-            && self.arithmetic == Arithmetic::FixedPointValues
-            && super::isa::level() >= super::isa::Level::Avx2
-        {
-            return true;
-        }
+        return self.point_major_tables().is_some();
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
         false
+    }
+
+    /// The point-major tables when the queries take them ([`Decoder::point_major`]).
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    fn point_major_tables(&self) -> Option<&super::narrow::Narrow> {
+        let on = self.point_major
+            && super::isa::point_major()
+            && self.arithmetic == Arithmetic::FixedPointValues
+            && super::isa::level() >= super::isa::Level::Avx2;
+        if on { self.narrow.as_ref() } else { None }
     }
 
     /// Turns the point-major kernels off (`false`: every query through the blocked kernels,
@@ -742,9 +746,9 @@ impl Sdf for Decoder<'_> {
     /// The same bits either way.
     fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if let (true, Some(narrow)) = (self.point_major(), &self.narrow) {
+        if let Some(narrow) = self.point_major_tables() {
             #[allow(unsafe_code)]
-            // SAFETY: `point_major` found AVX2 and FMA on this CPU (`isa::level`).
+            // SAFETY: `point_major_tables` found AVX2 and FMA on this CPU (`isa::level`).
             unsafe {
                 super::narrow::distances(narrow, points, out)
             };
@@ -774,9 +778,9 @@ impl Sdf for Decoder<'_> {
         gradients: &mut [Vec3],
     ) {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if let (true, Some(narrow)) = (self.point_major(), &self.narrow) {
+        if let Some(narrow) = self.point_major_tables() {
             #[allow(unsafe_code)]
-            // SAFETY: `point_major` found AVX2 and FMA on this CPU (`isa::level`).
+            // SAFETY: `point_major_tables` found AVX2 and FMA on this CPU (`isa::level`).
             unsafe {
                 super::narrow::distances_gradients(narrow, points, distances, gradients)
             };

@@ -10,9 +10,9 @@
 //!
 //! `TRANSGRASP_KERNELS=portable|avx2|avx512` caps the level (to measure one against another);
 //! the default is the best the CPU has. `TRANSGRASP_LAYOUT=blocked` keeps every decoder on the
-//! blocked kernels where the point-major ones (`super::narrow`) would apply ([`point_major`]). The level is read once, at the first decoder query of
-//! the process; that reads the environment, which allocates nothing unless the variable is set
-//! (the no-allocation tests run without it).
+//! blocked kernels where the point-major ones (`super::narrow`) would apply ([`point_major`]).
+//! Both are read once, at the first decoder query of the process; that reads the environment,
+//! which allocates nothing unless the variable is set (the no-allocation tests run without it).
 //!
 //! The one use of `unsafe` in the onboard crate is calling those `#[target_feature]` copies,
 //! each after [`level`] has checked the features at run time.
