@@ -357,18 +357,17 @@ impl CorrespondenceSource {
         Ok(Self { tree, parts, normals })
     }
 
-    /// The target `t`'s first surface samples, mapped into template space as `mapped`.
-    fn agreement(&self, t: &SampledShape, mapped: &[[f32; 3]]) -> PairAgreement {
+    /// Agreement with `target`.
+    fn agreement(&self, target: &CorrespondenceTarget<'_>) -> PairAgreement {
         let k = std::num::NonZeroUsize::new(crate::transfer::FACING_CANDIDATES)
             .unwrap_or(std::num::NonZeroUsize::MIN);
         let (mut same, mut same_facing, mut herr) = (0usize, 0usize, 0.0f32);
-        let normals = t.samples.normals.iter().map(Some).chain(std::iter::repeat(None));
-        for ((p, q), n) in t.samples.surface.iter().zip(mapped).zip(normals) {
-            let (part_t, c_t) = semantics(t, p);
+        let normals = target.normals.iter().map(Some).chain(std::iter::repeat(None));
+        for (((part_t, c_t), q), n) in target.parts.iter().zip(&target.mapped).zip(normals) {
             let found = self.tree.query(q).nearest_n::<kiddo::SquaredEuclidean<f32>>(k).execute();
             let Some(nearest) = found.first().map(|r| r.item as usize) else { continue };
             let (part_s, c_s) = self.parts[nearest];
-            same += usize::from(part_t == part_s);
+            same += usize::from(*part_t == part_s);
             herr += (c_t.height - c_s.height).abs();
             // The transfer's matching: the nearest whose normal faces the target point's way.
             let faces = |i: usize| {
@@ -377,15 +376,58 @@ impl CorrespondenceSource {
             };
             let facing =
                 found.iter().map(|r| r.item as usize).find(|&i| faces(i)).unwrap_or(nearest);
-            same_facing += usize::from(part_t == self.parts[facing].0);
+            same_facing += usize::from(*part_t == self.parts[facing].0);
         }
-        let m = mapped.len().max(1) as f32;
+        let m = target.mapped.len().max(1) as f32;
         PairAgreement {
             agreement: same as f32 / m,
             facing: same_facing as f32 / m,
             height_error: herr / m,
         }
     }
+}
+
+/// One target shape of the correspondence measure: its first
+/// [`CORRESPONDENCE_TARGET_POINTS`] surface samples mapped into template space, their part
+/// labels and normals (made once per shape, whatever the number of sources).
+struct CorrespondenceTarget<'a> {
+    mapped: Vec<[f32; 3]>,
+    parts: Vec<(crate::shapes::Part, crate::shapes::CanonicalCoords)>,
+    normals: &'a [[f32; 3]],
+}
+
+impl<'a> CorrespondenceTarget<'a> {
+    fn new(map: &dyn crate::transfer::TemplateMap, t: &'a SampledShape) -> Self {
+        let m = CORRESPONDENCE_TARGET_POINTS.min(t.samples.surface.len());
+        let points = &t.samples.surface[..m];
+        Self {
+            mapped: map.to_template(points),
+            parts: points.iter().map(|p| semantics(t, p)).collect(),
+            normals: &t.samples.normals,
+        }
+    }
+}
+
+/// The identity map: every instance its own template.
+struct Identity;
+
+impl crate::transfer::TemplateMap for Identity {
+    fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+        points.to_vec()
+    }
+}
+
+/// The correspondence measure's ceiling on `shape`: its agreement with itself under the exact
+/// correspondence (the identity), its surface samples as the target and `source_points` fresh
+/// points of its surface as the source. What the source's sampling alone loses (why
+/// [`CORRESPONDENCE_SOURCE_POINTS`]).
+pub fn exact_correspondence_agreement(
+    shape: &SampledShape,
+    source_points: usize,
+    seed: u64,
+) -> Result<f32> {
+    let source = CorrespondenceSource::new(&Identity, shape, source_points, seed)?;
+    Ok(source.agreement(&CorrespondenceTarget::new(&Identity, shape)).agreement)
 }
 
 /// The generator's part label and canonical coordinates of a shape-space point of `s`.
@@ -598,22 +640,17 @@ pub fn evaluate(
     // measure's figures since 2026-12-16), and every ordered pair of test shapes.
     let (mut agree, mut agree_facing, mut height) = (Vec::new(), Vec::new(), Vec::new());
     let mut agree_all = Vec::new();
-    let mapped: Vec<Vec<[f32; 3]>> = shapes
-        .iter()
-        .zip(&codes)
-        .map(|(t, z)| {
-            let m = CORRESPONDENCE_TARGET_POINTS.min(t.samples.surface.len());
-            model.dif.decoder(z).map(|d| d.to_template(&t.samples.surface[..m]))
-        })
-        .collect::<Result<_>>()?;
-    for (i, (src, zs)) in shapes.iter().zip(&codes).enumerate() {
-        let map = model.dif.decoder(zs)?;
-        let source = CorrespondenceSource::new(&map, src, CORRESPONDENCE_SOURCE_POINTS, seed)?;
-        for (j, (t, tmpl)) in shapes.iter().zip(&mapped).enumerate() {
+    let decoders: Vec<Decoder> =
+        codes.iter().map(|z| model.dif.decoder(z)).collect::<Result<_>>()?;
+    let targets: Vec<CorrespondenceTarget<'_>> =
+        shapes.iter().zip(&decoders).map(|(t, d)| CorrespondenceTarget::new(d, t)).collect();
+    for (i, (src, map)) in shapes.iter().zip(&decoders).enumerate() {
+        let source = CorrespondenceSource::new(map, src, CORRESPONDENCE_SOURCE_POINTS, seed)?;
+        for (j, target) in targets.iter().enumerate() {
             if i == j {
                 continue;
             }
-            let pair = source.agreement(t, tmpl);
+            let pair = source.agreement(target);
             agree_all.push(pair.agreement);
             if i == 0 {
                 agree.push(pair.agreement);
@@ -743,16 +780,6 @@ mod tests {
     use super::*;
     use crate::mesh::marching::march;
 
-    /// The identity: every instance is its own template (the exact correspondence of a shape
-    /// with itself).
-    struct Identity;
-
-    impl crate::transfer::TemplateMap for Identity {
-        fn to_template(&self, points: &[[f32; 3]]) -> Vec<[f32; 3]> {
-            points.to_vec()
-        }
-    }
-
     #[test]
     fn the_correspondence_measure_is_near_one_for_the_exact_correspondence_with_a_dense_source() {
         // A generated bowl (4 mm walls) against its own samples, mapped by the identity.
@@ -772,22 +799,18 @@ mod tests {
         )
         .unwrap();
         let bowl = &shapes[0];
-        let target = &bowl.samples.surface;
-        let dense = CorrespondenceSource::new(&Identity, bowl, CORRESPONDENCE_SOURCE_POINTS, 1)
-            .unwrap()
-            .agreement(bowl, target);
+        let source = CorrespondenceSource::new(&Identity, bowl, CORRESPONDENCE_SOURCE_POINTS, 1);
+        let dense = source.unwrap().agreement(&CorrespondenceTarget::new(&Identity, bowl));
         assert!(dense.agreement > 0.97, "16 000 source points: {}", dense.agreement);
         assert!(dense.facing >= dense.agreement - 0.005, "facing {}", dense.facing);
         assert!(dense.height_error < 0.01, "height error {}", dense.height_error);
-        // The measure of before (2000 source points) loses a tenth of the bowl to the sampling.
-        let sparse =
-            CorrespondenceSource::new(&Identity, bowl, 2000, 1).unwrap().agreement(bowl, target);
-        assert!(
-            sparse.agreement < dense.agreement - 0.03,
-            "{} vs {}",
-            sparse.agreement,
+        assert_eq!(
+            exact_correspondence_agreement(bowl, CORRESPONDENCE_SOURCE_POINTS, 1).unwrap(),
             dense.agreement
         );
+        // The measure of before (2000 source points) loses a tenth of the bowl to the sampling.
+        let sparse = exact_correspondence_agreement(bowl, 2000, 1).unwrap();
+        assert!(sparse < dense.agreement - 0.03, "{} vs {}", sparse, dense.agreement);
     }
 
     /// A thin spherical shell (radius 0.3, half-thickness 0.01) plus a small ball: a 1-Lipschitz
