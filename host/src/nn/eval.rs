@@ -298,9 +298,9 @@ pub fn march_values(grid: &Grid, values: &[f32]) -> Result<TriMesh> {
 ///
 /// Why this many: each target point takes the part of its nearest source point, so a source
 /// sampled sparsely mislabels targets on a thin wall whatever the correspondence: with the
-/// exact correspondence (a shape against a second sample of itself, `cargo run --release -p
-/// transgrasp --example part_ceiling -- C`), 2000 source points agree on 0.861 of a bowl's
-/// target points, 0.878 of a mug's, 0.982 of a bottle's; 16 000 on 0.988, 0.991 and 0.994.
+/// exact correspondence ([`exact_correspondence_agreement`], `cargo run --release -p
+/// transgrasp --example part_ceiling -- C`), 2000 source points agree on 0.863 of a bowl's
+/// target points, 0.877 of a mug's, 0.982 of a bottle's; 16 000 on 0.987, 0.991 and 0.994.
 pub const CORRESPONDENCE_SOURCE_POINTS: usize = 16_000;
 /// Target points per target shape of the correspondence measure.
 pub const CORRESPONDENCE_TARGET_POINTS: usize = 2000;
