@@ -9,7 +9,9 @@
 //!    repetitions; medians and the ratio; and how far the refined grasps of the two agree.
 //!
 //! Run: `cargo run --release -p transgrasp --example quant_vs_float -- --category mug`
-//! (`--models DIR`, default assets/models; `--scale` object size in metres, default 0.15).
+//! (`--models DIR`, default assets/models; `--scale` object size in metres, default 0.15;
+//! `--transferred`: the pipeline's workload of the onboard `refine` bench instead of chord
+//! grasps).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -18,13 +20,15 @@ use anyhow::{Context, bail};
 use clap::Parser;
 use transgrasp::export::{FloatModel, compare, quantize};
 use transgrasp::nn::io::ShapeModel;
-use transgrasp_onboard::grasp::{GraspPoints, grasp_across};
-use transgrasp_onboard::gripper_points::SplitMix64;
+use transgrasp_onboard::grasp::GraspPoints;
 use transgrasp_onboard::quant::{Decoder, Model};
 use transgrasp_onboard::refine::{RefineConfig, RefinedGrasp, refine_batch, select_grasp};
 use transgrasp_onboard::shapes::Scaled;
-use transgrasp_onboard::{Sdf, Vec3};
 use transgrasp_protocol::gripper::GripperGeometry;
+
+// The onboard benches' support: the chord grasps and the pipeline's workload fixtures.
+#[path = "../../onboard/benches/support/mod.rs"]
+mod support;
 
 #[derive(Debug, Parser)]
 struct Args {
@@ -50,45 +54,11 @@ struct Args {
     /// Seed of the points and grasps.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-}
-
-fn unit(rng: &mut SplitMix64) -> Vec3 {
-    loop {
-        let v = Vec3::new(rng.next_f32() - 0.5, rng.next_f32() - 0.5, rng.next_f32() - 0.5);
-        if v.norm() > 0.1 && v.norm() <= 0.5 {
-            return v.normalize();
-        }
-    }
-}
-
-/// 100 chord grasps on `sdf` (as the onboard `refine` bench builds them), contacts perturbed by
-/// up to 3 mm.
-fn perturbed_grasps<S: Sdf>(sdf: &S, reach: f32, seed: u64) -> Vec<GraspPoints> {
-    let gripper = GripperGeometry::FRANKA;
-    let depth = 0.5 * (gripper.finger_base_z + gripper.finger_tip_z);
-    let mut rng = SplitMix64::new(seed);
-    let mut out = Vec::new();
-    let mut tries = 0;
-    while out.len() < 100 && tries < 10_000 {
-        tries += 1;
-        let y = unit(&mut rng);
-        let a = unit(&mut rng);
-        let v = a - y * a.dot(&y);
-        if v.norm() < 0.1 {
-            continue;
-        }
-        let center = unit(&mut rng) * (0.01 * rng.next_f32());
-        let Ok(mut g) = grasp_across(sdf, &center, &y, &v.normalize(), depth, reach) else {
-            continue;
-        };
-        if g.width() > gripper.stroke {
-            continue;
-        }
-        g.p1 += unit(&mut rng) * (0.003 * rng.next_f32());
-        g.p2 += unit(&mut rng) * (0.003 * rng.next_f32());
-        out.push(g);
-    }
-    out
+    /// Refine the pipeline's workload instead of chord grasps: the grasps the transfer put on a
+    /// test object of `--category`, at the code and size its pose fit found, KG-2
+    /// (`onboard/benches/data/transferred-<category>.txt`, the onboard `refine` bench's).
+    #[arg(long)]
+    transferred: bool,
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -140,17 +110,32 @@ fn main() -> anyhow::Result<()> {
         normal.iter().copied().fold(0.0, f64::max)
     );
 
-    // 2. Speed and agreement of refinement, shape 0.
-    let z = &float.latents[0];
-    let fdec = shape.dif.decoder(z)?;
-    let qdec = Decoder::new(model, z)?;
-    let ffield = Scaled { inner: fdec, scale: args.scale };
-    let qfield = Scaled { inner: qdec, scale: args.scale };
-    let grasps = perturbed_grasps(&ffield, 0.9 * args.scale, args.seed ^ 11);
+    // 2. Speed and agreement of refinement: chord grasps on shape 0, or the pipeline's
+    // workload.
+    let (z, scale, gripper, fixture_grasps) = if args.transferred {
+        let f = support::Fixture::load(&args.category).map_err(anyhow::Error::msg)?;
+        if f.category != args.category {
+            bail!("the {} fixture is of category {}", args.category, f.category);
+        }
+        println!(
+            "workload: {} grasps transferred onto a test {} ({:.4} m), KG-2",
+            f.grasps.len(),
+            f.category,
+            f.size
+        );
+        (f.latent, f.size, GripperGeometry::JACO2_2F, Some(f.grasps))
+    } else {
+        (float.latents[0].clone(), args.scale, GripperGeometry::FRANKA, None)
+    };
+    let fdec = shape.dif.decoder(&z)?;
+    let qdec = Decoder::new(model, &z)?;
+    let ffield = Scaled { inner: fdec, scale };
+    let qfield = Scaled { inner: qdec, scale };
+    let grasps = fixture_grasps
+        .unwrap_or_else(|| support::perturbed_grasps(&ffield, 0.9 * scale, args.seed ^ 11));
     if grasps.is_empty() {
-        bail!("no chord grasps found on shape 0 at scale {}", args.scale);
+        bail!("no chord grasps found on shape 0 at scale {scale}");
     }
-    let gripper = GripperGeometry::FRANKA;
     let config = RefineConfig::default();
     let mut fout = vec![RefinedGrasp::default(); grasps.len()];
     let mut qout = fout.clone();

@@ -4,6 +4,9 @@
 //!   SIREN when neither exists), zero latent, scaled to a `$TGQ_SCALE` (0.15) m object, with
 //!   100 chord grasps perturbed by up to 3 mm: both normal-derivative options, gripper point
 //!   culling on (the default) and off;
+//! - the pipeline's workload: for each of mug, bottle and bowl, the grasps the transfer put on
+//!   a generated test object at the code and size its pose fit found (KG-2, the fixtures in
+//!   `benches/data`, written by the host's `refine_fixture` example), default options;
 //! - an analytic sphere: the cost of refinement itself (geometry, gradients, Adam).
 //!
 //! Before timing, each configuration prints the field points it evaluates per grasp-step
@@ -40,12 +43,23 @@ fn bench_on<S: Sdf>(
     grasps: &[GraspPoints],
     macs_per_point: Option<usize>,
 ) {
-    let gripper = GripperGeometry::FRANKA;
+    bench_with(c, name, sdf, &GripperGeometry::FRANKA, grasps, macs_per_point, &OPTIONS);
+}
+
+fn bench_with<S: Sdf>(
+    c: &mut Criterion,
+    name: &str,
+    sdf: &S,
+    gripper: &GripperGeometry,
+    grasps: &[GraspPoints],
+    macs_per_point: Option<usize>,
+    options: &[(&str, NormalDerivative, Culling)],
+) {
     let mut out = vec![RefinedGrasp::default(); grasps.len()];
-    for (label, mode, culling) in OPTIONS {
+    for &(label, mode, culling) in options {
         let config = RefineConfig { normal_derivative: mode, ..RefineConfig::default() };
         let counting = support::Counting::new(sdf);
-        refine_batch_with(&counting, &gripper, grasps, &config, culling, &mut out).expect("refine");
+        refine_batch_with(&counting, gripper, grasps, &config, culling, &mut out).expect("refine");
         let valid = out.iter().filter(|r| r.is_valid()).count();
         let steps = (grasps.len() * config.steps as usize) as f64;
         let (v, g) =
@@ -61,7 +75,7 @@ fn bench_on<S: Sdf>(
             b.iter(|| {
                 refine_batch_with(
                     black_box(sdf),
-                    &gripper,
+                    gripper,
                     black_box(grasps),
                     &config,
                     culling,
@@ -89,6 +103,24 @@ fn refine_benches(c: &mut Criterion) {
     let mut float = field.clone();
     float.inner.set_arithmetic(Arithmetic::Float);
     bench_on(c, "quant_f32", &float, &grasps, Some(model.macs_per_point()));
+
+    // The pipeline's own workload: the grasps the transfer put on a test object of each
+    // category, at the code and size its pose fit found, KG-2 (`host/examples/refine_fixture.rs`).
+    for category in ["mug", "bottle", "bowl"] {
+        let fixture = support::Fixture::load(category).expect("fixture");
+        let bytes = support::category_model_bytes(category).expect("model");
+        let model = Model::parse(&bytes).expect("parse");
+        let field = fixture.field(model).expect("latent");
+        bench_with(
+            c,
+            &format!("transferred_{category}"),
+            &field,
+            &GripperGeometry::JACO2_2F,
+            &fixture.grasps,
+            Some(model.macs_per_point()),
+            &OPTIONS[..1],
+        );
+    }
 
     let sphere = Sphere { center: Vec3::zeros(), radius: 0.03 };
     let grasps = support::perturbed_grasps(&sphere, 0.05, 1);

@@ -12,7 +12,9 @@
 //! points evaluated per grasp-step and the multiply-accumulates they cost; `nopalm` turns off
 //! the palm back-off after the last step (`RefineConfig::palm_clearance = 0`). Model and object
 //! size as in the `refine` bench (`$TGQ_MODEL`, `$TGQ_SCALE`, `$TGQ_ARITHMETIC`);
-//! `TRANSGRASP_LAYOUT=blocked` for the blocked kernels instead of the point-major ones.
+//! `TRANSGRASP_LAYOUT=blocked` for the blocked kernels instead of the point-major ones;
+//! `TGQ_FIXTURE=mug|bottle|bowl` for the pipeline's workload of that category (the transferred
+//! grasps of `benches/data`, KG-2) instead of the chord grasps.
 
 use transgrasp_onboard::quant::Model;
 use transgrasp_onboard::refine::{
@@ -41,14 +43,29 @@ fn main() -> Result<(), String> {
             }
         }
     }
-    let (bytes, label, synthetic) = support::model_bytes();
+    // `$TGQ_FIXTURE=mug|bottle|bowl`: the pipeline's workload of that category (KG-2) instead
+    // of the chord grasps on the Franka.
+    let fixture = std::env::var("TGQ_FIXTURE").ok();
+    let (bytes, label, synthetic) = match &fixture {
+        Some(c) => (support::category_model_bytes(c)?, format!("{c}.tgq, transferred"), false),
+        None => support::model_bytes(),
+    };
     let model = Model::parse(&bytes).map_err(|e| format!("{label}: {e}"))?;
-    let (field, grasps) = support::field_and_grasps(model, synthetic);
+    let (field, grasps, gripper) = match &fixture {
+        Some(c) => {
+            let f = support::Fixture::load(c)?;
+            (f.field(model)?, f.grasps, GripperGeometry::JACO2_2F)
+        }
+        None => {
+            let (field, grasps) = support::field_and_grasps(model, synthetic);
+            (field, grasps, GripperGeometry::FRANKA)
+        }
+    };
     let counting = support::Counting::new(&field);
     let config =
         RefineConfig { normal_derivative: mode, palm_clearance, ..RefineConfig::default() };
     let mut out = vec![RefinedGrasp::default(); grasps.len()];
-    refine_batch_with(&counting, &GripperGeometry::FRANKA, &grasps, &config, culling, &mut out)
+    refine_batch_with(&counting, &gripper, &grasps, &config, culling, &mut out)
         .map_err(|e| e.to_string())?;
     // `$TGQ_REPEAT` more runs, timed (without the counting wrapper): min and median.
     let repeat: usize = std::env::var("TGQ_REPEAT").ok().and_then(|s| s.parse().ok()).unwrap_or(0);
@@ -56,7 +73,7 @@ fn main() -> Result<(), String> {
     let mut again = out.clone();
     for _ in 0..repeat {
         let t = std::time::Instant::now();
-        refine_batch_with(&field, &GripperGeometry::FRANKA, &grasps, &config, culling, &mut again)
+        refine_batch_with(&field, &gripper, &grasps, &config, culling, &mut again)
             .map_err(|e| e.to_string())?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
     }

@@ -73,6 +73,25 @@ pub fn clear_palm_within<S: Sdf + ?Sized>(
     trigger: f32,
     clearance: f32,
 ) -> bool {
+    clear_palm_known(sdf, gripper, grasp, trigger, clearance, &[], &[])
+}
+
+/// [`clear_palm_within`] given distances the caller has already measured: `sdf` is
+/// `known_distances[i]` at `known_points[i]` (same frame; NaN: not known). By the
+/// [`FACE_LIPSCHITZ`] bound a face point within `(s - trigger) / FACE_LIPSCHITZ` of a point
+/// measured `s` away is clear of the trigger, so the first round measures only the face points
+/// no known point clears: the same depth as [`clear_palm_within`] wherever the bound holds,
+/// from fewer queries (the refinement passes its gripper points' last distances, most of
+/// which lie on the palm and the finger bases around the face).
+pub fn clear_palm_known<S: Sdf + ?Sized>(
+    sdf: &S,
+    gripper: &GripperGeometry,
+    grasp: &mut GraspPoints,
+    trigger: f32,
+    clearance: f32,
+    known_points: &[Vec3],
+    known_distances: &[f32],
+) -> bool {
     if !(clearance.is_finite() && clearance > 0.0 && trigger.is_finite() && trigger <= clearance) {
         return false;
     }
@@ -94,10 +113,15 @@ pub fn clear_palm_within<S: Sdf + ?Sized>(
         let mut n = 0;
         for (k, (q, d)) in face.iter().zip(distance.iter_mut()).enumerate() {
             *d -= FACE_LIPSCHITZ * moved;
+            let p = pose.transform_point(q);
+            if round == 0 && known_clears(&p, limit, known_points, known_distances) {
+                // At least `limit` away: a lower bound, like a measured distance.
+                *d = limit;
+            }
             // Measured unless proven clear (NEG_INFINITY: not yet measured; NaN: never here).
             let clear = *d >= limit;
             if !clear && let (Some(w), Some(i)) = (world.get_mut(n), which.get_mut(n)) {
-                (*w, *i) = (pose.transform_point(q), k);
+                (*w, *i) = (p, k);
                 n += 1;
             }
         }
@@ -119,6 +143,16 @@ pub fn clear_palm_within<S: Sdf + ?Sized>(
         grasp.depth = depth;
     }
     grasp.depth != start
+}
+
+/// True when one of the known `(point, distance)` pairs proves the field at least `limit` at
+/// `p` by the [`FACE_LIPSCHITZ`] bound (`s - L |p - q| >= limit`, compared squared).
+fn known_clears(p: &Vec3, limit: f32, points: &[Vec3], distances: &[f32]) -> bool {
+    points.iter().zip(distances).any(|(q, &s)| {
+        let reach = (s - limit) / FACE_LIPSCHITZ;
+        // NaN and negative reaches compare false.
+        reach >= 0.0 && (p - q).norm_squared() <= reach * reach
+    })
 }
 
 #[cfg(test)]
@@ -256,5 +290,50 @@ mod tests {
             bounded += counting.points.get();
         }
         assert!(bounded < all, "the later rounds measured {bounded} points, every point {all}");
+    }
+
+    #[test]
+    fn known_distances_spare_the_face_queries_and_give_the_same_depth() {
+        let kg2 = GripperGeometry::JACO2_2F;
+        let cyl =
+            Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.04, half_height: 0.1 };
+        // Known distances on a 1 cm grid around the gripper (as the refinement's anchors).
+        let mut points = std::vec::Vec::new();
+        for i in -12..=4 {
+            for j in -8..=8 {
+                for k in -8..=8 {
+                    points.push(Vec3::new(i as f32, j as f32, k as f32) * 0.01);
+                }
+            }
+        }
+        let distances: std::vec::Vec<f32> = points.iter().map(|p| cyl.distance(p)).collect();
+        // A palm far from the cylinder, one near it, one inside it, one tilted.
+        let [_, _, cz] = kg2.palm.center;
+        let [_, _, hz] = kg2.palm.half_extents;
+        let cases = [(0.07, 0.0), (0.043, 0.0), (0.03, 0.0), (0.06, 0.4)];
+        let mut spared = 0;
+        for (n, &(gap, tilt)) in cases.iter().enumerate() {
+            let mut g = across(0.04, cz + hz + gap);
+            g.approach = Vec3::new(1.0, 0.0, tilt).normalize();
+            let mut reference = g;
+            let plain = crate::sdf::Counting::new(&cyl);
+            let moved_plain = clear_palm(&plain, &kg2, &mut reference, 0.005);
+            let known = crate::sdf::Counting::new(&cyl);
+            let moved = clear_palm_known(&known, &kg2, &mut g, 0.005, 0.005, &points, &distances);
+            assert_eq!((g, moved), (reference, moved_plain), "case {n}");
+            assert!(known.points.get() <= plain.points.get(), "case {n}");
+            spared += plain.points.get() - known.points.get();
+        }
+        // The far palm needs no query at all.
+        let mut far = across(0.04, cz + hz + 0.07);
+        let counting = crate::sdf::Counting::new(&cyl);
+        assert!(!clear_palm_known(&counting, &kg2, &mut far, 0.005, 0.005, &points, &distances));
+        assert_eq!(counting.points.get(), 0);
+        assert!(spared > 0);
+        // Unknown (NaN) and negative distances prove nothing.
+        let nan = std::vec![f32::NAN; points.len()];
+        let counting = crate::sdf::Counting::new(&cyl);
+        clear_palm_known(&counting, &kg2, &mut far, 0.005, 0.005, &points, &nan);
+        assert_eq!(counting.points.get(), FACE_POINTS);
     }
 }

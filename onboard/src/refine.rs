@@ -1029,12 +1029,19 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
     }
     if let Some((mut p, mut loss, step)) = best {
         let mut g = apply_offsets(initial, &p);
-        if crate::palm::clear_palm_within(
+        // The anchors (every gripper point's last measured distance) clear most of the palm's
+        // face without a query.
+        let n = objective.points.len();
+        let known_points = objective.anchor_point.get(..n).unwrap_or(&[]);
+        let known_distances = objective.anchor_distance.get(..n).unwrap_or(&[]);
+        if crate::palm::clear_palm_known(
             sdf,
             gripper,
             &mut g,
             config.palm_trigger,
             config.palm_clearance,
+            known_points,
+            known_distances,
         ) {
             if let Some(depth) = p.get_mut(6) {
                 *depth = g.depth - initial.depth;

@@ -458,7 +458,7 @@ pub fn clear_palm<S: transgrasp_onboard::Sdf + ?Sized>(
     gripper: &transgrasp_protocol::gripper::GripperGeometry,
     clearance: f32,
 ) -> usize {
-    let metric = pipeline::MetricSdf { inner: sdf, scale: size };
+    let metric = transgrasp_onboard::shapes::Scaled { inner: sdf, scale: size };
     let face = transgrasp_onboard::palm::palm_face(gripper);
     let mut moved = 0;
     for g in grasps.iter_mut() {

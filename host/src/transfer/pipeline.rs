@@ -19,6 +19,7 @@ use rand_chacha::ChaCha8Rng;
 use transgrasp_onboard::grasp::GraspPoints;
 use transgrasp_onboard::gripper_points::{GripperPoints, PointCounts};
 use transgrasp_onboard::refine::{RefineConfig, RefinedGrasp, refine_batch};
+use transgrasp_onboard::shapes::Scaled;
 use transgrasp_onboard::{Sdf, Vec3};
 use transgrasp_protocol::gripper::GripperGeometry;
 
@@ -147,39 +148,6 @@ pub enum UpPrior {
     TableAuto,
     /// No prior: full SO(3) search.
     None,
-}
-
-/// A signed distance in metres from one in shape space: `s * f(p / s)`.
-#[derive(Debug, Clone)]
-pub struct MetricSdf<S> {
-    /// The shape-space field.
-    pub inner: S,
-    /// The object size (m).
-    pub scale: f32,
-}
-
-impl<S: Sdf> Sdf for MetricSdf<S> {
-    fn distance(&self, p: &Vec3) -> f32 {
-        self.scale * self.inner.distance(&(p / self.scale))
-    }
-    fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
-        let (d, g) = self.inner.distance_gradient(&(p / self.scale));
-        (self.scale * d, g)
-    }
-    fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
-        let q: Vec<Vec3> = points.iter().map(|p| p / self.scale).collect();
-        self.inner.distance_batch(&q, out);
-        for o in out.iter_mut() {
-            *o *= self.scale;
-        }
-    }
-    fn distance_gradient_batch(&self, points: &[Vec3], d: &mut [f32], g: &mut [Vec3]) {
-        let q: Vec<Vec3> = points.iter().map(|p| p / self.scale).collect();
-        self.inner.distance_gradient_batch(&q, d, g);
-        for o in d.iter_mut() {
-            *o *= self.scale;
-        }
-    }
 }
 
 /// Everything a category needs, loaded once.
@@ -486,14 +454,14 @@ impl CategoryAssets {
         let err = stage("refine");
         match self.quantized_decoder(z)? {
             Some(dec) => {
-                let sdf = MetricSdf { inner: dec, scale: size };
+                let sdf = Scaled { inner: dec, scale: size };
                 for (c_in, c_out) in grasps.chunks(256).zip(out.chunks_mut(256)) {
                     refine_batch(&sdf, &self.gripper, c_in, config, c_out)
                         .map_err(|e| err(e.to_string()))?;
                 }
             }
             None => {
-                let sdf = MetricSdf { inner: self.decoder(z)?, scale: size };
+                let sdf = Scaled { inner: self.decoder(z)?, scale: size };
                 for (c_in, c_out) in grasps.chunks(256).zip(out.chunks_mut(256)) {
                     refine_batch(&sdf, &self.gripper, c_in, config, c_out)
                         .map_err(|e| err(e.to_string()))?;

@@ -144,3 +144,100 @@ impl<S: Sdf> Sdf for Counting<S> {
         self.inner.distance_gradient_batch(points, d, g)
     }
 }
+
+/// A refinement workload of the pipeline (`host/examples/refine_fixture.rs` writes them into
+/// `onboard/benches/data/transferred-<category>.txt`): an object's estimated code and size and
+/// the grasps the transfer put on it.
+///
+/// The text format, one record a line, `#` lines ignored: `category NAME`, `gripper NAME`
+/// (`jaco2-2f`: [`GripperGeometry::JACO2_2F`]), `size METRES`, `latent N z_1 .. z_N`, `grasps
+/// M`, then M lines of `p1 (3) p2 (3) depth approach (3)`.
+pub struct Fixture {
+    pub category: String,
+    pub size: f32,
+    pub latent: Vec<f32>,
+    pub grasps: Vec<GraspPoints>,
+}
+
+impl Fixture {
+    /// The fixture of `category` (mug, bottle, bowl) in `onboard/benches/data`.
+    pub fn load(category: &str) -> Result<Fixture, String> {
+        let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../onboard/benches/data"))
+            .join(format!("transferred-{category}.txt"));
+        let text = std::fs::read_to_string(&path).map_err(|e| {
+            format!("{}: {e} (write it with the host's refine_fixture example)", path.display())
+        })?;
+        Fixture::parse(&text).map_err(|e| format!("{}: {e}", path.display()))
+    }
+
+    /// Parses the text format above.
+    pub fn parse(text: &str) -> Result<Fixture, String> {
+        let num = |s: &str| s.parse::<f32>().map_err(|e| format!("`{s}`: {e}"));
+        let mut fixture = Fixture {
+            category: String::new(),
+            size: f32::NAN,
+            latent: Vec::new(),
+            grasps: Vec::new(),
+        };
+        let mut expected = None;
+        for line in text.lines().map(str::trim).filter(|l| !l.is_empty() && !l.starts_with('#')) {
+            let words: Vec<&str> = line.split_whitespace().collect();
+            match words.as_slice() {
+                ["category", name] => fixture.category = (*name).to_string(),
+                ["gripper", "jaco2-2f"] => {}
+                ["gripper", other] => {
+                    return Err(format!("gripper `{other}`: only jaco2-2f is known here"));
+                }
+                ["size", s] => fixture.size = num(s)?,
+                ["latent", n, zs @ ..] => {
+                    fixture.latent = zs.iter().map(|s| num(s)).collect::<Result<_, _>>()?;
+                    if n.parse::<usize>().ok() != Some(fixture.latent.len()) {
+                        return Err(format!(
+                            "latent: {n} announced, {} given",
+                            fixture.latent.len()
+                        ));
+                    }
+                }
+                ["grasps", m] => {
+                    expected = Some(m.parse::<usize>().map_err(|e| format!("grasps `{m}`: {e}"))?)
+                }
+                row if row.len() == 10 => {
+                    let v: Vec<f32> = row.iter().map(|s| num(s)).collect::<Result<_, _>>()?;
+                    fixture.grasps.push(GraspPoints {
+                        p1: Vec3::new(v[0], v[1], v[2]),
+                        p2: Vec3::new(v[3], v[4], v[5]),
+                        depth: v[6],
+                        approach: Vec3::new(v[7], v[8], v[9]),
+                    });
+                }
+                _ => return Err(format!("unexpected line `{line}`")),
+            }
+        }
+        if expected != Some(fixture.grasps.len())
+            || !(fixture.size > 0.0)
+            || fixture.latent.is_empty()
+        {
+            return Err(format!(
+                "incomplete: {} grasps (announced {expected:?}), size {}, latent of {}",
+                fixture.grasps.len(),
+                fixture.size,
+                fixture.latent.len()
+            ));
+        }
+        Ok(fixture)
+    }
+
+    /// The quantized decoder of `model` at this fixture's code, in metres.
+    pub fn field<'a>(&self, model: Model<'a>) -> Result<Scaled<Decoder<'a>>, String> {
+        let mut decoder = Decoder::new(model, &self.latent).map_err(|e| format!("{e:?}"))?;
+        decoder.set_arithmetic(arithmetic());
+        Ok(Scaled { inner: decoder, scale: self.size })
+    }
+}
+
+/// The shipped `.tgq` of `category`.
+pub fn category_model_bytes(category: &str) -> Result<Vec<u8>, String> {
+    let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/onboard"))
+        .join(format!("{category}.tgq"));
+    std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))
+}

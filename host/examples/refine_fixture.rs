@@ -1,0 +1,127 @@
+//! Writes the refinement workload of the pipeline as fixtures for the onboard `refine` bench:
+//! for each category, the first generated test object of the shipped model's test split, one
+//! view as `transgrasp eval --seed SEED` renders it (table kept), estimated as `transgrasp
+//! estimate` does (KG-2, `jaco2-2f`), up to the transfer: the code and size the pose fit found
+//! and the transferred grasps (object frame, metres) that the refinement stage then refines.
+//!
+//! `cargo run --release -p transgrasp --example refine_fixture -- [OUT_DIR] [SEED]` (defaults
+//! `onboard/benches/data` and 0). The files are plain text (format in
+//! `onboard/benches/support/mod.rs`, `Fixture::parse`), so that the onboard crate reads them
+//! without a JSON dependency; each float is written in the shortest form that reads back to the
+//! same `f32`.
+
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use transgrasp::cli::eval::{view_options, view_seed};
+use transgrasp::gripper;
+use transgrasp::nn::data::spec;
+use transgrasp::render::{NoiseModel, Renderer};
+use transgrasp::shapes::Category;
+use transgrasp::shapes::dataset::{Split, build, plan};
+use transgrasp::transfer::pipeline::{
+    CategoryAssets, EstimateOptions, UpPrior, estimate, labels_dir_for,
+};
+use transgrasp_protocol::gripper::GripperGeometry;
+
+fn main() -> anyhow::Result<()> {
+    let a: Vec<String> = std::env::args().collect();
+    let out_dir = PathBuf::from(a.get(1).map_or("onboard/benches/data", |s| s.as_str()));
+    let seed: u64 = a.get(2).map_or(Ok(0), |s| s.parse())?;
+    let g = gripper::load("jaco2-2f")?;
+    if g.geometry != GripperGeometry::JACO2_2F {
+        bail!("gripper file jaco2-2f differs from GripperGeometry::JACO2_2F, which the bench uses");
+    }
+    std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
+    for category in [Category::Mug, Category::Bottle, Category::Bowl] {
+        let labels = labels_dir_for(Path::new("assets/labels"), &g.name, category);
+        let assets = CategoryAssets::load(
+            category,
+            Path::new("assets/models"),
+            &labels,
+            Path::new("assets/onboard"),
+            g.geometry,
+        )?;
+        let cfg = &assets.model.config;
+        let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
+        let tseed = cfg.train.as_ref().map_or(0, |t| t.seed);
+        let Some(p) =
+            plan(&spec(category, n_train, 1, tseed)).into_iter().find(|p| p.split == Split::Test)
+        else {
+            bail!("{}: the dataset plan has no test shape", category.name());
+        };
+        let shape = build(category, &p)?;
+        let mesh = shape.mesh(shape.recommended_resolution(64))?;
+        let view_seed = view_seed(seed, 0);
+        let view = Renderer::new(&mesh, shape.size(), view_options(NoiseModel::None))?
+            .render_view(0, view_seed);
+        let opts = EstimateOptions {
+            up: UpPrior::TableAuto,
+            seed: view_seed,
+            ..EstimateOptions::default()
+        };
+        let est = estimate(&assets, &view.cloud.points, &opts)?;
+        let (z, size) = (&est.pose.latent, est.pose.pose.scale);
+        let idx = assets.candidate_indices(opts.candidates, opts.seed);
+        let stage = assets.transfer(&idx, z, size, opts.resolution)?;
+        let grasps = &stage.transferred.grasps;
+
+        let mut text = String::new();
+        writeln!(
+            text,
+            "# transgrasp refinement fixture 1: {} test shape {} (base {}), view seed \
+             {view_seed}, estimated code and size, {} transferred grasps (object frame, m), \
+             written by `cargo run --release -p transgrasp --example refine_fixture`",
+            category.name(),
+            p.index,
+            p.base,
+            grasps.len()
+        )?;
+        writeln!(text, "category {}", category.name())?;
+        writeln!(text, "gripper {}", g.name)?;
+        writeln!(text, "size {size}")?;
+        let zs: Vec<String> = z.iter().map(|v| v.to_string()).collect();
+        writeln!(text, "latent {} {}", z.len(), zs.join(" "))?;
+        writeln!(text, "grasps {}", grasps.len())?;
+        for q in grasps {
+            let v = [
+                q.p1.x,
+                q.p1.y,
+                q.p1.z,
+                q.p2.x,
+                q.p2.y,
+                q.p2.z,
+                q.depth,
+                q.approach.x,
+                q.approach.y,
+                q.approach.z,
+            ];
+            let row: Vec<String> = v.iter().map(|x| x.to_string()).collect();
+            writeln!(text, "{}", row.join(" "))?;
+        }
+        // The refinement stage on exactly this input, and the digest `refine_profile` prints
+        // for the fixture (`TGQ_FIXTURE=<category>`), to check that the bench refines it alike.
+        let refined = assets.refine(grasps, z, size, &opts.refine)?;
+        let (mut loss, mut kept, mut contacts) = (0.0f64, 0u64, 0.0f64);
+        for r in refined.iter().filter(|r| r.is_valid()) {
+            loss += f64::from(r.loss.total);
+            kept += u64::from(r.best_step);
+            contacts += f64::from(r.grasp.p1.sum() + r.grasp.p2.sum());
+        }
+        println!(
+            "{}: digest: total loss {loss:.6}, kept steps {kept}, contact sum {contacts:.6}",
+            category.name()
+        );
+        let path = out_dir.join(format!("transferred-{}.txt", category.name()));
+        std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
+        println!(
+            "{}: {} grasps, size {size:.4} m, refine stage in the estimate {:.1} ms -> {}",
+            category.name(),
+            grasps.len(),
+            est.timings.iter().find(|(s, _)| *s == "refine").map_or(f64::NAN, |t| t.1),
+            path.display()
+        );
+    }
+    Ok(())
+}
