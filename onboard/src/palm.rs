@@ -104,6 +104,7 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
     let mut which = [0usize; FACE_POINTS];
     let mut world = [Vec3::zeros(); FACE_POINTS];
     let mut measured = [0.0f32; FACE_POINTS];
+    let known = Known::new(known_points, known_distances, trigger);
     let mut moved = 0.0f32;
     for round in 0..ROUNDS {
         let Ok(pose) = grasp.to_pose() else { break };
@@ -114,7 +115,7 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
         for (k, (q, d)) in face.iter().zip(distance.iter_mut()).enumerate() {
             *d -= FACE_LIPSCHITZ * moved;
             let p = pose.transform_point(q);
-            if round == 0 && known_clears(&p, limit, known_points, known_distances) {
+            if round == 0 && known.clears(&p) {
                 // At least `limit` away: a lower bound, like a measured distance.
                 *d = limit;
             }
@@ -145,14 +146,48 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
     grasp.depth != start
 }
 
-/// True when one of the known `(point, distance)` pairs proves the field at least `limit` at
-/// `p` by the [`FACE_LIPSCHITZ`] bound (`s - L |p - q| >= limit`, compared squared).
-fn known_clears(p: &Vec3, limit: f32, points: &[Vec3], distances: &[f32]) -> bool {
-    points.iter().zip(distances).any(|(q, &s)| {
-        let reach = (s - limit) / FACE_LIPSCHITZ;
-        // NaN and negative reaches compare false.
-        reach >= 0.0 && (p - q).norm_squared() <= reach * reach
-    })
+/// Capacity of [`Known`]: the refinement's gripper points.
+const MAX_KNOWN: usize = crate::gripper_points::MAX_GRIPPER_POINTS;
+
+/// Known `(point, distance)` pairs by coordinate, with the squared radius within which each
+/// proves the field at least `limit` by the [`FACE_LIPSCHITZ`] bound (`s - L |p - q| >=
+/// limit`). Beyond [`MAX_KNOWN`] pairs the rest are ignored (they only spare queries).
+struct Known {
+    x: [f32; MAX_KNOWN],
+    y: [f32; MAX_KNOWN],
+    z: [f32; MAX_KNOWN],
+    /// -1 where the pair proves nothing (unused lanes, NaN, `s < limit`).
+    reach2: [f32; MAX_KNOWN],
+}
+
+impl Known {
+    fn new(points: &[Vec3], distances: &[f32], limit: f32) -> Self {
+        let mut k = Known {
+            x: [0.0; MAX_KNOWN],
+            y: [0.0; MAX_KNOWN],
+            z: [0.0; MAX_KNOWN],
+            reach2: [-1.0; MAX_KNOWN],
+        };
+        let lanes = k.x.iter_mut().zip(k.y.iter_mut()).zip(k.z.iter_mut()).zip(k.reach2.iter_mut());
+        for ((((x, y), z), r), (q, &s)) in lanes.zip(points.iter().zip(distances)) {
+            let reach = (s - limit) / FACE_LIPSCHITZ;
+            // NaN compares false.
+            if reach >= 0.0 {
+                (*x, *y, *z, *r) = (q.x, q.y, q.z, reach * reach);
+            }
+        }
+        k
+    }
+
+    /// True when a known pair proves the field at least the limit at `p`. Branch-free over
+    /// every lane, so that it vectorises.
+    fn clears(&self, p: &Vec3) -> bool {
+        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
+        lanes.fold(false, |any, (((&x, &y), &z), &reach2)| {
+            let (dx, dy, dz) = (p.x - x, p.y - y, p.z - z);
+            any | (dx * dx + dy * dy + dz * dz <= reach2)
+        })
+    }
 }
 
 #[cfg(test)]
@@ -294,20 +329,14 @@ mod tests {
 
     #[test]
     fn known_distances_spare_the_face_queries_and_give_the_same_depth() {
+        use crate::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts};
         let kg2 = GripperGeometry::JACO2_2F;
         let cyl =
             Cylinder { center: Vec3::zeros(), axis: Vec3::z(), radius: 0.04, half_height: 0.1 };
-        // Known distances on a 1 cm grid around the gripper (as the refinement's anchors).
-        let mut points = std::vec::Vec::new();
-        for i in -12..=4 {
-            for j in -8..=8 {
-                for k in -8..=8 {
-                    points.push(Vec3::new(i as f32, j as f32, k as f32) * 0.01);
-                }
-            }
-        }
-        let distances: std::vec::Vec<f32> = points.iter().map(|p| cyl.distance(p)).collect();
-        // A palm far from the cylinder, one near it, one inside it, one tilted.
+        let sampled =
+            GripperPoints::<MAX_GRIPPER_POINTS>::sample(&kg2, 0.09, PointCounts::PAPER, 3).unwrap();
+        // A palm far from the cylinder, one near it, one inside it, one tilted; the known
+        // distances are the refinement's: its gripper points posed at the grasp.
         let [_, _, cz] = kg2.palm.center;
         let [_, _, hz] = kg2.palm.half_extents;
         let cases = [(0.07, 0.0), (0.043, 0.0), (0.03, 0.0), (0.06, 0.4)];
@@ -315,6 +344,10 @@ mod tests {
         for (n, &(gap, tilt)) in cases.iter().enumerate() {
             let mut g = across(0.04, cz + hz + gap);
             g.approach = Vec3::new(1.0, 0.0, tilt).normalize();
+            let pose = g.to_pose().unwrap();
+            let points: std::vec::Vec<Vec3> =
+                sampled.points().iter().map(|q| pose.transform_point(q)).collect();
+            let distances: std::vec::Vec<f32> = points.iter().map(|p| cyl.distance(p)).collect();
             let mut reference = g;
             let plain = crate::sdf::Counting::new(&cyl);
             let moved_plain = clear_palm(&plain, &kg2, &mut reference, 0.005);
@@ -324,13 +357,17 @@ mod tests {
             assert!(known.points.get() <= plain.points.get(), "case {n}");
             spared += plain.points.get() - known.points.get();
         }
-        // The far palm needs no query at all.
+        assert!(spared > 0);
+        // A face measured already (here: its own points) needs no query at all.
         let mut far = across(0.04, cz + hz + 0.07);
+        let pose = far.to_pose().unwrap();
+        let points: std::vec::Vec<Vec3> =
+            palm_face(&kg2).iter().map(|q| pose.transform_point(q)).collect();
+        let distances: std::vec::Vec<f32> = points.iter().map(|p| cyl.distance(p)).collect();
         let counting = crate::sdf::Counting::new(&cyl);
         assert!(!clear_palm_known(&counting, &kg2, &mut far, 0.005, 0.005, &points, &distances));
         assert_eq!(counting.points.get(), 0);
-        assert!(spared > 0);
-        // Unknown (NaN) and negative distances prove nothing.
+        // Unknown (NaN) distances prove nothing.
         let nan = std::vec![f32::NAN; points.len()];
         let counting = crate::sdf::Counting::new(&cyl);
         clear_palm_known(&counting, &kg2, &mut far, 0.005, 0.005, &points, &nan);

@@ -77,6 +77,11 @@ use crate::grasp::{Algorithm2, GraspPoints, GraspPose};
 use crate::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts, SampleError};
 use crate::sdf::{Sdf, Vec3};
 
+/// Every this many gripper points one is measured first when the culling's anchors are set
+/// (`GraspObjective::set_anchors`); the others are measured only where those do not prove
+/// them outside.
+pub const ANCHOR_PIVOT_STRIDE: usize = 4;
+
 /// Largest batch [`refine_batch`] accepts.
 pub const MAX_GRASPS_PER_BATCH: usize = 256;
 
@@ -566,11 +571,19 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         Ok(objective)
     }
 
-    /// Evaluates the anchors of the culling bound (distances at the initial pose); leaves them
-    /// NaN (every point evaluated) without culling or for an initial grasp without a pose.
+    /// Sets the anchors of the culling bound at the initial pose; leaves them NaN (every point
+    /// evaluated) without culling or for an initial grasp without a pose.
+    ///
+    /// Every [`ANCHOR_PIVOT_STRIDE`]-th gripper point (a *pivot*) is measured first; another
+    /// point that a pivot's distance already proves outside (`s_j - lambda |q_k - q_j| > 0`)
+    /// takes that pivot's pair as its anchor (the one with the most slack: any measured pair
+    /// bounds the field everywhere), and only the rest are measured. Exact like the culling
+    /// itself; most of the 150 points lie centimetres from the object, so two batches measure
+    /// a fraction of them.
     fn set_anchors(&mut self) {
         self.anchor_distance = [f32::NAN; MAX_GRIPPER_POINTS];
-        if self.culling == Culling::Off || !self.initial.is_finite() {
+        let Culling::Lipschitz { constant } = self.culling else { return };
+        if !self.initial.is_finite() {
             return;
         }
         let Ok(frame) = Algorithm2::new(&self.initial) else { return };
@@ -579,10 +592,67 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         for (a, q) in self.anchor_point.iter_mut().zip(self.points.points()) {
             *a = pose.transform_point(q);
         }
-        if let (Some(pts), Some(out)) =
-            (self.anchor_point.get(..n), self.anchor_distance.get_mut(..n))
+        let mut batch = [Vec3::zeros(); MAX_GRIPPER_POINTS];
+        let mut which = [0usize; MAX_GRIPPER_POINTS];
+        let mut measured = [0.0f32; MAX_GRIPPER_POINTS];
+        // The pivots.
+        let mut m = 0;
+        for ((k, q), (b, w)) in self
+            .anchor_point
+            .iter()
+            .enumerate()
+            .take(n)
+            .step_by(ANCHOR_PIVOT_STRIDE)
+            .zip(batch.iter_mut().zip(which.iter_mut()))
         {
-            self.sdf.distance_batch(pts, out);
+            (*b, *w) = (*q, k);
+            m += 1;
+        }
+        self.measure_anchors(&batch, &which, &mut measured, m);
+        let mut pivots = Pivots::new();
+        for (&k, &d) in which.iter().zip(&measured).take(m) {
+            if let Some(q) = self.anchor_point.get(k) {
+                pivots.push(q, d, constant);
+            }
+        }
+        // The others: anchored to a pivot that proves them outside, else measured.
+        let mut rest = 0;
+        for k in (0..n).filter(|k| k % ANCHOR_PIVOT_STRIDE != 0) {
+            let Some(&q) = self.anchor_point.get(k) else { continue };
+            match pivots.best(&q) {
+                Some((p, d)) => {
+                    if let (Some(a), Some(s)) =
+                        (self.anchor_point.get_mut(k), self.anchor_distance.get_mut(k))
+                    {
+                        (*a, *s) = (p, d);
+                    }
+                }
+                None => {
+                    if let (Some(b), Some(w)) = (batch.get_mut(rest), which.get_mut(rest)) {
+                        (*b, *w) = (q, k);
+                        rest += 1;
+                    }
+                }
+            }
+        }
+        self.measure_anchors(&batch, &which, &mut measured, rest);
+    }
+
+    /// Measures the first `m` points of `batch` and makes them the anchors of the gripper
+    /// points `which`.
+    fn measure_anchors(
+        &mut self,
+        batch: &[Vec3; MAX_GRIPPER_POINTS],
+        which: &[usize; MAX_GRIPPER_POINTS],
+        measured: &mut [f32; MAX_GRIPPER_POINTS],
+        m: usize,
+    ) {
+        let (Some(pts), Some(out)) = (batch.get(..m), measured.get_mut(..m)) else { return };
+        self.sdf.distance_batch(pts, out);
+        for (&k, &d) in which.iter().zip(out.iter()) {
+            if let Some(s) = self.anchor_distance.get_mut(k) {
+                *s = d;
+            }
         }
     }
 
@@ -882,6 +952,63 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             }
         }
         Ok(products)
+    }
+}
+
+/// Capacity of [`Pivots`].
+const MAX_PIVOTS: usize = MAX_GRIPPER_POINTS / ANCHOR_PIVOT_STRIDE + 1;
+
+/// The pivots' measured `(point, distance)` pairs, by coordinate (so that the search over them
+/// runs in vector lanes).
+struct Pivots {
+    len: usize,
+    x: [f32; MAX_PIVOTS],
+    y: [f32; MAX_PIVOTS],
+    z: [f32; MAX_PIVOTS],
+    d: [f32; MAX_PIVOTS],
+    /// `(d / constant)^2` where `d > 0`, else -1 (proves nothing).
+    reach2: [f32; MAX_PIVOTS],
+}
+
+impl Pivots {
+    fn new() -> Self {
+        let zero = [0.0; MAX_PIVOTS];
+        Pivots { len: 0, x: zero, y: zero, z: zero, d: zero, reach2: [-1.0; MAX_PIVOTS] }
+    }
+
+    fn push(&mut self, q: &Vec3, d: f32, constant: f32) {
+        let i = self.len;
+        if let (Some(x), Some(y), Some(z), Some(dd), Some(r)) = (
+            self.x.get_mut(i),
+            self.y.get_mut(i),
+            self.z.get_mut(i),
+            self.d.get_mut(i),
+            self.reach2.get_mut(i),
+        ) {
+            (*x, *y, *z, *dd) = (q.x, q.y, q.z, d);
+            let reach = d / constant;
+            // NaN and non-positive distances prove nothing.
+            *r = if reach > 0.0 { reach * reach } else { -1.0 };
+            self.len += 1;
+        }
+    }
+
+    /// A pair that proves `q` outside (`d - constant |q - p| > 0`, i.e. `|q - p|^2 <
+    /// (d / constant)^2`), the one with the largest `(d / constant)^2 - |q - p|^2`, if any.
+    /// Branch-free over every lane (unused ones prove nothing), so that it vectorises.
+    fn best(&self, q: &Vec3) -> Option<(Vec3, f32)> {
+        let mut score = [f32::NEG_INFINITY; MAX_PIVOTS];
+        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
+        for (s, (((&x, &y), &z), &reach2)) in score.iter_mut().zip(lanes) {
+            let (dx, dy, dz) = (q.x - x, q.y - y, q.z - z);
+            let r2 = dx * dx + dy * dy + dz * dz;
+            *s = if r2 < reach2 { reach2 - r2 } else { f32::NEG_INFINITY };
+        }
+        let (j, _) = score
+            .iter()
+            .enumerate()
+            .fold((usize::MAX, 0.0f32), |(bj, bs), (j, &s)| if s > bs { (j, s) } else { (bj, bs) });
+        Some((Vec3::new(*self.x.get(j)?, *self.y.get(j)?, *self.z.get(j)?), *self.d.get(j)?))
     }
 }
 
