@@ -51,7 +51,7 @@ pub struct Args {
     #[arg(long)]
     pub lr: Option<f64>,
     /// Weight of the template normal consistency term, 1 - cos(grad T(x + D), n) on the
-    /// surface (default 100, REFERENCE's; 30 for bowls, measured).
+    /// surface (default 100, REFERENCE's; 1 for bowls, measured).
     #[arg(long)]
     pub template_normal_weight: Option<f32>,
     /// Weight of the deformation smoothness term, the norm of D's Jacobian (default 5, 4 for
@@ -228,12 +228,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.category == Category::Bowl {
         // REFERENCE: deformation smoothness 4 for bowls, 5 otherwise.
         cfg.weights.deform_smooth = 4.0;
-        // Template normal consistency 30 for bowls (REFERENCE's 100 elsewhere): measured on
-        // the bowl (docs/MEASUREMENTS.md issue 4, 2026-12-22), part agreement 0.758 -> 0.835,
-        // Chamfer-L1 0.0128 -> 0.0121, Table 1 transfer + refine 79.8 -> 92.2% (seed 0);
-        // 300 was worse on every figure. A thin wall's two faces need not map to the
-        // template's normals as tightly as they need to keep apart.
-        cfg.weights.template_normal = 30.0;
+        // Template normal consistency 1 for bowls (REFERENCE's 100 elsewhere): measured on
+        // the bowl (docs/MEASUREMENTS.md issue 4, 2026-12-22/23, weights 0 - 300), part
+        // agreement 0.758 (100) -> 0.917 (1), over every pair of test shapes 0.711 -> 0.908,
+        // Chamfer-L1 0.0128 -> 0.0114, Table 1 transfer + refine as good. A thin wall's two
+        // faces need not map to the template's normals as tightly as they need to keep apart.
+        cfg.weights.template_normal = 1.0;
     }
     for (flag, weight, slot, default) in [
         (
