@@ -37,6 +37,7 @@
 //! rotationally symmetric categories), translation error, relative scale error.
 
 pub mod freespace;
+pub mod handle;
 pub mod metrics;
 pub mod plane;
 pub mod prior;
@@ -171,6 +172,16 @@ pub struct PoseOptions {
     /// seeds 0-2's 120 views 58.3% -> 63.3% (NOCS's rule 80.0% -> 85.8%), the same for any
     /// depth in 0.15-0.6 (MEASUREMENTS issue 6).
     pub yaw_well_depth: f32,
+    /// Turn the fitted yaw onto the seen handle's own plane ([`handle::handle_plane_offset`]:
+    /// the middle of the seen handle's lateral extent) when the camera is within this many
+    /// degrees of the handle's direction about the axis (0: off; off for categories
+    /// symmetric about their axis). The learned handle is not the seen one, so the fit's yaw
+    /// leans a few degrees onto one of its faces; the seen handle's middle does not depend on
+    /// its width. Default 120 (behind the handle the view shows its inside only): the mug
+    /// within 5 deg on the 200 views of seeds 0-4 63.3% -> 73.5% (NOCS's rule 85.5% ->
+    /// 97.0%; on the held-out seeds 3 and 4 85.0% -> 93.8%), the median error 3.4 -> 1.2
+    /// deg; 180 gave the same on seeds 0-2 (MEASUREMENTS issue 6).
+    pub handle_plane_azimuth: f32,
     /// Seed of the point subsampling.
     pub seed: u64,
 }
@@ -182,7 +193,7 @@ impl PoseOptions {
     /// selected grasp).
     pub fn for_category(self, category: crate::shapes::Category) -> Self {
         if metrics::symmetric_about_z(category) {
-            Self { yaw_well_depth: 0.0, ..self }
+            Self { yaw_well_depth: 0.0, handle_plane_azimuth: 0.0, ..self }
         } else {
             self
         }
@@ -211,6 +222,7 @@ impl Default for PoseOptions {
             min_yaw_separation: 0.8,
             support_weight: 1.0,
             yaw_well_depth: 0.3,
+            handle_plane_azimuth: 120.0,
             seed: 0,
         }
     }
@@ -830,9 +842,27 @@ pub fn estimate_pose(
     } else {
         st
     };
+    let az = opts.handle_plane_azimuth;
+    let st = if az > 0.0 {
+        let camera = st.canonical(&[Vector3::zeros()]);
+        let turn = camera.first().and_then(|c| {
+            handle::handle_plane_offset(&st.canonical(&pts), c, az, HANDLE_MAX_TURN_DEG)
+        });
+        tracing::debug!(turn_deg = ?turn, "handle plane");
+        match turn {
+            Some(deg) => State { rotation: yawed(&st.rotation, deg), ..st },
+            None => st,
+        }
+    } else {
+        st
+    };
     let pose = ObjectPose { rotation: st.rotation, translation: st.translation, scale: st.scale() };
     Ok(PoseEstimate { pose, latent: st.latent, residual: (2.0 * c).sqrt(), hypotheses: n_hyp })
 }
+
+/// Largest turn (degrees) the handle plane may make ([`PoseOptions::handle_plane_azimuth`]):
+/// the search and the well split leave the yaw within a few degrees when the handle is seen.
+const HANDLE_MAX_TURN_DEG: f32 = 15.0;
 
 /// Yaw profile half-width (degrees) of [`split_yaw_wells`].
 const WELL_SPAN_DEG: i32 = 16;
