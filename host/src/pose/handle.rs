@@ -32,7 +32,7 @@ pub fn handle_plane_offset(
     max_turn_deg: f32,
 ) -> Option<f32> {
     let azimuth = camera[1].atan2(camera[0]).to_degrees();
-    if !(azimuth.abs() <= max_azimuth_deg) {
+    if azimuth.is_nan() || azimuth.abs() > max_azimuth_deg {
         return None;
     }
     let pts: Vec<[f32; 3]> =
@@ -44,7 +44,7 @@ pub fn handle_plane_offset(
         .iter()
         .fold((f32::INFINITY, f32::NEG_INFINITY), |(lo, hi), p| (lo.min(p[2]), hi.max(p[2])));
     let span = hi - lo;
-    if !(span > 0.0) {
+    if span.is_nan() || span <= 0.0 {
         return None;
     }
     let bin = |z: f32| (((z - lo) / span * BINS as f32) as usize).min(BINS - 1);

@@ -214,7 +214,8 @@ impl Fixture {
             }
         }
         if expected != Some(fixture.grasps.len())
-            || !(fixture.size > 0.0)
+            || fixture.size.is_nan()
+            || fixture.size <= 0.0
             || fixture.latent.is_empty()
         {
             return Err(format!(
