@@ -10,15 +10,13 @@
 //! refinement's palm back-off off (`RefineConfig::palm_clearance = 0`), `NOSPLIT=1` the pose's
 //! yaw double-well split (`PoseOptions::yaw_well_depth = 0`), to see their costs.
 use std::collections::BTreeMap;
-use std::path::Path;
 use std::time::Instant;
 
 use transgrasp::cli::eval::{view_options, view_seed};
 use transgrasp::gripper;
-use transgrasp::nn::data::spec;
 use transgrasp::render::{NoiseModel, Renderer};
 use transgrasp::shapes::Category;
-use transgrasp::shapes::dataset::{Split, build, plan};
+use transgrasp::shapes::dataset::build;
 use transgrasp::transfer::pipeline::{CategoryAssets, EstimateOptions, UpPrior, estimate};
 
 fn main() -> anyhow::Result<()> {
@@ -29,28 +27,11 @@ fn main() -> anyhow::Result<()> {
     let repeat: usize = a.get(3).map_or(Ok(3), |s| s.parse())?;
     let seed: u64 = a.get(4).map_or(Ok(0), |s| s.parse())?;
     let g = gripper::load("jaco2-2f")?;
-    let labels = transgrasp::transfer::pipeline::labels_dir_for(
-        Path::new("assets/labels"),
-        &g.name,
-        category,
-    );
-    let assets = CategoryAssets::load(
-        category,
-        Path::new("assets/models"),
-        &labels,
-        Path::new("assets/onboard"),
-        g.geometry,
-    )?;
-    let cfg = &assets.model.config;
-    let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
-    let tseed = cfg.train.as_ref().map_or(0, |t| t.seed);
+    let assets = CategoryAssets::load_shipped(category, &g)?;
     let mut clouds = Vec::new();
-    let test = plan(&spec(category, n_train, objects, tseed))
-        .into_iter()
-        .filter(|p| p.split == Split::Test)
-        .take(objects);
-    for (k, p) in test.enumerate() {
-        let shape = build(category, &p)?;
+    let test = assets.model.test_shapes(category, objects);
+    for (k, p) in test.iter().enumerate() {
+        let shape = build(category, p)?;
         let mesh = shape.mesh(shape.recommended_resolution(64))?;
         let view_seed = view_seed(seed, k);
         let options = view_options(NoiseModel::None);

@@ -15,13 +15,12 @@
 //! REFINE_H, YAWS, SEP, PRE_FREE, PRIOR, SUPPORT (the support term's weight; 0 turns it off).
 use nalgebra::{Rotation3, Vector3};
 use transgrasp::cli::eval::{view_options, view_seed};
-use transgrasp::nn::data::spec;
 use transgrasp::nn::io::ShapeModel;
 use transgrasp::pose::metrics::pose_errors;
 use transgrasp::pose::{DifPrior, ObjectPose, PoseOptions, pose_costs};
 use transgrasp::render::{NoiseModel, Renderer};
 use transgrasp::shapes::Category;
-use transgrasp::shapes::dataset::{Split, build, plan};
+use transgrasp::shapes::dataset::build;
 
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
@@ -30,12 +29,9 @@ fn main() -> anyhow::Result<()> {
     let index: usize = a.get(2).map_or(Ok(0), |s| s.parse())?;
     let seed: u64 = a.get(3).map_or(Ok(0), |s| s.parse())?;
     let model = ShapeModel::load(std::path::Path::new("assets/models"), category.name())?;
-    let cfg = &model.config;
-    let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
-    let tseed = cfg.train.as_ref().map_or(0, |t| t.seed);
-    let p = plan(&spec(category, n_train, index + 1, tseed))
+    let p = model
+        .test_shapes(category, index + 1)
         .into_iter()
-        .filter(|p| p.split == Split::Test)
         .nth(index)
         .ok_or_else(|| anyhow::anyhow!("no test shape {index}"))?;
     let shape = build(category, &p)?;

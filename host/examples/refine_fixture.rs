@@ -11,18 +11,15 @@
 //! same `f32`.
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use transgrasp::cli::eval::{view_options, view_seed};
 use transgrasp::gripper;
-use transgrasp::nn::data::spec;
 use transgrasp::render::{NoiseModel, Renderer};
 use transgrasp::shapes::Category;
-use transgrasp::shapes::dataset::{Split, build, plan};
-use transgrasp::transfer::pipeline::{
-    CategoryAssets, EstimateOptions, UpPrior, estimate, labels_dir_for,
-};
+use transgrasp::shapes::dataset::build;
+use transgrasp::transfer::pipeline::{CategoryAssets, EstimateOptions, UpPrior, estimate};
 use transgrasp_protocol::gripper::GripperGeometry;
 
 fn main() -> anyhow::Result<()> {
@@ -35,20 +32,8 @@ fn main() -> anyhow::Result<()> {
     }
     std::fs::create_dir_all(&out_dir).with_context(|| format!("creating {}", out_dir.display()))?;
     for category in [Category::Mug, Category::Bottle, Category::Bowl] {
-        let labels = labels_dir_for(Path::new("assets/labels"), &g.name, category);
-        let assets = CategoryAssets::load(
-            category,
-            Path::new("assets/models"),
-            &labels,
-            Path::new("assets/onboard"),
-            g.geometry,
-        )?;
-        let cfg = &assets.model.config;
-        let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
-        let tseed = cfg.train.as_ref().map_or(0, |t| t.seed);
-        let Some(p) =
-            plan(&spec(category, n_train, 1, tseed)).into_iter().find(|p| p.split == Split::Test)
-        else {
+        let assets = CategoryAssets::load_shipped(category, &g)?;
+        let Some(p) = assets.model.test_shapes(category, 1).into_iter().next() else {
             bail!("{}: the dataset plan has no test shape", category.name());
         };
         let shape = build(category, &p)?;

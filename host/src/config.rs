@@ -222,8 +222,10 @@ impl Default for WeightsConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum NormalDerivativeChoice {
-    /// Exact chain rule with a finite-difference Hessian.
+    /// Exact chain rule with a finite-difference Hessian (central differences).
     Hessian,
+    /// The same with forward differences from the contact's gradient (half the probes).
+    HessianForward,
     /// Normals held constant.
     Constant,
 }
@@ -780,6 +782,9 @@ impl PipelineConfig {
             steps: r.steps,
             normal_derivative: match r.normal_derivative {
                 NormalDerivativeChoice::Hessian => NormalDerivative::FiniteDifferenceHessian,
+                NormalDerivativeChoice::HessianForward => {
+                    NormalDerivative::ForwardDifferenceHessian
+                }
                 NormalDerivativeChoice::Constant => NormalDerivative::ConstantNormal,
             },
             reg_norm: match r.reg_norm {

@@ -5,7 +5,7 @@
 //! ```text
 //! cargo build --release -p transgrasp-onboard --example refine_profile
 //! valgrind --tool=callgrind --toggle-collect='*refine_batch_with*' \
-//!     target/release/examples/refine_profile [hessian|constant] [culled|all] [nopalm]
+//!     target/release/examples/refine_profile [hessian|forward|constant] [culled|all] [nopalm]
 //! ```
 //!
 //! Instructions per grasp-step = the reported total / 1000. The example prints the field
@@ -33,12 +33,13 @@ fn main() -> Result<(), String> {
         match arg.as_str() {
             "hessian" => mode = NormalDerivative::FiniteDifferenceHessian,
             "constant" => mode = NormalDerivative::ConstantNormal,
+            "forward" => mode = NormalDerivative::ForwardDifferenceHessian,
             "culled" => culling = Culling::DEFAULT,
             "all" => culling = Culling::Off,
             "nopalm" => palm_clearance = 0.0,
             other => {
                 return Err(format!(
-                    "unknown argument `{other}`: expected hessian|constant, culled|all, nopalm"
+                    "unknown argument `{other}`: expected hessian|forward|constant, culled|all, nopalm"
                 ));
             }
         }

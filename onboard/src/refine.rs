@@ -129,6 +129,10 @@ pub enum NormalDerivative {
     /// of the gradient along that vector (step [`RefineConfig::hessian_step`]):
     /// [`HESSIAN_PROBES`] extra gradient evaluations per grasp and step.
     FiniteDifferenceHessian,
+    /// The same chain rule with a forward difference from the contact's own gradient, `H t ~
+    /// |t| (grad(p + h t^) - grad(p)) / h` (step [`RefineConfig::hessian_step`]): half the
+    /// probes ([`HESSIAN_PROBES`] / 2), an error of order `h` instead of `h^2`.
+    ForwardDifferenceHessian,
     /// Treat the normals as constants: only the direction `unit(p1 - p2)` carries the gradient.
     ConstantNormal,
 }
@@ -746,8 +750,8 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         }
         let frame = Algorithm2::new(&g).map_err(|_| InvalidReason::Degenerate)?;
         let pose = frame.pose(g.depth);
-        let want_hessian = gradient.is_some()
-            && self.config.normal_derivative == NormalDerivative::FiniteDifferenceHessian;
+        let want_hessian =
+            gradient.is_some() && self.config.normal_derivative != NormalDerivative::ConstantNormal;
 
         // One batch: p1, p2, the gripper points the culling bound cannot rule out.
         let mut query = [Vec3::zeros(); MAX_QUERY_POINTS];
@@ -867,7 +871,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         if want_hessian {
             let t1 = u - n1 * n1.dot(&u);
             let t2 = u - n2 * n2.dot(&u);
-            let [h1t1, h2t2] = self.hessian_products(&[(g.p1, t1), (g.p2, t2)])?;
+            let [h1t1, h2t2] = self.hessian_products(&[(g.p1, t1, g1), (g.p2, t2, g2)])?;
             gp1 -= h1t1 * (wts.anti / g1n);
             gp2 += h2t2 * (wts.anti / g2n);
         }
@@ -926,30 +930,50 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         Ok(terms)
     }
 
-    /// `H(p) t` for two `(p, t)` pairs by central differences of the gradient along `t`, in
-    /// one batch of [`HESSIAN_PROBES`] points (`t = 0` gives 0).
-    fn hessian_products(&self, at: &[(Vec3, Vec3); 2]) -> Result<[Vec3; 2], InvalidReason> {
+    /// `H(p) t` for two `(p, t, grad(p))` triples by differences of the gradient along `t`, in
+    /// one batch: central ([`HESSIAN_PROBES`] points) or forward from the given gradient (half
+    /// as many), by [`RefineConfig::normal_derivative`] (`t = 0` gives 0).
+    fn hessian_products(&self, at: &[(Vec3, Vec3, Vec3); 2]) -> Result<[Vec3; 2], InvalidReason> {
         let h = self.config.hessian_step;
+        let central = self.config.normal_derivative == NormalDerivative::FiniteDifferenceHessian;
+        let per_point = if central { 2 } else { 1 };
         let mut probes = [Vec3::zeros(); HESSIAN_PROBES];
         let mut lengths = [0.0f32; 2];
-        for ((pair, (p, t)), len) in probes.chunks_exact_mut(2).zip(at).zip(lengths.iter_mut()) {
+        for ((pair, (p, t, _)), len) in probes.chunks_exact_mut(2).zip(at).zip(lengths.iter_mut()) {
             *len = t.norm();
             let dir = if *len > 0.0 { t / *len } else { Vec3::zeros() };
             for (probe, sign) in pair.iter_mut().zip([1.0f32, -1.0]) {
                 *probe = p + dir * (sign * h);
             }
         }
+        if !central {
+            // The `+h` probes, side by side.
+            probes.swap(1, 2);
+        }
+        let n = 2 * per_point;
         let mut dist = [0.0f32; HESSIAN_PROBES];
         let mut grad = [Vec3::zeros(); HESSIAN_PROBES];
-        self.sdf.distance_gradient_batch(&probes, &mut dist, &mut grad);
-        if grad.iter().any(|g| !finite3(g)) {
+        let (Some(pr), Some(d), Some(gr)) = (probes.get(..n), dist.get_mut(..n), grad.get_mut(..n))
+        else {
+            return Err(InvalidReason::NonFiniteField);
+        };
+        self.sdf.distance_gradient_batch(pr, d, gr);
+        if gr.iter().any(|g| !finite3(g)) {
             return Err(InvalidReason::NonFiniteField);
         }
         let mut products = [Vec3::zeros(); 2];
-        for ((prod, pair), len) in products.iter_mut().zip(grad.chunks_exact(2)).zip(lengths) {
-            if let [plus, minus] = pair {
-                *prod = (plus - minus) * (len / (2.0 * h));
-            }
+        for (k, ((prod, len), (_, _, g0))) in products.iter_mut().zip(lengths).zip(at).enumerate() {
+            *prod = if central {
+                match (gr.get(2 * k), gr.get(2 * k + 1)) {
+                    (Some(plus), Some(minus)) => (plus - minus) * (len / (2.0 * h)),
+                    _ => Vec3::zeros(),
+                }
+            } else {
+                match gr.get(k) {
+                    Some(plus) => (plus - g0) * (len / h),
+                    None => Vec3::zeros(),
+                }
+            };
         }
         Ok(products)
     }
@@ -1287,8 +1311,21 @@ mod tests {
     }
 
     fn gradient_check<S: Sdf>(sdf: &S, g: &GraspPoints, params: [f32; PARAMS]) {
-        let config = RefineConfig::default();
-        let obj = GraspObjective::new(sdf, &franka(), g, &config).unwrap();
+        for mode in
+            [NormalDerivative::FiniteDifferenceHessian, NormalDerivative::ForwardDifferenceHessian]
+        {
+            let config = RefineConfig { normal_derivative: mode, ..RefineConfig::default() };
+            gradient_check_with(sdf, g, params, &config);
+        }
+    }
+
+    fn gradient_check_with<S: Sdf>(
+        sdf: &S,
+        g: &GraspPoints,
+        params: [f32; PARAMS],
+        config: &RefineConfig,
+    ) {
+        let obj = GraspObjective::new(sdf, &franka(), g, config).unwrap();
         let mut grad = [0.0; PARAMS];
         let terms = obj.evaluate(&params, Some(&mut grad)).unwrap();
         assert!(terms.collision > 0.0, "the check must exercise the collision term: {terms:?}");
@@ -1478,6 +1515,7 @@ mod tests {
                 .into_iter()
                 .enumerate()
         {
+            // (the forward-difference Hessian follows the central one's path: the gradient check)
             let config = RefineConfig { normal_derivative: mode, ..RefineConfig::default() };
             let out = refine(&cylinder, &g, &config);
             assert!(

@@ -129,7 +129,7 @@ proptest! {
     fn arbitrary_configs_are_refused_or_run(
         lr in float(), beta1 in float(), beta2 in float(), eps in float(), h in float(),
         margin in float(), w in proptest::array::uniform4(float()), cull in float(),
-        constant_normal in any::<bool>(),
+        normal_mode in 0u8..3,
     ) {
         let config = RefineConfig {
             learning_rate: lr,
@@ -141,10 +141,10 @@ proptest! {
             weights: transgrasp_onboard::refine::LossWeights {
                 anti: w[0], collision: w[1], touch: w[2], reg: w[3],
             },
-            normal_derivative: if constant_normal {
-                NormalDerivative::ConstantNormal
-            } else {
-                NormalDerivative::FiniteDifferenceHessian
+            normal_derivative: match normal_mode {
+                0 => NormalDerivative::ConstantNormal,
+                1 => NormalDerivative::ForwardDifferenceHessian,
+                _ => NormalDerivative::FiniteDifferenceHessian,
             },
             ..quick_config()
         };

@@ -73,6 +73,24 @@ fn push_layers(out: &mut Vec<(String, Vec<usize>, Vec<u8>)>, prefix: &str, layer
 }
 
 impl ShapeModel {
+    /// The first `n` held-out test shapes of the dataset plan this model was trained on (the
+    /// training-set size of its report and the seed of its training config): the shapes
+    /// `transgrasp eval` evaluates on.
+    pub fn test_shapes(
+        &self,
+        category: crate::shapes::Category,
+        n: usize,
+    ) -> Vec<crate::shapes::dataset::PlannedShape> {
+        use crate::shapes::dataset::{Split, plan};
+        let n_train = self.config.report.as_ref().map_or(0, |r| r.n_shapes);
+        let seed = self.config.train.as_ref().map_or(0, |t| t.seed);
+        plan(&super::data::spec(category, n_train, n, seed))
+            .into_iter()
+            .filter(|p| p.split == Split::Test)
+            .take(n)
+            .collect()
+    }
+
     /// The mean of the fitted training codes (zeros without any): the category's "average
     /// shape", where searches start.
     pub fn mean_code(&self) -> Vec<f32> {

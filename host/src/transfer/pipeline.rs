@@ -243,6 +243,23 @@ pub fn labels_dir_for(labels: &Path, gripper: &str, category: Category) -> std::
 
 impl CategoryAssets {
     /// Loads the assets of `category` from the three folders.
+    /// The shipped assets of `category` for `gripper`: `assets/models`, the gripper's labels
+    /// under `assets/labels`, `assets/onboard` (relative to the working directory, the
+    /// repository's root for the examples).
+    pub fn load_shipped(
+        category: Category,
+        gripper: &crate::gripper::GripperSpec,
+    ) -> Result<Self, PipelineError> {
+        let labels = labels_dir_for(Path::new("assets/labels"), &gripper.name, category);
+        Self::load(
+            category,
+            Path::new("assets/models"),
+            &labels,
+            Path::new("assets/onboard"),
+            gripper.geometry,
+        )
+    }
+
     pub fn load(
         category: Category,
         models: &Path,
