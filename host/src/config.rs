@@ -284,7 +284,7 @@ impl Default for RefineSection {
             steps: r.steps,
             learning_rate: r.learning_rate,
             weights: WeightsConfig::default(),
-            normal_derivative: NormalDerivativeChoice::Hessian,
+            normal_derivative: NormalDerivativeChoice::HessianForward,
             reg_norm: RegNormChoice::Euclidean,
             collision: CollisionChoice::Mean,
             opening_margin: r.opening_margin,

@@ -2,7 +2,7 @@
 //! points, weights 100 / 10 / 20 / 200, lr 1e-3), Franka gripper, one thread, on
 //! - the quantized decoder of `assets/onboard/mug.tgq` (or `$TGQ_MODEL`; a synthetic 64-wide
 //!   SIREN when neither exists), zero latent, scaled to a `$TGQ_SCALE` (0.15) m object, with
-//!   100 chord grasps perturbed by up to 3 mm: both normal-derivative options, gripper point
+//!   100 chord grasps perturbed by up to 3 mm: the normal-derivative options, gripper point
 //!   culling on (the default) and off;
 //! - the pipeline's workload: for each of mug, bottle and bowl, the grasps the transfer put on
 //!   a generated test object at the code and size its pose fit found (KG-2, the fixtures in
@@ -29,7 +29,8 @@ use transgrasp_protocol::gripper::GripperGeometry;
 #[path = "support/mod.rs"]
 mod support;
 
-const OPTIONS: [(&str, NormalDerivative, Culling); 4] = [
+const OPTIONS: [(&str, NormalDerivative, Culling); 5] = [
+    ("forward_hessian/culled", NormalDerivative::ForwardDifferenceHessian, Culling::DEFAULT),
     ("hessian/culled", NormalDerivative::FiniteDifferenceHessian, Culling::DEFAULT),
     ("hessian/all_points", NormalDerivative::FiniteDifferenceHessian, Culling::Off),
     ("constant_normal/culled", NormalDerivative::ConstantNormal, Culling::DEFAULT),
@@ -118,7 +119,7 @@ fn refine_benches(c: &mut Criterion) {
             &GripperGeometry::JACO2_2F,
             &fixture.grasps,
             Some(model.macs_per_point()),
-            &OPTIONS[..1],
+            &OPTIONS[..2],
         );
     }
 

@@ -26,7 +26,7 @@ use transgrasp_protocol::gripper::GripperGeometry;
 mod support;
 
 fn main() -> Result<(), String> {
-    let mut mode = NormalDerivative::FiniteDifferenceHessian;
+    let mut mode = RefineConfig::DEFAULT.normal_derivative;
     let mut culling = Culling::DEFAULT;
     let mut palm_clearance = RefineConfig::DEFAULT.palm_clearance;
     for arg in std::env::args().skip(1) {

@@ -35,7 +35,11 @@
 //! mirror for `p2`), so [`NormalDerivative::FiniteDifferenceHessian`] takes the central
 //! difference of the gradient *along `t`*: `H t ~ |t| (grad(p + h t^) - grad(p - h t^)) / 2h`,
 //! 4 extra gradient evaluations per grasp and step (the full 3x3 Hessian by central differences
-//! would take 12, for the same product). [`NormalDerivative::ConstantNormal`] treats `n` as
+//! would take 12, for the same product); the default,
+//! [`NormalDerivative::ForwardDifferenceHessian`], takes the forward difference from the
+//! contact's own gradient, `H t ~ |t| (grad(p + h t^) - grad(p)) / h`: 2 extra evaluations, the
+//! same refined success within a third of a point (Table 1, two seeds; MEASUREMENTS issue 5).
+//! [`NormalDerivative::ConstantNormal`] treats `n` as
 //! constant (the cheaper approximation: no extra evaluations, but no gradient from the normals,
 //! which on a sphere removes the antipodal gradient entirely). A test checks the analytic
 //! gradient against finite differences of the total loss.
@@ -262,7 +266,8 @@ pub struct RefineConfig {
 }
 
 impl RefineConfig {
-    /// The paper's settings, the exact (finite-difference Hessian) normal derivative, fixed
+    /// The paper's settings, the exact normal derivative with a forward-difference Hessian
+    /// product (2026-12-22: the central one's refined success at half its probes), fixed
     /// points, a 1 cm opening margin and a 0.1 mm Hessian step (object frame in metres), and a
     /// palm nearer the object than 5 mm after the last step backed off to 5 mm.
     pub const DEFAULT: RefineConfig = RefineConfig {
@@ -272,7 +277,7 @@ impl RefineConfig {
         beta1: 0.9,
         beta2: 0.999,
         epsilon: 1e-8,
-        normal_derivative: NormalDerivative::FiniteDifferenceHessian,
+        normal_derivative: NormalDerivative::ForwardDifferenceHessian,
         reg_norm: RegNorm::Euclidean,
         collision_reduction: CollisionReduction::Mean,
         hessian_step: 1e-4,
