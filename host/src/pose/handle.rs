@@ -15,26 +15,28 @@ const BINS: usize = 12;
 const HANDLE_MARGIN: f32 = 0.04;
 /// Fewest handle points to measure from.
 const MIN_POINTS: usize = 20;
+/// How far (radians) from the fit's handle direction the seen handle must lie for the fit to
+/// have taken the wrong side of the mug.
+const FAR_SIDE: f32 = 60.0 * std::f32::consts::PI / 180.0;
 /// Share of the lateral coordinates cut at either end (depth noise and stray points).
 const TRIM: f32 = 0.02;
 
 /// Degrees to turn the fit's yaw (about the canonical z axis, positive towards +y) so that its
 /// handle plane (`y = 0`, the handle along `+x`) passes through the middle of the seen handle's
 /// lateral extent, from `canonical` object points (the fit's canonical frame, shape units: the
-/// body's axis is `x = y = 0`) and the camera's position in that frame. `None` when the view
-/// cannot tell: fewer than [`MIN_POINTS`] handle points, or the camera more than
-/// `max_azimuth_deg` from the handle's direction about the axis (beside or behind it, where one
-/// side's silhouette is out of view), or a result more than `max_turn_deg`.
+/// body's axis is `x = y = 0`) and the camera's position in that frame. The handle's points
+/// are those beyond the body's radius at their height within 45 deg of `+x`, or, when the
+/// densest 45-degree sector of such points lies more than 60 deg from `+x` (the fit took the
+/// wrong side of the mug), within 45 deg of that sector. `None` when the view cannot tell:
+/// fewer than [`MIN_POINTS`] handle points, or the camera more than `max_azimuth_deg` from the
+/// handle's direction about the axis (beside or behind it, where one side's silhouette is out
+/// of view), or a middle more than `max_turn_deg` off the handle's direction.
 pub fn handle_plane_offset(
     canonical: &[[f32; 3]],
     camera: &[f32; 3],
     max_azimuth_deg: f32,
     max_turn_deg: f32,
 ) -> Option<f32> {
-    let azimuth = camera[1].atan2(camera[0]).to_degrees();
-    if azimuth.is_nan() || azimuth.abs() > max_azimuth_deg {
-        return None;
-    }
     let pts: Vec<[f32; 3]> =
         canonical.iter().copied().filter(|p| p.iter().all(|c| c.is_finite())).collect();
     if pts.len() < MIN_POINTS {
@@ -61,23 +63,71 @@ pub fn handle_plane_offset(
             r.get(r.len() / 2).copied().unwrap_or(f32::INFINITY)
         })
         .collect();
-    // Handle points: beyond the body, on the handle's side (within 45 deg of +x).
-    let handle: Vec<&[f32; 3]> = pts
+    // Points beyond the body at any azimuth: the handle's, wherever the fit put it.
+    let beyond: Vec<[f32; 3]> = pts
         .iter()
-        .filter(|p| {
-            p[0] > 0.0 && p[1].abs() < p[0] && p[0].hypot(p[1]) > body[bin(p[2])] + HANDLE_MARGIN
-        })
+        .copied()
+        .filter(|p| p[0].hypot(p[1]) > body[bin(p[2])] + HANDLE_MARGIN)
+        .collect();
+    // Where the fit put the handle (+x) unless the seen handle lies far from it: then the fit
+    // took the wrong side of the mug, and the handle's side is the seen one.
+    let phi = match densest_azimuth(&beyond) {
+        Some(a) if a.abs() > FAR_SIDE => a,
+        _ => 0.0,
+    };
+    let azimuth = camera[1].atan2(camera[0]) - phi;
+    let azimuth = azimuth.sin().atan2(azimuth.cos()).to_degrees();
+    if azimuth.is_nan() || azimuth.abs() > max_azimuth_deg {
+        return None;
+    }
+    // In the frame turned by `phi`: the handle's points within 45 deg of +x.
+    let (sp, cp) = phi.sin_cos();
+    let handle: Vec<[f32; 2]> = beyond
+        .iter()
+        .map(|p| [p[0] * cp + p[1] * sp, -p[0] * sp + p[1] * cp])
+        .filter(|q| q[0] > 0.0 && q[1].abs() < q[0])
         .collect();
     if handle.len() < MIN_POINTS {
         return None;
     }
-    let mut lateral: Vec<f32> = handle.iter().map(|p| p[1]).collect();
+    let mut lateral: Vec<f32> = handle.iter().map(|q| q[1]).collect();
     lateral.sort_by(f32::total_cmp);
     let cut = ((lateral.len() as f32 * TRIM) as usize).min(lateral.len() / 2 - 1);
     let middle = 0.5 * (lateral[cut] + lateral[lateral.len() - 1 - cut]);
-    let reach = handle.iter().map(|p| p[0]).sum::<f32>() / handle.len() as f32;
+    let reach = handle.iter().map(|q| q[0]).sum::<f32>() / handle.len() as f32;
     let turn = middle.atan2(reach).to_degrees();
-    (turn.abs() <= max_turn_deg).then_some(turn)
+    (turn.abs() <= max_turn_deg).then_some(phi.to_degrees() + turn)
+}
+
+/// The azimuth (radians) of the densest 45-degree sector of `points` about the z axis, when it
+/// holds at least [`MIN_POINTS`].
+fn densest_azimuth(points: &[[f32; 3]]) -> Option<f32> {
+    const SECTORS: usize = 72;
+    const HALF: usize = 4;
+    let sector = |p: &[f32; 3]| {
+        let a = p[1].atan2(p[0]).rem_euclid(std::f32::consts::TAU);
+        ((a / std::f32::consts::TAU * SECTORS as f32) as usize).min(SECTORS - 1)
+    };
+    let mut count = [0usize; SECTORS];
+    for p in points {
+        count[sector(p)] += 1;
+    }
+    let window = |c: usize| {
+        (c + SECTORS - HALF..=c + SECTORS + HALF).map(|k| count[k % SECTORS]).sum::<usize>()
+    };
+    let best = (0..SECTORS).max_by_key(|&c| window(c))?;
+    if window(best) < MIN_POINTS {
+        return None;
+    }
+    let in_window = |p: &&[f32; 3]| {
+        let d = (sector(p) + SECTORS - best) % SECTORS;
+        d <= HALF || d >= SECTORS - HALF
+    };
+    let (sx, sy) = points.iter().filter(in_window).fold((0.0f32, 0.0f32), |(sx, sy), p| {
+        let r = p[0].hypot(p[1]).max(f32::MIN_POSITIVE);
+        (sx + p[0] / r, sy + p[1] / r)
+    });
+    Some(sy.atan2(sx))
 }
 
 #[cfg(test)]
@@ -120,6 +170,19 @@ mod tests {
             let turn = handle_plane_offset(&pts, &camera, 50.0, 15.0).unwrap();
             assert!((turn - yaw).abs() < 0.5, "yaw {yaw}, width {w}: {turn}");
         }
+    }
+
+    #[test]
+    fn a_handle_seen_on_the_far_side_turns_the_fit_round() {
+        // The fit put the handle (+x) on the side away from the seen one, at 185 deg.
+        let (pts, camera) = mug_view(185.0, 0.03, 170.0);
+        let turn = handle_plane_offset(&pts, &camera, 120.0, 15.0).unwrap();
+        let off = (turn - 185.0).rem_euclid(360.0);
+        assert!(off.min(360.0 - off) < 0.5, "{turn}");
+        // Near the fit's direction the plain middle is taken (no flip).
+        let (pts, camera) = mug_view(10.0, 0.03, 20.0);
+        let turn = handle_plane_offset(&pts, &camera, 120.0, 15.0).unwrap();
+        assert!((turn - 10.0).abs() < 1.0, "{turn}");
     }
 
     #[test]

@@ -177,10 +177,11 @@ pub struct PoseOptions {
     /// degrees of the handle's direction about the axis (0: off; off for categories
     /// symmetric about their axis). The learned handle is not the seen one, so the fit's yaw
     /// leans a few degrees onto one of its faces; the seen handle's middle does not depend on
-    /// its width. Default 120 (behind the handle the view shows its inside only): the mug
-    /// within 5 deg on the 200 views of seeds 0-4 63.3% -> 73.5% (NOCS's rule 85.5% ->
-    /// 97.0%; on the held-out seeds 3 and 4 85.0% -> 93.8%), the median error 3.4 -> 1.2
-    /// deg; 180 gave the same on seeds 0-2 (MEASUREMENTS issue 6).
+    /// its width; a seen handle far from the fit's turns the fit round. Default 120 (behind
+    /// the handle the view shows its inside only): the mug within 5 deg on the 200 views of
+    /// seeds 0-4 62.0% -> 74.0% (NOCS's rule 85.5% -> 97.5%; on the held-out seeds 3 and 4
+    /// 85.0% -> 95.0%), the median error 3.4 -> 1.2 deg; 180 gave the same on seeds 0-2
+    /// (MEASUREMENTS issue 6).
     pub handle_plane_azimuth: f32,
     /// Seed of the point subsampling.
     pub seed: u64,
