@@ -5,12 +5,10 @@
 //! and the transferred grasps (object frame, metres) that the refinement stage then refines.
 //!
 //! `cargo run --release -p transgrasp --example refine_fixture -- [OUT_DIR] [SEED]` (defaults
-//! `onboard/benches/data` and 0). The files are plain text (format in
-//! `onboard/benches/support/mod.rs`, `Fixture::parse`), so that the onboard crate reads them
-//! without a JSON dependency; each float is written in the shortest form that reads back to the
-//! same `f32`.
+//! `onboard/benches/data` and 0). The files are plain text (`Fixture` in
+//! `onboard/benches/support/mod.rs` writes and reads them), so that the onboard crate reads them
+//! without a JSON dependency.
 
-use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use anyhow::{Context, bail};
@@ -21,6 +19,10 @@ use transgrasp::shapes::Category;
 use transgrasp::shapes::dataset::build;
 use transgrasp::transfer::pipeline::{CategoryAssets, EstimateOptions, UpPrior, estimate};
 use transgrasp_protocol::gripper::GripperGeometry;
+
+// The onboard benches' support: the fixture format and the digest `refine_profile` prints.
+#[path = "../../onboard/benches/support/mod.rs"]
+mod support;
 
 fn main() -> anyhow::Result<()> {
     let a: Vec<String> = std::env::args().collect();
@@ -52,52 +54,25 @@ fn main() -> anyhow::Result<()> {
         let stage = assets.transfer(&idx, z, size, opts.resolution)?;
         let grasps = &stage.transferred.grasps;
 
-        let mut text = String::new();
-        writeln!(
-            text,
-            "# transgrasp refinement fixture 1: {} test shape {} (base {}), view seed \
-             {view_seed}, estimated code and size, {} transferred grasps (object frame, m), \
-             written by `cargo run --release -p transgrasp --example refine_fixture`",
+        let fixture = support::Fixture {
+            category: category.name().to_string(),
+            size,
+            latent: z.clone(),
+            grasps: grasps.clone(),
+        };
+        let text = fixture.to_text(&format!(
+            "{} test shape {} (base {}), view seed {view_seed}, estimated code and size, {} \
+             transferred grasps (object frame, m), written by `cargo run --release -p transgrasp \
+             --example refine_fixture`",
             category.name(),
             p.index,
             p.base,
             grasps.len()
-        )?;
-        writeln!(text, "category {}", category.name())?;
-        writeln!(text, "gripper {}", g.name)?;
-        writeln!(text, "size {size}")?;
-        let zs: Vec<String> = z.iter().map(|v| v.to_string()).collect();
-        writeln!(text, "latent {} {}", z.len(), zs.join(" "))?;
-        writeln!(text, "grasps {}", grasps.len())?;
-        for q in grasps {
-            let v = [
-                q.p1.x,
-                q.p1.y,
-                q.p1.z,
-                q.p2.x,
-                q.p2.y,
-                q.p2.z,
-                q.depth,
-                q.approach.x,
-                q.approach.y,
-                q.approach.z,
-            ];
-            let row: Vec<String> = v.iter().map(|x| x.to_string()).collect();
-            writeln!(text, "{}", row.join(" "))?;
-        }
+        ));
         // The refinement stage on exactly this input, and the digest `refine_profile` prints
         // for the fixture (`TGQ_FIXTURE=<category>`), to check that the bench refines it alike.
         let refined = assets.refine(grasps, z, size, &opts.refine)?;
-        let (mut loss, mut kept, mut contacts) = (0.0f64, 0u64, 0.0f64);
-        for r in refined.iter().filter(|r| r.is_valid()) {
-            loss += f64::from(r.loss.total);
-            kept += u64::from(r.best_step);
-            contacts += f64::from(r.grasp.p1.sum() + r.grasp.p2.sum());
-        }
-        println!(
-            "{}: digest: total loss {loss:.6}, kept steps {kept}, contact sum {contacts:.6}",
-            category.name()
-        );
+        println!("{}: digest: {}", category.name(), support::digest(&refined));
         let path = out_dir.join(format!("transferred-{}.txt", category.name()));
         std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?;
         println!(

@@ -59,7 +59,7 @@ fn bench_with<S: Sdf>(
     let mut out = vec![RefinedGrasp::default(); grasps.len()];
     for &(label, mode, culling) in options {
         let config = RefineConfig { normal_derivative: mode, ..RefineConfig::default() };
-        let counting = support::Counting::new(sdf);
+        let counting = transgrasp_onboard::sdf::Counting::new(sdf);
         refine_batch_with(&counting, gripper, grasps, &config, culling, &mut out).expect("refine");
         let valid = out.iter().filter(|r| r.is_valid()).count();
         let steps = (grasps.len() * config.steps as usize) as f64;

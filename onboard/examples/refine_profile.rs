@@ -62,7 +62,7 @@ fn main() -> Result<(), String> {
             (field, grasps, GripperGeometry::FRANKA)
         }
     };
-    let counting = support::Counting::new(&field);
+    let counting = transgrasp_onboard::sdf::Counting::new(&field);
     let config =
         RefineConfig { normal_derivative: mode, palm_clearance, ..RefineConfig::default() };
     let mut out = vec![RefinedGrasp::default(); grasps.len()];
@@ -89,14 +89,7 @@ fn main() -> Result<(), String> {
     let valid = out.iter().filter(|r| r.is_valid()).count();
     let improved = out.iter().filter(|r| r.is_valid() && r.best_step > 0).count();
     println!("model: {label}; {} grasps ({valid} valid, {improved} moved)", grasps.len());
-    // A digest of the results, to check that a change of cost left the refinement alone.
-    let (mut loss, mut steps_kept, mut contacts) = (0.0f64, 0u64, 0.0f64);
-    for r in out.iter().filter(|r| r.is_valid()) {
-        loss += f64::from(r.loss.total);
-        steps_kept += u64::from(r.best_step);
-        contacts += f64::from(r.grasp.p1.sum() + r.grasp.p2.sum());
-    }
-    println!("digest: total loss {loss:.6}, kept steps {steps_kept}, contact sum {contacts:.6}");
+    println!("digest: {}", support::digest(&out));
     println!(
         "{mode:?}, {culling:?}: per grasp-step {v:.2} distance + {g:.2} gradient points, {:.0} MAC ({m} per SDF point, 2x with the reverse-mode gradient: the forward pass and its transpose)",
         (v + 2.0 * g) * m

@@ -16,6 +16,7 @@
 #[cfg(any(feature = "std", test))]
 extern crate std;
 
+mod bounds;
 pub mod driver;
 pub mod grasp;
 pub mod gripper_points;

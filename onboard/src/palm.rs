@@ -14,6 +14,7 @@
 use transgrasp_protocol::gripper::GripperGeometry;
 
 use crate::Vec3;
+use crate::bounds::KnownDistances;
 use crate::grasp::GraspPoints;
 use crate::sdf::Sdf;
 
@@ -29,6 +30,9 @@ pub const ROUNDS: usize = 3;
 /// learned field's gradient norm may exceed 1). Exact where the bound holds; the rounds after
 /// the first then measure only the few points near the object.
 pub const FACE_LIPSCHITZ: f32 = 2.0;
+/// Known distances [`clear_palm_known`] keeps (the refinement's gripper points); beyond them
+/// the rest are ignored (they only spare queries).
+const MAX_KNOWN: usize = crate::gripper_points::MAX_GRIPPER_POINTS;
 /// Farthest along the fingers the contacts may move, as a fraction of the finger length from
 /// its base (labels lie within 0.2-0.8).
 pub const MAX_DEPTH_FRACTION: f32 = 0.85;
@@ -104,7 +108,12 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
     let mut which = [0usize; FACE_POINTS];
     let mut world = [Vec3::zeros(); FACE_POINTS];
     let mut measured = [0.0f32; FACE_POINTS];
-    let known = Known::new(known_points, known_distances, trigger);
+    let known = KnownDistances::<MAX_KNOWN>::from_slices(
+        known_points,
+        known_distances,
+        trigger,
+        FACE_LIPSCHITZ,
+    );
     let mut moved = 0.0f32;
     for round in 0..ROUNDS {
         let Ok(pose) = grasp.to_pose() else { break };
@@ -115,7 +124,7 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
         for (k, (q, d)) in face.iter().zip(distance.iter_mut()).enumerate() {
             *d -= FACE_LIPSCHITZ * moved;
             let p = pose.transform_point(q);
-            if round == 0 && known.clears(&p) {
+            if round == 0 && known.proves(&p) {
                 // At least `limit` away: a lower bound, like a measured distance.
                 *d = limit;
             }
@@ -144,50 +153,6 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
         grasp.depth = depth;
     }
     grasp.depth != start
-}
-
-/// Capacity of [`Known`]: the refinement's gripper points.
-const MAX_KNOWN: usize = crate::gripper_points::MAX_GRIPPER_POINTS;
-
-/// Known `(point, distance)` pairs by coordinate, with the squared radius within which each
-/// proves the field at least `limit` by the [`FACE_LIPSCHITZ`] bound (`s - L |p - q| >=
-/// limit`). Beyond [`MAX_KNOWN`] pairs the rest are ignored (they only spare queries).
-struct Known {
-    x: [f32; MAX_KNOWN],
-    y: [f32; MAX_KNOWN],
-    z: [f32; MAX_KNOWN],
-    /// -1 where the pair proves nothing (unused lanes, NaN, `s < limit`).
-    reach2: [f32; MAX_KNOWN],
-}
-
-impl Known {
-    fn new(points: &[Vec3], distances: &[f32], limit: f32) -> Self {
-        let mut k = Known {
-            x: [0.0; MAX_KNOWN],
-            y: [0.0; MAX_KNOWN],
-            z: [0.0; MAX_KNOWN],
-            reach2: [-1.0; MAX_KNOWN],
-        };
-        let lanes = k.x.iter_mut().zip(k.y.iter_mut()).zip(k.z.iter_mut()).zip(k.reach2.iter_mut());
-        for ((((x, y), z), r), (q, &s)) in lanes.zip(points.iter().zip(distances)) {
-            let reach = (s - limit) / FACE_LIPSCHITZ;
-            // NaN compares false.
-            if reach >= 0.0 {
-                (*x, *y, *z, *r) = (q.x, q.y, q.z, reach * reach);
-            }
-        }
-        k
-    }
-
-    /// True when a known pair proves the field at least the limit at `p`. Branch-free over
-    /// every lane, so that it vectorises.
-    fn clears(&self, p: &Vec3) -> bool {
-        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
-        lanes.fold(false, |any, (((&x, &y), &z), &reach2)| {
-            let (dx, dy, dz) = (p.x - x, p.y - y, p.z - z);
-            any | (dx * dx + dy * dy + dz * dz <= reach2)
-        })
-    }
 }
 
 #[cfg(test)]
@@ -322,7 +287,7 @@ mod tests {
             let moved = clear_palm(&counting, &kg2, &mut g, 0.005);
             assert_eq!(g, reference, "case {k}");
             assert_eq!(moved, reference.depth != kg2.finger_base_z + depth, "case {k}");
-            bounded += counting.points.get();
+            bounded += counting.points();
         }
         assert!(bounded < all, "the later rounds measured {bounded} points, every point {all}");
     }
@@ -354,8 +319,8 @@ mod tests {
             let known = crate::sdf::Counting::new(&cyl);
             let moved = clear_palm_known(&known, &kg2, &mut g, 0.005, 0.005, &points, &distances);
             assert_eq!((g, moved), (reference, moved_plain), "case {n}");
-            assert!(known.points.get() <= plain.points.get(), "case {n}");
-            spared += plain.points.get() - known.points.get();
+            assert!(known.points() <= plain.points(), "case {n}");
+            spared += plain.points() - known.points();
         }
         assert!(spared > 0);
         // A face measured already (here: its own points) needs no query at all.
@@ -366,11 +331,11 @@ mod tests {
         let distances: std::vec::Vec<f32> = points.iter().map(|p| cyl.distance(p)).collect();
         let counting = crate::sdf::Counting::new(&cyl);
         assert!(!clear_palm_known(&counting, &kg2, &mut far, 0.005, 0.005, &points, &distances));
-        assert_eq!(counting.points.get(), 0);
+        assert_eq!(counting.points(), 0);
         // Unknown (NaN) distances prove nothing.
         let nan = std::vec![f32::NAN; points.len()];
         let counting = crate::sdf::Counting::new(&cyl);
         clear_palm_known(&counting, &kg2, &mut far, 0.005, 0.005, &points, &nan);
-        assert_eq!(counting.points.get(), FACE_POINTS);
+        assert_eq!(counting.points(), FACE_POINTS);
     }
 }

@@ -77,6 +77,7 @@ use core::fmt;
 
 use transgrasp_protocol::gripper::{GripperError, GripperGeometry};
 
+use crate::bounds::KnownDistances;
 use crate::grasp::{Algorithm2, GraspPoints, GraspPose};
 use crate::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts, SampleError};
 use crate::sdf::{Sdf, Vec3};
@@ -618,10 +619,11 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             m += 1;
         }
         self.measure_anchors(&batch, &which, &mut measured, m);
-        let mut pivots = Pivots::new();
+        // Pairs that prove a point outside (the field > 0).
+        let mut pivots = KnownDistances::<MAX_PIVOTS>::new(0.0, constant);
         for (&k, &d) in which.iter().zip(&measured).take(m) {
             if let Some(q) = self.anchor_point.get(k) {
-                pivots.push(q, d, constant);
+                pivots.push(q, d);
             }
         }
         // The others: anchored to a pivot that proves them outside, else measured.
@@ -941,19 +943,19 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     fn hessian_products(&self, at: &[(Vec3, Vec3, Vec3); 2]) -> Result<[Vec3; 2], InvalidReason> {
         let h = self.config.hessian_step;
         let central = self.config.normal_derivative == NormalDerivative::FiniteDifferenceHessian;
-        let per_point = if central { 2 } else { 1 };
+        // Per contact: `p + h t^`, and for the central difference `p - h t^` after it.
+        let signs: &[f32] = if central { &[1.0, -1.0] } else { &[1.0] };
+        let per_point = signs.len();
         let mut probes = [Vec3::zeros(); HESSIAN_PROBES];
         let mut lengths = [0.0f32; 2];
-        for ((pair, (p, t, _)), len) in probes.chunks_exact_mut(2).zip(at).zip(lengths.iter_mut()) {
+        for ((pair, (p, t, _)), len) in
+            probes.chunks_exact_mut(per_point).zip(at).zip(lengths.iter_mut())
+        {
             *len = t.norm();
             let dir = if *len > 0.0 { t / *len } else { Vec3::zeros() };
-            for (probe, sign) in pair.iter_mut().zip([1.0f32, -1.0]) {
+            for (probe, sign) in pair.iter_mut().zip(signs) {
                 *probe = p + dir * (sign * h);
             }
-        }
-        if !central {
-            // The `+h` probes, side by side.
-            probes.swap(1, 2);
         }
         let n = 2 * per_point;
         let mut dist = [0.0f32; HESSIAN_PROBES];
@@ -967,79 +969,20 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             return Err(InvalidReason::NonFiniteField);
         }
         let mut products = [Vec3::zeros(); 2];
-        for (k, ((prod, len), (_, _, g0))) in products.iter_mut().zip(lengths).zip(at).enumerate() {
-            *prod = if central {
-                match (gr.get(2 * k), gr.get(2 * k + 1)) {
-                    (Some(plus), Some(minus)) => (plus - minus) * (len / (2.0 * h)),
-                    _ => Vec3::zeros(),
-                }
-            } else {
-                match gr.get(k) {
-                    Some(plus) => (plus - g0) * (len / h),
-                    None => Vec3::zeros(),
-                }
+        let pairs = gr.chunks_exact(per_point).zip(at).zip(lengths);
+        for (prod, ((probed, (_, _, g0)), len)) in products.iter_mut().zip(pairs) {
+            *prod = match probed {
+                [plus, minus] => (plus - minus) * (len / (2.0 * h)),
+                [plus] => (plus - g0) * (len / h),
+                _ => Vec3::zeros(),
             };
         }
         Ok(products)
     }
 }
 
-/// Capacity of [`Pivots`].
+/// Capacity of the pivots of `GraspObjective::set_anchors`.
 const MAX_PIVOTS: usize = MAX_GRIPPER_POINTS / ANCHOR_PIVOT_STRIDE + 1;
-
-/// The pivots' measured `(point, distance)` pairs, by coordinate (so that the search over them
-/// runs in vector lanes).
-struct Pivots {
-    len: usize,
-    x: [f32; MAX_PIVOTS],
-    y: [f32; MAX_PIVOTS],
-    z: [f32; MAX_PIVOTS],
-    d: [f32; MAX_PIVOTS],
-    /// `(d / constant)^2` where `d > 0`, else -1 (proves nothing).
-    reach2: [f32; MAX_PIVOTS],
-}
-
-impl Pivots {
-    fn new() -> Self {
-        let zero = [0.0; MAX_PIVOTS];
-        Pivots { len: 0, x: zero, y: zero, z: zero, d: zero, reach2: [-1.0; MAX_PIVOTS] }
-    }
-
-    fn push(&mut self, q: &Vec3, d: f32, constant: f32) {
-        let i = self.len;
-        if let (Some(x), Some(y), Some(z), Some(dd), Some(r)) = (
-            self.x.get_mut(i),
-            self.y.get_mut(i),
-            self.z.get_mut(i),
-            self.d.get_mut(i),
-            self.reach2.get_mut(i),
-        ) {
-            (*x, *y, *z, *dd) = (q.x, q.y, q.z, d);
-            let reach = d / constant;
-            // NaN and non-positive distances prove nothing.
-            *r = if reach > 0.0 { reach * reach } else { -1.0 };
-            self.len += 1;
-        }
-    }
-
-    /// A pair that proves `q` outside (`d - constant |q - p| > 0`, i.e. `|q - p|^2 <
-    /// (d / constant)^2`), the one with the largest `(d / constant)^2 - |q - p|^2`, if any.
-    /// Branch-free over every lane (unused ones prove nothing), so that it vectorises.
-    fn best(&self, q: &Vec3) -> Option<(Vec3, f32)> {
-        let mut score = [f32::NEG_INFINITY; MAX_PIVOTS];
-        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
-        for (s, (((&x, &y), &z), &reach2)) in score.iter_mut().zip(lanes) {
-            let (dx, dy, dz) = (q.x - x, q.y - y, q.z - z);
-            let r2 = dx * dx + dy * dy + dz * dz;
-            *s = if r2 < reach2 { reach2 - r2 } else { f32::NEG_INFINITY };
-        }
-        let (j, _) = score
-            .iter()
-            .enumerate()
-            .fold((usize::MAX, 0.0f32), |(bj, bs), (j, &s)| if s > bs { (j, s) } else { (bj, bs) });
-        Some((Vec3::new(*self.x.get(j)?, *self.y.get(j)?, *self.z.get(j)?), *self.d.get(j)?))
-    }
-}
 
 /// The gripper points one evaluation measured: index, posed point, distance.
 struct Seen {
@@ -1583,7 +1526,7 @@ mod tests {
             let count = |culling: Culling| {
                 let field = crate::sdf::Counting::new(sdf);
                 let r = refine_grasp_with(&field, &franka(), &g, &config, culling).unwrap();
-                (r, field.points.get())
+                (r, field.points())
             };
             let (full, full_points) = count(Culling::Off);
             let (culled, culled_points) = count(Culling::DEFAULT);

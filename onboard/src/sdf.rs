@@ -84,29 +84,48 @@ impl Sdf for Sphere {
     }
 }
 
-/// A field that counts the points it is asked about (the unit tests' measure of work).
-#[cfg(test)]
-pub(crate) struct Counting<S> {
+/// A field that counts the points it is asked about, distances only and with gradients (the
+/// tests' and benches' measure of work); batched queries go to the inner field's batched forms.
+#[cfg(any(test, feature = "std"))]
+pub struct Counting<S> {
+    /// The field asked.
     pub inner: S,
-    pub points: core::cell::Cell<usize>,
+    /// Points asked for a distance only.
+    pub values: core::cell::Cell<usize>,
+    /// Points asked for a distance and its gradient.
+    pub gradients: core::cell::Cell<usize>,
 }
 
-#[cfg(test)]
+#[cfg(any(test, feature = "std"))]
 impl<S> Counting<S> {
+    /// Counts from zero.
     pub fn new(inner: S) -> Self {
-        Counting { inner, points: core::cell::Cell::new(0) }
+        Counting { inner, values: core::cell::Cell::new(0), gradients: core::cell::Cell::new(0) }
+    }
+
+    /// Points asked about, of either kind.
+    pub fn points(&self) -> usize {
+        self.values.get() + self.gradients.get()
     }
 }
 
-#[cfg(test)]
+#[cfg(any(test, feature = "std"))]
 impl<S: Sdf> Sdf for Counting<S> {
     fn distance(&self, p: &Vec3) -> f32 {
-        self.points.set(self.points.get() + 1);
+        self.values.set(self.values.get() + 1);
         self.inner.distance(p)
     }
     fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
-        self.points.set(self.points.get() + 1);
+        self.gradients.set(self.gradients.get() + 1);
         self.inner.distance_gradient(p)
+    }
+    fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
+        self.values.set(self.values.get() + points.len().min(out.len()));
+        self.inner.distance_batch(points, out)
+    }
+    fn distance_gradient_batch(&self, points: &[Vec3], d: &mut [f32], g: &mut [Vec3]) {
+        self.gradients.set(self.gradients.get() + points.len().min(d.len()).min(g.len()));
+        self.inner.distance_gradient_batch(points, d, g)
     }
 }
 

@@ -3,13 +3,13 @@
 
 #![allow(dead_code)]
 
-use std::cell::Cell;
 use std::path::PathBuf;
 
 use transgrasp_onboard::grasp::{GraspPoints, grasp_across};
 use transgrasp_onboard::gripper_points::SplitMix64;
 use transgrasp_onboard::quant::synth::{SynthShape, random_latent, random_model};
 use transgrasp_onboard::quant::{Arithmetic, Decoder, Model};
+use transgrasp_onboard::refine::RefinedGrasp;
 use transgrasp_onboard::shapes::Scaled;
 use transgrasp_onboard::{Sdf, Vec3};
 use transgrasp_protocol::gripper::GripperGeometry;
@@ -113,38 +113,6 @@ pub fn field_and_grasps(
     (field, grasps)
 }
 
-/// Counts the points a field is asked about, distances-only and with gradients.
-pub struct Counting<S> {
-    pub inner: S,
-    pub values: Cell<u64>,
-    pub gradients: Cell<u64>,
-}
-
-impl<S> Counting<S> {
-    pub fn new(inner: S) -> Self {
-        Counting { inner, values: Cell::new(0), gradients: Cell::new(0) }
-    }
-}
-
-impl<S: Sdf> Sdf for Counting<S> {
-    fn distance(&self, p: &Vec3) -> f32 {
-        self.values.set(self.values.get() + 1);
-        self.inner.distance(p)
-    }
-    fn distance_gradient(&self, p: &Vec3) -> (f32, Vec3) {
-        self.gradients.set(self.gradients.get() + 1);
-        self.inner.distance_gradient(p)
-    }
-    fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
-        self.values.set(self.values.get() + points.len().min(out.len()) as u64);
-        self.inner.distance_batch(points, out)
-    }
-    fn distance_gradient_batch(&self, points: &[Vec3], d: &mut [f32], g: &mut [Vec3]) {
-        self.gradients.set(self.gradients.get() + points.len().min(d.len()).min(g.len()) as u64);
-        self.inner.distance_gradient_batch(points, d, g)
-    }
-}
-
 /// A refinement workload of the pipeline (`host/examples/refine_fixture.rs` writes them into
 /// `onboard/benches/data/transferred-<category>.txt`): an object's estimated code and size and
 /// the grasps the transfer put on it.
@@ -228,6 +196,26 @@ impl Fixture {
         Ok(fixture)
     }
 
+    /// The text format above, `header` as its first (`#`) line; each float in the shortest
+    /// form that reads back to the same `f32`.
+    pub fn to_text(&self, header: &str) -> String {
+        let words = |v: &[f32]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(" ");
+        let mut text = format!(
+            "# transgrasp refinement fixture 1: {header}\ncategory {}\ngripper jaco2-2f\nsize {}\nlatent {} {}\ngrasps {}\n",
+            self.category,
+            self.size,
+            self.latent.len(),
+            words(&self.latent),
+            self.grasps.len()
+        );
+        for q in &self.grasps {
+            let (p1, p2, v) = (q.p1, q.p2, q.approach);
+            text += &words(&[p1.x, p1.y, p1.z, p2.x, p2.y, p2.z, q.depth, v.x, v.y, v.z]);
+            text.push('\n');
+        }
+        text
+    }
+
     /// The quantized decoder of `model` at this fixture's code, in metres.
     pub fn field<'a>(&self, model: Model<'a>) -> Result<Scaled<Decoder<'a>>, String> {
         let mut decoder = Decoder::new(model, &self.latent).map_err(|e| format!("{e:?}"))?;
@@ -241,4 +229,17 @@ pub fn category_model_bytes(category: &str) -> Result<Vec<u8>, String> {
     let path = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/onboard"))
         .join(format!("{category}.tgq"));
     std::fs::read(&path).map_err(|e| format!("{}: {e}", path.display()))
+}
+
+/// A digest of refined grasps, to check that a change of cost left the refinement alone (and
+/// that two callers refined the same input alike): the summed total loss, kept steps and
+/// contact coordinates of the valid ones.
+pub fn digest(refined: &[RefinedGrasp]) -> String {
+    let (mut loss, mut kept, mut contacts) = (0.0f64, 0u64, 0.0f64);
+    for r in refined.iter().filter(|r| r.is_valid()) {
+        loss += f64::from(r.loss.total);
+        kept += u64::from(r.best_step);
+        contacts += f64::from(r.grasp.p1.sum() + r.grasp.p2.sum());
+    }
+    format!("total loss {loss:.6}, kept steps {kept}, contact sum {contacts:.6}")
 }

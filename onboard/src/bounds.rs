@@ -1,0 +1,127 @@
+//! Measured distances of a field as bounds on it elsewhere.
+//!
+//! A field whose gradient norm is at most `L` that is `s` at `q` is more than `limit` wherever
+//! `|p - q| < (s - limit) / L`. The refinement's culling anchors (`refine`) and the palm
+//! back-off (`palm`) use such pairs to spare queries; both keep the pairs by coordinate, so
+//! that a search over them runs in vector lanes.
+
+use crate::sdf::Vec3;
+
+/// Up to `N` measured `(point, distance)` pairs, each with the squared radius within which it
+/// proves the field more than `limit` (`s - lipschitz |p - q| > limit`). Beyond `N` pairs the
+/// rest are ignored: they only spare queries.
+pub(crate) struct KnownDistances<const N: usize> {
+    len: usize,
+    limit: f32,
+    lipschitz: f32,
+    x: [f32; N],
+    y: [f32; N],
+    z: [f32; N],
+    d: [f32; N],
+    /// `((s - limit) / lipschitz)^2`, or -1 where the pair proves nothing (NaN, `s <= limit`).
+    reach2: [f32; N],
+}
+
+impl<const N: usize> KnownDistances<N> {
+    /// No pairs yet; bounds above `limit` for a field of gradient norm at most `lipschitz`.
+    pub(crate) fn new(limit: f32, lipschitz: f32) -> Self {
+        let zero = [0.0; N];
+        KnownDistances {
+            len: 0,
+            limit,
+            lipschitz,
+            x: zero,
+            y: zero,
+            z: zero,
+            d: zero,
+            reach2: [-1.0; N],
+        }
+    }
+
+    /// The pairs `(points[i], distances[i])` (up to `N`).
+    pub(crate) fn from_slices(
+        points: &[Vec3],
+        distances: &[f32],
+        limit: f32,
+        lipschitz: f32,
+    ) -> Self {
+        let mut known = Self::new(limit, lipschitz);
+        for (q, &s) in points.iter().zip(distances) {
+            known.push(q, s);
+        }
+        known
+    }
+
+    /// Adds the pair `(q, s)` (ignored when full).
+    pub(crate) fn push(&mut self, q: &Vec3, s: f32) {
+        let i = self.len;
+        if let (Some(x), Some(y), Some(z), Some(d), Some(r)) = (
+            self.x.get_mut(i),
+            self.y.get_mut(i),
+            self.z.get_mut(i),
+            self.d.get_mut(i),
+            self.reach2.get_mut(i),
+        ) {
+            (*x, *y, *z, *d) = (q.x, q.y, q.z, s);
+            let reach = (s - self.limit) / self.lipschitz;
+            // NaN and non-positive reaches prove nothing.
+            *r = if reach > 0.0 { reach * reach } else { -1.0 };
+            self.len += 1;
+        }
+    }
+
+    /// The squared distance from `p` to each lane's point less its squared reach (negative:
+    /// the pair proves the field more than the limit at `p`; unused lanes never do). Over
+    /// every lane, branch-free, so that it vectorises.
+    fn margin(&self, p: &Vec3, lane: (((&f32, &f32), &f32), &f32)) -> f32 {
+        let (((&x, &y), &z), &reach2) = lane;
+        let (dx, dy, dz) = (p.x - x, p.y - y, p.z - z);
+        dx * dx + dy * dy + dz * dz - reach2
+    }
+
+    /// True when a pair proves the field more than the limit at `p`.
+    pub(crate) fn proves(&self, p: &Vec3) -> bool {
+        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
+        lanes.fold(false, |any, lane| any | (self.margin(p, lane) < 0.0))
+    }
+
+    /// The pair that proves the field more than the limit at `p` with the most room (the
+    /// largest squared reach less squared distance), if any.
+    pub(crate) fn best(&self, p: &Vec3) -> Option<(Vec3, f32)> {
+        let mut margins = [0.0f32; N];
+        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
+        for (m, lane) in margins.iter_mut().zip(lanes) {
+            *m = self.margin(p, lane);
+        }
+        let (j, _) = margins
+            .iter()
+            .enumerate()
+            .fold((usize::MAX, 0.0f32), |(bj, bm), (j, &m)| if m < bm { (j, m) } else { (bj, bm) });
+        Some((Vec3::new(*self.x.get(j)?, *self.y.get(j)?, *self.z.get(j)?), *self.d.get(j)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_pair_proves_the_field_within_its_reach_and_nothing_beyond() {
+        // 0.3 at the origin, Lipschitz 2, limit 0.1: proves the field > 0.1 within 0.1.
+        let mut k = KnownDistances::<4>::new(0.1, 2.0);
+        k.push(&Vec3::zeros(), 0.3);
+        assert!(k.proves(&Vec3::new(0.099, 0.0, 0.0)));
+        assert!(!k.proves(&Vec3::new(0.101, 0.0, 0.0)));
+        // A second pair with more room at the query point is the best.
+        k.push(&Vec3::new(0.2, 0.0, 0.0), 0.5);
+        assert_eq!(k.best(&Vec3::new(0.15, 0.0, 0.0)), Some((Vec3::new(0.2, 0.0, 0.0), 0.5)));
+        assert_eq!(k.best(&Vec3::new(1.0, 0.0, 0.0)), None);
+        // NaN and too-small distances prove nothing; beyond the capacity pairs are ignored.
+        let mut k = KnownDistances::<2>::new(0.0, 1.0);
+        k.push(&Vec3::zeros(), f32::NAN);
+        k.push(&Vec3::zeros(), -0.1);
+        k.push(&Vec3::zeros(), 1.0);
+        assert!(!k.proves(&Vec3::zeros()));
+        assert_eq!(k.best(&Vec3::zeros()), None);
+    }
+}
