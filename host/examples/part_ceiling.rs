@@ -6,14 +6,13 @@
 //! face's when the source is sparse.
 //!
 //! Run: `cargo run --release -p transgrasp --example part_ceiling -- CATEGORY [SHAPES] [PLAN]`
-//! (the first SHAPES test shapes, default 16, of the PLAN-shape plan, default 240: the shapes of
-//! `train --evaluate-only --eval 16 --plan-shapes 240`).
+//! (the first SHAPES held-out test objects, default 16, of the PLAN-shape plan, default 240: the
+//! shapes of `train --evaluate-only --eval 16 --plan-shapes 240`).
 
-use transgrasp::nn::data::{sample_split, spec};
+use transgrasp::nn::data::{sample_test_objects, spec};
 use transgrasp::nn::eval::{CORRESPONDENCE_TARGET_POINTS, exact_correspondence_agreement};
 use transgrasp::samples::SampleCounts;
 use transgrasp::shapes::Category;
-use transgrasp::shapes::dataset::Split;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -22,9 +21,9 @@ fn main() -> anyhow::Result<()> {
     let shapes: usize = args.get(2).and_then(|a| a.parse().ok()).unwrap_or(16);
     let plan: usize = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(240);
     const SOURCES: [usize; 4] = [2000, 4000, 8000, 16000];
-    let test = sample_split(
+    let test = sample_test_objects(
         &spec(category, plan, shapes, 0),
-        Split::Test,
+        shapes,
         &SampleCounts::default(),
         0,
         &|| {},

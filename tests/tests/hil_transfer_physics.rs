@@ -9,7 +9,7 @@
 //! is the finger contact), so the host first refines the same batch in process with the same
 //! onboard core and configuration as the runner, picks with the same rule, and checks that the
 //! runner then picks the same grasp; it also checks, in process, that this grasp holds in
-//! physics. The mug (test shape `MUG` of the model's dataset plan) is one whose selected grasp
+//! physics. The mug (test object `MUG` of the model's dataset) is one whose selected grasp
 //! holds; the test is about the chain, the success rates are in docs/RESULTS.md.
 
 use std::path::Path;
@@ -17,11 +17,10 @@ use std::time::Duration;
 
 use nalgebra::Vector3;
 use transgrasp::link::LinkClient;
-use transgrasp::nn::data::spec;
 use transgrasp::pose::ObjectPose;
 use transgrasp::render::{Intrinsics, RenderOptions, Renderer};
 use transgrasp::shapes::Category;
-use transgrasp::shapes::dataset::{Split, build, plan};
+use transgrasp::shapes::dataset::build;
 use transgrasp::transfer::pipeline::CategoryAssets;
 use transgrasp_onboard::refine::select_grasp;
 use transgrasp_onboard::service::ServiceConfig;
@@ -60,14 +59,7 @@ fn a_transferred_refined_grasp_on_an_unseen_mug_is_held_over_the_whole_chain() {
     .unwrap_or_else(|e| panic!("{e}"));
 
     // The unseen mug and one view of it.
-    let cfg = &assets.model.config;
-    let n_train = cfg.report.as_ref().map_or(0, |r| r.n_shapes);
-    let tseed = cfg.train.as_ref().map_or(0, |t| t.seed);
-    let planned = plan(&spec(Category::Mug, n_train, MUG + 1, tseed))
-        .into_iter()
-        .filter(|p| p.split == Split::Test)
-        .nth(MUG)
-        .expect("a test mug");
+    let planned = *assets.model.test_shapes(Category::Mug, MUG + 1).get(MUG).expect("a test mug");
     let shape = build(Category::Mug, &planned).unwrap();
     let mesh = shape.mesh(shape.recommended_resolution(64)).unwrap();
     let size = shape.size();

@@ -1,8 +1,9 @@
 //! `transgrasp eval --category mug|bottle|bowl|all [--objects N] [--seed S] [--json F]
 //! [--meshes DIR]`: the paper's tables measured on this system, with physics trials.
 //!
-//! Objects: the generated test split of each category's model (the dataset plan of its
-//! training, test part: base shapes it never saw), or with `--meshes DIR` every mesh in
+//! Objects: the held-out test objects of each category's model (base shapes its training
+//! never saw, one instance each, the augmentation variants in turn:
+//! [`crate::shapes::dataset::test_objects`]), or with `--meshes DIR` every mesh in
 //! `DIR/<category>/` (e.g. the real scans in `shared/meshes/real`). Per object one partial view
 //! is rendered (the paper's 192 x 192, 20 degree camera, placement as in training) with the
 //! table in the cloud.
@@ -42,7 +43,7 @@ use crate::pose::metrics::{PoseErrors, PoseSummary, handle_seen, pose_errors, sy
 use crate::pose::scene::grasp_to_object;
 use crate::render::{Intrinsics, NoiseModel, RealSenseNoise, RenderOptions, Renderer};
 use crate::shapes::Category;
-use crate::shapes::dataset::{Split, build, plan};
+use crate::shapes::dataset::{build, test_objects};
 use crate::transfer::pipeline::{
     CategoryAssets, EstimateOptions, PipelineError, UpPrior, estimate,
 };
@@ -263,7 +264,7 @@ fn objects_of(
     let seed = cfg.train.as_ref().map_or(0, |t| t.seed);
     let dataset = spec(category, n_train, args.objects, seed);
     let mut out = Vec::new();
-    for p in plan(&dataset).into_iter().filter(|p| p.split == Split::Test).take(args.objects) {
+    for p in test_objects(&dataset, args.objects) {
         let shape = build(category, &p).with_context(|| format!("test shape {}", p.index))?;
         let mesh = shape
             .mesh(shape.recommended_resolution(args.mesh_resolution))

@@ -11,7 +11,9 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use super::BadInput;
-use crate::nn::data::{sample_mesh_folder, sample_split, spec, test_plan_shapes};
+use crate::nn::data::{
+    sample_mesh_folder, sample_split, sample_test_objects, spec, test_plan_shapes,
+};
 use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
 use crate::nn::fit::FitConfig;
 use crate::nn::io::ShapeModel;
@@ -126,7 +128,7 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
     let name = args.category.name();
     let counts = SampleCounts::default();
     let pb = bar(args.eval, "test shapes");
-    let test = sample_split(dataset, Split::Test, &counts, 1, &|| pb.inc(1))
+    let test = sample_test_objects(dataset, args.eval, &counts, 1, &|| pb.inc(1))
         .with_context(|| format!("generating the {name} test shapes"))?;
     pb.finish();
     let pb = bar(test.len(), "evaluate");

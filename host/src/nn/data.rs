@@ -11,7 +11,7 @@ use super::encoder::subsample;
 use super::{NnError, Result};
 use crate::render::{Intrinsics, RenderOptions, Renderer};
 use crate::samples::{SampleCounts, ShapeSamples, sample_shape};
-use crate::shapes::dataset::{DatasetSpec, PlannedShape, Split, build, plan};
+use crate::shapes::dataset::{DatasetSpec, PlannedShape, Split, build, plan, test_objects};
 use crate::shapes::{Category, GeneratedShape};
 
 /// One shape of a category dataset with its samples.
@@ -114,10 +114,34 @@ pub fn sample_split(
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<SampledShape>> {
     let planned: Vec<PlannedShape> = plan(spec).into_iter().filter(|p| p.split == split).collect();
+    sample_planned(spec.category, &planned, counts, n_views, progress)
+}
+
+/// The first `n` held-out test objects ([`test_objects`]: each another base shape), sampled as
+/// [`sample_split`] does.
+pub fn sample_test_objects(
+    spec: &DatasetSpec,
+    n: usize,
+    counts: &SampleCounts,
+    n_views: usize,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<SampledShape>> {
+    sample_planned(spec.category, &test_objects(spec, n), counts, n_views, progress)
+}
+
+/// Generates, meshes, samples and renders (`n_views` views) the `planned` shapes of `category`,
+/// in parallel; `progress` is called once per finished shape, from worker threads.
+pub fn sample_planned(
+    category: Category,
+    planned: &[PlannedShape],
+    counts: &SampleCounts,
+    n_views: usize,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<SampledShape>> {
     planned
         .par_iter()
         .map(|p| {
-            let shape = build(spec.category, p)
+            let shape = build(category, p)
                 .map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
             let res = shape.recommended_resolution(SAMPLING_RESOLUTION_FLOOR);
             let mesh =

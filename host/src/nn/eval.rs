@@ -339,6 +339,11 @@ struct PairAgreement {
     facing: f32,
     /// Mean height-fraction difference to the nearest one.
     height_error: f32,
+    /// Per target point whose nearest source point has another part: the two parts, the
+    /// template-space distance to that nearest point and to the nearest source point of the
+    /// target's own part among the [`crate::transfer::FACING_CANDIDATES`] nearest (infinite
+    /// when none is).
+    mismatches: Vec<(crate::shapes::Part, crate::shapes::Part, f32, f32)>,
 }
 
 impl CorrespondenceSource {
@@ -362,12 +367,21 @@ impl CorrespondenceSource {
         let k = std::num::NonZeroUsize::new(crate::transfer::FACING_CANDIDATES)
             .unwrap_or(std::num::NonZeroUsize::MIN);
         let (mut same, mut same_facing, mut herr) = (0usize, 0usize, 0.0f32);
+        let mut mismatches = Vec::new();
         let normals = target.normals.iter().map(Some).chain(std::iter::repeat(None));
         for (((part_t, c_t), q), n) in target.parts.iter().zip(&target.mapped).zip(normals) {
             let found = self.tree.query(q).nearest_n::<kiddo::SquaredEuclidean<f32>>(k).execute();
             let Some(nearest) = found.first().map(|r| r.item as usize) else { continue };
             let (part_s, c_s) = self.parts[nearest];
             same += usize::from(*part_t == part_s);
+            if *part_t != part_s {
+                let own = found
+                    .iter()
+                    .find(|r| self.parts[r.item as usize].0 == *part_t)
+                    .map_or(f32::INFINITY, |r| r.distance.sqrt());
+                let d = found.first().map_or(f32::INFINITY, |r| r.distance.sqrt());
+                mismatches.push((*part_t, part_s, d, own));
+            }
             herr += (c_t.height - c_s.height).abs();
             // The transfer's matching: the nearest whose normal faces the target point's way.
             let faces = |i: usize| {
@@ -383,6 +397,7 @@ impl CorrespondenceSource {
             agreement: same as f32 / m,
             facing: same_facing as f32 / m,
             height_error: herr / m,
+            mismatches,
         }
     }
 }
@@ -532,6 +547,11 @@ pub struct EvalReport {
     pub part_agreement_all_pairs: Stats,
     /// Height-fraction error of the matched points (mean over test pairs of the mean).
     pub height_error: Stats,
+    /// Where the first shape's matches go wrong: per (target part, nearest source part) pair of
+    /// different parts, its share of all target points and the median template-space distances
+    /// to that nearest point and to the nearest of the target's own part (shape units).
+    #[serde(default)]
+    pub part_confusion: Vec<PartConfusion>,
     /// Encoder + surface extraction per object (ms): mean and p90.
     pub encode_and_extract_ms: Stats,
     /// Surface extraction alone (ms).
@@ -544,6 +564,51 @@ pub struct EvalReport {
     pub queries_per_second_one_thread: f64,
     /// Surface-extraction resolution.
     pub resolution: usize,
+}
+
+/// One kind of correspondence mistake of [`EvalReport::part_confusion`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PartConfusion {
+    /// The target point's part.
+    pub target: crate::shapes::Part,
+    /// The part of the nearest mapped source point.
+    pub source: crate::shapes::Part,
+    /// Share of all target points (over the first shape's pairs).
+    pub share: f32,
+    /// Median distance to the nearest mapped source point.
+    pub nearest_median: f32,
+    /// Median distance to the nearest mapped source point of the target's part (among the
+    /// [`crate::transfer::FACING_CANDIDATES`] nearest; infinite when none is).
+    pub own_part_median: f32,
+}
+
+/// Groups the mismatches of `n_points` target points by their pair of parts, largest first.
+fn confusion(
+    mismatches: &[(crate::shapes::Part, crate::shapes::Part, f32, f32)],
+    n_points: usize,
+) -> Vec<PartConfusion> {
+    let mut groups: std::collections::BTreeMap<_, (Vec<f32>, Vec<f32>)> = Default::default();
+    for &(t, s, d, own) in mismatches {
+        let g = groups.entry((t, s)).or_default();
+        g.0.push(d);
+        g.1.push(own);
+    }
+    let median = |mut v: Vec<f32>| {
+        v.sort_by(f32::total_cmp);
+        v.get(v.len() / 2).copied().unwrap_or(f32::NAN)
+    };
+    let mut out: Vec<PartConfusion> = groups
+        .into_iter()
+        .map(|((target, source), (d, own))| PartConfusion {
+            target,
+            source,
+            share: d.len() as f32 / n_points.max(1) as f32,
+            nearest_median: median(d),
+            own_part_median: median(own),
+        })
+        .collect();
+    out.sort_by(|a, b| b.share.total_cmp(&a.share));
+    out
 }
 
 /// Surface points and their normals.
@@ -640,6 +705,7 @@ pub fn evaluate(
     // measure's figures since 2026-12-16), and every ordered pair of test shapes.
     let (mut agree, mut agree_facing, mut height) = (Vec::new(), Vec::new(), Vec::new());
     let mut agree_all = Vec::new();
+    let (mut mismatches, mut first_points) = (Vec::new(), 0usize);
     let decoders: Vec<Decoder> =
         codes.iter().map(|z| model.dif.decoder(z)).collect::<Result<_>>()?;
     let targets: Vec<CorrespondenceTarget<'_>> =
@@ -651,11 +717,84 @@ pub fn evaluate(
                 continue;
             }
             let pair = source.agreement(target);
+            if i == 0 && std::env::var_os("TG_DIAG").is_some() {
+                let t = &shapes[j];
+                let m = target.mapped.len();
+                let res = decoders[j].sdf_many(&t.samples.surface[..m]);
+                let h = 1e-3f32;
+                let mut shifted = Vec::new();
+                for p in &t.samples.surface[..m] {
+                    for a in 0..3 {
+                        for sg in [1.0f32, -1.0] {
+                            let mut q = *p;
+                            q[a] += sg * h;
+                            shifted.push(q);
+                        }
+                    }
+                }
+                let ms = decoders[j].to_template(&shifted);
+                let dets: Vec<f32> = (0..m)
+                    .map(|k| {
+                        let col = |a: usize| {
+                            let (u, v) = (ms[k * 6 + 2 * a], ms[k * 6 + 2 * a + 1]);
+                            [0, 1, 2].map(|c| (u[c] - v[c]) / (2.0 * h))
+                        };
+                        let (c0, c1, c2) = (col(0), col(1), col(2));
+                        c0[0] * (c1[1] * c2[2] - c1[2] * c2[1]) - c1[0] * (c0[1] * c2[2] - c0[2] * c2[1])
+                            + c2[0] * (c0[1] * c1[2] - c0[2] * c1[1])
+                    })
+                    .collect();
+                let (mut neg_bad, mut neg_ok, mut det_bad, mut det_ok) = (0usize, 0usize, Vec::new(), Vec::new());
+                let (mut hist_bad, mut hist_all) = ([0usize; 10], [0usize; 10]);
+                let (mut r_bad, mut r_ok, mut nb, mut no) = (0.0f32, 0.0f32, 0usize, 0usize);
+                for (k, q) in target.mapped.iter().enumerate() {
+                    let found = source
+                        .tree
+                        .query(q)
+                        .nearest_n::<kiddo::SquaredEuclidean<f32>>(std::num::NonZeroUsize::MIN)
+                        .execute();
+                    let Some(f) = found.first() else { continue };
+                    let ps = source.parts[f.item as usize].0;
+                    let (pt, c) = target.parts[k];
+                    let b = ((c.height * 10.0) as usize).min(9);
+                    hist_all[b] += 1;
+                    if pt != ps {
+                        neg_bad += usize::from(dets[k] < 0.0);
+                        det_bad.push(dets[k]);
+                        hist_bad[b] += 1;
+                        r_bad += res[k].abs();
+                        nb += 1;
+                    } else {
+                        neg_ok += usize::from(dets[k] < 0.0);
+                        det_ok.push(dets[k]);
+                        r_ok += res[k].abs();
+                        no += 1;
+                    }
+                }
+                det_bad.sort_by(f32::total_cmp);
+                det_ok.sort_by(f32::total_cmp);
+                eprintln!(
+                    "DIAG target {j} det<0 bad {neg_bad}/{nb} ok {neg_ok}/{no}, det median bad {:.3} ok {:.3} ok p10 {:.3}",
+                    det_bad.get(det_bad.len() / 2).copied().unwrap_or(f32::NAN),
+                    det_ok.get(det_ok.len() / 2).copied().unwrap_or(f32::NAN),
+                    det_ok.get(det_ok.len() / 10).copied().unwrap_or(f32::NAN)
+                );
+                eprintln!(
+                    "DIAG target {j}: agree {:.3} residual bad {:.4} ok {:.4} bad/all by height {:?} / {:?}",
+                    pair.agreement,
+                    r_bad / nb.max(1) as f32,
+                    r_ok / no.max(1) as f32,
+                    hist_bad,
+                    hist_all
+                );
+            }
             agree_all.push(pair.agreement);
             if i == 0 {
                 agree.push(pair.agreement);
                 agree_facing.push(pair.facing);
                 height.push(pair.height_error);
+                first_points += target.mapped.len();
+                mismatches.extend(pair.mismatches);
             }
         }
     }
@@ -689,6 +828,7 @@ pub fn evaluate(
         part_agreement_facing: Stats::of(&agree_facing),
         part_agreement_all_pairs: Stats::of(&agree_all),
         height_error: Stats::of(&height),
+        part_confusion: confusion(&mismatches, first_points),
         encode_and_extract_ms: Stats::of(&t_enc),
         extract_ms: Stats::of(&t_ext),
         fit_ms: Stats::of(&t_fit),

@@ -73,22 +73,18 @@ fn push_layers(out: &mut Vec<(String, Vec<usize>, Vec<u8>)>, prefix: &str, layer
 }
 
 impl ShapeModel {
-    /// The first `n` held-out test shapes of the dataset plan this model was trained on (the
-    /// training-set size of its report and the seed of its training config): the shapes
-    /// `transgrasp eval` evaluates on.
+    /// The first `n` held-out test objects of the dataset this model was trained on (the
+    /// training-set size of its report and the seed of its training config; each another base
+    /// shape, [`crate::shapes::dataset::test_objects`]): the objects `transgrasp eval`
+    /// evaluates on.
     pub fn test_shapes(
         &self,
         category: crate::shapes::Category,
         n: usize,
     ) -> Vec<crate::shapes::dataset::PlannedShape> {
-        use crate::shapes::dataset::{Split, plan};
         let n_train = self.config.report.as_ref().map_or(0, |r| r.n_shapes);
         let seed = self.config.train.as_ref().map_or(0, |t| t.seed);
-        plan(&super::data::spec(category, n_train, n, seed))
-            .into_iter()
-            .filter(|p| p.split == Split::Test)
-            .take(n)
-            .collect()
+        crate::shapes::dataset::test_objects(&super::data::spec(category, n_train, n, seed), n)
     }
 
     /// The mean of the fitted training codes (zeros without any): the category's "average

@@ -124,6 +124,27 @@ pub fn plan(spec: &DatasetSpec) -> Vec<PlannedShape> {
         .collect()
 }
 
+/// The first `n` held-out test objects of `spec`'s category, seed and training-set size
+/// (`spec.count - spec.test`; `spec.test` itself does not matter): one per held-out base shape,
+/// so every object is another instance, with the augmentation variants taken in turn (object
+/// `k` is base `train_bases + k` in variant `k mod variants`; object 0 is unaugmented). The test
+/// split of [`plan`] lists each base's variants together, so its first ten shapes were the nine
+/// variants of one base and the identity of the next: two instances, not ten. Every measure
+/// on held-out shapes (`transgrasp eval`'s tables, `train --eval`) takes its objects from here.
+pub fn test_objects(spec: &DatasetSpec, n: usize) -> Vec<PlannedShape> {
+    let variants = if spec.augment {
+        Augmentation::variants(spec.category)
+    } else {
+        vec![Augmentation::IDENTITY]
+    };
+    let v = variants.len().max(1);
+    let train = spec.count.saturating_sub(spec.test);
+    let full = DatasetSpec { count: train + n * v, test: n * v, ..*spec };
+    let test: Vec<PlannedShape> =
+        plan(&full).into_iter().filter(|p| p.split == Split::Test).collect();
+    (0..n).filter_map(|k| test.get(k * v + k % v).copied()).collect()
+}
+
 /// One shape of the manifest.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct ShapeEntry {

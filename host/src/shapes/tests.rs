@@ -332,6 +332,39 @@ fn dataset_plan_follows_the_reference_and_keeps_bases_out_of_both_splits() {
     }
 }
 
+#[test]
+fn test_objects_are_each_another_held_out_instance_with_the_variants_in_turn() {
+    for c in Category::ALL {
+        let spec = DatasetSpec {
+            category: c,
+            count: 240 + 3,
+            test: 3,
+            seed: 0,
+            resolution: None,
+            augment: true,
+        };
+        let objects = dataset::test_objects(&spec, 12);
+        assert_eq!(objects.len(), 12);
+        let bases: std::collections::BTreeSet<_> = objects.iter().map(|p| p.base).collect();
+        assert_eq!(bases.len(), 12, "{c}: one object per base shape");
+        let train_bases: std::collections::BTreeSet<_> = dataset::plan(&spec)
+            .iter()
+            .filter(|p| p.split == dataset::Split::Train)
+            .map(|p| p.base)
+            .collect();
+        assert!(objects.iter().all(|p| !train_bases.contains(&p.base) && p.split == dataset::Split::Test));
+        let variants = super::augment::Augmentation::variants(c);
+        for (k, p) in objects.iter().enumerate() {
+            assert_eq!(p.augmentation, variants[k % variants.len()], "{c} object {k}");
+            assert_eq!(p.base_seed, dataset::base_seed(spec.seed, p.base));
+        }
+        assert!(objects[0].augmentation.is_identity());
+        // A prefix does not depend on how many are asked for, nor on the spec's own test count.
+        let fewer = dataset::test_objects(&DatasetSpec { count: 240 + 7, test: 7, ..spec }, 5);
+        assert_eq!(fewer[..], objects[..5]);
+    }
+}
+
 fn temp_dir(name: &str) -> std::path::PathBuf {
     let d = std::env::temp_dir().join(format!("transgrasp-shapes-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
