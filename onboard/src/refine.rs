@@ -370,7 +370,8 @@ pub struct RefinedGrasp {
     pub loss: LossTerms,
     /// The losses of the input grasp.
     pub initial_loss: LossTerms,
-    /// Index of the evaluated state kept (0 = the input, `steps` = after the last step).
+    /// Index of the evaluated state kept (0 = the input, `steps` = after the last step): the
+    /// lowest loss among the states no wider than the stroke (among all when none is).
     pub best_step: u32,
     /// Refined or invalid.
     pub status: GraspStatus,
@@ -1085,7 +1086,9 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
     let mut m = [0.0f32; PARAMS];
     let mut v = [0.0f32; PARAMS];
     let mut grad = [0.0f32; PARAMS];
-    let mut best: Option<([f32; PARAMS], LossTerms, u32)> = None;
+    // The kept state: the lowest loss among the states the hand can open round (width within
+    // the stroke), any state only when none is (the grasp is then as wide as it came).
+    let mut best: Option<([f32; PARAMS], LossTerms, u32, bool)> = None;
     let (b1, b2) = (config.beta1, config.beta2);
     let (mut b1t, mut b2t) = (1.0f32, 1.0f32);
     for step in 0..=config.steps {
@@ -1108,8 +1111,11 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
         if step == 0 {
             result.initial_loss = loss;
         }
-        if best.as_ref().is_none_or(|(_, b, _)| loss.total < b.total) {
-            best = Some((params, loss, step));
+        let fits = apply_offsets(initial, &params).width() <= gripper.stroke;
+        if best.as_ref().is_none_or(|&(_, b, _, b_fits)| {
+            (fits && !b_fits) || (fits == b_fits && loss.total < b.total)
+        }) {
+            best = Some((params, loss, step, fits));
         }
         if last {
             break;
@@ -1126,7 +1132,7 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
             *p -= config.learning_rate * m_hat / (libm::sqrtf(v_hat) + config.epsilon);
         }
     }
-    if let Some((mut p, mut loss, step)) = best {
+    if let Some((mut p, mut loss, step, _)) = best {
         let mut g = apply_offsets(initial, &p);
         // The anchors (every gripper point's last measured distance) clear most of the palm's
         // face without a query.
@@ -1625,5 +1631,24 @@ mod tests {
         let colliding = [mk(0.01, 0.0, 0.01, 5.0), mk(0.0, 0.0, 0.02, 3.0)];
         assert_eq!(select_grasp(&colliding, &w), Some(1));
         assert_eq!(select_grasp(&[RefinedGrasp::default()], &w), None);
+    }
+
+    #[test]
+    fn the_kept_state_is_one_the_hand_can_open_round() {
+        // A sphere 1 mm wider than the Franka's 8 cm stroke, the contacts 3 mm inside it: with
+        // the squared regulariser the contacts return to the surface (the test above), which
+        // here is wider than the hand; the states on the way out are narrower and better.
+        let stroke = franka().stroke;
+        let sphere = Sphere { center: Vec3::zeros(), radius: 0.5 * stroke + 0.0005 };
+        let g = antipodal(Vec3::zeros(), Vec3::y(), 0.5 * stroke - 0.0025, Vec3::z(), mid_depth());
+        let config = RefineConfig {
+            reg_norm: RegNorm::Squared,
+            learning_rate: 5e-4,
+            steps: 30,
+            ..RefineConfig::default()
+        };
+        let r = refine(&sphere, &g, &config);
+        assert!(r.grasp.width() <= stroke, "kept {} m, stroke {stroke} m: {r:?}", r.grasp.width());
+        assert!(r.best_step > 0 && r.loss.total < r.initial_loss.total, "{r:?}");
     }
 }

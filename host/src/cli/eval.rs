@@ -387,7 +387,10 @@ fn eval_object(
         timing.entry("t1 encoder").or_default().push(t.elapsed().as_secs_f64() * 1e3);
         let idx = assets.candidate_indices(args.candidates, seed);
         let src: Vec<GraspPoints> = idx.iter().map(|&i| assets.labels[i]).collect();
-        let direct = direct_mapping(&src, assets.source_size, size, &TransferOptions::default())?;
+        // The same widest grasp as the transfer's (the hand's stroke).
+        let direct_opts =
+            TransferOptions { max_width: assets.transfer_options.max_width, ..Default::default() };
+        let direct = direct_mapping(&src, assets.source_size, size, &direct_opts)?;
         let transferred = assets
             .transfer(&idx, &z, size, args.resolution)
             .map_err(|e| anyhow::anyhow!("{e}"))?

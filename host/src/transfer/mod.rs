@@ -66,6 +66,10 @@ pub enum TransferError {
 pub struct TransferOptions {
     /// Grasps narrower than this after transfer are dropped (metres).
     pub min_width: f32,
+    /// Grasps wider than this after transfer are dropped (metres): the hand's stroke, which
+    /// [`pipeline::CategoryAssets`] sets from its gripper (a grasp the fingers cannot open
+    /// round is not one to try); infinite by default.
+    pub max_width: f32,
     /// Make every transferred pair antipodal on the continuous reconstruction
     /// ([`snap_antipodal`], applied by the pipeline, which holds the decoder). Off by default:
     /// measured, it raises the raw transfer on bowls (2.5 -> 29.5%) but lowers what the
@@ -91,10 +95,12 @@ pub struct TransferOptions {
 
 impl Default for TransferOptions {
     /// 2 mm: two contacts closer than that are one point of the surface; no snap; the palm
-    /// kept 5 mm clear of the reconstruction; the template's closing direction kept.
+    /// kept 5 mm clear of the reconstruction; the template's closing direction kept; no widest
+    /// grasp (the pipeline sets the stroke).
     fn default() -> Self {
         Self {
             min_width: 0.002,
+            max_width: f32::INFINITY,
             antipodal_snap: false,
             palm_clearance: Some(0.005),
             keep_closing_direction: true,
@@ -249,6 +255,9 @@ pub struct DropCounts {
     pub same_point: usize,
     /// Narrower than [`TransferOptions::min_width`].
     pub too_narrow: usize,
+    /// Wider than [`TransferOptions::max_width`].
+    #[serde(default)]
+    pub too_wide: usize,
     /// Algorithm 2 failed (approach along the closing line, non-finite numbers).
     pub degenerate: usize,
 }
@@ -256,7 +265,7 @@ pub struct DropCounts {
 impl DropCounts {
     /// All dropped grasps.
     pub fn total(&self) -> usize {
-        self.same_point + self.too_narrow + self.degenerate
+        self.same_point + self.too_narrow + self.too_wide + self.degenerate
     }
 }
 
@@ -274,6 +283,8 @@ pub struct Transferred {
 fn keep_or_drop(g: GraspPoints, i: usize, opts: &TransferOptions, out: &mut Transferred) {
     if g.width().is_nan() || g.width() < opts.min_width {
         out.dropped.too_narrow += 1;
+    } else if g.width() > opts.max_width {
+        out.dropped.too_wide += 1;
     } else if g.to_pose().is_err() {
         out.dropped.degenerate += 1;
     } else {
@@ -730,5 +741,22 @@ mod tests {
         assert!((out.grasps[0].p2 - Vec3::new(0.0, 0.015, 0.005)).norm() < 1e-7);
         assert!((out.grasps[0].depth - 0.1).abs() < 1e-7);
         assert!(direct_mapping(&[g], 0.0, 0.1, &TransferOptions::default()).is_err());
+    }
+
+    #[test]
+    fn grasps_wider_than_the_widest_are_dropped_and_counted() {
+        let g = GraspPoints {
+            p1: Vec3::new(0.0, -0.03, 0.01),
+            p2: Vec3::new(0.0, 0.03, 0.01),
+            depth: 0.1,
+            approach: Vec3::x(),
+        };
+        // 6 cm at the source's size, 12 cm on a target twice as large: a 10 cm hand drops it.
+        let opts = TransferOptions { max_width: 0.10, ..TransferOptions::default() };
+        let out = direct_mapping(&[g, g], 0.1, 0.2, &opts).unwrap();
+        assert!(out.grasps.is_empty());
+        assert_eq!((out.dropped.too_wide, out.dropped.total()), (2, 2));
+        let kept = direct_mapping(&[g], 0.1, 0.15, &opts).unwrap();
+        assert_eq!((kept.grasps.len(), kept.dropped.total()), (1, 0));
     }
 }

@@ -362,7 +362,7 @@ impl CategoryAssets {
             quantized,
             arithmetic: transgrasp_onboard::quant::Arithmetic::default(),
             gripper,
-            transfer_options: TransferOptions::default(),
+            transfer_options: TransferOptions { max_width: gripper.stroke, ..Default::default() },
             notes,
         })
     }
