@@ -141,8 +141,8 @@ pub fn sample_planned(
     planned
         .par_iter()
         .map(|p| {
-            let shape = build(category, p)
-                .map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
+            let shape =
+                build(category, p).map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
             let res = shape.recommended_resolution(SAMPLING_RESOLUTION_FLOOR);
             let mesh =
                 shape.mesh(res).map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;

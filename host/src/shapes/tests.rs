@@ -352,7 +352,11 @@ fn test_objects_are_each_another_held_out_instance_with_the_variants_in_turn() {
             .filter(|p| p.split == dataset::Split::Train)
             .map(|p| p.base)
             .collect();
-        assert!(objects.iter().all(|p| !train_bases.contains(&p.base) && p.split == dataset::Split::Test));
+        assert!(
+            objects
+                .iter()
+                .all(|p| !train_bases.contains(&p.base) && p.split == dataset::Split::Test)
+        );
         let variants = super::augment::Augmentation::variants(c);
         for (k, p) in objects.iter().enumerate() {
             assert_eq!(p.augmentation, variants[k % variants.len()], "{c} object {k}");
