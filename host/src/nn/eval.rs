@@ -578,8 +578,8 @@ pub struct PartConfusion {
     /// Median distance to the nearest mapped source point.
     pub nearest_median: f32,
     /// Median distance to the nearest mapped source point of the target's part (among the
-    /// [`crate::transfer::FACING_CANDIDATES`] nearest; infinite when none is).
-    pub own_part_median: f32,
+    /// [`crate::transfer::FACING_CANDIDATES`] nearest; `None` when for half the group none is).
+    pub own_part_median: Option<f32>,
 }
 
 /// Groups the mismatches of `n_points` target points by their pair of parts, largest first.
@@ -604,7 +604,7 @@ fn confusion(
             source,
             share: d.len() as f32 / n_points.max(1) as f32,
             nearest_median: median(d),
-            own_part_median: median(own),
+            own_part_median: Some(median(own)).filter(|d| d.is_finite()),
         })
         .collect();
     out.sort_by(|a, b| b.share.total_cmp(&a.share));
@@ -848,6 +848,24 @@ pub fn evaluate_meshes(
 mod tests {
     use super::*;
     use crate::mesh::marching::march;
+
+    #[test]
+    fn the_confusion_groups_mismatches_by_parts_largest_first() {
+        use crate::shapes::Part::{InnerWall, OuterWall, Rim};
+        let m = [
+            (InnerWall, OuterWall, 0.01, 0.02),
+            (Rim, InnerWall, 0.005, f32::INFINITY),
+            (InnerWall, OuterWall, 0.03, 0.01),
+            (InnerWall, OuterWall, 0.02, 0.04),
+        ];
+        let c = confusion(&m, 100);
+        assert_eq!(c.len(), 2);
+        assert_eq!((c[0].target, c[0].source), (InnerWall, OuterWall));
+        assert!((c[0].share - 0.03).abs() < 1e-6 && (c[1].share - 0.01).abs() < 1e-6);
+        assert_eq!((c[0].nearest_median, c[0].own_part_median), (0.02, Some(0.02)));
+        assert_eq!((c[1].target, c[1].own_part_median), (Rim, None));
+        assert!(confusion(&[], 0).is_empty());
+    }
 
     #[test]
     fn the_correspondence_measure_is_near_one_for_the_exact_correspondence_with_a_dense_source() {
