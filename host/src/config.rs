@@ -268,6 +268,8 @@ pub struct RefineSection {
     pub collision: CollisionChoice,
     /// Finger opening of the collision points beyond the grasp width (m).
     pub opening_margin: f32,
+    /// Clearance the collision loss asks of the gripper points (m; 0, the paper's, by default).
+    pub collision_margin: f32,
     /// After the last step, back the gripper off when its palm is nearer the object than
     /// `palm_trigger`, until the palm clears it by this much (m; 0 turns it off, the paper's
     /// refinement has no such step).
@@ -288,6 +290,7 @@ impl Default for RefineSection {
             reg_norm: RegNormChoice::Euclidean,
             collision: CollisionChoice::Mean,
             opening_margin: r.opening_margin,
+            collision_margin: r.collision_margin,
             palm_clearance: r.palm_clearance,
             palm_trigger: r.palm_trigger,
         }
@@ -633,6 +636,18 @@ impl PipelineConfig {
             "give the extra finger opening in metres (default 0.01)",
         )?;
         c.finite_non_negative(
+            "refine.collision_margin",
+            r.collision_margin,
+            "give the gripper's clearance in metres (default 0, the paper's loss)",
+        )?;
+        if r.collision_margin > transgrasp_onboard::refine::MAX_COLLISION_MARGIN {
+            return Err(c.fail(
+                "refine.collision_margin",
+                format!("is {} m", r.collision_margin),
+                "give at most 0.05 m (a clearance of millimetres)",
+            ));
+        }
+        c.finite_non_negative(
             "refine.palm_clearance",
             r.palm_clearance,
             "give the palm's clearance in metres (default 0.005; 0 turns the back-off off)",
@@ -796,6 +811,7 @@ impl PipelineConfig {
                 CollisionChoice::Sum => CollisionReduction::Sum,
             },
             opening_margin: r.opening_margin,
+            collision_margin: r.collision_margin,
             palm_clearance: r.palm_clearance,
             palm_trigger: r.palm_trigger,
             seed,

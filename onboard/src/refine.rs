@@ -13,7 +13,8 @@
 //!   (The paper's Eq. (3) taken literally with outward normals would be *minimised* by pushing
 //!   the normals inwards: the reference implementation uses the form above.)
 //! - `L_touch = |sdf(p1)| + |sdf(p2)|`.
-//! - `L_collision = mean_k max(0, -sdf(q_k))` (the paper's Eq. (5); the sum, as in the
+//! - `L_collision = mean_k max(0, m - sdf(q_k))` with `m` = [`RefineConfig::collision_margin`]
+//!   (0 by default: the paper's Eq. (5); the sum, as in the
 //!   reference, is an option: [`CollisionReduction`]) over the gripper's surface points `q_k`, posed by
 //!   Algorithm 2 from the current `g`, with the fingers opened to the *initial* width plus
 //!   [`RefineConfig::opening_margin`], or to the gripper's approach opening (twice the width, at least the width plus
@@ -45,10 +46,11 @@
 //! gradient against finite differences of the total loss.
 //!
 //! # Culling gripper points
-//! Only gripper points inside the object (`sdf < 0`) contribute to `L_collision`. By default
+//! Only gripper points inside the object, or within the margin of it (`sdf < m`), contribute to
+//! `L_collision`. By default
 //! ([`Culling::DEFAULT`]) the field is evaluated once, distances only, at every gripper point of
 //! the initial pose (the *anchors* `s0_k` at `q0_k`); at later states a point is skipped when
-//! `s0_k - lambda |q_k - q0_k| > 0`, which proves `sdf(q_k) > 0` for any field with gradient
+//! `s0_k - lambda |q_k - q0_k| > m`, which proves `sdf(q_k) > m` for any field with gradient
 //! norm at most `lambda` ([`Culling::Lipschitz`]). The losses and gradients are then exactly
 //! those of the unculled objective; only the cost changes (most of the 150 points are
 //! centimetres from the surface and a refinement moves them by millimetres).
@@ -104,6 +106,9 @@ pub const HESSIAN_PROBES: usize = 4;
 /// Gradient-norm bound of [`Culling::DEFAULT`]: twice a true distance's 1, the margin the
 /// trained decoders are measured against (docs/MEASUREMENTS.md, issue 5).
 pub const DEFAULT_CULL_LIPSCHITZ: f32 = 2.0;
+
+/// Largest [`RefineConfig::collision_margin`] accepted (m).
+pub const MAX_COLLISION_MARGIN: f32 = 0.05;
 
 /// Smallest gradient norm at a grasp point for which the normal is defined.
 const MIN_GRADIENT_NORM: f32 = 1e-8;
@@ -237,6 +242,12 @@ pub struct RefineConfig {
     /// Finger opening of the collision points: initial grasp width + this margin (clamped to
     /// the stroke), or the approach opening when that is wider.
     pub opening_margin: f32,
+    /// Clearance `m` the gripper points are asked for: `L_collision` counts `max(0, m - sdf)`,
+    /// so a point nearer the surface than `m` already pays (m; 0: the paper's loss, which lets
+    /// a refined finger end on the reconstructed surface, where shape error or the execution's
+    /// jitter put it in the object). The selection's collision-free grasps are then those
+    /// clear by `m`.
+    pub collision_margin: f32,
     /// Gripper points on the palm and on each finger.
     pub point_counts: PointCounts,
     /// When the gripper points are sampled.
@@ -283,6 +294,7 @@ impl RefineConfig {
         collision_reduction: CollisionReduction::Mean,
         hessian_step: 1e-4,
         opening_margin: 0.01,
+        collision_margin: 0.0,
         point_counts: PointCounts::PAPER,
         point_schedule: PointSchedule::Fixed,
         seed: 0,
@@ -473,6 +485,11 @@ impl RefineConfig {
         if !(self.opening_margin.is_finite() && self.opening_margin >= 0.0) {
             return Err(RefineError::InvalidConfig("opening_margin must be finite and >= 0"));
         }
+        if !(self.collision_margin.is_finite()
+            && (0.0..=MAX_COLLISION_MARGIN).contains(&self.collision_margin))
+        {
+            return Err(RefineError::InvalidConfig("collision_margin must be in 0..=0.05 m"));
+        }
         if self.point_counts.total() > MAX_GRIPPER_POINTS {
             return Err(RefineError::Points(SampleError::TooManyPoints {
                 requested: self.point_counts.total(),
@@ -621,7 +638,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         }
         self.measure_anchors(&batch, &which, &mut measured, m);
         // Pairs that prove a point outside (the field > 0).
-        let mut pivots = KnownDistances::<MAX_PIVOTS>::new(0.0, constant);
+        let mut pivots = KnownDistances::<MAX_PIVOTS>::new(self.config.collision_margin, constant);
         for (&k, &d) in which.iter().zip(&measured).take(m) {
             if let Some(q) = self.anchor_point.get(k) {
                 pivots.push(q, d);
@@ -703,7 +720,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             return true;
         };
         // NaN (no anchor) compares false: the point is evaluated.
-        let outside = s0 - constant * (posed - q0).norm() > 0.0;
+        let outside = s0 - constant * (posed - q0).norm() > self.config.collision_margin;
         !outside
     }
 
@@ -797,7 +814,8 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let (contact_d, point_d) = ds.split_at_mut(gripper_start.min(ds.len()));
         let (contact_g, point_g) = gs.split_at_mut(gripper_start.min(gs.len()));
         self.sdf.distance_batch(points, point_d);
-        let inside = if gradient.is_some() { Some(point_g) } else { None };
+        let margin = self.config.collision_margin;
+        let inside = if gradient.is_some() { Some((point_g, margin)) } else { None };
         contacts_and_inside(self.sdf, contacts, contact_d, contact_g, points, point_d, inside);
         if ds.iter().any(|d| !d.is_finite()) || gs.iter().any(|g| !finite3(g)) {
             return Err(InvalidReason::NonFiniteField);
@@ -843,8 +861,8 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let mut collision = 0.0f32;
         for i in gripper_start..n {
             let (s, _) = at(i);
-            if s < 0.0 {
-                collision -= s;
+            if s < margin {
+                collision += margin - s;
             }
         }
         collision *= inv_count;
@@ -895,7 +913,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         for (slot, &k) in which.iter().enumerate().take(n - gripper_start) {
             let (s, gq) = at(gripper_start + slot);
             let Some(c) = self.points.points().get(k) else { continue };
-            if s < 0.0 {
+            if s < margin {
                 let dq = gq * (-inv_count * wts.collision);
                 gx += dq * c.x;
                 gy += dq * c.y;
@@ -1005,8 +1023,8 @@ impl Seen {
 }
 
 /// One gradient batch (so that its blocks are full): distances and gradients at the
-/// `contacts`, and, with `inside_gradients`, the gradients of the gripper points whose distance
-/// (in `distances`) is negative; the other gripper points keep theirs, and the gripper points'
+/// `contacts`, and, with `inside_gradients` `(out, margin)`, the gradients of the gripper points
+/// whose distance (in `distances`) is below `margin`; the other gripper points keep theirs, and the gripper points'
 /// distances stay those given, so that the loss and its gradient count the same points.
 fn contacts_and_inside<S: Sdf + ?Sized>(
     sdf: &S,
@@ -1015,7 +1033,7 @@ fn contacts_and_inside<S: Sdf + ?Sized>(
     contact_g: &mut [Vec3],
     points: &[Vec3],
     distances: &[f32],
-    inside_gradients: Option<&mut [Vec3]>,
+    inside_gradients: Option<(&mut [Vec3], f32)>,
 ) {
     let mut query = [Vec3::zeros(); MAX_QUERY_POINTS];
     let mut slot = [usize::MAX; MAX_QUERY_POINTS];
@@ -1031,9 +1049,9 @@ fn contacts_and_inside<S: Sdf + ?Sized>(
         push(*c, usize::MAX, &mut m);
     }
     let first_point = m;
-    if inside_gradients.is_some() {
+    if let Some(margin) = inside_gradients.as_ref().map(|(_, m)| *m) {
         for (i, (p, d)) in points.iter().zip(distances).enumerate() {
-            if *d < 0.0 {
+            if *d < margin {
                 push(*p, i, &mut m);
             }
         }
@@ -1047,7 +1065,7 @@ fn contacts_and_inside<S: Sdf + ?Sized>(
     for (((cd, cg), dv), gv) in contact_d.iter_mut().zip(contact_g.iter_mut()).zip(&*dm).zip(&*gm) {
         (*cd, *cg) = (*dv, *gv);
     }
-    if let Some(out) = inside_gradients {
+    if let Some((out, _)) = inside_gradients {
         for (&i, gv) in slot.iter().zip(gm.iter()).take(m).skip(first_point) {
             if let Some(o) = out.get_mut(i) {
                 *o = *gv;
@@ -1514,9 +1532,12 @@ mod tests {
         let block = Cuboid { center: Vec3::zeros(), half_extents: Vec3::new(0.02, 0.03, 0.1) };
         let (sphere, _, cylinder) = perturbed_shapes();
         let colliding = antipodal(Vec3::zeros(), Vec3::y(), 0.03, -Vec3::x(), 0.066 + 0.005);
-        let cases: [(&dyn Sdf, GraspPoints, RefineConfig); 3] = [
+        let margin = RefineConfig { collision_margin: 0.004, ..RefineConfig::default() };
+        let cases: [(&dyn Sdf, GraspPoints, RefineConfig); 5] = [
             (&sphere, perturbed(0.03), RefineConfig::default()),
             (&cylinder, perturbed(0.025), RefineConfig::default()),
+            (&sphere, perturbed(0.03), margin),
+            (&cylinder, perturbed(0.025), margin),
             (
                 &block,
                 colliding,
@@ -1539,7 +1560,7 @@ mod tests {
             assert!(full.is_valid());
             assert_eq!(full, culled);
             // The 30-step case moves the gripper by centimetres: fewer points are culled.
-            let factor = if case < 2 { 2 } else { 1 };
+            let factor = if case < 4 { 2 } else { 1 };
             assert!(
                 culled_points * factor < full_points,
                 "case {case}: culling evaluated {culled_points} of {full_points} points"
@@ -1650,5 +1671,37 @@ mod tests {
         let r = refine(&sphere, &g, &config);
         assert!(r.grasp.width() <= stroke, "kept {} m, stroke {stroke} m: {r:?}", r.grasp.width());
         assert!(r.best_step > 0 && r.loss.total < r.initial_loss.total, "{r:?}");
+    }
+
+    #[test]
+    fn a_collision_margin_makes_points_near_the_surface_pay_and_be_pushed_clear() {
+        // A block whose face is 1 mm outside the fingers' inner faces at the opening: clear for
+        // the paper's loss, inside a 3 mm margin.
+        let config = RefineConfig { collision_margin: 0.003, ..RefineConfig::default() };
+        let g = antipodal(Vec3::zeros(), Vec3::y(), 0.03, -Vec3::x(), CLEAR_DEPTH);
+        let opening = GraspObjective::<Cuboid>::opening(&franka(), &g, &config);
+        let block = Cuboid {
+            center: Vec3::zeros(),
+            half_extents: Vec3::new(0.02, 0.5 * opening - 0.001, 0.1),
+        };
+        let terms = |c: &RefineConfig| {
+            GraspObjective::new(&block, &franka(), &g, c)
+                .unwrap()
+                .evaluate(&[0.0; PARAMS], None)
+                .unwrap()
+        };
+        assert_eq!(terms(&RefineConfig::default()).collision, 0.0);
+        assert!(terms(&config).collision > 0.0, "{:?}", terms(&config));
+        // A margin out of range is refused.
+        let too_large = RefineConfig { collision_margin: 0.2, ..RefineConfig::default() };
+        assert!(matches!(
+            refine_grasp(&block, &franka(), &g, &too_large),
+            Err(RefineError::InvalidConfig(_))
+        ));
+        let nan = RefineConfig { collision_margin: f32::NAN, ..RefineConfig::default() };
+        assert!(matches!(
+            refine_grasp(&block, &franka(), &g, &nan),
+            Err(RefineError::InvalidConfig(_))
+        ));
     }
 }
