@@ -178,6 +178,10 @@ struct ObjectResult {
     table1: BTreeMap<&'static str, (usize, usize)>,
     /// Trial outcomes of Table 1 per method, by reason (held, dropped, initial-collision...).
     table1_reasons: BTreeMap<&'static str, BTreeMap<&'static str, usize>>,
+    /// Transfer + refine: the source label of every grasp that failed, with the reason (which
+    /// labels a shape defeats).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    table1_failed_labels: Vec<(usize, &'static str)>,
     table2_success: Option<bool>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     selection_study: Vec<StudyRow>,
@@ -339,35 +343,54 @@ fn eval_object(
     let mut table1 = BTreeMap::new();
     let gripper = assets.gripper;
     let reasons = std::cell::RefCell::new(BTreeMap::new());
+    // Per grasp, in input order: its outcome's name and whether it held.
+    let outcomes_of = |grasps: &[GraspPoints], s: u64| -> Vec<(&'static str, bool)> {
+        let Some(prepared) = &prepared else {
+            return Vec::new();
+        };
+        let poses: Vec<Option<SimGrasp>> = grasps.iter().map(sim_grasp).collect();
+        let valid: Vec<SimGrasp> = poses.iter().flatten().copied().collect();
+        let mut outcomes =
+            run_batch(prepared, &gripper, &valid, protocol, &TrialSettings::default(), s)
+                .into_iter()
+                .zip(&valid);
+        poses
+            .iter()
+            .map(|p| match p.and_then(|_| outcomes.next()) {
+                None => ("no-pose", false),
+                Some((Ok(o), pose)) if o.reason == TrialReason::InitialCollision => {
+                    (collision_part(prepared, &gripper, pose), false)
+                }
+                Some((Ok(o), _)) => (o.reason.name(), o.success),
+                Some((Err(_), _)) => ("error", false),
+            })
+            .collect()
+    };
     let trial = |grasps: &[GraspPoints], s: u64| -> (usize, usize, BTreeMap<&'static str, usize>) {
         let mut why = BTreeMap::new();
-        let Some(prepared) = &prepared else {
-            return (0, 0, why);
-        };
-        let poses: Vec<SimGrasp> = grasps.iter().filter_map(sim_grasp).collect();
-        let n_bad = grasps.len() - poses.len();
-        if n_bad > 0 {
-            why.insert("no-pose", n_bad);
+        let outcomes = outcomes_of(grasps, s);
+        for (name, _) in &outcomes {
+            *why.entry(*name).or_default() += 1;
         }
-        let outcomes =
-            run_batch(prepared, &gripper, &poses, protocol, &TrialSettings::default(), s);
-        for (o, pose) in outcomes.iter().zip(&poses) {
-            let name = match o {
-                Ok(o) if o.reason == TrialReason::InitialCollision => {
-                    collision_part(prepared, &gripper, pose)
-                }
-                Ok(o) => o.reason.name(),
-                Err(_) => "error",
-            };
-            *why.entry(name).or_default() += 1;
-        }
-        let ok = outcomes.iter().filter(|o| o.as_ref().is_ok_and(|o| o.success)).count();
-        (ok, poses.len() + n_bad, why)
+        (outcomes.iter().filter(|(_, ok)| *ok).count(), outcomes.len(), why)
     };
-    let tried = |method: &'static str, grasps: &[GraspPoints]| -> (usize, usize) {
-        let (ok, n, why) = trial(grasps, seed);
+    let failed_labels = std::cell::RefCell::new(Vec::new());
+    let tried = |method: &'static str,
+                 grasps: &[GraspPoints],
+                 labels: &[usize]|
+     -> (usize, usize) {
+        let outcomes = outcomes_of(grasps, seed);
+        let mut why = BTreeMap::new();
+        for (name, _) in &outcomes {
+            *why.entry(*name).or_default() += 1;
+        }
+        if method == "transfer+refine" {
+            failed_labels.borrow_mut().extend(
+                outcomes.iter().zip(labels).filter(|((_, ok), _)| !ok).map(|((n, _), &l)| (l, *n)),
+            );
+        }
         reasons.borrow_mut().insert(method, why);
-        (ok, n)
+        (outcomes.iter().filter(|(_, ok)| *ok).count(), outcomes.len())
     };
 
     // Table 1: ground-truth pose.
@@ -404,10 +427,12 @@ fn eval_object(
         let transfer_r = refine(&transferred.grasps)?;
         timing.entry("t1 refine (2 sets)").or_default().push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
-        table1.insert("direct", tried("direct", &direct.grasps));
-        table1.insert("direct+refine", tried("direct+refine", &direct_r));
-        table1.insert("transfer", tried("transfer", &transferred.grasps));
-        table1.insert("transfer+refine", tried("transfer+refine", &transfer_r));
+        let direct_labels: Vec<usize> = direct.source_index.iter().map(|&k| idx[k]).collect();
+        let labels = &transferred.source_index;
+        table1.insert("direct", tried("direct", &direct.grasps, &direct_labels));
+        table1.insert("direct+refine", tried("direct+refine", &direct_r, &direct_labels));
+        table1.insert("transfer", tried("transfer", &transferred.grasps, labels));
+        table1.insert("transfer+refine", tried("transfer+refine", &transfer_r, labels));
         timing.entry("t1 trials").or_default().push(t.elapsed().as_secs_f64() * 1e3);
     } else {
         notes.push(format!("only {} object points in view: Table 1 skipped", canonical.len()));
@@ -513,6 +538,7 @@ fn eval_object(
         name: obj.name.clone(),
         table1,
         table1_reasons: reasons.into_inner(),
+        table1_failed_labels: failed_labels.into_inner(),
         table2_success: t2,
         selection_study: study,
         pose: perr,
