@@ -1024,8 +1024,9 @@ impl Seen {
 
 /// One gradient batch (so that its blocks are full): distances and gradients at the
 /// `contacts`, and, with `inside_gradients` `(out, margin)`, the gradients of the gripper points
-/// whose distance (in `distances`) is below `margin`; the other gripper points keep theirs, and the gripper points'
-/// distances stay those given, so that the loss and its gradient count the same points.
+/// whose distance (in `distances`) is below `margin`; the other gripper points keep theirs,
+/// and the gripper points' distances stay those given, so that the loss and its gradient count
+/// the same points.
 fn contacts_and_inside<S: Sdf + ?Sized>(
     sdf: &S,
     contacts: &[Vec3],
@@ -1674,7 +1675,7 @@ mod tests {
     }
 
     #[test]
-    fn a_collision_margin_makes_points_near_the_surface_pay_and_be_pushed_clear() {
+    fn a_collision_margin_makes_points_near_the_surface_pay() {
         // A block whose face is 1 mm outside the fingers' inner faces at the opening: clear for
         // the paper's loss, inside a 3 mm margin.
         let config = RefineConfig { collision_margin: 0.003, ..RefineConfig::default() };

@@ -366,32 +366,18 @@ fn eval_object(
             })
             .collect()
     };
-    let trial = |grasps: &[GraspPoints], s: u64| -> (usize, usize, BTreeMap<&'static str, usize>) {
+    // A method's outcomes into its reasons; its (held, tried).
+    let record = |method: &'static str, outcomes: &[(&'static str, bool)]| -> (usize, usize) {
         let mut why = BTreeMap::new();
-        let outcomes = outcomes_of(grasps, s);
-        for (name, _) in &outcomes {
+        for (name, _) in outcomes {
             *why.entry(*name).or_default() += 1;
-        }
-        (outcomes.iter().filter(|(_, ok)| *ok).count(), outcomes.len(), why)
-    };
-    let failed_labels = std::cell::RefCell::new(Vec::new());
-    let tried = |method: &'static str,
-                 grasps: &[GraspPoints],
-                 labels: &[usize]|
-     -> (usize, usize) {
-        let outcomes = outcomes_of(grasps, seed);
-        let mut why = BTreeMap::new();
-        for (name, _) in &outcomes {
-            *why.entry(*name).or_default() += 1;
-        }
-        if method == "transfer+refine" {
-            failed_labels.borrow_mut().extend(
-                outcomes.iter().zip(labels).filter(|((_, ok), _)| !ok).map(|((n, _), &l)| (l, *n)),
-            );
         }
         reasons.borrow_mut().insert(method, why);
         (outcomes.iter().filter(|(_, ok)| *ok).count(), outcomes.len())
     };
+    let tried =
+        |method: &'static str, grasps: &[GraspPoints]| record(method, &outcomes_of(grasps, seed));
+    let mut failed_labels = Vec::new();
 
     // Table 1: ground-truth pose.
     let encoder = assets.model.encoder.as_ref().context("the model has no Shape Encoder")?;
@@ -427,12 +413,17 @@ fn eval_object(
         let transfer_r = refine(&transferred.grasps)?;
         timing.entry("t1 refine (2 sets)").or_default().push(t.elapsed().as_secs_f64() * 1e3);
         let t = Instant::now();
-        let direct_labels: Vec<usize> = direct.source_index.iter().map(|&k| idx[k]).collect();
-        let labels = &transferred.source_index;
-        table1.insert("direct", tried("direct", &direct.grasps, &direct_labels));
-        table1.insert("direct+refine", tried("direct+refine", &direct_r, &direct_labels));
-        table1.insert("transfer", tried("transfer", &transferred.grasps, labels));
-        table1.insert("transfer+refine", tried("transfer+refine", &transfer_r, labels));
+        table1.insert("direct", tried("direct", &direct.grasps));
+        table1.insert("direct+refine", tried("direct+refine", &direct_r));
+        table1.insert("transfer", tried("transfer", &transferred.grasps));
+        let outcomes = outcomes_of(&transfer_r, seed);
+        failed_labels = outcomes
+            .iter()
+            .zip(&transferred.source_index)
+            .filter(|((_, ok), _)| !ok)
+            .map(|(&(reason, _), &label)| (label, reason))
+            .collect();
+        table1.insert("transfer+refine", record("transfer+refine", &outcomes));
         timing.entry("t1 trials").or_default().push(t.elapsed().as_secs_f64() * 1e3);
     } else {
         notes.push(format!("only {} object points in view: Table 1 skipped", canonical.len()));
@@ -482,7 +473,7 @@ fn eval_object(
             } else {
                 let chosen = out.grasps.first().filter(|g| g.refined.is_valid());
                 let ok = match chosen.map(|g| grasp_to_object(&g.camera, &gt)) {
-                    Some(g) => trial(&[g], seed ^ 0x7432).0 == 1,
+                    Some(g) => outcomes_of(&[g], seed ^ 0x7432).first().is_some_and(|o| o.1),
                     None => {
                         notes.push("no valid grasp selected".into());
                         false
@@ -538,7 +529,7 @@ fn eval_object(
         name: obj.name.clone(),
         table1,
         table1_reasons: reasons.into_inner(),
-        table1_failed_labels: failed_labels.into_inner(),
+        table1_failed_labels: failed_labels,
         table2_success: t2,
         selection_study: study,
         pose: perr,

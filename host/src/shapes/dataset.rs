@@ -95,13 +95,14 @@ pub struct PlannedShape {
     pub split: Split,
 }
 
+/// The augmentation variants of `spec`'s shapes: the paper's, or the identity alone.
+fn variants_of(spec: &DatasetSpec) -> Vec<Augmentation> {
+    if spec.augment { Augmentation::variants(spec.category) } else { vec![Augmentation::IDENTITY] }
+}
+
 /// The plan of a dataset: base shape, augmentation and split of every shape.
 pub fn plan(spec: &DatasetSpec) -> Vec<PlannedShape> {
-    let variants = if spec.augment {
-        Augmentation::variants(spec.category)
-    } else {
-        vec![Augmentation::IDENTITY]
-    };
+    let variants = variants_of(spec);
     let v = variants.len();
     let train = spec.count.saturating_sub(spec.test);
     let train_bases = train.div_ceil(v);
@@ -132,12 +133,7 @@ pub fn plan(spec: &DatasetSpec) -> Vec<PlannedShape> {
 /// variants of one base and the identity of the next: two instances, not ten. Every measure
 /// on held-out shapes (`transgrasp eval`'s tables, `train --eval`) takes its objects from here.
 pub fn test_objects(spec: &DatasetSpec, n: usize) -> Vec<PlannedShape> {
-    let variants = if spec.augment {
-        Augmentation::variants(spec.category)
-    } else {
-        vec![Augmentation::IDENTITY]
-    };
-    let v = variants.len().max(1);
+    let v = variants_of(spec).len().max(1);
     let train = spec.count.saturating_sub(spec.test);
     let full = DatasetSpec { count: train + n * v, test: n * v, ..*spec };
     let test: Vec<PlannedShape> =

@@ -729,14 +729,19 @@ mod tests {
         assert!((mid - Vec3::new(0.0, 0.0, 0.002)).norm() < 1e-6, "{g:?}");
     }
 
-    #[test]
-    fn direct_mapping_scales_points_only() {
-        let g = GraspPoints {
+    /// A 6 cm chord along y at z = 1 cm, approached along x.
+    fn chord_6cm() -> GraspPoints {
+        GraspPoints {
             p1: Vec3::new(0.0, -0.03, 0.01),
             p2: Vec3::new(0.0, 0.03, 0.01),
             depth: 0.1,
             approach: Vec3::x(),
-        };
+        }
+    }
+
+    #[test]
+    fn direct_mapping_scales_points_only() {
+        let g = chord_6cm();
         let out = direct_mapping(&[g], 0.2, 0.1, &TransferOptions::default()).unwrap();
         assert!((out.grasps[0].p2 - Vec3::new(0.0, 0.015, 0.005)).norm() < 1e-7);
         assert!((out.grasps[0].depth - 0.1).abs() < 1e-7);
@@ -745,12 +750,7 @@ mod tests {
 
     #[test]
     fn grasps_wider_than_the_widest_are_dropped_and_counted() {
-        let g = GraspPoints {
-            p1: Vec3::new(0.0, -0.03, 0.01),
-            p2: Vec3::new(0.0, 0.03, 0.01),
-            depth: 0.1,
-            approach: Vec3::x(),
-        };
+        let g = chord_6cm();
         // 6 cm at the source's size, 12 cm on a target twice as large: a 10 cm hand drops it.
         let opts = TransferOptions { max_width: 0.10, ..TransferOptions::default() };
         let out = direct_mapping(&[g, g], 0.1, 0.2, &opts).unwrap();

@@ -242,7 +242,6 @@ pub fn labels_dir_for(labels: &Path, gripper: &str, category: Category) -> std::
 }
 
 impl CategoryAssets {
-    /// Loads the assets of `category` from the three folders.
     /// The shipped assets of `category` for `gripper`: `assets/models`, the gripper's labels
     /// under `assets/labels`, `assets/onboard` (relative to the working directory, the
     /// repository's root for the examples).
@@ -260,6 +259,7 @@ impl CategoryAssets {
         )
     }
 
+    /// Loads the assets of `category` from the three folders.
     pub fn load(
         category: Category,
         models: &Path,
