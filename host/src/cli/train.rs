@@ -60,6 +60,9 @@ pub struct Args {
     /// bowls: REFERENCE's).
     #[arg(long)]
     pub deform_smooth_weight: Option<f32>,
+    /// Weight of the template eikonal term, | |grad T(x + D)| - 1 | on every point (default 0).
+    #[arg(long)]
+    pub template_eikonal_weight: Option<f32>,
     /// Width of every hidden layer of the Template-Net and the Deform-Net (default 32, three
     /// layers each; the models shipped before 2026-12-22 were 64 wide). A narrower model costs the pose fit, the surface and the onboard
     /// refinement about width^2 less per point.
@@ -245,6 +248,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "100",
         ),
         ("--deform-smooth-weight", args.deform_smooth_weight, &mut cfg.weights.deform_smooth, "5"),
+        (
+            "--template-eikonal-weight",
+            args.template_eikonal_weight,
+            &mut cfg.weights.template_eikonal,
+            "0",
+        ),
     ] {
         if let Some(w) = weight {
             if !(w.is_finite() && w >= 0.0) {

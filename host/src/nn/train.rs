@@ -68,6 +68,10 @@ pub struct LossWeights {
     pub template_normal: f32,
     /// Norm of the Jacobian of D.
     pub deform_smooth: f32,
+    /// | |grad T(x + D)| - 1 |: the template a distance field too, so that the deformation
+    /// keeps distances across a surface (0 before 2026-12-23: REFERENCE has no such term).
+    #[serde(default)]
+    pub template_eikonal: f32,
 }
 
 impl Default for LossWeights {
@@ -80,6 +84,7 @@ impl Default for LossWeights {
             latent: 1e4,
             template_normal: 100.0,
             deform_smooth: 5.0,
+            template_eikonal: 0.0,
         }
     }
 }
@@ -403,18 +408,27 @@ fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [
     let g_s = gradient.clone().narrow(0, 0, ns);
     let normal = cosine(g_s, batch.normals.clone()).neg().add_scalar(1.0).mean();
     let eik = gradient.square().sum_dim(1).add_scalar(NORM_EPS).sqrt().sub_scalar(1.0).abs().mean();
-    let tn = cosine(eval.template_gradient.narrow(0, 0, ns), batch.normals.clone())
+    let tn = cosine(eval.template_gradient.clone().narrow(0, 0, ns), batch.normals.clone())
         .neg()
         .add_scalar(1.0)
         .mean();
     // Rows of the Jacobian: component i's gradient is (jac[0][:, i], jac[1][:, i], jac[2][:, i]).
     let smooth = eval.jacobian.square().sum_dim(0).add_scalar(NORM_EPS).sqrt().sum_dim(2).mean();
+    let template_eik = eval
+        .template_gradient
+        .square()
+        .sum_dim(1)
+        .add_scalar(NORM_EPS)
+        .sqrt()
+        .sub_scalar(1.0)
+        .abs()
+        .mean();
     let lat = codes.select(0, batch.shapes.clone()).square().mean();
     let terms = [
         sdf.mul_scalar(w.sdf),
         off.mul_scalar(w.off_surface),
         normal.mul_scalar(w.normal),
-        eik.mul_scalar(w.eikonal),
+        eik.mul_scalar(w.eikonal) + template_eik.mul_scalar(w.template_eikonal),
         lat.mul_scalar(w.latent),
         tn.mul_scalar(w.template_normal),
         smooth.mul_scalar(w.deform_smooth),
