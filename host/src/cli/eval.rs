@@ -68,6 +68,13 @@ pub struct Args {
     /// Evaluate on the meshes in DIR/<category>/ (OBJ, STL, PLY; z up, metres) instead.
     #[arg(long)]
     pub meshes: Option<PathBuf>,
+    /// With --meshes, the frame a mesh's "true" pose is taken in: fit (the category's
+    /// canonical frame, fitted to the whole mesh: a mug's body centred, its handle along +x,
+    /// as the model's shapes are, `pose::fit_canonical_frame`; bottles and bowls keep their
+    /// bounding box's, which is theirs) or file (the mesh's bounding box, as until 2026-12-23,
+    /// which puts a mug's origin between its body and its handle).
+    #[arg(long, default_value = "fit", value_parser = ["fit", "file"])]
+    pub mesh_frame: String,
     /// Source grasps per object (Table 1 tries each, Table 2 selects one of them).
     #[arg(long, default_value_t = 100)]
     pub candidates: usize,
@@ -205,6 +212,8 @@ struct EvalObject {
     /// The generated shape (its parts tell whether a view shows a mug's handle); none for
     /// meshes from files.
     shape: Option<crate::shapes::GeneratedShape>,
+    /// How the object's frame was found (meshes from files).
+    frame_note: Option<String>,
 }
 
 /// Which part of the opened gripper starts in the object, at the grasp's pose without the
@@ -258,7 +267,30 @@ fn objects_of(
             let (mesh, frame) =
                 to_object_frame(&clean, UpAxis::Z, &f).map_err(|e| BadInput(e.to_string()))?;
             let name = f.file_stem().and_then(|s| s.to_str()).unwrap_or("mesh").to_string();
-            out.push(EvalObject { name, mesh, size: frame.size, shape: None });
+            // A shape symmetric about its axis is generated centred on its bounding box: a
+            // scan's file frame is already the canonical one, and a fit would only add noise.
+            let (mesh, size, frame_note) = if args.mesh_frame == "fit"
+                && !symmetric_about_z(category)
+            {
+                let (mesh, fit) = canonical_mesh(&mesh, assets)
+                    .with_context(|| format!("fitting the canonical frame of {}", f.display()))?;
+                let size = mesh.bounding_box().map_or(frame.size, |(lo, hi)| {
+                    ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2))
+                        .sqrt()
+                });
+                let note = format!(
+                    "canonical frame fitted to the whole mesh: yaw {:.1} deg, axis at ({:.1}, \
+                     {:.1}) mm from the bounding box's centre, residual {:.2} mm",
+                    fit.yaw.to_degrees(),
+                    fit.origin.x * 1e3,
+                    fit.origin.y * 1e3,
+                    fit.residual * 1e3
+                );
+                (mesh, size, Some(note))
+            } else {
+                (mesh, frame.size, None)
+            };
+            out.push(EvalObject { name, mesh, size, shape: None, frame_note });
         }
         return Ok(out);
     }
@@ -278,9 +310,44 @@ fn objects_of(
             mesh,
             size: shape.size(),
             shape: Some(shape),
+            frame_note: None,
         });
     }
     Ok(out)
+}
+
+/// Points of a whole mesh the canonical frame is fitted to.
+const CANONICAL_FIT_POINTS: usize = 2000;
+
+/// `mesh` (object frame, z up) moved into its category's canonical frame, fitted to
+/// [`CANONICAL_FIT_POINTS`] of its surface ([`crate::pose::fit_canonical_frame`], one seed for
+/// every run: the frame is the mesh's, not the run's), and the fit. Only the yaw and the
+/// axis's place move the mesh: the generators centre every shape's height on its bounding
+/// box, as the mesh's frame already does, so the fit's height (a millimetre or a few off)
+/// is not taken.
+fn canonical_mesh(
+    mesh: &TriMesh,
+    assets: &CategoryAssets,
+) -> anyhow::Result<(TriMesh, crate::pose::CanonicalFit)> {
+    let seed = 0;
+    use rand::SeedableRng;
+    let sampler = crate::samples::SurfaceSampler::new(mesh).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xCA_0F17);
+    let (points, _) = sampler.sample_n(CANONICAL_FIT_POINTS, &mut rng);
+    let encoder = assets.model.encoder.as_ref().context("the model has no Shape Encoder")?;
+    let fit = crate::pose::fit_canonical_frame(
+        &assets.prior,
+        &crate::transfer::pipeline::EncoderInit(encoder),
+        &assets.mean_code,
+        &points,
+        assets.category,
+        seed,
+    )?;
+    let fit = crate::pose::CanonicalFit {
+        origin: nalgebra::Vector3::new(fit.origin.x, fit.origin.y, 0.0),
+        ..fit
+    };
+    Ok((mesh.map_vertices(|v| fit.to_canonical(v)), fit))
 }
 
 /// The seed of the view `eval --seed seed` renders of its object `k` (also the seed of that
@@ -315,7 +382,7 @@ fn eval_object(
     timing: &mut BTreeMap<&'static str, Vec<f64>>,
 ) -> anyhow::Result<ObjectResult> {
     let seed = view_seed(args.seed, k);
-    let mut notes = Vec::new();
+    let mut notes: Vec<String> = obj.frame_note.iter().cloned().collect();
     let mut study = Vec::new();
     let prepared = if args.pose_only {
         None

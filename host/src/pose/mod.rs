@@ -663,6 +663,67 @@ pub fn pose_costs(
     )
 }
 
+/// The category's canonical frame of a whole object: where a complete scan of it (object
+/// frame, z up, metres) sits in the frame the model's shapes are generated in (a mug's body
+/// centred at the origin, its handle along +x). A scanned mesh's own frame is its bounding box
+/// with the handle anywhere, which is not the frame of the model's ground-truth poses: an
+/// evaluation "at the true pose" of a scan needs this frame as its truth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CanonicalFit {
+    /// Yaw about +z of the canonical frame in the object frame (rad).
+    pub yaw: f32,
+    /// The canonical origin in the object frame (m).
+    pub origin: Vector3<f32>,
+    /// The fitted size (bounding-box diagonal of the fitted shape, m).
+    pub scale: f32,
+    /// Robust RMS residual of the fit (m).
+    pub residual: f32,
+}
+
+impl CanonicalFit {
+    /// Object-frame point -> canonical frame (m).
+    pub fn to_canonical(&self, p: [f32; 3]) -> [f32; 3] {
+        let (s, c) = self.yaw.sin_cos();
+        let d = [p[0] - self.origin.x, p[1] - self.origin.y, p[2] - self.origin.z];
+        [c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2]]
+    }
+}
+
+/// Fits the canonical frame of a whole object to `points` of its surface (object frame, z
+/// up): [`estimate_pose`] with the up direction known, no free-space term (the points are not
+/// one camera's view) and no handle-plane term (every side is seen), twice the yaw
+/// hypotheses; the fitted rotation is reduced to its yaw (the object stands upright), and to
+/// none for a category symmetric about its axis, whose yaw the shape does not tell (the
+/// file's is kept: only the origin moves).
+pub fn fit_canonical_frame(
+    prior: &dyn ShapePrior,
+    init: &dyn LatentInit,
+    mean_code: &[f32],
+    points: &[[f32; 3]],
+    category: crate::shapes::Category,
+    seed: u64,
+) -> Result<CanonicalFit, PoseError> {
+    let base = PoseOptions::default();
+    let opts = PoseOptions {
+        free_space_weight: 0.0,
+        prealign_free_space: false,
+        handle_plane_azimuth: 0.0,
+        yaw_hypotheses: 2 * base.yaw_hypotheses,
+        seed,
+        ..base
+    }
+    .for_category(category);
+    let fit = estimate_pose(prior, init, mean_code, points, Some(Vector3::z()), None, &opts)?;
+    let r = fit.pose.rotation;
+    let yaw = if metrics::symmetric_about_z(category) { 0.0 } else { r[(1, 0)].atan2(r[(0, 0)]) };
+    Ok(CanonicalFit {
+        yaw,
+        origin: fit.pose.translation,
+        scale: fit.pose.scale,
+        residual: fit.residual,
+    })
+}
+
 /// Minimum number of points for a pose.
 pub const MIN_POINTS: usize = 30;
 
