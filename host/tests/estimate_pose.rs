@@ -111,36 +111,42 @@ fn recovers_a_known_bowl_pose_standing_on_the_found_table() {
     }
 }
 
-/// `n` surface points of `mesh` after turning it by `yaw` about z and moving it by `shift`.
-fn moved_surface(mesh: &transgrasp::mesh::TriMesh, yaw: f32, shift: [f32; 3]) -> Vec<[f32; 3]> {
+/// 1500 surface points of generated `shape` (meshed) after turning it by `yaw` about z and
+/// moving it by `shift`, and the canonical frame fitted to them against the shape's own SDF.
+fn fit_moved(
+    category: Category,
+    seed: u64,
+    yaw: f32,
+    shift: [f32; 3],
+) -> (Vec<[f32; 3]>, transgrasp::pose::CanonicalFit) {
     use rand::SeedableRng;
+    let shape = GeneratedShape::sample(category, seed).unwrap();
     let (s, c) = yaw.sin_cos();
-    let moved = mesh.map_vertices(|v| {
+    let moved = shape.mesh(64).unwrap().map_vertices(|v| {
         [c * v[0] - s * v[1] + shift[0], s * v[0] + c * v[1] + shift[1], v[2] + shift[2]]
     });
     let sampler = transgrasp::samples::SurfaceSampler::new(&moved).unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
-    sampler.sample_n(1500, &mut rng).0
-}
-
-#[test]
-fn the_canonical_frame_of_a_whole_mug_is_found_where_it_was_moved_to() {
-    // A mug turned by 70 degrees and moved 2 cm off: the fit to its whole surface finds the
-    // handle's direction and the body's axis (what `eval --meshes` takes a scan's truth from).
-    let shape = GeneratedShape::sample(Category::Mug, 5).unwrap();
-    let mesh = shape.mesh(64).unwrap();
-    let (yaw, shift) = (70f32.to_radians(), [0.02, -0.011, 0.004]);
-    let points = moved_surface(&mesh, yaw, shift);
+    let points = sampler.sample_n(1500, &mut rng).0;
     let prior = ExactPrior::new(shape);
     let fit = transgrasp::pose::fit_canonical_frame(
         &prior,
         &FixedCode(vec![]),
         &[],
         &points,
-        Category::Mug,
+        category,
         0,
     )
     .unwrap();
+    (points, fit)
+}
+
+#[test]
+fn the_canonical_frame_of_a_whole_mug_is_found_where_it_was_moved_to() {
+    // A mug turned by 70 degrees and moved 2 cm off: the fit to its whole surface finds the
+    // handle's direction and the body's axis (what `eval --meshes` takes a scan's truth from).
+    let (yaw, shift) = (70f32.to_radians(), [0.02, -0.011, 0.004]);
+    let (points, fit) = fit_moved(Category::Mug, 5, yaw, shift);
     let turn = (fit.yaw - yaw).sin().atan2((fit.yaw - yaw).cos()).to_degrees();
     assert!(turn.abs() < 2.0, "yaw {} deg, moved by {} deg", fit.yaw.to_degrees(), 70);
     let off = fit.origin - Vector3::from(shift);
@@ -157,19 +163,7 @@ fn the_canonical_frame_of_a_whole_mug_is_found_where_it_was_moved_to() {
 #[test]
 fn a_bowl_keeps_its_yaw_in_the_canonical_frame() {
     // About its axis a bowl has no yaw to find: only its axis moves the frame.
-    let shape = GeneratedShape::sample(Category::Bowl, 2).unwrap();
-    let mesh = shape.mesh(64).unwrap();
-    let points = moved_surface(&mesh, 1.0, [-0.015, 0.01, 0.0]);
-    let prior = ExactPrior::new(shape);
-    let fit = transgrasp::pose::fit_canonical_frame(
-        &prior,
-        &FixedCode(vec![]),
-        &[],
-        &points,
-        Category::Bowl,
-        0,
-    )
-    .unwrap();
+    let (_, fit) = fit_moved(Category::Bowl, 2, 1.0, [-0.015, 0.01, 0.0]);
     assert_eq!(fit.yaw, 0.0);
     assert!((fit.origin.xy() - nalgebra::Vector2::new(-0.015, 0.01)).norm() < 0.002, "{fit:?}");
 }

@@ -190,6 +190,10 @@ struct ObjectResult {
     #[serde(skip_serializing_if = "Vec::is_empty")]
     table1_failed_labels: Vec<(usize, &'static str)>,
     table2_success: Option<bool>,
+    /// The selected grasp's trial outcome (held, dropped, initial-collision (...), or none
+    /// selected).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    table2_outcome: Option<&'static str>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     selection_study: Vec<StudyRow>,
     pose: Option<PoseErrors>,
@@ -527,6 +531,7 @@ fn eval_object(
     };
     let t = Instant::now();
     let mut est_pose = None;
+    let mut t2_outcome = None;
     let (t2, perr) = match estimate(assets, cloud, &opts) {
         Ok(out) => {
             est_pose = Some(out.pose.pose);
@@ -539,13 +544,15 @@ fn eval_object(
                 (None, Some(perr))
             } else {
                 let chosen = out.grasps.first().filter(|g| g.refined.is_valid());
-                let ok = match chosen.map(|g| grasp_to_object(&g.camera, &gt)) {
-                    Some(g) => outcomes_of(&[g], seed ^ 0x7432).first().is_some_and(|o| o.1),
+                let outcome = match chosen.map(|g| grasp_to_object(&g.camera, &gt)) {
+                    Some(g) => outcomes_of(&[g], seed ^ 0x7432).first().copied(),
                     None => {
                         notes.push("no valid grasp selected".into());
-                        false
+                        None
                     }
                 };
+                t2_outcome = Some(outcome.map_or("none selected", |o| o.0));
+                let ok = outcome.is_some_and(|o| o.1);
                 if args.study_selection {
                     study = study_selection(
                         &out.grasps,
@@ -571,6 +578,9 @@ fn eval_object(
         }
         Err(PipelineError::Cloud(m)) | Err(PipelineError::Stage { message: m, .. }) => {
             notes.push(format!("estimate failed: {m}"));
+            if !args.pose_only {
+                t2_outcome = Some("estimate failed");
+            }
             (if args.pose_only { None } else { Some(false) }, None)
         }
         Err(e) => return Err(e.into()),
@@ -598,6 +608,7 @@ fn eval_object(
         table1_reasons: reasons.into_inner(),
         table1_failed_labels: failed_labels,
         table2_success: t2,
+        table2_outcome: t2_outcome,
         selection_study: study,
         pose: perr,
         pose_nocs,
