@@ -16,6 +16,9 @@
 //! - deformation smoothness, x5 (bowl 4): sum over the three components of D of the norm of their
 //!   gradient with respect to x (DIF-Net's form), on all points. Exact, tangents through
 //!   Deform-Net.
+//! - template eikonal, x0 (off; `--template-eikonal-weight`): | |grad T(x + dx)| - 1 | on all
+//!   points, the template a distance field too. Measured on the bowl at x50: part agreement
+//!   0.891 -> 0.819 (MEASUREMENTS.md issue 4), so off. Exact, the same tangents.
 //! - latent: mean(z^2) over the codes of the step (codes start at N(0, 0.01^2), DIF-Net's
 //!   initialisation), x1e4. REFERENCE weighs it x1e6 for a 128-d code behind a hypernetwork;
 //!   with the concatenated latent and CPU-sized runs that prior wins: at 2.5e5 (REFERENCE's
@@ -414,21 +417,28 @@ fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [
         .mean();
     // Rows of the Jacobian: component i's gradient is (jac[0][:, i], jac[1][:, i], jac[2][:, i]).
     let smooth = eval.jacobian.square().sum_dim(0).add_scalar(NORM_EPS).sqrt().sum_dim(2).mean();
-    let template_eik = eval
-        .template_gradient
-        .square()
-        .sum_dim(1)
-        .add_scalar(NORM_EPS)
-        .sqrt()
-        .sub_scalar(1.0)
-        .abs()
-        .mean();
+    // Only when weighted: the default (0) leaves the graph, and the training, as before.
+    let template_eik = (w.template_eikonal != 0.0).then(|| {
+        eval.template_gradient
+            .clone()
+            .square()
+            .sum_dim(1)
+            .add_scalar(NORM_EPS)
+            .sqrt()
+            .sub_scalar(1.0)
+            .abs()
+            .mean()
+            .mul_scalar(w.template_eikonal)
+    });
     let lat = codes.select(0, batch.shapes.clone()).square().mean();
     let terms = [
         sdf.mul_scalar(w.sdf),
         off.mul_scalar(w.off_surface),
         normal.mul_scalar(w.normal),
-        eik.mul_scalar(w.eikonal) + template_eik.mul_scalar(w.template_eikonal),
+        match template_eik {
+            Some(t) => eik.mul_scalar(w.eikonal) + t,
+            None => eik.mul_scalar(w.eikonal),
+        },
         lat.mul_scalar(w.latent),
         tn.mul_scalar(w.template_normal),
         smooth.mul_scalar(w.deform_smooth),
