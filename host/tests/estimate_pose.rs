@@ -167,3 +167,41 @@ fn a_bowl_keeps_its_yaw_in_the_canonical_frame() {
     assert_eq!(fit.yaw, 0.0);
     assert!((fit.origin.xy() - nalgebra::Vector2::new(-0.015, 0.01)).norm() < 0.002, "{fit:?}");
 }
+
+#[test]
+fn canonical_mesh_moves_a_mug_back_and_leaves_a_bowl_as_it_is() {
+    let turned = |mesh: &transgrasp::mesh::TriMesh, yaw: f32, shift: [f32; 2]| {
+        let (s, c) = yaw.sin_cos();
+        mesh.map_vertices(|v| {
+            [c * v[0] - s * v[1] + shift[0], s * v[0] + c * v[1] + shift[1], v[2]]
+        })
+    };
+    let mug = GeneratedShape::sample(Category::Mug, 5).unwrap();
+    let mesh = mug.mesh(64).unwrap();
+    let moved = turned(&mesh, -1.2, [0.017, 0.006]);
+    let prior = ExactPrior::new(mug);
+    let (back, fit) =
+        transgrasp::pose::canonical_mesh(&moved, &prior, &FixedCode(vec![]), &[], Category::Mug)
+            .unwrap();
+    assert!(fit.is_some());
+    let worst = mesh
+        .vertices
+        .iter()
+        .zip(&back.vertices)
+        .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>().sqrt())
+        .fold(0.0f32, f32::max);
+    assert!(worst < 0.004, "a vertex {worst} m from where it was");
+
+    let bowl = GeneratedShape::sample(Category::Bowl, 2).unwrap();
+    let mesh = bowl.mesh(48).unwrap();
+    let (same, fit) = transgrasp::pose::canonical_mesh(
+        &mesh,
+        &ExactPrior::new(bowl),
+        &FixedCode(vec![]),
+        &[],
+        Category::Bowl,
+    )
+    .unwrap();
+    assert!(fit.is_none());
+    assert_eq!(same.vertices, mesh.vertices);
+}

@@ -271,26 +271,29 @@ fn objects_of(
             let (mesh, frame) =
                 to_object_frame(&clean, UpAxis::Z, &f).map_err(|e| BadInput(e.to_string()))?;
             let name = f.file_stem().and_then(|s| s.to_str()).unwrap_or("mesh").to_string();
-            // A shape symmetric about its axis is generated centred on its bounding box: a
-            // scan's file frame is already the canonical one, and a fit would only add noise.
-            let (mesh, size, frame_note) = if args.mesh_frame == "fit"
-                && !symmetric_about_z(category)
-            {
-                let (mesh, fit) = canonical_mesh(&mesh, assets)
-                    .with_context(|| format!("fitting the canonical frame of {}", f.display()))?;
-                let size = mesh.bounding_box().map_or(frame.size, |(lo, hi)| {
-                    ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2) + (hi[2] - lo[2]).powi(2))
-                        .sqrt()
+            let (mesh, size, frame_note) = if args.mesh_frame == "fit" {
+                let encoder =
+                    assets.model.encoder.as_ref().context("the model has no Shape Encoder")?;
+                let (mesh, fit) = crate::pose::canonical_mesh(
+                    &mesh,
+                    &assets.prior,
+                    &crate::transfer::pipeline::EncoderInit(encoder),
+                    &assets.mean_code,
+                    category,
+                )
+                .with_context(|| format!("fitting the canonical frame of {}", f.display()))?;
+                let note = fit.map(|fit| {
+                    format!(
+                        "canonical frame fitted to the whole mesh: yaw {:.1} deg, axis at ({:.1}, \
+                         {:.1}) mm from the bounding box's centre, residual {:.2} mm",
+                        fit.yaw.to_degrees(),
+                        fit.origin.x * 1e3,
+                        fit.origin.y * 1e3,
+                        fit.residual * 1e3
+                    )
                 });
-                let note = format!(
-                    "canonical frame fitted to the whole mesh: yaw {:.1} deg, axis at ({:.1}, \
-                     {:.1}) mm from the bounding box's centre, residual {:.2} mm",
-                    fit.yaw.to_degrees(),
-                    fit.origin.x * 1e3,
-                    fit.origin.y * 1e3,
-                    fit.residual * 1e3
-                );
-                (mesh, size, Some(note))
+                let size = mesh.diagonal();
+                (mesh, size, note)
             } else {
                 (mesh, frame.size, None)
             };
@@ -318,40 +321,6 @@ fn objects_of(
         });
     }
     Ok(out)
-}
-
-/// Points of a whole mesh the canonical frame is fitted to.
-const CANONICAL_FIT_POINTS: usize = 2000;
-
-/// `mesh` (object frame, z up) moved into its category's canonical frame, fitted to
-/// [`CANONICAL_FIT_POINTS`] of its surface ([`crate::pose::fit_canonical_frame`], one seed for
-/// every run: the frame is the mesh's, not the run's), and the fit. Only the yaw and the
-/// axis's place move the mesh: the generators centre every shape's height on its bounding
-/// box, as the mesh's frame already does, so the fit's height (a millimetre or a few off)
-/// is not taken.
-fn canonical_mesh(
-    mesh: &TriMesh,
-    assets: &CategoryAssets,
-) -> anyhow::Result<(TriMesh, crate::pose::CanonicalFit)> {
-    let seed = 0;
-    use rand::SeedableRng;
-    let sampler = crate::samples::SurfaceSampler::new(mesh).map_err(|e| anyhow::anyhow!("{e}"))?;
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0xCA_0F17);
-    let (points, _) = sampler.sample_n(CANONICAL_FIT_POINTS, &mut rng);
-    let encoder = assets.model.encoder.as_ref().context("the model has no Shape Encoder")?;
-    let fit = crate::pose::fit_canonical_frame(
-        &assets.prior,
-        &crate::transfer::pipeline::EncoderInit(encoder),
-        &assets.mean_code,
-        &points,
-        assets.category,
-        seed,
-    )?;
-    let fit = crate::pose::CanonicalFit {
-        origin: nalgebra::Vector3::new(fit.origin.x, fit.origin.y, 0.0),
-        ..fit
-    };
-    Ok((mesh.map_vertices(|v| fit.to_canonical(v)), fit))
 }
 
 /// The seed of the view `eval --seed seed` renders of its object `k` (also the seed of that

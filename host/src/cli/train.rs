@@ -12,7 +12,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use super::BadInput;
 use crate::nn::data::{
-    sample_mesh_folder, sample_split, sample_test_objects, spec, test_plan_shapes,
+    MeshPlacement, sample_mesh_folder, sample_split, sample_test_objects, spec, test_plan_shapes,
 };
 use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
 use crate::nn::fit::FitConfig;
@@ -84,6 +84,11 @@ pub struct Args {
     /// metres) in this folder, e.g. ../shared/meshes/real/mug; writes `<out>/<category>.real.json`.
     #[arg(long)]
     pub meshes: Option<PathBuf>,
+    /// With --meshes, the frame each mesh is measured in: fit (its category's canonical frame,
+    /// fitted to the whole mesh, `pose::canonical_mesh`, as `eval --meshes` does) or file (its
+    /// bounding box's, as until 2026-12-23).
+    #[arg(long, default_value = "fit", value_parser = ["fit", "file"])]
+    pub mesh_frame: String,
     /// Surface-extraction cells per side for the measurements.
     #[arg(long, default_value_t = SURFACE_RESOLUTION)]
     pub resolution: usize,
@@ -153,7 +158,25 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
     if !dir.is_dir() {
         return Err(BadInput(format!("--meshes {} is not a folder", dir.display())).into());
     }
-    let meshes = sample_mesh_folder(dir, &SampleCounts::default(), 1, args.seed)
+    // Each scan in its category's canonical frame, where the model's shapes are (a mug's body
+    // centred, its handle along +x; a scan's bounding box puts a mug's origin 17-19 mm off).
+    let prior = crate::pose::DifPrior::new(&model.dif);
+    let encoder = model.encoder.as_ref().context("the model has no Shape Encoder")?;
+    let mean = model.mean_code();
+    let category = args.category;
+    let place = |mesh: &crate::mesh::TriMesh| {
+        crate::pose::canonical_mesh(
+            mesh,
+            &prior,
+            &crate::transfer::pipeline::EncoderInit(encoder),
+            &mean,
+            category,
+        )
+        .map(|(m, _)| m)
+        .map_err(|e| format!("fitting its canonical frame: {e}"))
+    };
+    let place = (args.mesh_frame == "fit").then_some(&place as MeshPlacement<'_>);
+    let meshes = sample_mesh_folder(dir, &SampleCounts::default(), 1, args.seed, place)
         .with_context(|| format!("sampling the meshes in {}", dir.display()))?;
     let pb = bar(meshes.len(), "meshes");
     let report = evaluate_meshes(

@@ -173,13 +173,20 @@ pub struct MeshShape {
     pub views: Vec<Vec<[f32; 3]>>,
 }
 
+/// Moves an imported mesh (object frame) into the frame it is measured in, e.g. its category's
+/// canonical frame ([`crate::pose::canonical_mesh`]).
+pub type MeshPlacement<'a> =
+    &'a dyn Fn(&crate::mesh::TriMesh) -> std::result::Result<crate::mesh::TriMesh, String>;
+
 /// Imports every mesh under `dir` (OBJ / STL / PLY, z up: welded, cleaned, moved into the object
-/// frame centred on its bounding box), samples it and renders `n_views` views, seeded.
+/// frame centred on its bounding box, then by `place` if given), samples it and renders
+/// `n_views` views, seeded.
 pub fn sample_mesh_folder(
     dir: &std::path::Path,
     counts: &SampleCounts,
     n_views: usize,
     seed: u64,
+    place: Option<MeshPlacement<'_>>,
 ) -> Result<Vec<MeshShape>> {
     let files = crate::cli::import::collect_mesh_files(&[dir.to_path_buf()])
         .map_err(|e| NnError::Data(format!("{}: {e:#}", dir.display())))?;
@@ -193,12 +200,19 @@ pub fn sample_mesh_folder(
             let (object, frame, _, _) =
                 crate::cli::import::import_one(f, crate::mesh::UpAxis::Z)
                     .map_err(|e| NnError::Data(format!("{}: {e:#}", f.display())))?;
+            let object = match place {
+                Some(place) => {
+                    place(&object).map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?
+                }
+                None => object,
+            };
+            let size = if place.is_some() { object.diagonal() } else { frame.size };
             let sdf = crate::mesh::MeshSdf::new(&object)
                 .map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?;
             let s = seed ^ (k as u64).wrapping_mul(0x9e37_79b9);
-            let samples = sample_shape(&object, &sdf, frame.size, counts, s)
+            let samples = sample_shape(&object, &sdf, size, counts, s)
                 .map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?;
-            let views = render_views(&object, frame.size, n_views, s ^ 0x7669_6577)?;
+            let views = render_views(&object, size, n_views, s ^ 0x7669_6577)?;
             let name = f.file_stem().unwrap_or_default().to_string_lossy().into_owned();
             Ok(MeshShape { name, samples, views })
         })

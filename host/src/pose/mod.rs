@@ -724,6 +724,35 @@ pub fn fit_canonical_frame(
     })
 }
 
+/// Points of a whole mesh [`canonical_mesh`] fits the canonical frame to.
+pub const CANONICAL_FIT_POINTS: usize = 2000;
+
+/// `mesh` (object frame, z up: a scan as `shapes import` leaves it, centred on its bounding
+/// box) moved into its category's canonical frame, fitted to [`CANONICAL_FIT_POINTS`] of its
+/// surface ([`fit_canonical_frame`], one seed: the frame is the mesh's, not a run's), with the
+/// fit; `None` and the mesh as it is for a category symmetric about its axis, whose generated
+/// shapes are centred on their bounding box as the mesh already is. Only the yaw and the axis's
+/// place move a mesh: the generators centre every shape's height on its bounding box too, so
+/// the fit's height (a millimetre or a few off) is not taken.
+pub fn canonical_mesh(
+    mesh: &crate::mesh::TriMesh,
+    prior: &dyn ShapePrior,
+    init: &dyn LatentInit,
+    mean_code: &[f32],
+    category: crate::shapes::Category,
+) -> Result<(crate::mesh::TriMesh, Option<CanonicalFit>), PoseError> {
+    if metrics::symmetric_about_z(category) {
+        return Ok((mesh.clone(), None));
+    }
+    let sampler = crate::samples::SurfaceSampler::new(mesh)
+        .map_err(|_| PoseError::TooFewPoints { got: 0, needed: MIN_POINTS })?;
+    let mut rng = ChaCha8Rng::seed_from_u64(0xCA_0F17);
+    let (points, _) = sampler.sample_n(CANONICAL_FIT_POINTS, &mut rng);
+    let fit = fit_canonical_frame(prior, init, mean_code, &points, category, 0)?;
+    let fit = CanonicalFit { origin: Vector3::new(fit.origin.x, fit.origin.y, 0.0), ..fit };
+    Ok((mesh.map_vertices(|v| fit.to_canonical(v)), Some(fit)))
+}
+
 /// Minimum number of points for a pose.
 pub const MIN_POINTS: usize = 30;
 
