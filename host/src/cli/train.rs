@@ -160,22 +160,29 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
     }
     // Each scan in its category's canonical frame, where the model's shapes are (a mug's body
     // centred, its handle along +x; a scan's bounding box puts a mug's origin 17-19 mm off).
-    let prior = crate::pose::DifPrior::new(&model.dif);
-    let encoder = model.encoder.as_ref().context("the model has no Shape Encoder")?;
-    let mean = model.mean_code();
-    let category = args.category;
-    let place = |mesh: &crate::mesh::TriMesh| {
-        crate::pose::canonical_mesh(
-            mesh,
-            &prior,
-            &crate::transfer::pipeline::EncoderInit(encoder),
-            &mean,
-            category,
-        )
-        .map(|(m, _)| m)
-        .map_err(|e| format!("fitting its canonical frame: {e}"))
+    // (Made only when asked for: the prior copies the decoder's weights.)
+    let canonical = match args.mesh_frame.as_str() {
+        "fit" => Some((
+            crate::pose::DifPrior::new(&model.dif),
+            model.encoder.as_ref().context("the model has no Shape Encoder")?,
+            model.mean_code(),
+        )),
+        _ => None,
     };
-    let place = (args.mesh_frame == "fit").then_some(&place as MeshPlacement<'_>);
+    let place = canonical.as_ref().map(|(prior, encoder, mean)| {
+        move |mesh: &crate::mesh::TriMesh| {
+            crate::pose::canonical_mesh(
+                mesh,
+                prior,
+                &crate::transfer::pipeline::EncoderInit(encoder),
+                mean,
+                args.category,
+            )
+            .map(|(m, _)| m)
+            .map_err(|e| format!("fitting its canonical frame: {e}"))
+        }
+    });
+    let place = place.as_ref().map(|p| p as MeshPlacement<'_>);
     let meshes = sample_mesh_folder(dir, &SampleCounts::default(), 1, args.seed, place)
         .with_context(|| format!("sampling the meshes in {}", dir.display()))?;
     let pb = bar(meshes.len(), "meshes");

@@ -200,13 +200,15 @@ pub fn sample_mesh_folder(
             let (object, frame, _, _) =
                 crate::cli::import::import_one(f, crate::mesh::UpAxis::Z)
                     .map_err(|e| NnError::Data(format!("{}: {e:#}", f.display())))?;
-            let object = match place {
+            let (object, size) = match place {
                 Some(place) => {
-                    place(&object).map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?
+                    let placed = place(&object)
+                        .map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?;
+                    let size = placed.diagonal();
+                    (placed, size)
                 }
-                None => object,
+                None => (object, frame.size),
             };
-            let size = if place.is_some() { object.diagonal() } else { frame.size };
             let sdf = crate::mesh::MeshSdf::new(&object)
                 .map_err(|e| NnError::Data(format!("{}: {e}", f.display())))?;
             let s = seed ^ (k as u64).wrapping_mul(0x9e37_79b9);

@@ -674,8 +674,6 @@ pub struct CanonicalFit {
     pub yaw: f32,
     /// The canonical origin in the object frame (m).
     pub origin: Vector3<f32>,
-    /// The fitted size (bounding-box diagonal of the fitted shape, m).
-    pub scale: f32,
     /// Robust RMS residual of the fit (m).
     pub residual: f32,
 }
@@ -716,12 +714,7 @@ pub fn fit_canonical_frame(
     let fit = estimate_pose(prior, init, mean_code, points, Some(Vector3::z()), None, &opts)?;
     let r = fit.pose.rotation;
     let yaw = if metrics::symmetric_about_z(category) { 0.0 } else { r[(1, 0)].atan2(r[(0, 0)]) };
-    Ok(CanonicalFit {
-        yaw,
-        origin: fit.pose.translation,
-        scale: fit.pose.scale,
-        residual: fit.residual,
-    })
+    Ok(CanonicalFit { yaw, origin: fit.pose.translation, residual: fit.residual })
 }
 
 /// Points of a whole mesh [`canonical_mesh`] fits the canonical frame to.
