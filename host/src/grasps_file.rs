@@ -72,6 +72,27 @@ pub struct ObjectIdentity {
     /// SHA-256 of the mesh file, hex.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub mesh_sha256: Option<String>,
+    /// When `mesh` is a user's file moved into the category's canonical frame (`transgrasp
+    /// label --source FILE`): that file and the motion from its coordinates to the grasps'.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub placed_from: Option<SourcePlacement>,
+}
+
+/// A mesh file and the rigid motion `p_grasps = rotation p_file + translation` (metres) that
+/// put it in the frame of a grasps file: what maps the labels back onto the user's own file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SourcePlacement {
+    /// Path of the file, as given.
+    pub file: String,
+    /// SHA-256 of the file, hex.
+    pub file_sha256: String,
+    /// Rotation, row-major.
+    pub rotation: [[f64; 3]; 3],
+    /// Translation (m).
+    pub translation: [f64; 3],
+    /// How the motion was found.
+    pub how: String,
 }
 
 /// The file header.

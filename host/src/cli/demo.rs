@@ -753,7 +753,7 @@ fn pipeline(
         category: Some(args.category.name().to_string()),
         name: Some(object.name.clone()),
         mesh: Some("object.obj".into()),
-        mesh_sha256: None,
+        ..ObjectIdentity::default()
     });
     header.source =
         Some(format!("transgrasp demo --category {} --seed {seed}", args.category.name()));

@@ -9,6 +9,18 @@
 //! the mesh as read back from that file, exactly what `transgrasp trial --mesh` loads. The output
 //! is a grasps file (object frame, both representations per grasp, the source's identity and the
 //! SHA-256 of its mesh file), one grasp per line.
+//!
+//! With `--source FILE` (a user's scan, anywhere in its file's coordinates) the labels are made
+//! in the category's canonical frame by default (`--mesh-frame fit`), the frame the model's
+//! shapes are generated in and in which the pipeline fits the source's latent code: the mesh is
+//! cleaned, its bounding box centred and, for a mug, its body's axis put at the origin and its
+//! handle along +x by a fit of the category model to the whole mesh
+//! ([`crate::pose::place_in_canonical_frame`]). The placed mesh is written as
+//! `<dir>/<category>-source.obj` (with a `<category>-source.json` record), the labels are
+//! computed on it, and the header's `object.placed_from` names the file and the motion from its
+//! coordinates to the labels'. A mesh the placement would move by no more than the fit's
+//! precision (3 mm at any vertex: a source this project generated, or one placed before) is
+//! labelled as it is. `--mesh-frame file` labels the file in its own coordinates without a fit.
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -22,9 +34,12 @@ use transgrasp_sim::decompose::default_cache_dir;
 use transgrasp_sim::{DecompositionCache, PreparedObject, VhacdSettings};
 
 use super::BadInput;
-use crate::grasps_file::{Frame, GraspRecord, GraspsFile, GraspsHeader, ObjectIdentity};
+use crate::grasps_file::{
+    Frame, GraspRecord, GraspsFile, GraspsHeader, ObjectIdentity, SourcePlacement,
+};
 use crate::label::{LabelSettings, Surface, label, load_object_mesh};
-use crate::mesh::UpAxis;
+use crate::mesh::{UpAxis, clean_mesh, load_mesh};
+use crate::nn::io::ShapeModel;
 use crate::shapes::{
     Augmentation, BottleParams, BowlParams, Category, GeneratedShape, MugParams, ShapeParams,
 };
@@ -38,6 +53,16 @@ pub struct Args {
     /// The source mesh (closed; z up); default: the category's typical generated instance.
     #[arg(long)]
     pub source: Option<PathBuf>,
+    /// With --source, the frame the labels are made in: fit (the category's canonical frame,
+    /// where the pipeline fits the source's code: the bounding box centred and, for a mug, the
+    /// body's axis at the origin and the handle along +x, fitted with the category's model;
+    /// the placed mesh is written as <dir>/<category>-source.obj) or file (the file's own
+    /// coordinates, for a mesh already in that frame).
+    #[arg(long, default_value = "fit", value_parser = ["fit", "file"])]
+    pub mesh_frame: String,
+    /// Folder of the trained models (--mesh-frame fit of a mug fits its frame with the model).
+    #[arg(long, default_value = "assets/models")]
+    pub models: PathBuf,
     /// Gripper preset (jaco2-2f, the Kinova KG-2 the system executes on; franka, the paper's
     /// hand) or TOML file.
     #[arg(long, default_value = "jaco2-2f")]
@@ -160,6 +185,130 @@ fn write_generated_source(
     Ok((obj, sha))
 }
 
+/// What `<category>-source.json` says of a user's mesh placed in the canonical frame.
+#[derive(Debug, Serialize)]
+struct PlacedSourceRecord<'a> {
+    category: Category,
+    placed_from: &'a SourcePlacement,
+    mesh: String,
+    mesh_sha256: String,
+    triangles: usize,
+}
+
+/// A mesh whose placement moves no point by more than this (m) is already in the canonical
+/// frame, as far as the fit can tell (it finds a generated mug's frame within about a
+/// millimetre): it is labelled as it is, so that a source this project generated in that
+/// frame keeps its exact coordinates.
+const ALREADY_PLACED_M: f32 = 0.003;
+
+/// Cleans the user's mesh `path` (SHA-256 `sha`), places it in `category`'s canonical frame
+/// ([`crate::pose::place_in_canonical_frame`]; a mug's with its model in `models`) and writes
+/// it as `<dir>/<category>-source.obj` (+ `.json`): the written file, its SHA-256 and the
+/// placement; `None` (and nothing written) when the mesh is already in that frame (no vertex
+/// moved by more than [`ALREADY_PLACED_M`]).
+fn write_placed_source(
+    category: Category,
+    path: &Path,
+    sha: &str,
+    dir: &Path,
+    models: &Path,
+) -> anyhow::Result<Option<(PathBuf, String, SourcePlacement)>> {
+    let raw = load_mesh(path).map_err(|e| BadInput(e.to_string()))?;
+    let (clean, _) = clean_mesh(&raw, path).map_err(|e| BadInput(e.to_string()))?;
+    let (placed, motion, how) = if crate::pose::metrics::symmetric_about_z(category) {
+        let (placed, motion) = crate::pose::centre_bounding_box(&clean)
+            .ok_or_else(|| BadInput(format!("{}: the mesh has no vertex", path.display())))?;
+        let t = motion.translation * 1e3;
+        let how = format!(
+            "bounding box centred, moved by ({:.1}, {:.1}, {:.1}) mm ({category}s are symmetric \
+             about their axis: that is their canonical frame)",
+            t.x, t.y, t.z
+        );
+        (placed, motion, how)
+    } else {
+        let model = ShapeModel::load(models, category.name()).map_err(|e| {
+            BadInput(format!(
+                "{e}: --mesh-frame fit places a {category} in its canonical frame with the \
+                 category's model (train it, or pass --models DIR; --mesh-frame file labels the \
+                 file as it is)"
+            ))
+        })?;
+        let encoder = model.encoder.as_ref().ok_or_else(|| {
+            BadInput(format!(
+                "the {category} model in {} has no Shape Encoder: train it with encoder steps",
+                models.display()
+            ))
+        })?;
+        let prior = crate::pose::DifPrior::new(&model.dif);
+        let (placed, motion, fit) = crate::pose::place_in_canonical_frame(
+            &clean,
+            &prior,
+            &crate::transfer::pipeline::EncoderInit(encoder),
+            &model.mean_code(),
+            category,
+        )
+        .with_context(|| format!("fitting the canonical frame of {}", path.display()))?;
+        let how = match fit {
+            Some(f) => format!(
+                "canonical frame fitted to the whole mesh with the {category} model in {}: \
+                 yaw {:.1} deg, axis ({:.1}, {:.1}) mm from the bounding box's centre, residual \
+                 {:.2} mm",
+                models.display(),
+                f.yaw.to_degrees(),
+                f.origin.x * 1e3,
+                f.origin.y * 1e3,
+                f.residual * 1e3
+            ),
+            None => "bounding box centred".to_string(),
+        };
+        (placed, motion, how)
+    };
+    let moved = clean
+        .vertices
+        .iter()
+        .zip(&placed.vertices)
+        .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>().sqrt())
+        .fold(0.0f32, f32::max);
+    if moved <= ALREADY_PLACED_M {
+        println!(
+            "{}: already in the {category}'s canonical frame ({how}; no vertex would move by \
+             more than {:.1} mm): labelled as it is",
+            path.display(),
+            moved * 1e3
+        );
+        return Ok(None);
+    }
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let obj = dir.join(format!("{category}-source.obj"));
+    let mut bytes = Vec::new();
+    crate::shapes::dataset::write_obj(
+        &mut bytes,
+        &placed,
+        &format!("{} placed in the {category}'s canonical frame: {how}", path.display()),
+    )?;
+    std::fs::write(&obj, &bytes).with_context(|| format!("cannot write {}", obj.display()))?;
+    let wide = |v: nalgebra::Vector3<f32>| [0, 1, 2].map(|k| f64::from(v[k]));
+    let placement = SourcePlacement {
+        file: path.display().to_string(),
+        file_sha256: sha.to_string(),
+        rotation: [0, 1, 2].map(|i| wide(motion.rotation.row(i).transpose())),
+        translation: wide(motion.translation),
+        how,
+    };
+    let placed_sha = sha256_hex(&bytes);
+    let record = PlacedSourceRecord {
+        category,
+        placed_from: &placement,
+        mesh: obj.display().to_string(),
+        mesh_sha256: placed_sha.clone(),
+        triangles: placed.triangles.len(),
+    };
+    let json = dir.join(format!("{category}-source.json"));
+    std::fs::write(&json, serde_json::to_string_pretty(&record)? + "\n")
+        .with_context(|| format!("cannot write {}", json.display()))?;
+    Ok(Some((obj, placed_sha, placement)))
+}
+
 /// Rounds to 1e-7 (0.1 um, well inside the file's 1e-4 rotation and 1e-3 form tolerances), so
 /// the file prints short numbers.
 fn round7(x: f64) -> f64 {
@@ -219,16 +368,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let gripper = crate::gripper::load(&args.gripper).map_err(|e| BadInput(e.to_string()))?;
     let dir = args.out.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let started = Instant::now();
-    let (mesh_path, mesh_sha, name) = match &args.source {
+    let (mesh_path, mesh_sha, name, placed_from) = match &args.source {
         Some(path) => {
             let bytes = std::fs::read(path)
                 .map_err(|e| BadInput(format!("cannot read --source {}: {e}", path.display())))?;
             let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned());
-            (path.clone(), sha256_hex(&bytes), stem.unwrap_or_else(|| category.to_string()))
+            let name = stem.unwrap_or_else(|| category.to_string());
+            let sha = sha256_hex(&bytes);
+            let placed = match args.mesh_frame.as_str() {
+                "fit" => write_placed_source(category, path, &sha, dir, &args.models)?,
+                _ => None,
+            };
+            match placed {
+                Some((placed, placed_sha, placement)) => {
+                    println!(
+                        "{}: {}; labelled as {}",
+                        path.display(),
+                        placement.how,
+                        placed.display()
+                    );
+                    (placed, placed_sha, name, Some(placement))
+                }
+                None => (path.clone(), sha, name, None),
+            }
         }
         None => {
             let (path, sha) = write_generated_source(category, dir, args.resolution)?;
-            (path, sha, format!("{category}-typical"))
+            (path, sha, format!("{category}-typical"), None)
         }
     };
     let (mesh, _) = load_object_mesh(&mesh_path, UpAxis::Z).map_err(BadInput)?;
@@ -321,12 +487,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         name: Some(name),
         mesh: Some(mesh_path.display().to_string()),
         mesh_sha256: Some(mesh_sha),
+        placed_from,
     });
     header.source = Some(format!(
         "transgrasp label --category {category}{} --gripper {} --count {} --seed {} \
          --verify-seeds {} --score-trials {} --outer-fraction {}{}{}{} (antipodal, cone friction {}, \
          reference protocol; score: lift-shake, 4 mm / 4 deg jitter)",
-        args.source.as_ref().map(|p| format!(" --source {}", p.display())).unwrap_or_default(),
+        args.source
+            .as_ref()
+            .map(|p| format!(" --source {} --mesh-frame {}", p.display(), args.mesh_frame))
+            .unwrap_or_default(),
         args.gripper,
         args.count,
         args.seed,

@@ -746,6 +746,56 @@ pub fn canonical_mesh(
     Ok((mesh.map_vertices(|v| fit.to_canonical(v)), Some(fit)))
 }
 
+/// A rigid motion `p -> rotation p + translation` (metres).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RigidMotion {
+    /// Rotation.
+    pub rotation: Matrix3<f32>,
+    /// Translation (m).
+    pub translation: Vector3<f32>,
+}
+
+impl RigidMotion {
+    /// The motion of `p`.
+    pub fn apply(&self, p: [f32; 3]) -> [f32; 3] {
+        (self.rotation * Vector3::from(p) + self.translation).into()
+    }
+}
+
+/// `mesh` in its file's coordinates (z up, metres, anywhere: a user's scan) moved into its
+/// category's canonical frame: its bounding box centred (the object frame of
+/// [`crate::mesh::to_object_frame`]), then [`canonical_mesh`]. Returns the placed mesh, the
+/// motion from the file's coordinates to the canonical frame, and the fit (`None` for a
+/// category symmetric about its axis, whose frame is the centred bounding box).
+pub fn place_in_canonical_frame(
+    mesh: &crate::mesh::TriMesh,
+    prior: &dyn ShapePrior,
+    init: &dyn LatentInit,
+    mean_code: &[f32],
+    category: crate::shapes::Category,
+) -> Result<(crate::mesh::TriMesh, RigidMotion, Option<CanonicalFit>), PoseError> {
+    let (centred, to_centre) =
+        centre_bounding_box(mesh).ok_or(PoseError::TooFewPoints { got: 0, needed: MIN_POINTS })?;
+    let (placed, fit) = canonical_mesh(&centred, prior, init, mean_code, category)?;
+    // canonical: Rz(-yaw) (p - centre - origin).
+    let (yaw, origin) = fit.as_ref().map_or((0.0, Vector3::zeros()), |f| (f.yaw, f.origin));
+    let rotation = *Rotation3::from_axis_angle(&Vector3::z_axis(), -yaw).matrix();
+    let translation = rotation * (to_centre.translation - origin);
+    Ok((placed, RigidMotion { rotation, translation }, fit))
+}
+
+/// `mesh` moved so that its bounding box is centred at the origin, and the motion (a
+/// translation); `None` for a mesh without vertices. For a category symmetric about its axis
+/// this is [`place_in_canonical_frame`] without a model.
+pub fn centre_bounding_box(
+    mesh: &crate::mesh::TriMesh,
+) -> Option<(crate::mesh::TriMesh, RigidMotion)> {
+    let (lo, hi) = mesh.bounding_box()?;
+    let translation = -(Vector3::from(lo) + Vector3::from(hi)) * 0.5;
+    let centred = mesh.map_vertices(|p| (Vector3::from(p) + translation).into());
+    Some((centred, RigidMotion { rotation: Matrix3::identity(), translation }))
+}
+
 /// Minimum number of points for a pose.
 pub const MIN_POINTS: usize = 30;
 

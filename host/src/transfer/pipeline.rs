@@ -184,27 +184,36 @@ pub struct CategoryAssets {
     pub notes: Vec<String>,
 }
 
+/// The generator seed of a generated source's name, `<category>-<seed>` or
+/// `<category>-source-<seed>`.
+fn generated_seed(name: &str, category: Category) -> Option<u64> {
+    let rest = name.strip_prefix(category.name())?.strip_prefix('-')?;
+    let digits = rest.strip_prefix("source-").unwrap_or(rest);
+    if digits.is_empty() || !digits.bytes().all(|b| b.is_ascii_digit()) {
+        return None;
+    }
+    digits.parse().ok()
+}
+
 /// The source instance of a labels file: a generated shape named `<category>-<seed>` or
-/// `<category>-source-<seed>` (the generator seed), or a mesh path (object frame).
+/// `<category>-source-<seed>` (the generator seed), or a mesh path (object frame; a user's
+/// file placed in the canonical frame by `transgrasp label`, `object.placed_from`, is never
+/// taken for a generated shape, whatever its name).
 fn source_geometry(
     file: &GraspsFile,
     category: Category,
     labels_path: &Path,
 ) -> Result<(TriMesh, Box<dyn Sdf + Sync>, f32, String), PipelineError> {
     let obj = file.header.object.clone().unwrap_or_default();
-    if let Some(name) = &obj.name {
-        let digits: String =
-            name.rsplit(|c: char| !c.is_ascii_digit()).next().unwrap_or("").to_string();
-        if name.starts_with(category.name())
-            && let Ok(seed) = digits.parse::<u64>()
-            && let Ok(shape) = GeneratedShape::sample(category, seed)
-        {
-            let mesh = shape
-                .mesh(shape.recommended_resolution(96))
-                .map_err(|e| PipelineError::Asset(format!("source shape {name}: {e}")))?;
-            let size = shape.size();
-            return Ok((mesh, Box::new(shape), size, format!("generated {name} (seed {seed})")));
-        }
+    if let Some(name) = obj.name.as_deref().filter(|_| obj.placed_from.is_none())
+        && let Some(seed) = generated_seed(name, category)
+        && let Ok(shape) = GeneratedShape::sample(category, seed)
+    {
+        let mesh = shape
+            .mesh(shape.recommended_resolution(96))
+            .map_err(|e| PipelineError::Asset(format!("source shape {name}: {e}")))?;
+        let size = shape.size();
+        return Ok((mesh, Box::new(shape), size, format!("generated {name} (seed {seed})")));
     }
     if let Some(mesh_path) = &obj.mesh {
         let mut p = std::path::PathBuf::from(mesh_path);
@@ -219,7 +228,11 @@ fn source_geometry(
         let size = mesh.diagonal();
         let sdf = crate::mesh::MeshSdf::new(&mesh)
             .map_err(|e| PipelineError::Asset(format!("source mesh {}: {e}", p.display())))?;
-        return Ok((mesh, Box::new(sdf), size, format!("mesh {}", p.display())));
+        let what = match &obj.placed_from {
+            Some(from) => format!("mesh {} (placed from {}: {})", p.display(), from.file, from.how),
+            None => format!("mesh {}", p.display()),
+        };
+        return Ok((mesh, Box::new(sdf), size, what));
     }
     Err(PipelineError::Asset(format!(
         "{}: the header names no source instance (`object.name` = \"{}-<seed>\" or \
@@ -1003,6 +1016,16 @@ mod tests {
             p2: Vec3::new(0.0, 0.02, 0.0),
             depth,
             approach: Vec3::new(1.0, 0.0, 0.0),
+        }
+    }
+
+    #[test]
+    fn only_a_generated_sources_own_names_give_a_generator_seed() {
+        assert_eq!(generated_seed("mug-7", Category::Mug), Some(7));
+        assert_eq!(generated_seed("mug-source-12", Category::Mug), Some(12));
+        // A user's file whose name ends in digits is not a generated shape.
+        for name in ["mug-source", "mug_01", "mug-scan-3", "mugs-3", "mug-", "bowl-3"] {
+            assert_eq!(generated_seed(name, Category::Mug), None, "{name}");
         }
     }
 
