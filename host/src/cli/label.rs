@@ -156,29 +156,40 @@ fn write_generated_source(
     let mesh = shape.mesh(resolution).with_context(|| {
         format!("cannot mesh the typical {category} at resolution {resolution}")
     })?;
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let obj = dir.join(format!("{category}-source.obj"));
-    let mut bytes = Vec::new();
-    crate::shapes::dataset::write_obj(
-        &mut bytes,
-        &mesh,
-        &format!(
-            "typical {category} (every generator parameter mid-range), resolution {resolution}; \
-             parameters in {category}-source.json"
-        ),
-    )?;
-    std::fs::write(&obj, &bytes).with_context(|| format!("cannot write {}", obj.display()))?;
-    let sha = sha256_hex(&bytes);
-    let record = SourceRecord {
+    let comment = format!(
+        "typical {category} (every generator parameter mid-range), resolution {resolution}; \
+         parameters in {category}-source.json"
+    );
+    let mesh_triangles = mesh.triangles.len();
+    write_source(dir, category, &mesh, &comment, |mesh, mesh_sha256| SourceRecord {
         category,
         how: "GeneratedShape::new(<category>Params::typical(), Augmentation::IDENTITY).mesh(resolution)",
         params,
         augmentation: Augmentation::IDENTITY,
         resolution,
-        mesh: obj.display().to_string(),
-        mesh_sha256: sha.clone(),
-        triangles: mesh.triangles.len(),
-    };
+        mesh,
+        mesh_sha256,
+        triangles: mesh_triangles,
+    })
+}
+
+/// Writes `mesh` as `<dir>/<category>-source.obj` (the `comment` in its header) and the record
+/// `record(obj path, obj SHA-256)` as `<dir>/<category>-source.json`;
+/// returns the OBJ's path and SHA-256.
+fn write_source<R: Serialize>(
+    dir: &Path,
+    category: Category,
+    mesh: &crate::mesh::TriMesh,
+    comment: &str,
+    record: impl FnOnce(String, String) -> R,
+) -> anyhow::Result<(PathBuf, String)> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let obj = dir.join(format!("{category}-source.obj"));
+    let mut bytes = Vec::new();
+    crate::shapes::dataset::write_obj(&mut bytes, mesh, comment)?;
+    std::fs::write(&obj, &bytes).with_context(|| format!("cannot write {}", obj.display()))?;
+    let sha = sha256_hex(&bytes);
+    let record = record(obj.display().to_string(), sha.clone());
     let json = dir.join(format!("{category}-source.json"));
     std::fs::write(&json, serde_json::to_string_pretty(&record)? + "\n")
         .with_context(|| format!("cannot write {}", json.display()))?;
@@ -278,16 +289,8 @@ fn write_placed_source(
         );
         return Ok(None);
     }
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let obj = dir.join(format!("{category}-source.obj"));
-    let mut bytes = Vec::new();
-    crate::shapes::dataset::write_obj(
-        &mut bytes,
-        &placed,
-        &format!("{} placed in the {category}'s canonical frame: {how}", path.display()),
-    )?;
-    std::fs::write(&obj, &bytes).with_context(|| format!("cannot write {}", obj.display()))?;
     let wide = |v: nalgebra::Vector3<f32>| [0, 1, 2].map(|k| f64::from(v[k]));
+    let comment = format!("{} placed in the {category}'s canonical frame: {how}", path.display());
     let placement = SourcePlacement {
         file: path.display().to_string(),
         file_sha256: sha.to_string(),
@@ -295,17 +298,14 @@ fn write_placed_source(
         translation: wide(motion.translation),
         how,
     };
-    let placed_sha = sha256_hex(&bytes);
-    let record = PlacedSourceRecord {
-        category,
-        placed_from: &placement,
-        mesh: obj.display().to_string(),
-        mesh_sha256: placed_sha.clone(),
-        triangles: placed.triangles.len(),
-    };
-    let json = dir.join(format!("{category}-source.json"));
-    std::fs::write(&json, serde_json::to_string_pretty(&record)? + "\n")
-        .with_context(|| format!("cannot write {}", json.display()))?;
+    let (obj, placed_sha) =
+        write_source(dir, category, &placed, &comment, |mesh, mesh_sha256| PlacedSourceRecord {
+            category,
+            placed_from: &placement,
+            mesh,
+            mesh_sha256,
+            triangles: placed.triangles.len(),
+        })?;
     Ok(Some((obj, placed_sha, placement)))
 }
 
