@@ -108,6 +108,24 @@ fn a_users_mug_is_labelled_in_its_canonical_frame_and_the_placement_maps_the_fil
     .unwrap_or_else(|e| panic!("{e}"));
     assert!(assets.notes.first().is_some_and(|n| n.contains("placed from")), "{:?}", assets.notes);
 
+    // `trial` on the user's own file moves the labels back into its coordinates: they hold
+    // there as on the placed mesh (the same trials, another frame).
+    let held = |mesh: &Path| -> u64 {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_transgrasp"))
+            .args(["trial", "--seed", "7", "--json", "--mesh"])
+            .arg(mesh)
+            .arg("--grasps")
+            .arg(&out)
+            .output()
+            .unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        report["successes"].as_u64().unwrap()
+    };
+    let on_placed = held(&placed_path);
+    assert!(on_placed >= 2, "{on_placed} of {} held on the placed mesh", written.grasps.len());
+    assert_eq!(held(&file), on_placed, "the labels on the user's file");
+
     // The placed source is in its frame already: labelled again, it is labelled as it is.
     let again = dir.join("again").join("mug.json");
     run(Args { source: Some(placed_path.clone()), out: again.clone(), count: 1, ..args(&file) })

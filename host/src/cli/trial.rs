@@ -6,7 +6,9 @@
 //!
 //! The mesh is read and cleaned and rotated by `--up`, not re-centred (see
 //! [`crate::label::load_object_mesh`]): object-frame grasps are in the mesh file's coordinates,
-//! as `transgrasp label` writes them. Camera-frame grasps (header `frame: camera`, as
+//! as `transgrasp label` writes them; labels that `label --source FILE` made on the scan placed
+//! in its category's canonical frame (`object.placed_from`) are moved back into FILE's
+//! coordinates when `--mesh` is FILE itself (the same SHA-256). Camera-frame grasps (header `frame: camera`, as
 //! `transgrasp estimate` writes them) need `--pose`: the view JSON `transgrasp render` wrote
 //! (its `object_to_camera`, which maps render's bounding-box-centred object frame to the camera),
 //! and are mapped back into the object frame before the trials. The gripper is the file's
@@ -29,7 +31,7 @@ use transgrasp_sim::{
 };
 
 use super::BadInput;
-use crate::grasps_file::{Frame, GraspsFile};
+use crate::grasps_file::{Frame, GraspsFile, SourcePlacement};
 use crate::label::{load_object_mesh, to_sim_pose};
 use crate::mesh::UpAxis;
 use crate::render::CameraPose;
@@ -150,6 +152,15 @@ fn camera_to_object(g: &GraspPose, pose: &CameraPose, shift: [f32; 3]) -> GraspP
     }
 }
 
+/// A grasp in the frame a mesh file was placed in (`p_placed = R p_file + t`, the grasps file's
+/// `object.placed_from`) in the file's own coordinates.
+fn placed_to_file(g: &GraspPose, placed: &SourcePlacement) -> GraspPose {
+    let r = Mat3::from_fn(|i, j| placed.rotation[i][j] as f32);
+    let t = Vec3::from_fn(|i, _| placed.translation[i] as f32);
+    let rt = r.transpose();
+    GraspPose { rotation: rt * g.rotation, translation: rt * (g.translation - t), width: g.width }
+}
+
 /// Runs `transgrasp trial`.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let up = if args.up == "y" { UpAxis::Y } else { UpAxis::Z };
@@ -200,14 +211,34 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         settings.physics.stabilization_iterations = usize::from(n);
     }
 
+    // Labels of a scan that `transgrasp label` placed in its category's canonical frame, tried
+    // on the scan's own file: moved back into the file's coordinates.
+    let mesh_sha = std::fs::read(&args.mesh).map(|b| super::label::sha256_hex(&b)).ok();
+    let placed = file
+        .header
+        .object
+        .as_ref()
+        .and_then(|o| o.placed_from.as_ref())
+        .filter(|p| Some(&p.file_sha256) == mesh_sha.as_ref())
+        .filter(|_| file.header.frame == Frame::Object && up == UpAxis::Z);
+    if let Some(p) = placed {
+        eprintln!(
+            "{}: the grasps are in the canonical frame {} was placed in ({}); moved back into \
+             the file's coordinates",
+            args.grasps.display(),
+            args.mesh.display(),
+            p.how
+        );
+    }
     let grasps: Vec<transgrasp_sim::GraspPose> = file
         .grasps
         .iter()
         .map(|rec| {
             let pose = rec.to_pose();
-            let pose = match &camera {
-                Some(c) => camera_to_object(&pose, c, frame.translation),
-                None => pose,
+            let pose = match (&camera, placed) {
+                (Some(c), _) => camera_to_object(&pose, c, frame.translation),
+                (None, Some(p)) => placed_to_file(&pose, p),
+                (None, None) => pose,
             };
             to_sim_pose(&pose)
         })
