@@ -40,10 +40,10 @@ pub struct Args {
     /// Training shapes (after augmentation); default 240 (quick: 40).
     #[arg(long)]
     pub shapes: Option<usize>,
-    /// DIF-Decoder steps; default 2400 (quick: 300).
+    /// DIF-Decoder steps; default 2400, 9600 for bottles (quick: 300).
     #[arg(long)]
     pub steps: Option<usize>,
-    /// Encoder steps; default 1500 (quick: 150).
+    /// Encoder steps; default 1500, 3000 for bottles (quick: 150).
     #[arg(long)]
     pub encoder_steps: Option<usize>,
     /// Weight of the latent penalty mean(z^2) (default: the config's).
@@ -207,6 +207,11 @@ fn write_report(path: &std::path::Path, report: &impl serde::Serialize) -> anyho
     Ok(())
 }
 
+/// DIF-Decoder steps of a bottle model (the other categories keep `TrainConfig`'s).
+const BOTTLE_STEPS: usize = 9600;
+/// Shape Encoder steps of a bottle model.
+const BOTTLE_ENCODER_STEPS: usize = 3000;
+
 /// Rendered partial views per training shape for the encoder (REFERENCE renders 100).
 const VIEWS_PER_SHAPE: usize = 12;
 
@@ -229,9 +234,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.seed = args.seed;
     if let Some(s) = args.steps {
         cfg.steps = s;
+    } else if args.category == Category::Bottle && !args.quick {
+        // The bottle's part boundaries (shoulder, neck) correspond better the longer the
+        // decoder trains: part agreement on 16 held-out instances 0.934 / 0.941 / 0.951 at
+        // 2400 / 4800 / 9600 steps (docs/MEASUREMENTS.md issue 4, 2026-12-23), about ten
+        // minutes on two cores.
+        cfg.steps = BOTTLE_STEPS;
     }
     if let Some(s) = args.encoder_steps {
         cfg.encoder_steps = s;
+    } else if args.category == Category::Bottle && !args.quick {
+        // The longer-trained decoder's codes take the encoder longer to regress: its Chamfer-L1
+        // on one view 0.0146 at 1500 steps, 0.0110 at 3000 (the 2400-step decoder's: 0.0118).
+        cfg.encoder_steps = BOTTLE_ENCODER_STEPS;
     }
     if let Some(w) = args.latent_weight {
         if !(w >= 0.0 && w.is_finite()) {
