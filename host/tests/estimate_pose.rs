@@ -184,12 +184,7 @@ fn canonical_mesh_moves_a_mug_back_and_leaves_a_bowl_as_it_is() {
         transgrasp::pose::canonical_mesh(&moved, &prior, &FixedCode(vec![]), &[], Category::Mug)
             .unwrap();
     assert!(fit.is_some());
-    let worst = mesh
-        .vertices
-        .iter()
-        .zip(&back.vertices)
-        .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>().sqrt())
-        .fold(0.0f32, f32::max);
+    let worst = mesh.largest_vertex_offset(&back).unwrap();
     assert!(worst < 0.004, "a vertex {worst} m from where it was");
 
     let bowl = GeneratedShape::sample(Category::Bowl, 2).unwrap();

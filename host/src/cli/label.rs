@@ -275,12 +275,7 @@ fn write_placed_source(
         };
         (placed, motion, how)
     };
-    let moved = clean
-        .vertices
-        .iter()
-        .zip(&placed.vertices)
-        .map(|(a, b)| (0..3).map(|k| (a[k] - b[k]).powi(2)).sum::<f32>().sqrt())
-        .fold(0.0f32, f32::max);
+    let moved = clean.largest_vertex_offset(&placed).unwrap_or(f32::INFINITY);
     if moved <= ALREADY_PLACED_M {
         println!(
             "{}: already in the {category}'s canonical frame ({how}; no vertex would move by \

@@ -180,6 +180,15 @@ impl TriMesh {
         self.bounding_box().map_or(0.0, |(lo, hi)| norm(sub(hi, lo)))
     }
 
+    /// The largest distance between vertex `i` of `self` and vertex `i` of `other` (the same
+    /// mesh moved: how far the motion took any vertex); `None` when the vertex counts differ.
+    pub fn largest_vertex_offset(&self, other: &TriMesh) -> Option<f32> {
+        (self.vertices.len() == other.vertices.len()).then(|| {
+            let offsets = self.vertices.iter().zip(&other.vertices);
+            offsets.map(|(a, b)| norm(sub(*a, *b))).fold(0.0f32, f32::max)
+        })
+    }
+
     /// Area vector of triangle `t`: half the cross product, its length is the area and its
     /// direction the (right-hand rule) normal.
     #[inline]
