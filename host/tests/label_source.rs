@@ -27,7 +27,7 @@ fn args(file: &Path) -> Args {
     Args {
         category: "mug".into(),
         source: Some(file.to_path_buf()),
-        mesh_frame: "fit".into(),
+        mesh_frame: transgrasp::cli::MeshFrame::Fit,
         models: root().join("assets/models"),
         gripper: "jaco2-2f".into(),
         count: 3,

@@ -73,8 +73,8 @@ pub struct Args {
     /// as the model's shapes are, `pose::fit_canonical_frame`; bottles and bowls keep their
     /// bounding box's, which is theirs) or file (the mesh's bounding box, as until 2026-12-23,
     /// which puts a mug's origin between its body and its handle).
-    #[arg(long, default_value = "fit", value_parser = ["fit", "file"])]
-    pub mesh_frame: String,
+    #[arg(long, value_enum, default_value_t = super::MeshFrame::Fit)]
+    pub mesh_frame: super::MeshFrame,
     /// Source grasps per object (Table 1 tries each, Table 2 selects one of them).
     #[arg(long, default_value_t = 100)]
     pub candidates: usize,
@@ -271,7 +271,7 @@ fn objects_of(
             let (mesh, frame) =
                 to_object_frame(&clean, UpAxis::Z, &f).map_err(|e| BadInput(e.to_string()))?;
             let name = f.file_stem().and_then(|s| s.to_str()).unwrap_or("mesh").to_string();
-            let (mesh, size, frame_note) = if args.mesh_frame == "fit" {
+            let (mesh, size, frame_note) = if args.mesh_frame == super::MeshFrame::Fit {
                 let encoder =
                     assets.model.encoder.as_ref().context("the model has no Shape Encoder")?;
                 let (mesh, fit) = crate::pose::canonical_mesh(
@@ -282,16 +282,8 @@ fn objects_of(
                     category,
                 )
                 .with_context(|| format!("fitting the canonical frame of {}", f.display()))?;
-                let note = fit.map(|fit| {
-                    format!(
-                        "canonical frame fitted to the whole mesh: yaw {:.1} deg, axis at ({:.1}, \
-                         {:.1}) mm from the bounding box's centre, residual {:.2} mm",
-                        fit.yaw.to_degrees(),
-                        fit.origin.x * 1e3,
-                        fit.origin.y * 1e3,
-                        fit.residual * 1e3
-                    )
-                });
+                let note =
+                    fit.map(|fit| format!("canonical frame fitted to the whole mesh: {fit}"));
                 let size = mesh.diagonal();
                 (mesh, size, note)
             } else {

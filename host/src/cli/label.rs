@@ -33,7 +33,7 @@ use sha2::{Digest, Sha256};
 use transgrasp_sim::decompose::default_cache_dir;
 use transgrasp_sim::{DecompositionCache, PreparedObject, VhacdSettings};
 
-use super::BadInput;
+use super::{BadInput, MeshFrame};
 use crate::grasps_file::{
     Frame, GraspRecord, GraspsFile, GraspsHeader, ObjectIdentity, SourcePlacement,
 };
@@ -58,8 +58,8 @@ pub struct Args {
     /// body's axis at the origin and the handle along +x, fitted with the category's model;
     /// the placed mesh is written as <dir>/<category>-source.obj) or file (the file's own
     /// coordinates, for a mesh already in that frame).
-    #[arg(long, default_value = "fit", value_parser = ["fit", "file"])]
-    pub mesh_frame: String,
+    #[arg(long, value_enum, default_value_t = MeshFrame::Fit)]
+    pub mesh_frame: MeshFrame,
     /// Folder of the trained models (--mesh-frame fit of a mug fits its frame with the model).
     #[arg(long, default_value = "assets/models")]
     pub models: PathBuf,
@@ -262,14 +262,8 @@ fn write_placed_source(
         .with_context(|| format!("fitting the canonical frame of {}", path.display()))?;
         let how = match fit {
             Some(f) => format!(
-                "canonical frame fitted to the whole mesh with the {category} model in {}: \
-                 yaw {:.1} deg, axis ({:.1}, {:.1}) mm from the bounding box's centre, residual \
-                 {:.2} mm",
-                models.display(),
-                f.yaw.to_degrees(),
-                f.origin.x * 1e3,
-                f.origin.y * 1e3,
-                f.residual * 1e3
+                "canonical frame fitted to the whole mesh with the {category} model in {}: {f}",
+                models.display()
             ),
             None => "bounding box centred".to_string(),
         };
@@ -371,9 +365,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned());
             let name = stem.unwrap_or_else(|| category.to_string());
             let sha = sha256_hex(&bytes);
-            let placed = match args.mesh_frame.as_str() {
-                "fit" => write_placed_source(category, path, &sha, dir, &args.models)?,
-                _ => None,
+            let placed = match args.mesh_frame {
+                MeshFrame::Fit => write_placed_source(category, path, &sha, dir, &args.models)?,
+                MeshFrame::File => None,
             };
             match placed {
                 Some((placed, placed_sha, placement)) => {
@@ -491,7 +485,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
          reference protocol; score: lift-shake, 4 mm / 4 deg jitter)",
         args.source
             .as_ref()
-            .map(|p| format!(" --source {} --mesh-frame {}", p.display(), args.mesh_frame))
+            .map(|p| format!(" --source {} --mesh-frame {}", p.display(), args.mesh_frame.name()))
             .unwrap_or_default(),
         args.gripper,
         args.count,

@@ -14,6 +14,26 @@ pub mod shapes;
 pub mod train;
 pub mod trial;
 
+/// The frame a mesh file is taken in (`eval --meshes`, `train --meshes`, `label --source`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum MeshFrame {
+    /// The category's canonical frame, fitted to the whole mesh (`pose::canonical_mesh`): a
+    /// mug's body axis at the origin and its handle along +x, where the model's shapes are.
+    Fit,
+    /// The file's own frame.
+    File,
+}
+
+impl MeshFrame {
+    /// The flag's value.
+    pub fn name(self) -> &'static str {
+        match self {
+            MeshFrame::Fit => "fit",
+            MeshFrame::File => "file",
+        }
+    }
+}
+
 /// Exit codes shared by every subcommand.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum ExitCode {

@@ -87,8 +87,8 @@ pub struct Args {
     /// With --meshes, the frame each mesh is measured in: fit (its category's canonical frame,
     /// fitted to the whole mesh, `pose::canonical_mesh`, as `eval --meshes` does) or file (its
     /// bounding box's, as until 2026-12-23).
-    #[arg(long, default_value = "fit", value_parser = ["fit", "file"])]
-    pub mesh_frame: String,
+    #[arg(long, value_enum, default_value_t = super::MeshFrame::Fit)]
+    pub mesh_frame: super::MeshFrame,
     /// Surface-extraction cells per side for the measurements.
     #[arg(long, default_value_t = SURFACE_RESOLUTION)]
     pub resolution: usize,
@@ -161,13 +161,13 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
     // Each scan in its category's canonical frame, where the model's shapes are (a mug's body
     // centred, its handle along +x; a scan's bounding box puts a mug's origin 17-19 mm off).
     // (Made only when asked for: the prior copies the decoder's weights.)
-    let canonical = match args.mesh_frame.as_str() {
-        "fit" => Some((
+    let canonical = match args.mesh_frame {
+        super::MeshFrame::Fit => Some((
             crate::pose::DifPrior::new(&model.dif),
             model.encoder.as_ref().context("the model has no Shape Encoder")?,
             model.mean_code(),
         )),
-        _ => None,
+        super::MeshFrame::File => None,
     };
     let place = canonical.as_ref().map(|(prior, encoder, mean)| {
         move |mesh: &crate::mesh::TriMesh| {

@@ -8,10 +8,10 @@
 //! [`crate::label::load_object_mesh`]): object-frame grasps are in the mesh file's coordinates,
 //! as `transgrasp label` writes them; labels that `label --source FILE` made on the scan placed
 //! in its category's canonical frame (`object.placed_from`) are moved back into FILE's
-//! coordinates when `--mesh` is FILE itself (the same SHA-256). Camera-frame grasps (header `frame: camera`, as
-//! `transgrasp estimate` writes them) need `--pose`: the view JSON `transgrasp render` wrote
-//! (its `object_to_camera`, which maps render's bounding-box-centred object frame to the camera),
-//! and are mapped back into the object frame before the trials. The gripper is the file's
+//! coordinates when `--mesh` is FILE itself (the same SHA-256). Camera-frame grasps (header
+//! `frame: camera`, as `transgrasp estimate` writes them) need `--pose`: the view JSON
+//! `transgrasp render` wrote (its `object_to_camera`, which maps render's bounding-box-centred
+//! object frame to the camera), and are mapped back into the object frame before the trials. The gripper is the file's
 //! (`header.gripper`) unless `--gripper` names another. Each grasp runs one trial seeded by
 //! `trial_seed(S, index)` (rayon, thread-count independent); the command prints each outcome and
 //! the success rate, or with `--json` one object with `trials`, `successes`, `success_rate`
@@ -213,14 +213,16 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
     // Labels of a scan that `transgrasp label` placed in its category's canonical frame, tried
     // on the scan's own file: moved back into the file's coordinates.
-    let mesh_sha = std::fs::read(&args.mesh).map(|b| super::label::sha256_hex(&b)).ok();
+    // (The mesh file is hashed only when the grasps name a placement.)
     let placed = file
         .header
         .object
         .as_ref()
         .and_then(|o| o.placed_from.as_ref())
-        .filter(|p| Some(&p.file_sha256) == mesh_sha.as_ref())
-        .filter(|_| file.header.frame == Frame::Object && up == UpAxis::Z);
+        .filter(|_| file.header.frame == Frame::Object && up == UpAxis::Z)
+        .filter(|p| {
+            std::fs::read(&args.mesh).is_ok_and(|b| super::label::sha256_hex(&b) == p.file_sha256)
+        });
     if let Some(p) = placed {
         eprintln!(
             "{}: the grasps are in the canonical frame {} was placed in ({}); moved back into \

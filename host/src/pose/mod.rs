@@ -678,6 +678,20 @@ pub struct CanonicalFit {
     pub residual: f32,
 }
 
+impl core::fmt::Display for CanonicalFit {
+    /// `yaw Y deg, axis (X, Y) mm from the bounding box's centre, residual R mm`.
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        write!(
+            f,
+            "yaw {:.1} deg, axis ({:.1}, {:.1}) mm from the bounding box's centre, residual {:.2} mm",
+            self.yaw.to_degrees(),
+            self.origin.x * 1e3,
+            self.origin.y * 1e3,
+            self.residual * 1e3
+        )
+    }
+}
+
 impl CanonicalFit {
     /// Object-frame point -> canonical frame (m).
     pub fn to_canonical(&self, p: [f32; 3]) -> [f32; 3] {
@@ -792,8 +806,8 @@ pub fn centre_bounding_box(
 ) -> Option<(crate::mesh::TriMesh, RigidMotion)> {
     let (lo, hi) = mesh.bounding_box()?;
     let translation = -(Vector3::from(lo) + Vector3::from(hi)) * 0.5;
-    let centred = mesh.map_vertices(|p| (Vector3::from(p) + translation).into());
-    Some((centred, RigidMotion { rotation: Matrix3::identity(), translation }))
+    let motion = RigidMotion { rotation: Matrix3::identity(), translation };
+    Some((mesh.map_vertices(|p| motion.apply(p)), motion))
 }
 
 /// Minimum number of points for a pose.
