@@ -604,27 +604,32 @@ fn pipeline(
     // Transfer (and the reconstruction it extracts).
     let idx = assets.candidate_indices(cfg.grasps.candidates, seed);
     let resolution = crate::transfer::pipeline::EstimateOptions::default().resolution;
-    let (transferred, field) = match assets.transfer(&idx, &pose.latent, est.scale, resolution) {
-        Ok(stage) => {
-            let tr = stage.transferred;
-            report.timed("surface", stage.surface_ms, format!("decoder surface at {resolution}^3"));
-            report.timed(
-                "transfer",
-                stage.transfer_ms,
-                format!(
-                    "{} of {} source grasps transferred ({} dropped)",
-                    tr.grasps.len(),
-                    idx.len(),
-                    tr.dropped.total()
-                ),
-            );
-            (tr, stage.field)
-        }
-        Err(e) => {
-            report.failed("transfer", None, e.to_string());
-            return Ok(());
-        }
-    };
+    let (transferred, field, solid) =
+        match assets.transfer(&idx, &pose.latent, est.scale, resolution) {
+            Ok(stage) => {
+                let tr = stage.transferred;
+                report.timed(
+                    "surface",
+                    stage.surface_ms,
+                    format!("decoder surface at {resolution}^3"),
+                );
+                report.timed(
+                    "transfer",
+                    stage.transfer_ms,
+                    format!(
+                        "{} of {} source grasps transferred ({} dropped)",
+                        tr.grasps.len(),
+                        idx.len(),
+                        tr.dropped.total()
+                    ),
+                );
+                (tr, stage.field, stage.solid)
+            }
+            Err(e) => {
+                report.failed("transfer", None, e.to_string());
+                return Ok(());
+            }
+        };
     if transferred.grasps.is_empty() {
         report.failed("transfer", None, "every transferred grasp was degenerate");
         return Ok(());
@@ -711,6 +716,7 @@ fn pipeline(
         &check,
     );
     crate::transfer::pipeline::set_observed_gaps(&mut ranked, &object_points);
+    crate::transfer::pipeline::set_levers(&mut ranked, solid.as_ref());
     rank(&mut ranked, &refine_cfg, &crate::transfer::pipeline::Selection::default());
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
@@ -850,6 +856,15 @@ fn pipeline(
     // Execution on the true object.
     let t = Instant::now();
     let chosen = top[0];
+    report.notes.push(format!(
+        "selected: closing {:.1} mm wide, source label score {:.2}, {:.1} mm from the \
+         reconstruction's centre of mass ({:.2} N m of gravity moment as ceramic, limit {:.2})",
+        chosen.object.width() * 1e3,
+        chosen.source_score,
+        chosen.lever * 1e3,
+        chosen.moment,
+        crate::transfer::pipeline::MAX_MOMENT_NM,
+    ));
     let in_truth = camera_to_true_object(&chosen.camera, &truth);
     let Ok(pose_truth) = in_truth.to_pose() else {
         report.failed("physics", Some(t), "the chosen grasp is degenerate in the object frame");

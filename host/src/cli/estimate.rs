@@ -187,6 +187,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "size": p.scale,
                 "residual_m": out.pose.residual,
             },
+            // The reconstruction as a uniform solid: what the selection's gravity moment uses.
+            "reconstruction": out.solid.map(|s| {
+                let c = p.object_to_camera(&s.centre);
+                serde_json::json!({
+                    "volume_m3": s.volume_m3,
+                    "centre_of_mass_camera": [c.x, c.y, c.z],
+                })
+            }),
             "grasps_written": file.grasps.len(),
             "transferred": out.grasps.len(),
             "dropped": out.dropped,

@@ -113,6 +113,11 @@ pub struct Args {
     /// first in Table 2's selection; 0 turns the observed class off.
     #[arg(long, default_value_t = crate::transfer::pipeline::MAX_OBSERVED_GAP_M)]
     pub max_observed_gap: f32,
+    /// Clear grasps whose gravity moment about their closing line exceeds this (N m, the
+    /// reconstruction as a ceramic solid) rank after the others in Table 2's selection; `inf`
+    /// turns the split off.
+    #[arg(long, default_value_t = crate::transfer::pipeline::MAX_MOMENT_NM)]
+    pub max_moment: f32,
     /// Order of the clear grasps in Table 2's selection: robust (the source label's robustness
     /// score, then the onboard rule), onboard (the onboard rule) or clearance (the most
     /// clearance from the reconstruction first).
@@ -166,6 +171,10 @@ struct StudyRow {
     source_score: f32,
     /// Distance of the farther contact from the observed cloud (m).
     observed_gap: f32,
+    /// Distance (m) of the closing line from the reconstruction's centre of mass.
+    lever: f32,
+    /// The reconstruction's weight (as a ceramic solid) times `lever` (N m).
+    moment: f32,
     /// The grasp in the estimated object frame (m): p1, p2, approach, depth.
     p1: [f32; 3],
     p2: [f32; 3],
@@ -196,6 +205,13 @@ struct ObjectResult {
     table2_outcome: Option<&'static str>,
     #[serde(skip_serializing_if = "Vec::is_empty")]
     selection_study: Vec<StudyRow>,
+    /// The reconstruction's enclosed volume (m^3) and centre of mass (estimated object frame,
+    /// m), with `--study-selection`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    reconstructed_solid: Option<(f32, [f32; 3])>,
+    /// The true object's volume (m^3), with `--study-selection`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    true_volume_m3: Option<f32>,
     pose: Option<PoseErrors>,
     /// The pose errors under NOCS's rule for mugs (symmetric when the view does not show the
     /// handle, [`crate::pose::metrics::handle_seen`]); the same as `pose` otherwise.
@@ -486,12 +502,14 @@ fn eval_object(
                 "onboard" => crate::transfer::pipeline::SelectionOrder::Onboard,
                 _ => crate::transfer::pipeline::SelectionOrder::Robust,
             },
+            max_moment: args.max_moment,
         },
         seed,
         ..EstimateOptions::default()
     };
     let t = Instant::now();
     let mut est_pose = None;
+    let mut solid = None;
     let mut t2_outcome = None;
     let (t2, perr) = match estimate(assets, cloud, &opts) {
         Ok(out) => {
@@ -515,6 +533,7 @@ fn eval_object(
                 t2_outcome = Some(outcome.map_or("none selected", |o| o.0));
                 let ok = outcome.is_some_and(|o| o.1);
                 if args.study_selection {
+                    solid = out.solid.map(|s| (s.volume_m3, [s.centre.x, s.centre.y, s.centre.z]));
                     study = study_selection(
                         &out.grasps,
                         &gt,
@@ -562,6 +581,8 @@ fn eval_object(
         (Some(est), Some(false)) => Some(pose_errors(est, &gt, true)),
         _ => perr,
     };
+    let true_volume_m3 =
+        if study.is_empty() { None } else { prepared.as_ref().map(|p| p.volume()) };
     Ok(ObjectResult {
         category: category.name().into(),
         name: obj.name.clone(),
@@ -571,6 +592,8 @@ fn eval_object(
         table2_success: t2,
         table2_outcome: t2_outcome,
         selection_study: study,
+        reconstructed_solid: solid,
+        true_volume_m3,
         pose: perr,
         pose_nocs,
         handle_share,
@@ -622,6 +645,8 @@ fn study_selection(
                 source_index: g.source_index,
                 source_score: g.source_score,
                 observed_gap: g.observed_gap,
+                lever: g.lever,
+                moment: g.moment,
                 p1: v(g.object.p1),
                 p2: v(g.object.p2),
                 approach: v(g.object.approach),
@@ -671,6 +696,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .map_err(|e| BadInput(format!("--category: {e} or all")))?,
         ]
     };
+    if args.max_moment.is_nan() || args.max_moment < 0.0 {
+        return Err(BadInput(format!(
+            "--max-moment {}: expected a moment in N m, at least 0 (inf turns the split off)",
+            args.max_moment
+        ))
+        .into());
+    }
     if args.objects == 0 || args.candidates == 0 {
         return Err(BadInput("--objects and --candidates must be at least 1".into()).into());
     }

@@ -71,6 +71,31 @@ pub struct SparseField {
 }
 
 impl SparseField {
+    /// The enclosed volume and its centroid (shape units): every grid vertex stands for the
+    /// cube of one cell about it, filled by `clamp(1/2 - v / cell, 0, 1)` of its value `v` (a
+    /// plane through the cube's centre half fills it, a distance of half a cell either way
+    /// fills or empties it). Unlike the marching-cubes mesh's volume, it keeps a wall thinner
+    /// than a cell, which the grid's vertices may all see from outside: a 4 mm bowl wall on
+    /// 5 mm cells counts about 0.6 of its volume where the mesh loses it. `None` if nothing is
+    /// inside.
+    pub fn solid(&self) -> Option<([f32; 3], f64)> {
+        let n = self.grid.cells;
+        let dims = [n[0] + 1, n[1] + 1, n[2] + 1];
+        let cell = f64::from(self.grid.cell);
+        let (mut fill, mut moment) = (0.0f64, [0.0f64; 3]);
+        for (idx, &v) in self.values.iter().enumerate() {
+            let f = (0.5 - f64::from(v) / cell).clamp(0.0, 1.0);
+            if f > 0.0 {
+                let ijk = [idx % dims[0], (idx / dims[0]) % dims[1], idx / (dims[0] * dims[1])];
+                fill += f;
+                for ((m, &i), &o) in moment.iter_mut().zip(&ijk).zip(&self.grid.origin) {
+                    *m += f * (f64::from(o) + i as f64 * cell);
+                }
+            }
+        }
+        (fill > 0.0).then(|| (moment.map(|m| (m / fill) as f32), fill * cell.powi(3)))
+    }
+
     /// Bounds `(lo, hi)` of the field at `p`: `v - L d` and `v + L d` over the exactly evaluated
     /// corners (value `v`, distance `d` from `p`) of the cell of 1, 2, 4 or 8 grid cells that
     /// holds `p` (the finest with an evaluated corner; `p` clamped into the grid to find it, the
@@ -932,6 +957,36 @@ mod tests {
         let median = widths[widths.len() / 2];
         assert!(median <= 2.0 * 0.5 * grid.cell * 3f32.sqrt(), "{median}");
         assert_eq!(field.bounds(&[f32::NAN, 0.0, 0.0]), (f32::NEG_INFINITY, f32::INFINITY));
+    }
+
+    #[test]
+    fn the_sampled_solid_keeps_a_wall_thinner_than_a_cell() {
+        // The shell: a 0.02 wall at radius 0.3 on 0.025 cells, and a ball of radius 0.04 inside.
+        let grid = Grid::new([-0.5; 3], [0.5; 3], 40).unwrap();
+        let field = sparse_field(|pts: &[[f32; 3]]| pts.iter().map(shell).collect(), &grid, 1.0);
+        let ball = 4.0 / 3.0 * std::f64::consts::PI * 0.04f64.powi(3);
+        let wall = 4.0 / 3.0 * std::f64::consts::PI * (0.31f64.powi(3) - 0.29f64.powi(3));
+        let (centre, volume) = field.solid().unwrap();
+        let truth = wall + ball;
+        assert!((volume / truth - 1.0).abs() < 0.1, "{volume} against {truth}");
+        let expected = [0.05, -0.02, 0.04].map(|c| (c * ball / truth) as f32);
+        for (c, e) in centre.iter().zip(expected) {
+            assert!((c - e).abs() < 2e-3, "{centre:?} against {expected:?}");
+        }
+        // A solid ball of radius 0.2 off the centre.
+        let solid_ball = |p: &[f32; 3]| {
+            ((p[0] - 0.1).powi(2) + p[1].powi(2) + (p[2] + 0.05).powi(2)).sqrt() - 0.2
+        };
+        let field =
+            sparse_field(|pts: &[[f32; 3]]| pts.iter().map(solid_ball).collect(), &grid, 1.0);
+        let (centre, volume) = field.solid().unwrap();
+        let truth = 4.0 / 3.0 * std::f64::consts::PI * 0.2f64.powi(3);
+        assert!((volume / truth - 1.0).abs() < 0.02, "{volume} against {truth}");
+        for (c, e) in centre.iter().zip([0.1, 0.0, -0.05]) {
+            assert!((c - e).abs() < 1e-3, "{centre:?}");
+        }
+        let empty = sparse_field(|pts: &[[f32; 3]]| vec![1.0; pts.len()], &grid, 1.0);
+        assert_eq!(empty.solid(), None);
     }
 
     #[test]

@@ -445,6 +445,8 @@ impl CategoryAssets {
                     source_index: si,
                     source_score: self.label_scores.get(si).copied().unwrap_or(1.0),
                     observed_gap: f32::INFINITY,
+                    lever: f32::NAN,
+                    moment: f32::NAN,
                 }
             })
             .collect()
@@ -515,6 +517,10 @@ impl CategoryAssets {
         let (mesh, field) = extract_surface_and_field(&dec, resolution)
             .map_err(|e| stage("surface")(e.to_string()))?;
         let t1 = Instant::now();
+        let solid = field.solid().map(|(c, v)| SolidEstimate {
+            centre: Vec3::new(c[0], c[1], c[2]) * size,
+            volume_m3: (v * f64::from(size).powi(3)) as f32,
+        });
         let normals = mesh.vertex_normals();
         let surface = TargetSurface::with_normals(&dec, mesh.vertices, normals)
             .map_err(|e| stage("transfer")(e.to_string()))?;
@@ -531,6 +537,7 @@ impl CategoryAssets {
         Ok(TransferStage {
             transferred: out,
             field,
+            solid,
             surface_ms: (t1 - t0).as_secs_f64() * 1e3,
             transfer_ms: (t2 - t1).as_secs_f64() * 1e3,
         })
@@ -545,10 +552,24 @@ pub struct TransferStage {
     /// The decoder's field as the surface extraction sampled it: its bounds spare later queries
     /// at the same code (the clearance check, the clutter test).
     pub field: SparseField,
+    /// The reconstruction as a uniform solid, from the sampled field ([`SparseField::solid`];
+    /// `None` if nothing is inside).
+    pub solid: Option<SolidEstimate>,
     /// Time of the surface extraction (ms).
     pub surface_ms: f64,
     /// Time of the transfer proper (ms).
     pub transfer_ms: f64,
+}
+
+/// The reconstructed surface as a uniform solid: what the selection knows of the object's mass
+/// distribution.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolidEstimate {
+    /// Centre of the enclosed volume (object frame under the estimate, m): the centre of mass
+    /// of a uniform object.
+    pub centre: Vec3,
+    /// Enclosed volume (m^3).
+    pub volume_m3: f32,
 }
 
 /// The encoder as the pose estimator's code initialisation.
@@ -607,6 +628,11 @@ pub struct Selection {
     pub max_observed_gap: f32,
     /// How the clear grasps are ordered.
     pub order: SelectionOrder,
+    /// The clear grasps (those that keep `min_clearance`) whose gravity moment about the
+    /// closing line ([`RankedGrasp::moment`], N m) is within this rank before every other
+    /// grasp, the observed class included ([`MAX_MOMENT_NM`] by default; infinite: no such
+    /// tier, the order of before).
+    pub max_moment: f32,
 }
 
 impl Default for Selection {
@@ -615,6 +641,7 @@ impl Default for Selection {
             min_clearance: MIN_OPEN_CLEARANCE_M,
             max_observed_gap: MAX_OBSERVED_GAP_M,
             order: SelectionOrder::Robust,
+            max_moment: MAX_MOMENT_NM,
         }
     }
 }
@@ -630,6 +657,24 @@ impl Default for Selection {
 /// on seed 1 (20 a category, replayed: bowl 50 -> 85%, mug 100 -> 95%, bottle 100%; measured:
 /// 75 / 95 / 100%); 8 and 15 mm did worse (docs/MEASUREMENTS.md issue 6).
 pub const MAX_OBSERVED_GAP_M: f32 = 0.01;
+
+/// Density (kg/m^3) the selection assumes of the object: glazed ceramic, as the physics trials
+/// assume (`transgrasp_sim::object::CERAMIC_DENSITY`).
+pub const ASSUMED_DENSITY_KG_M3: f32 = 2400.0;
+
+/// Largest gravity moment (N m) about a grasp's closing line for the grasp to rank with the
+/// first of the usable ones ([`RankedGrasp::moment`], [`rank`]). The fingers hold a twist about
+/// the line they close along only by their contacts' friction, and the lift and the arm's
+/// motions accelerate the object's mass about it: under lift-and-shake a bottle's clear grasps
+/// held 99% of the time below 0.1 N m and 49% above 1.2 (40 bottles), a mug's 87% below 0.1
+/// and 16% from 0.3 to 0.4 (40 mugs). Measured with `transgrasp eval --category C --objects 20
+/// --seed S --skip-table1 --study-selection --protocol lift-shake` (each ranked grasp tried on
+/// the true object), the limit chosen on seed 2 by replaying the selection on the recorded
+/// outcomes (0.2 to 0.5 N m alike: bottle 100% against 90% without, mug 100 and bowl 95% as
+/// without; 0.6 / 0.8: bottle 95 / 90%), the middle of that range taken, and checked on seed 3
+/// (95 / 95 / 80%, as without) and then measured on new objects (seeds 4 and 5, 40 a category:
+/// docs/MEASUREMENTS.md issue 6, "Grasps near the centre of mass").
+pub const MAX_MOMENT_NM: f32 = 0.3;
 
 /// How [`rank`] orders the valid, scene-clear grasps that keep the clearance.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -666,6 +711,15 @@ pub struct RankedGrasp {
     /// on the seen surface is where the camera put it, one on the reconstructed far side is
     /// where the pose and the shape code put it. Infinite where nothing was observed.
     pub observed_gap: f32,
+    /// Distance (m) from the closing line (through both contacts) to the reconstruction's centre
+    /// of mass ([`SolidEstimate::centre`], [`set_levers`]): the arm that accelerations of the
+    /// lift and of the arm's motion twist the object about the fingers with. NaN when unknown.
+    pub lever: f32,
+    /// The weight of the reconstruction as a solid of [`ASSUMED_DENSITY_KG_M3`] times
+    /// [`Self::lever`] (N m): the moment gravity twists the object with when the closing line
+    /// is level and the centre of mass beside it, and the scale of the arm's accelerations'.
+    /// NaN when unknown.
+    pub moment: f32,
 }
 
 /// Smallest clearance the selection asks of the open gripper against the reconstructed
@@ -786,6 +840,8 @@ pub struct EstimateOutput {
     pub dropped: usize,
     /// Grasps rejected by the scene checks.
     pub scene_rejected: usize,
+    /// The reconstruction as a solid (object frame under `pose`), when its surface closes.
+    pub solid: Option<SolidEstimate>,
     /// Per-stage wall time (ms), in order.
     pub timings: Vec<(&'static str, f64)>,
 }
@@ -906,6 +962,7 @@ pub fn estimate(
         &check,
     );
     set_observed_gaps(&mut grasps, &object_points);
+    set_levers(&mut grasps, stage.solid.as_ref());
     let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
 
@@ -919,8 +976,31 @@ pub fn estimate(
         grasps,
         dropped: transferred.dropped.total(),
         scene_rejected,
+        solid: stage.solid,
         timings,
     })
+}
+
+/// Sets each grasp's [`RankedGrasp::lever`] and [`RankedGrasp::moment`] from the
+/// reconstruction's `solid` (NaN for every grasp without one).
+pub fn set_levers(grasps: &mut [RankedGrasp], solid: Option<&SolidEstimate>) {
+    const GRAVITY_MPS2: f32 = 9.81;
+    for g in grasps {
+        (g.lever, g.moment) = match solid {
+            Some(s) => {
+                let lever = distance_to_line(&s.centre, &g.object.p1, &g.object.p2);
+                (lever, ASSUMED_DENSITY_KG_M3 * s.volume_m3 * GRAVITY_MPS2 * lever)
+            }
+            None => (f32::NAN, f32::NAN),
+        };
+    }
+}
+
+/// Distance from `c` to the line through `a` and `b` (to `a` when they coincide).
+fn distance_to_line(c: &Vec3, a: &Vec3, b: &Vec3) -> f32 {
+    let (w, u) = (c - a, b - a);
+    let n = u.norm();
+    if n > 0.0 { w.cross(&u).norm() / n } else { w.norm() }
 }
 
 /// Sets each grasp's [`RankedGrasp::observed_gap`]: the distance from its farther contact to
@@ -951,8 +1031,11 @@ pub fn set_observed_gaps(grasps: &mut [RankedGrasp], points: &[[f32; 3]]) {
 /// (most clearance first); then the scene-rejected and the invalid, by the onboard rule. Before
 /// all of them, in the same order among themselves, the valid scene-clear grasps whose contacts
 /// both lie within `max_observed_gap` of the observed cloud (default [`MAX_OBSERVED_GAP_M`]).
+/// And before all that, in the same order, the clear grasps of the first class whose gravity
+/// moment about the closing line is known and within `max_moment` (default [`MAX_MOMENT_NM`];
+/// infinite: no such tier).
 pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig, selection: &Selection) {
-    let Selection { min_clearance, max_observed_gap, order } = *selection;
+    let Selection { min_clearance, max_observed_gap, order, max_moment } = *selection;
     let class = |g: &RankedGrasp| {
         if !g.refined.is_valid() {
             3
@@ -995,11 +1078,16 @@ pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig, selection: &Selec
         grasps.extend(group);
     }
     pool.clear();
-    // A stable sort: the observed class first, each part in the order above.
+    // Stable sorts, each part in the order above: the observed class first; then, with a
+    // finite moment limit, the clear grasps within it before all others (an unknown moment is
+    // not within it: without the reconstruction's solid, the order of before).
     let observed = |g: &RankedGrasp| {
         g.refined.is_valid() && g.scene == SceneVerdict::Clear && g.observed_gap <= max_observed_gap
     };
     grasps.sort_by_key(|g| !observed(g));
+    if max_moment.is_finite() {
+        grasps.sort_by_key(|g| !(class(g) == 0 && g.moment <= max_moment));
+    }
 }
 
 #[cfg(test)]
@@ -1125,6 +1213,8 @@ mod tests {
             source_index: id,
             source_score: score,
             observed_gap: f32::INFINITY,
+            lever: f32::NAN,
+            moment: f32::NAN,
         }
     }
 
@@ -1148,6 +1238,62 @@ mod tests {
         };
         assert_eq!(order(SelectionOrder::Robust), [2, 1, 0, 3, 4]);
         assert_eq!(order(SelectionOrder::Onboard), [0, 2, 1, 3, 4]);
+    }
+
+    #[test]
+    fn clear_grasps_within_the_moment_limit_rank_first_the_rest_in_their_own_order() {
+        let cfg = RefineConfig::default();
+        let clear = SceneVerdict::Clear;
+        let with_moment = |mut g: RankedGrasp, m: f32| {
+            g.moment = m;
+            g
+        };
+        let seen = |mut g: RankedGrasp| {
+            g.observed_gap = 0.004;
+            g
+        };
+        let pool = vec![
+            // The best score, but 0.9 N m about its closing line: after the clear grasps within
+            // the limit.
+            with_moment(candidate(0, 1.0, 0.01, 0.02, clear), 0.9),
+            with_moment(candidate(1, 0.5, 0.10, 0.02, clear), 0.2),
+            // Unknown moment: not in the first tier, where it was among the rest.
+            candidate(2, 0.4, 0.10, 0.02, clear),
+            // Seen, but beyond the limit: after the clear grasps within it, first of the rest.
+            seen(with_moment(candidate(3, 0.9, 0.01, 0.02, clear), 0.6)),
+            // Within the limit but too close to the reconstruction: where it was, after every
+            // clear grasp (an open finger that grazes the reconstruction starts in the object
+            // as often as not).
+            with_moment(candidate(4, 1.0, 0.00, 0.001, clear), 0.01),
+            // Through the table: last, whatever its moment.
+            with_moment(candidate(5, 1.0, 0.00, 0.05, SceneVerdict::BelowTable(0.01)), 0.0),
+        ];
+        let order = |max_moment: f32| {
+            let mut g = pool.clone();
+            rank(&mut g, &cfg, &Selection { max_moment, ..Selection::default() });
+            g.iter().map(|g| g.source_index).collect::<Vec<_>>()
+        };
+        assert_eq!(order(MAX_MOMENT_NM), [1, 3, 0, 2, 4, 5]);
+        // Without the limit: the observed class, then the robust order.
+        assert_eq!(order(f32::INFINITY), [3, 0, 1, 2, 4, 5]);
+    }
+
+    #[test]
+    fn the_lever_is_the_centre_of_mass_distance_from_the_closing_line() {
+        // Contacts at x = -+0.04 on the line y = 0.03, z = 0: the centre of mass at the origin
+        // lies 0.03 m off it.
+        let mut g = candidate(0, 1.0, 0.0, 0.02, SceneVerdict::Clear);
+        g.object.p1 = Vec3::new(-0.04, 0.03, 0.0);
+        g.object.p2 = Vec3::new(0.04, 0.03, 0.0);
+        let solid = SolidEstimate { centre: Vec3::zeros(), volume_m3: 1e-4 };
+        let mut grasps = vec![g];
+        set_levers(&mut grasps, Some(&solid));
+        assert!((grasps[0].lever - 0.03).abs() < 1e-6, "{}", grasps[0].lever);
+        // 0.24 kg of ceramic, 2.35 N, 3 cm off the line.
+        let expected = ASSUMED_DENSITY_KG_M3 * 1e-4 * 9.81 * 0.03;
+        assert!((grasps[0].moment - expected).abs() < 1e-5, "{}", grasps[0].moment);
+        set_levers(&mut grasps, None);
+        assert!(grasps[0].lever.is_nan() && grasps[0].moment.is_nan());
     }
 
     #[test]
