@@ -189,11 +189,23 @@ pub struct GraspsConfig {
     pub candidates: usize,
     /// Grasps kept after selection (drawn, written, ranked).
     pub top: usize,
+    /// Density (kg/m^3) the selection assumes of the object when it weighs the reconstruction
+    /// (default 2400, glazed ceramic, as the physics trials assume; water 1000).
+    pub density_kg_m3: f32,
+    /// The clear grasps whose gravity moment about their closing line is within this (N m)
+    /// rank first (default 0.3, measured with the KG-2; `inf`: the order without it).
+    pub max_moment_nm: f32,
 }
 
 impl Default for GraspsConfig {
     fn default() -> Self {
-        GraspsConfig { candidates: 100, top: 5 }
+        use crate::transfer::pipeline::{ASSUMED_DENSITY_KG_M3, MAX_MOMENT_NM};
+        GraspsConfig {
+            candidates: 100,
+            top: 5,
+            density_kg_m3: ASSUMED_DENSITY_KG_M3,
+            max_moment_nm: MAX_MOMENT_NM,
+        }
     }
 }
 
@@ -593,6 +605,20 @@ impl PipelineConfig {
                 "grasps.top",
                 format!("is {} with grasps.candidates = {}", g.top, g.candidates),
                 "use 1 to grasps.candidates",
+            ));
+        }
+        if !(g.density_kg_m3.is_finite() && (10.0..=25_000.0).contains(&g.density_kg_m3)) {
+            return Err(c.fail(
+                "grasps.density_kg_m3",
+                format!("is {} kg/m^3", g.density_kg_m3),
+                "give the object's density, 10 to 25000 kg/m^3 (ceramic 2400, water 1000)",
+            ));
+        }
+        if g.max_moment_nm.is_nan() || g.max_moment_nm < 0.0 {
+            return Err(c.fail(
+                "grasps.max_moment_nm",
+                format!("is {} N m", g.max_moment_nm),
+                "give a moment of at least 0 N m (0.3 measured with the KG-2; inf turns it off)",
             ));
         }
         // Refinement.

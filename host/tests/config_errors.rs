@@ -38,6 +38,9 @@ fn the_shipped_example_file_parses_to_the_defaults() {
     assert_eq!(cfg.gripper_spec().unwrap().name, "jaco2-2f");
     assert_eq!(cfg.refine.steps, 4);
     assert_eq!(cfg.grasps, PipelineConfig::default().grasps);
+    // No moment preference: TOML's infinity.
+    let cfg = PipelineConfig::from_toml_str("[grasps]\nmax_moment_nm = inf\n", "t").unwrap();
+    assert_eq!(cfg.grasps.max_moment_nm, f32::INFINITY);
 }
 
 #[test]
@@ -45,6 +48,9 @@ fn out_of_range_values_name_their_key_and_the_fix() {
     names_key("[grasps]\ncandidates = 0\n", "grasps.candidates", "1 to 256");
     names_key("[grasps]\ncandidates = 1000\n", "grasps.candidates", "1 to 256");
     names_key("[grasps]\ncandidates = 10\ntop = 11\n", "grasps.top", "1 to grasps.candidates");
+    names_key("[grasps]\ndensity_kg_m3 = 0.0\n", "grasps.density_kg_m3", "water 1000");
+    names_key("[grasps]\ndensity_kg_m3 = nan\n", "grasps.density_kg_m3", "ceramic 2400");
+    names_key("[grasps]\nmax_moment_nm = -0.1\n", "grasps.max_moment_nm", "inf turns it off");
     names_key("[refine]\nsteps = 5000\n", "refine.steps", "the paper uses 10");
     names_key("[refine]\nlearning_rate = -0.1\n", "refine.learning_rate", "1e-3");
     names_key("[refine]\nlearning_rate = 5.0\n", "refine.learning_rate", "at most 1");

@@ -80,3 +80,22 @@ fn ten_million_points_are_subsampled() {
     let mm: Vec<[f32; 3]> = (0..100).map(|i| [i as f32, 0.0, 700.0]).collect();
     assert!(prepare_cloud(&mm, 0).unwrap_err().to_string().contains("metres"));
 }
+
+#[test]
+fn a_bad_density_or_moment_limit_is_refused_before_the_cloud_is_read() {
+    for (flag, value, fix) in [
+        ("--density", "0", "water 1000"),
+        ("--density", "nan", "kg/m^3"),
+        ("--max-moment", "-1", "inf"),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_transgrasp"))
+            .args(["estimate", "--category", "mug", "--cloud", "/nonexistent/cloud.ply"])
+            .args(["--out", "/nonexistent/grasps.json"])
+            .arg(format!("{flag}={value}"))
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(2), "{flag} {value}: {err}");
+        assert!(err.contains(flag) && err.contains(fix), "{flag} {value}: {err}");
+    }
+}

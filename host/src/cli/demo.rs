@@ -716,8 +716,13 @@ fn pipeline(
         &check,
     );
     crate::transfer::pipeline::set_observed_gaps(&mut ranked, &object_points);
-    crate::transfer::pipeline::set_levers(&mut ranked, solid.as_ref());
-    rank(&mut ranked, &refine_cfg, &crate::transfer::pipeline::Selection::default());
+    let selection = crate::transfer::pipeline::Selection {
+        max_moment: cfg.grasps.max_moment_nm,
+        density_kg_m3: cfg.grasps.density_kg_m3,
+        ..crate::transfer::pipeline::Selection::default()
+    };
+    crate::transfer::pipeline::set_levers(&mut ranked, solid.as_ref(), selection.density_kg_m3);
+    rank(&mut ranked, &refine_cfg, &selection);
     let valid = ranked.iter().filter(|g| g.refined.is_valid()).count();
     let chosen_by_rule = select_grasp(&refined, &refine_cfg.weights);
     let count = |f: fn(&SceneVerdict) -> bool| ranked.iter().filter(|g| f(&g.scene)).count();
@@ -858,12 +863,14 @@ fn pipeline(
     let chosen = top[0];
     report.notes.push(format!(
         "selected: closing {:.1} mm wide, source label score {:.2}, {:.1} mm from the \
-         reconstruction's centre of mass ({:.2} N m of gravity moment as ceramic, limit {:.2})",
+         reconstruction's centre of mass ({:.2} N m of gravity moment at {:.0} kg/m^3, limit \
+         {:.2})",
         chosen.object.width() * 1e3,
         chosen.source_score,
         chosen.lever * 1e3,
         chosen.moment,
-        crate::transfer::pipeline::MAX_MOMENT_NM,
+        selection.density_kg_m3,
+        selection.max_moment,
     ));
     let in_truth = camera_to_true_object(&chosen.camera, &truth);
     let Ok(pose_truth) = in_truth.to_pose() else {

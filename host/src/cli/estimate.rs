@@ -57,6 +57,14 @@ pub struct Args {
     /// Skip the table and clutter checks.
     #[arg(long)]
     pub no_scene_checks: bool,
+    /// Density (kg/m^3) the selection weighs the reconstruction with (ceramic by default;
+    /// water 1000).
+    #[arg(long, default_value_t = crate::transfer::pipeline::ASSUMED_DENSITY_KG_M3)]
+    pub density: f32,
+    /// The clear grasps whose gravity moment about their closing line is within this (N m)
+    /// rank first (measured with the KG-2; `inf`: no such preference).
+    #[arg(long, default_value_t = crate::transfer::pipeline::MAX_MOMENT_NM)]
+    pub max_moment: f32,
     /// Seed of every random choice.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -129,6 +137,20 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.top == 0 || args.candidates == 0 {
         return Err(BadInput("--top and --candidates must be at least 1".into()).into());
     }
+    if !(args.density.is_finite() && args.density > 0.0) {
+        return Err(BadInput(format!(
+            "--density {}: expected the object's density in kg/m^3 (ceramic 2400, water 1000)",
+            args.density
+        ))
+        .into());
+    }
+    if args.max_moment.is_nan() || args.max_moment < 0.0 {
+        return Err(BadInput(format!(
+            "--max-moment {}: expected a moment in N m, at least 0 (inf turns it off)",
+            args.max_moment
+        ))
+        .into());
+    }
     if !(8..=256).contains(&args.resolution) {
         return Err(BadInput(format!("--resolution {} is outside 8..=256", args.resolution)).into());
     }
@@ -156,6 +178,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         candidates: args.candidates,
         resolution: args.resolution,
         scene_checks: !args.no_scene_checks,
+        selection: crate::transfer::pipeline::Selection {
+            max_moment: args.max_moment,
+            density_kg_m3: args.density,
+            ..crate::transfer::pipeline::Selection::default()
+        },
         seed: args.seed,
         ..EstimateOptions::default()
     };

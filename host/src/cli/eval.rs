@@ -118,6 +118,10 @@ pub struct Args {
     /// turns the split off.
     #[arg(long, default_value_t = crate::transfer::pipeline::MAX_MOMENT_NM)]
     pub max_moment: f32,
+    /// Density (kg/m^3) the selection weighs the reconstruction with (the trials' ceramic by
+    /// default; `--protocol lift-shake` simulates that density).
+    #[arg(long, default_value_t = crate::transfer::pipeline::ASSUMED_DENSITY_KG_M3)]
+    pub density: f32,
     /// Order of the clear grasps in Table 2's selection: robust (the source label's robustness
     /// score, then the onboard rule), onboard (the onboard rule) or clearance (the most
     /// clearance from the reconstruction first).
@@ -503,6 +507,7 @@ fn eval_object(
                 _ => crate::transfer::pipeline::SelectionOrder::Robust,
             },
             max_moment: args.max_moment,
+            density_kg_m3: args.density,
         },
         seed,
         ..EstimateOptions::default()
@@ -696,6 +701,13 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .map_err(|e| BadInput(format!("--category: {e} or all")))?,
         ]
     };
+    if !(args.density.is_finite() && args.density > 0.0) {
+        return Err(BadInput(format!(
+            "--density {}: expected the object's density in kg/m^3 (ceramic 2400, water 1000)",
+            args.density
+        ))
+        .into());
+    }
     if args.max_moment.is_nan() || args.max_moment < 0.0 {
         return Err(BadInput(format!(
             "--max-moment {}: expected a moment in N m, at least 0 (inf turns the split off)",

@@ -633,6 +633,9 @@ pub struct Selection {
     /// grasp, the observed class included ([`MAX_MOMENT_NM`] by default; infinite: no such
     /// tier, the order of before).
     pub max_moment: f32,
+    /// Density (kg/m^3) assumed of the object to weigh the reconstruction with
+    /// ([`ASSUMED_DENSITY_KG_M3`] by default).
+    pub density_kg_m3: f32,
 }
 
 impl Default for Selection {
@@ -642,6 +645,7 @@ impl Default for Selection {
             max_observed_gap: MAX_OBSERVED_GAP_M,
             order: SelectionOrder::Robust,
             max_moment: MAX_MOMENT_NM,
+            density_kg_m3: ASSUMED_DENSITY_KG_M3,
         }
     }
 }
@@ -715,7 +719,8 @@ pub struct RankedGrasp {
     /// of mass ([`SolidEstimate::centre`], [`set_levers`]): the arm that accelerations of the
     /// lift and of the arm's motion twist the object about the fingers with. NaN when unknown.
     pub lever: f32,
-    /// The weight of the reconstruction as a solid of [`ASSUMED_DENSITY_KG_M3`] times
+    /// The weight of the reconstruction as a solid of the selection's density
+    /// ([`Selection::density_kg_m3`], by default [`ASSUMED_DENSITY_KG_M3`]) times
     /// [`Self::lever`] (N m): the moment gravity twists the object with when the closing line
     /// is level and the centre of mass beside it, and the scale of the arm's accelerations'.
     /// NaN when unknown.
@@ -962,7 +967,7 @@ pub fn estimate(
         &check,
     );
     set_observed_gaps(&mut grasps, &object_points);
-    set_levers(&mut grasps, stage.solid.as_ref());
+    set_levers(&mut grasps, stage.solid.as_ref(), opts.selection.density_kg_m3);
     let scene_rejected = grasps.iter().filter(|g| g.scene != SceneVerdict::Clear).count();
     timings.push(("scene", t.elapsed().as_secs_f64() * 1e3));
 
@@ -982,14 +987,14 @@ pub fn estimate(
 }
 
 /// Sets each grasp's [`RankedGrasp::lever`] and [`RankedGrasp::moment`] from the
-/// reconstruction's `solid` (NaN for every grasp without one).
-pub fn set_levers(grasps: &mut [RankedGrasp], solid: Option<&SolidEstimate>) {
+/// reconstruction's `solid` of density `density_kg_m3` (NaN for every grasp without one).
+pub fn set_levers(grasps: &mut [RankedGrasp], solid: Option<&SolidEstimate>, density_kg_m3: f32) {
     const GRAVITY_MPS2: f32 = 9.81;
     for g in grasps {
         (g.lever, g.moment) = match solid {
             Some(s) => {
                 let lever = distance_to_line(&s.centre, &g.object.p1, &g.object.p2);
-                (lever, ASSUMED_DENSITY_KG_M3 * s.volume_m3 * GRAVITY_MPS2 * lever)
+                (lever, density_kg_m3 * s.volume_m3 * GRAVITY_MPS2 * lever)
             }
             None => (f32::NAN, f32::NAN),
         };
@@ -1035,7 +1040,7 @@ pub fn set_observed_gaps(grasps: &mut [RankedGrasp], points: &[[f32; 3]]) {
 /// moment about the closing line is known and within `max_moment` (default [`MAX_MOMENT_NM`];
 /// infinite: no such tier).
 pub fn rank(grasps: &mut Vec<RankedGrasp>, cfg: &RefineConfig, selection: &Selection) {
-    let Selection { min_clearance, max_observed_gap, order, max_moment } = *selection;
+    let Selection { min_clearance, max_observed_gap, order, max_moment, .. } = *selection;
     let class = |g: &RankedGrasp| {
         if !g.refined.is_valid() {
             3
@@ -1287,12 +1292,12 @@ mod tests {
         g.object.p2 = Vec3::new(0.04, 0.03, 0.0);
         let solid = SolidEstimate { centre: Vec3::zeros(), volume_m3: 1e-4 };
         let mut grasps = vec![g];
-        set_levers(&mut grasps, Some(&solid));
+        set_levers(&mut grasps, Some(&solid), ASSUMED_DENSITY_KG_M3);
         assert!((grasps[0].lever - 0.03).abs() < 1e-6, "{}", grasps[0].lever);
         // 0.24 kg of ceramic, 2.35 N, 3 cm off the line.
         let expected = ASSUMED_DENSITY_KG_M3 * 1e-4 * 9.81 * 0.03;
         assert!((grasps[0].moment - expected).abs() < 1e-5, "{}", grasps[0].moment);
-        set_levers(&mut grasps, None);
+        set_levers(&mut grasps, None, ASSUMED_DENSITY_KG_M3);
         assert!(grasps[0].lever.is_nan() && grasps[0].moment.is_nan());
     }
 
