@@ -278,7 +278,7 @@ impl<'a> Decoder<'a> {
 
     /// The point-major tables when the queries take them ([`Decoder::point_major`]).
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    fn point_major_tables(&self) -> Option<&super::narrow::Narrow> {
+    pub(crate) fn point_major_tables(&self) -> Option<&super::narrow::Narrow> {
         let on = self.point_major
             && super::isa::point_major()
             && self.arithmetic == Arithmetic::FixedPointValues

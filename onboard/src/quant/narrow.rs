@@ -88,6 +88,10 @@ struct Net {
     dense: [Dense; DENSE_LAYERS],
     /// Dense layers in use (the last is the output layer, at most 8 rows).
     count: usize,
+    /// Every hidden dense layer's pre-activations provably within the sine's range
+    /// ([`hidden_in_range`]): their sines skip the range check, and their inputs' NaN probe
+    /// looks at one channel.
+    bounded: bool,
 }
 
 /// The point-major tables of a narrow model (the Deform-Net first).
@@ -110,6 +114,12 @@ impl Narrow {
         let deform = Net::new(model.deform(), Some(deform_bias0))?;
         let template = Net::new(model.template(), None)?;
         Some(Narrow { nets: [deform, template] })
+    }
+
+    /// Per network (the Deform-Net first), whether its hidden sines skip the range check.
+    #[cfg(test)]
+    pub(crate) fn bounded(&self) -> [bool; 2] {
+        self.nets.each_ref().map(|n| n.bounded)
     }
 
     /// Replaces the Deform-Net's layer-0 bias (a new latent code).
@@ -140,6 +150,7 @@ impl Net {
             rows0: first.out_dim,
             dense: core::array::from_fn(|_| Dense::zero()),
             count: dense.len(),
+            bounded: false,
         };
         for (r, w) in first.point_rows().enumerate().take(WIDTH) {
             for (col, wk) in out.point.iter_mut().zip(w) {
@@ -188,8 +199,25 @@ impl Net {
                 }
             }
         }
+        let hidden = out.dense.get(..out.count.saturating_sub(1)).unwrap_or(&[]);
+        out.bounded = hidden.iter().all(hidden_in_range);
         Some(out)
     }
+}
+
+/// Whether a hidden dense layer's pre-activations lie within the sine's range
+/// ([`MAX_SINE_ARG`], with a factor 2 to spare) for every input of activations in [-1, 1]:
+/// `|sum * (s_point * s_row) + b| <= s_row * sum_j |q_rj| + |b_r|`, since `s_point * |q_j|` is at
+/// most the point's largest |a|. Inputs of a hidden layer are sines (or all NaN: the probe of
+/// the layer before made them so), so a bounded layer's sines need no range check.
+fn hidden_in_range(layer: &Dense) -> bool {
+    let flat = |r: &Row| -> [f32; WIDTH] { bytemuck::cast(*r) };
+    let (scales, biases) = (flat(&layer.scales), flat(&layer.biases));
+    layer.rows_f32.iter().zip(scales).zip(biases).take(layer.rows).all(|((row, s), b)| {
+        let sum: f32 = flat(row).iter().map(|q| q.abs()).sum();
+        let bound = s.abs() * sum + b.abs();
+        bound.is_finite() && bound <= 0.5 * MAX_SINE_ARG
+    })
 }
 
 impl Dense {
@@ -232,25 +260,42 @@ fn store(v: Channels) -> Row {
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 fn sin8(x: __m256) -> __m256 {
+    add(sin8_in_range(x), out_of_range(x))
+}
+
+/// [`sin8`] without the range check, for arguments known to lie within [`MAX_SINE_ARG`] (or
+/// NaN, which stays NaN): the same bits but for the sign of a zero.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sin8_in_range(x: __m256) -> __m256 {
     let [pi_1, pi_2, pi_3] = PIO2_PARTS.map(|c| _mm256_set1_ps(2.0 * c));
     let [p0, p1, p2, p3] = SIN_HALF.map(splat);
     let magic = _mm256_set1_ps(ROUND_MAGIC);
     let t = _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(core::f32::consts::FRAC_1_PI)), magic);
     let k = _mm256_sub_ps(t, magic);
-    let sign = _mm256_slli_epi32::<31>(_mm256_and_si256(_mm256_castps_si256(t), one_bit()));
+    // The integer in t's low mantissa bits is k: its parity, shifted to the sign bit.
+    let sign = _mm256_slli_epi32::<31>(_mm256_castps_si256(t));
     let r =
         _mm256_sub_ps(_mm256_sub_ps(_mm256_sub_ps(x, mul(k, pi_1)), mul(k, pi_2)), mul(k, pi_3));
     let r2 = mul(r, r);
     let poly = add(p0, mul(r2, add(p1, mul(r2, add(p2, mul(r2, p3))))));
     let p = add(r, mul(mul(r, r2), poly));
-    let flipped = _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(p), sign));
-    add(flipped, out_of_range(x))
+    _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(p), sign))
 }
 
 /// [`super::kernels::sincos`] on eight lanes (the operations of `sincos_lanes`: the same bits).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 fn sincos8(x: __m256) -> (__m256, __m256) {
+    let (sin, cos) = sincos8_in_range(x);
+    let bad = out_of_range(x);
+    (add(sin, bad), add(cos, bad))
+}
+
+/// [`sincos8`] without the range check (as [`sin8_in_range`]).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sincos8_in_range(x: __m256) -> (__m256, __m256) {
     let [pio2_1, pio2_2, pio2_3] = PIO2_PARTS.map(splat);
     let [a0, a1, a2] = SIN_QUARTER.map(splat);
     let [b0, b1, b2] = COS_QUARTER.map(splat);
@@ -277,9 +322,8 @@ fn sincos8(x: __m256) -> (__m256, __m256) {
     let sin_sign = _mm256_or_si256(one, _mm256_slli_epi32::<30>(_mm256_and_si256(q, two)));
     let q1 = _mm256_add_epi32(q, one_bit());
     let cos_sign = _mm256_or_si256(one, _mm256_slli_epi32::<30>(_mm256_and_si256(q1, two)));
-    let bad = out_of_range(x);
-    let sin = add(mul(_mm256_castsi256_ps(s0), _mm256_castsi256_ps(sin_sign)), bad);
-    let cos = add(mul(_mm256_castsi256_ps(c0), _mm256_castsi256_ps(cos_sign)), bad);
+    let sin = mul(_mm256_castsi256_ps(s0), _mm256_castsi256_ps(sin_sign));
+    let cos = mul(_mm256_castsi256_ps(c0), _mm256_castsi256_ps(cos_sign));
     (sin, cos)
 }
 
@@ -348,20 +392,31 @@ fn sum_lanes(v: __m256) -> f32 {
 /// (channels `2k`, `2k + 1` in word `k`) and the point's scale. The scale is NaN if an
 /// activation is not finite (the probe, a sum of `a * 0`), as there; the largest |a| is the
 /// same number whatever the order of the comparisons.
+///
+/// With `whole`, every channel is probed; without, only the first: for inputs whose channels
+/// are all finite or all NaN (a bounded layer's sines of a layer whose own input was probed),
+/// the same scale.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn quantize(a: &Channels) -> ([u32; PAIRS], f32) {
+fn quantize(a: &Channels, whole: bool) -> ([u32; PAIRS], f32) {
     let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
     let zero = _mm256_setzero_ps();
     let mut m = zero;
-    let mut probe = zero;
     for v in a {
         m = _mm256_max_ps(m, _mm256_and_ps(*v, abs_mask));
-        probe = add(probe, mul(*v, zero));
     }
+    let probe = if whole {
+        let mut probe = zero;
+        for v in a {
+            probe = add(probe, mul(*v, zero));
+        }
+        sum_lanes(probe)
+    } else {
+        a.first().map_or(0.0, |v| _mm256_cvtss_f32(*v) * 0.0)
+    };
     let max = max_lane(m);
     let inv = if max > 0.0 && max.is_finite() { Q_MAX / max } else { 0.0 };
-    let scale = max / Q_MAX + sum_lanes(probe);
+    let scale = max / Q_MAX + probe;
     let (inv, magic) = (splat(inv), splat(ROUND_MAGIC));
     let magic_bits = _mm256_set1_epi32(ROUND_MAGIC.to_bits() as i32);
     let mut q = [_mm256_setzero_si256(); BLOCKS];
@@ -389,12 +444,12 @@ fn finish<const N: usize>(layer: &Dense, acc: &[__m256i; N], point_scale: f32) -
 }
 
 /// A dense layer at two points: `sum * (s_point * s_row) + b` in the first `N` vectors of
-/// rows (the rest left zero).
+/// rows (the rest left zero); `whole`: as [`quantize`].
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn dense2<const N: usize>(layer: &Dense, a: [&Channels; 2]) -> [Channels; 2] {
+fn dense2<const N: usize>(layer: &Dense, a: [&Channels; 2], whole: bool) -> [Channels; 2] {
     let [a0, a1] = a;
-    let ((w0, s0), (w1, s1)) = (quantize(a0), quantize(a1));
+    let ((w0, s0), (w1, s1)) = (quantize(a0, whole), quantize(a1, whole));
     let mut acc0 = [_mm256_setzero_si256(); N];
     let mut acc1 = [_mm256_setzero_si256(); N];
     for ((words, &x0), &x1) in layer.words.iter().zip(&w0).zip(&w1) {
@@ -408,22 +463,22 @@ fn dense2<const N: usize>(layer: &Dense, a: [&Channels; 2]) -> [Channels; 2] {
     [finish(layer, &acc0, s0), finish(layer, &acc1, s1)]
 }
 
-/// The sine of both points' channels.
+/// The sine of both points' channels (`checked`: with the range check).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn activate(h: &mut [Channels; 2]) {
+fn activate(h: &mut [Channels; 2], checked: bool) {
     for v in h.iter_mut().flatten() {
-        *v = sin8(*v);
+        *v = if checked { sin8(*v) } else { sin8_in_range(*v) };
     }
 }
 
 /// The sine of both points' channels, the derivatives (cosines) into `tape`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn activate_taped(h: &mut [Channels; 2], tape: [&mut Channels; 2]) {
+fn activate_taped(h: &mut [Channels; 2], tape: [&mut Channels; 2], checked: bool) {
     for (hp, tp) in h.iter_mut().zip(tape) {
         for (v, d) in hp.iter_mut().zip(tp.iter_mut()) {
-            (*v, *d) = sincos8(*v);
+            (*v, *d) = if checked { sincos8(*v) } else { sincos8_in_range(*v) };
         }
     }
 }
@@ -440,21 +495,25 @@ fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -
     let mut h = [point_layer(net, x0), point_layer(net, x1)];
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
     let Some((last, inner)) = layers.split_last() else { return [[f32::NAN; 8]; 2] };
+    // Layer 0's sines (of a point anywhere) and every sine of an unbounded network are range
+    // checked, and the quantization of their outputs probes every channel for a NaN; the
+    // sines of a bounded network's hidden dense layers are not, and need not be.
     for hidden in 0..=inner.len() {
+        let checked = hidden == 0 || !net.bounded;
         match tape.as_deref_mut() {
             Some([t0, t1]) => match (t0.get_mut(hidden), t1.get_mut(hidden)) {
-                (Some(d0), Some(d1)) => activate_taped(&mut h, [d0, d1]),
+                (Some(d0), Some(d1)) => activate_taped(&mut h, [d0, d1], checked),
                 _ => return [[f32::NAN; 8]; 2],
             },
-            None => activate(&mut h),
+            None => activate(&mut h, checked),
         }
         if let Some(layer) = inner.get(hidden) {
             let [h0, h1] = &h;
-            h = dense2::<BLOCKS>(layer, [h0, h1]);
+            h = dense2::<BLOCKS>(layer, [h0, h1], checked);
         }
     }
     let [h0, h1] = &h;
-    let [[o0, ..], [o1, ..]] = dense2::<1>(last, [h0, h1]);
+    let [[o0, ..], [o1, ..]] = dense2::<1>(last, [h0, h1], inner.is_empty() || !net.bounded);
     [bytemuck::cast(o0), bytemuck::cast(o1)]
 }
 
@@ -639,6 +698,10 @@ mod tests {
         slow.set_point_major(false);
         assert!(fast.point_major(), "the model should take the point-major kernels");
         assert!(!slow.point_major());
+        // Every model here has its hidden pre-activations well within the sine's range: the
+        // unchecked sines and the one-channel probes are what is compared.
+        let bounded = fast.point_major_tables().map(|n| n.bounded());
+        assert_eq!(bounded, Some([true, true]));
         let mut pts = points(5, 17, 0.6);
         pts.extend([
             Vec3::new(f32::NAN, 0.0, 0.0),
@@ -719,6 +782,27 @@ mod tests {
                 .expect("assets/onboard/mug.tgq");
         let dim = Model::parse(&bytes).expect("parse").latent_dim();
         check(&bytes, &[std::vec![0.0; dim], random_latent(14, dim)]);
+    }
+
+    #[test]
+    fn a_layer_is_bounded_only_when_no_input_can_leave_the_sines_range() {
+        let mut layer = Dense::zero();
+        layer.rows = 2;
+        // Row 1: 32 weights of 127 at scale 8, bias 1: |h| <= 8 * 32 * 127 + 1 = 32 513.
+        layer.rows_f32[1] = [[127.0; 8]; BLOCKS];
+        layer.scales[0][1] = 8.0;
+        layer.biases[0][1] = -1.0;
+        assert!(hidden_in_range(&layer));
+        // At scale 9 the bound, 36 577, passes half the sine's range.
+        layer.scales[0][1] = 9.0;
+        assert!(!hidden_in_range(&layer));
+        // A non-finite scale or bias is never bounded; rows past the layer's do not count.
+        layer.scales[0][1] = 1.0;
+        layer.biases[0][0] = f32::NAN;
+        assert!(!hidden_in_range(&layer));
+        layer.biases[0][0] = 0.0;
+        layer.scales[0][2] = f32::INFINITY;
+        assert!(hidden_in_range(&layer));
     }
 
     #[test]
