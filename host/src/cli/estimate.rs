@@ -137,20 +137,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.top == 0 || args.candidates == 0 {
         return Err(BadInput("--top and --candidates must be at least 1".into()).into());
     }
-    if !(args.density.is_finite() && args.density > 0.0) {
-        return Err(BadInput(format!(
-            "--density {}: expected the object's density in kg/m^3 (ceramic 2400, water 1000)",
-            args.density
-        ))
-        .into());
-    }
-    if args.max_moment.is_nan() || args.max_moment < 0.0 {
-        return Err(BadInput(format!(
-            "--max-moment {}: expected a moment in N m, at least 0 (inf turns it off)",
-            args.max_moment
-        ))
-        .into());
-    }
+    super::check_moment_flags(args.density, args.max_moment)?;
     if !(8..=256).contains(&args.resolution) {
         return Err(BadInput(format!("--resolution {} is outside 8..=256", args.resolution)).into());
     }

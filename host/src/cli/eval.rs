@@ -701,20 +701,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 .map_err(|e| BadInput(format!("--category: {e} or all")))?,
         ]
     };
-    if !(args.density.is_finite() && args.density > 0.0) {
-        return Err(BadInput(format!(
-            "--density {}: expected the object's density in kg/m^3 (ceramic 2400, water 1000)",
-            args.density
-        ))
-        .into());
-    }
-    if args.max_moment.is_nan() || args.max_moment < 0.0 {
-        return Err(BadInput(format!(
-            "--max-moment {}: expected a moment in N m, at least 0 (inf turns the split off)",
-            args.max_moment
-        ))
-        .into());
-    }
+    super::check_moment_flags(args.density, args.max_moment)?;
     if args.objects == 0 || args.candidates == 0 {
         return Err(BadInput("--objects and --candidates must be at least 1".into()).into());
     }

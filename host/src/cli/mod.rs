@@ -51,6 +51,23 @@ pub enum ExitCode {
 #[error("{0}")]
 pub struct BadInput(pub String);
 
+/// Checks `--density` and `--max-moment` (the selection's gravity-moment preference, shared by
+/// `estimate` and `eval`).
+pub fn check_moment_flags(density: f32, max_moment: f32) -> Result<(), BadInput> {
+    if !(density.is_finite() && density > 0.0) {
+        return Err(BadInput(format!(
+            "--density {density}: expected the object's density in kg/m^3 (ceramic 2400, water \
+             1000)"
+        )));
+    }
+    if max_moment.is_nan() || max_moment < 0.0 {
+        return Err(BadInput(format!(
+            "--max-moment {max_moment}: expected a moment in N m, at least 0 (inf turns it off)"
+        )));
+    }
+    Ok(())
+}
+
 /// Exit code for an error returned by a subcommand.
 pub fn exit_code_for(err: &anyhow::Error) -> ExitCode {
     if err.chain().any(|e| {
