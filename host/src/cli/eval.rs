@@ -113,9 +113,9 @@ pub struct Args {
     /// first in Table 2's selection; 0 turns the observed class off.
     #[arg(long, default_value_t = crate::transfer::pipeline::MAX_OBSERVED_GAP_M)]
     pub max_observed_gap: f32,
-    /// Clear grasps whose gravity moment about their closing line exceeds this (N m, the
-    /// reconstruction as a ceramic solid) rank after the others in Table 2's selection; `inf`
-    /// turns the split off.
+    /// Clear grasps whose gravity moment about their closing line is within this (N m, the
+    /// reconstruction as a solid of `--density`) rank first in Table 2's selection; `inf`
+    /// turns that tier off.
     #[arg(long, default_value_t = crate::transfer::pipeline::MAX_MOMENT_NM)]
     pub max_moment: f32,
     /// Density (kg/m^3) the selection weighs the reconstruction with (the trials' ceramic by
@@ -177,7 +177,7 @@ struct StudyRow {
     observed_gap: f32,
     /// Distance (m) of the closing line from the reconstruction's centre of mass.
     lever: f32,
-    /// The reconstruction's weight (as a ceramic solid) times `lever` (N m).
+    /// The reconstruction's weight (a solid of `--density`) times `lever` (N m).
     moment: f32,
     /// The grasp in the estimated object frame (m): p1, p2, approach, depth.
     p1: [f32; 3],

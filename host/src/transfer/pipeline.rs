@@ -662,9 +662,8 @@ impl Default for Selection {
 /// 75 / 95 / 100%); 8 and 15 mm did worse (docs/MEASUREMENTS.md issue 6).
 pub const MAX_OBSERVED_GAP_M: f32 = 0.01;
 
-/// Density (kg/m^3) the selection assumes of the object: glazed ceramic, as the physics trials
-/// assume (`transgrasp_sim::object::CERAMIC_DENSITY`).
-pub const ASSUMED_DENSITY_KG_M3: f32 = 2400.0;
+/// Density (kg/m^3) the selection assumes of the object: glazed ceramic, the physics trials'.
+pub const ASSUMED_DENSITY_KG_M3: f32 = transgrasp_sim::CERAMIC_DENSITY;
 
 /// Largest gravity moment (N m) about a grasp's closing line for the grasp to rank with the
 /// first of the usable ones ([`RankedGrasp::moment`], [`rank`]). The fingers hold a twist about
@@ -845,7 +844,7 @@ pub struct EstimateOutput {
     pub dropped: usize,
     /// Grasps rejected by the scene checks.
     pub scene_rejected: usize,
-    /// The reconstruction as a solid (object frame under `pose`), when its surface closes.
+    /// The reconstruction as a solid (object frame under `pose`; [`TransferStage::solid`]).
     pub solid: Option<SolidEstimate>,
     /// Per-stage wall time (ms), in order.
     pub timings: Vec<(&'static str, f64)>,

@@ -498,8 +498,9 @@ fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -
     // Layer 0's sines (of a point anywhere) and every sine of an unbounded network are range
     // checked, and the quantization of their outputs probes every channel for a NaN; the
     // sines of a bounded network's hidden dense layers are not, and need not be.
+    let mut checked = true;
     for hidden in 0..=inner.len() {
-        let checked = hidden == 0 || !net.bounded;
+        checked = hidden == 0 || !net.bounded;
         match tape.as_deref_mut() {
             Some([t0, t1]) => match (t0.get_mut(hidden), t1.get_mut(hidden)) {
                 (Some(d0), Some(d1)) => activate_taped(&mut h, [d0, d1], checked),
@@ -513,7 +514,7 @@ fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -
         }
     }
     let [h0, h1] = &h;
-    let [[o0, ..], [o1, ..]] = dense2::<1>(last, [h0, h1], inner.is_empty() || !net.bounded);
+    let [[o0, ..], [o1, ..]] = dense2::<1>(last, [h0, h1], checked);
     [bytemuck::cast(o0), bytemuck::cast(o1)]
 }
 
