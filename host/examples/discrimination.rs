@@ -14,7 +14,11 @@
 //!
 //! Run: `cargo run --release -p transgrasp --example discrimination -- MESH LABELS [N] [SEED]`
 //! (`STAB=N` sets the physics' stabilization iterations; `PROTOCOL=lift-shake` runs the
-//! stricter protocol instead of the reference one).
+//! stricter protocol instead of the reference one; `TABLE=C` puts the object on a table, as
+//! labels made with a support are (`label` without `--free-floating`): a random grasp whose
+//! opened palm or fingers reach below the mesh's lowest point plus `C` metres, at its
+//! backed-off pose, cannot be executed and fails as starting in collision, the test the
+//! labeller applies to its own candidates).
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -22,7 +26,7 @@ use std::time::Instant;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use transgrasp::grasps_file::GraspsFile;
-use transgrasp::label::{load_object_mesh, to_sim_pose};
+use transgrasp::label::{gripper_lowest_z, load_object_mesh, to_sim_pose};
 use transgrasp::mesh::UpAxis;
 use transgrasp_sim::trial::{ReferenceProtocol, gripper_overlaps};
 use transgrasp_sim::{
@@ -110,12 +114,39 @@ fn main() -> anyhow::Result<()> {
             g
         })
         .collect();
+    // TABLE=C: the random grasps in the labels' world, the object standing on a table.
+    let table: Option<f32> = match std::env::var("TABLE") {
+        Err(_) => None,
+        Ok(v) => Some(v.parse().map_err(|_| {
+            anyhow::anyhow!("TABLE={v}: give the clearance above the table in metres, e.g. 0")
+        })?),
+    };
     let started = Instant::now();
-    rate(
-        "random orientation at the centre",
-        &run_batch(&object, &gripper, &random, &protocol, &settings, seed),
-        started,
-    );
+    let mut outcomes = run_batch(&object, &gripper, &random, &protocol, &settings, seed);
+    if let Some(clearance) = table {
+        let support = lo[2] + clearance;
+        let mut below = 0usize;
+        for (g, o) in random.iter().zip(outcomes.iter_mut()) {
+            let pose = transgrasp_onboard::grasp::GraspPose {
+                rotation: transgrasp_onboard::grasp::Mat3::from_fn(|i, j| g.rotation[i][j]),
+                translation: transgrasp_onboard::sdf::Vec3::new(
+                    g.translation[0],
+                    g.translation[1],
+                    g.translation[2],
+                ),
+                width: g.width,
+            };
+            if gripper_lowest_z(&gripper, &pose, gripper.approach_opening(g.width)) < support {
+                below += 1;
+                if let Ok(o) = o {
+                    o.success = false;
+                    o.reason = transgrasp_sim::TrialReason::InitialCollision;
+                }
+            }
+        }
+        println!("random grasps reaching below the table ({clearance} m above it): {below}");
+    }
+    rate("random orientation at the centre", &outcomes, started);
 
     let labels: Vec<GraspPose> = file.grasps.iter().map(|g| to_sim_pose(&g.to_pose())).collect();
     // 2. Pushed into the object.

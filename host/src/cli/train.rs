@@ -63,6 +63,12 @@ pub struct Args {
     /// Weight of the template eikonal term, | |grad T(x + D)| - 1 | on every point (default 0).
     #[arg(long)]
     pub template_eikonal_weight: Option<f32>,
+    /// Standard deviations of the training samples' near-surface noise, tight and wide, in
+    /// shape-space units (fractions of the object size; default 0.008,0.025). Training only
+    /// (the measurements keep the default). A bowl's 4 mm wall is about 0.017: tighter noise
+    /// did not improve its correspondence (MEASUREMENTS issue 4).
+    #[arg(long, value_delimiter = ',', value_name = "TIGHT,WIDE")]
+    pub near_sigma: Option<Vec<f32>>,
     /// Width of every hidden layer of the Template-Net and the Deform-Net (default 32, three
     /// layers each; the models shipped before 2026-12-22 were 64 wide). A narrower model costs the pose fit, the surface and the onboard
     /// refinement about width^2 less per point.
@@ -129,6 +135,27 @@ fn model_config(
         }
     }
     Ok(config)
+}
+
+/// The training samples' counts, with `--near-sigma` if given.
+fn training_counts(near_sigma: Option<&[f32]>) -> anyhow::Result<SampleCounts> {
+    let mut counts = SampleCounts::default();
+    match near_sigma {
+        None => {}
+        Some(&[tight, wide])
+            if tight > 0.0 && wide > 0.0 && tight.is_finite() && wide.is_finite() =>
+        {
+            counts.near_sigma = [tight, wide];
+        }
+        Some(v) => {
+            return Err(BadInput(format!(
+                "--near-sigma {v:?}: give two positive finite standard deviations, TIGHT,WIDE \
+                 (fractions of the object size, e.g. 0.008,0.025)"
+            ))
+            .into());
+        }
+    }
+    Ok(counts)
 }
 
 /// Measures `model` on `n_test` held-out shapes of `dataset` and writes `<out>/<name>.eval.json`.
@@ -344,7 +371,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let name = args.category.name();
     let dataset = spec(args.category, n_train, n_test, args.seed);
-    let counts = SampleCounts::default();
+    let counts = training_counts(args.near_sigma.as_deref())?;
 
     let t0 = Instant::now();
     let pb = bar(n_train, "shapes");
@@ -396,4 +423,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         run_eval(&model, &dataset, &args)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn near_sigma_takes_two_positive_finite_deviations_and_names_the_fix_otherwise() {
+        assert_eq!(training_counts(None).unwrap(), SampleCounts::default());
+        assert_eq!(training_counts(Some(&[0.003, 0.02])).unwrap().near_sigma, [0.003, 0.02]);
+        for bad in
+            [&[0.01][..], &[0.01, 0.02, 0.03], &[0.0, 0.02], &[-0.01, 0.02], &[0.01, f32::NAN]]
+        {
+            let err = training_counts(Some(bad)).unwrap_err();
+            assert!(err.downcast_ref::<BadInput>().is_some(), "{bad:?}: {err}");
+            assert!(err.to_string().contains("TIGHT,WIDE"), "{bad:?}: {err}");
+        }
+    }
 }
