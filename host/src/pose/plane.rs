@@ -57,15 +57,42 @@ pub struct TableFit {
     pub inlier: Vec<bool>,
     /// Number of inliers.
     pub inliers: usize,
+    /// The table's own depth noise, per range bin ([`NOISE_BIN_M`] wide, by the point's
+    /// distance from the camera): how far above the plane a point must lie there to count as
+    /// the object's ([`TableFit::above_threshold`]).
+    pub noise: Vec<f32>,
 }
+
+/// Width (m) of the range bins of [`TableFit::noise`].
+pub const NOISE_BIN_M: f32 = 0.1;
+/// How far below the plane (m) a point still counts as the table's noise.
+const NOISE_BAND_M: f32 = 0.05;
+/// Fewest below-plane points for a bin to have its own noise figure (others take the nearest
+/// bin's that has one).
+const NOISE_MIN_POINTS: usize = 20;
+/// The share of the table's noise a bin's threshold leaves above it (one-sided): the
+/// threshold is the depth below the plane that this share of the bin's below-plane points
+/// exceeds, mirrored.
+const NOISE_TAIL: f32 = 0.005;
 
 /// How far above the table plane a point must be to count as the object's (m): the depth
 /// noise of the table's own points near the object.
 pub const ABOVE_TABLE_M: f32 = 0.004;
 
 impl TableFit {
+    /// How far above the plane a point at `p` must lie to count as the object's: the table's
+    /// measured noise at the point's range ([`TableFit::noise`]), at least [`ABOVE_TABLE_M`].
+    pub fn above_threshold(&self, p: &Vector3<f32>) -> f32 {
+        let bin = (p.norm() / NOISE_BIN_M) as usize;
+        let t = self.noise.get(bin).or(self.noise.last()).copied().unwrap_or(ABOVE_TABLE_M);
+        t.max(ABOVE_TABLE_M)
+    }
+
     /// The object's points: of `points` (the cloud the fit was made on), those that are not on
-    /// the table and lie more than [`ABOVE_TABLE_M`] above it, then of those the largest
+    /// the table and lie more than [`TableFit::above_threshold`] above it (a depth camera's
+    /// noise grows with the square of the range, so the far table's points scatter farther
+    /// off the plane than the near table's: with RealSense noise, a fixed 4 mm left enough of
+    /// them to chain into a cluster larger than the object, 2-5x its size), then of those the largest
     /// connected cluster ([`largest_cluster`] at [`CLUSTER_LINK_M`]), which drops the table's
     /// stray edge and noise points (measured in the demo scene: 527 points above the plane, of
     /// which the scattered ones made a 0.18 m mug look 2.08 m wide to the pose search).
@@ -74,7 +101,8 @@ impl TableFit {
             .iter()
             .zip(&self.inlier)
             .filter(|(p, inl)| {
-                !**inl && self.plane.distance(&Vector3::new(p[0], p[1], p[2])) > ABOVE_TABLE_M
+                let p = Vector3::new(p[0], p[1], p[2]);
+                !**inl && self.plane.distance(&p) > self.above_threshold(&p)
             })
             .map(|(p, _)| *p)
             .collect();
@@ -201,7 +229,46 @@ pub fn find_table(points: &[[f32; 3]], opts: &RansacOptions) -> Option<TableFit>
     let refit = if refit.offset < 0.0 { plane } else { refit };
     let inlier: Vec<bool> = pts.iter().map(|p| refit.distance(p).abs() < opts.threshold).collect();
     let inliers = inlier.iter().filter(|b| **b).count();
-    Some(TableFit { plane: refit, inlier, inliers })
+    let noise = table_noise(&pts, &refit);
+    Some(TableFit { plane: refit, inlier, inliers, noise })
+}
+
+/// The table's depth noise per range bin, from the points just below `plane`: nothing stands
+/// under a table, so every point there is the table's own noise, and (the noise being
+/// symmetric about the surface) as many of the table's points scatter as far above it. Each
+/// bin's figure is the depth below the plane that [`NOISE_TAIL`] of its below-plane points
+/// exceed; a bin with fewer than [`NOISE_MIN_POINTS`] takes the nearest bin's with enough.
+fn table_noise(pts: &[Vector3<f32>], plane: &Plane) -> Vec<f32> {
+    let mut bins: Vec<Vec<f32>> = Vec::new();
+    for p in pts {
+        let d = plane.distance(p);
+        if !(d < 0.0 && d > -NOISE_BAND_M) {
+            continue;
+        }
+        let bin = (p.norm() / NOISE_BIN_M) as usize;
+        if bin >= bins.len() {
+            bins.resize(bin + 1, Vec::new());
+        }
+        bins[bin].push(-d);
+    }
+    let own: Vec<Option<f32>> = bins
+        .iter_mut()
+        .map(|b| {
+            (b.len() >= NOISE_MIN_POINTS).then(|| {
+                b.sort_by(f32::total_cmp);
+                let k = ((1.0 - NOISE_TAIL) * (b.len() - 1) as f32).round() as usize;
+                b[k.min(b.len() - 1)]
+            })
+        })
+        .collect();
+    (0..own.len())
+        .map(|i| {
+            (0..own.len())
+                .filter_map(|j| own[j].map(|t| (i.abs_diff(j), t)))
+                .min_by(|a, b| a.0.cmp(&b.0).then(b.1.total_cmp(&a.1)))
+                .map_or(ABOVE_TABLE_M, |(_, t)| t)
+        })
+        .collect()
 }
 
 #[cfg(test)]
@@ -227,6 +294,47 @@ mod tests {
         let only_box: Vec<[f32; 3]> = pts[3000..].to_vec();
         let r = find_table(&only_box, &RansacOptions::default());
         assert!(r.is_none_or(|f| f.plane.normal.y.abs() < 0.9));
+    }
+
+    #[test]
+    fn the_far_tables_noise_stays_on_the_table_and_the_object_is_kept() {
+        use rand_distr::{Distribution, StandardNormal};
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        // A level table 1 m below the camera (y down), 0.4 to 1.4 m ahead, as densely seen as
+        // the pipeline's subsampled clouds, with a stereo camera's depth noise along the ray,
+        // sigma_z = 0.0026 z^2 (the D435 model of render::RealSenseNoise): across the plane
+        // 1.1 mm near, 3.5 mm far.
+        let noisy = |rng: &mut ChaCha8Rng, p: [f32; 3]| {
+            let n: f32 = StandardNormal.sample(rng);
+            p.map(|c| c * (1.0 + 0.0026 * p[2] * n))
+        };
+        let mut pts = Vec::new();
+        for _ in 0..20_000 {
+            let p = [rng.random_range(-0.3..0.3), 1.0, rng.random_range(0.4..1.4)];
+            pts.push(noisy(&mut rng, p));
+        }
+        let table = pts.clone();
+        // A 6 cm box standing on it 0.87-0.93 m ahead: its top and the face towards the camera
+        // (that face from 5 mm above the table), 1200 points as the table's 20 000.
+        let mut object = Vec::new();
+        for _ in 0..600 {
+            let (u, v) = (rng.random_range(-0.03..0.03), rng.random_range(0.0..0.055));
+            object.push(noisy(&mut rng, [u, 0.94, 0.87 + v]));
+            object.push(noisy(&mut rng, [u, 0.995 - v, 0.87]));
+        }
+        pts.extend_from_slice(&object);
+        let fit = find_table(&pts, &RansacOptions::default()).unwrap();
+        let at = |z: f32| fit.above_threshold(&Vector3::new(0.0, 1.0, z));
+        assert!(at(0.5) < 0.0045, "near: {}", at(0.5));
+        assert!(at(1.3) > 0.007, "far: {}", at(1.3));
+        // A fixed threshold at the near table's figure would count far table points as the
+        // object's; the measured one keeps the object's points and no table point.
+        let lifted = |p: &[f32; 3], t: f32| fit.plane.distance(&Vector3::new(p[0], p[1], p[2])) > t;
+        assert!(table.iter().filter(|p| lifted(p, ABOVE_TABLE_M)).count() > 100);
+        let kept = fit.points_above(&pts);
+        let inside = |p: &[f32; 3]| p[0].abs() < 0.04 && p[2] > 0.85 && p[2] < 0.95;
+        assert!(kept.iter().all(inside), "{:?}", kept.iter().find(|p| !inside(p)));
+        assert!(kept.len() > object.len() * 9 / 10, "{} of {}", kept.len(), object.len());
     }
 
     #[test]
