@@ -67,6 +67,10 @@ pub struct TableFit {
 pub const NOISE_BIN_M: f32 = 0.1;
 /// How far below the plane (m) a point still counts as the table's noise.
 const NOISE_BAND_M: f32 = 0.05;
+/// Farthest range (m) whose points measure the noise: no depth camera sees a table beyond it,
+/// and a stray point far along the plane must not size the bins (beyond it,
+/// [`TableFit::above_threshold`] takes the last bin's figure).
+const NOISE_MAX_RANGE_M: f32 = 20.0;
 /// Fewest below-plane points for a bin to have its own noise figure (others take the nearest
 /// bin's that has one).
 const NOISE_MIN_POINTS: usize = 20;
@@ -241,11 +245,11 @@ pub fn find_table(points: &[[f32; 3]], opts: &RansacOptions) -> Option<TableFit>
 fn table_noise(pts: &[Vector3<f32>], plane: &Plane) -> Vec<f32> {
     let mut bins: Vec<Vec<f32>> = Vec::new();
     for p in pts {
-        let d = plane.distance(p);
-        if !(d < 0.0 && d > -NOISE_BAND_M) {
+        let (d, range) = (plane.distance(p), p.norm());
+        if !(d < 0.0 && d > -NOISE_BAND_M && range < NOISE_MAX_RANGE_M) {
             continue;
         }
-        let bin = (p.norm() / NOISE_BIN_M) as usize;
+        let bin = (range / NOISE_BIN_M) as usize;
         if bin >= bins.len() {
             bins.resize(bin + 1, Vec::new());
         }
@@ -335,6 +339,19 @@ mod tests {
         let inside = |p: &[f32; 3]| p[0].abs() < 0.04 && p[2] > 0.85 && p[2] < 0.95;
         assert!(kept.iter().all(inside), "{:?}", kept.iter().find(|p| !inside(p)));
         assert!(kept.len() > object.len() * 9 / 10, "{} of {}", kept.len(), object.len());
+    }
+
+    #[test]
+    fn a_stray_point_far_along_the_table_does_not_size_the_noise_bins() {
+        // The level plane y = 0.5 (camera y down), a millimetre of noise under it nearby and
+        // one stray point just under it 3e7 m away (3e8 bins of 10 cm without the range cap).
+        let plane = Plane { normal: Vector3::new(0.0, -1.0, 0.0), offset: 0.5 };
+        let mut pts: Vec<Vector3<f32>> =
+            (0..100).map(|i| Vector3::new(0.0, 0.5 + 1e-5 * i as f32, 0.8)).collect();
+        pts.push(Vector3::new(0.0, 0.501, 3e7));
+        let noise = table_noise(&pts, &plane);
+        assert_eq!(noise.len(), 10, "{noise:?}");
+        assert!((noise[9] - 0.99e-3).abs() < 2e-5, "{noise:?}");
     }
 
     #[test]
