@@ -8,7 +8,8 @@
 //! of each object's fastest run), and the mean, minimum and median of the total; the first run of each object is timed too (the prior's
 //! surface samples are cached after the first cloud, as in `eval`). `NOPALM=1` turns the
 //! refinement's palm back-off off (`RefineConfig::palm_clearance = 0`), `NOSPLIT=1` the pose's
-//! yaw double-well split (`PoseOptions::yaw_well_depth = 0`), to see their costs.
+//! yaw double-well split (`PoseOptions::yaw_well_depth = 0`), `KEEPSTRAY=1` the stray-point
+//! filter (`EstimateOptions::drop_stray = false`), to see their costs.
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -52,6 +53,9 @@ fn main() -> anyhow::Result<()> {
         }
         if std::env::var_os("NOSPLIT").is_some() {
             opts.pose.yaw_well_depth = 0.0;
+        }
+        if std::env::var_os("KEEPSTRAY").is_some() {
+            opts.drop_stray = false;
         }
         for _ in 0..repeat {
             let t = Instant::now();

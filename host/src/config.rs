@@ -159,6 +159,9 @@ pub struct CameraConfig {
     pub intrinsics: Option<IntrinsicsConfig>,
     /// Depth noise.
     pub noise: NoiseChoice,
+    /// With `noise = "realsense"`: the probability that a pixel on a depth edge takes a
+    /// mixed depth between the two surfaces ([`RealSenseNoise::flying_pixels`]).
+    pub flying_pixels: f32,
     /// Render a table under the object (segmented out of the cloud).
     pub table: bool,
     /// Camera distance range from the object centre (m), drawn uniformly.
@@ -174,6 +177,7 @@ impl Default for CameraConfig {
             preset: CameraPreset::D435,
             intrinsics: None,
             noise: NoiseChoice::Realsense,
+            flying_pixels: 0.0,
             table: true,
             distance: views.distance,
             elevation_deg: views.elevation_deg,
@@ -589,6 +593,21 @@ impl PipelineConfig {
                 }
             }
         }
+        let fp = self.camera.flying_pixels;
+        if !(0.0..=1.0).contains(&fp) {
+            return Err(c.fail(
+                "camera.flying_pixels",
+                format!("is {fp}"),
+                "give a probability from 0 to 1, e.g. 0.3 (0: none)",
+            ));
+        }
+        if fp > 0.0 && self.camera.noise != NoiseChoice::Realsense {
+            return Err(c.fail(
+                "camera.flying_pixels",
+                format!("is {fp} with camera.noise = \"none\""),
+                "set camera.noise = \"realsense\" (flying pixels are part of its model) or 0",
+            ));
+        }
         c.range("camera.distance", self.camera.distance, 0.1, 5.0, "m")?;
         c.range("camera.elevation_deg", self.camera.elevation_deg, -89.0, 89.0, "degrees")?;
         // Grasps.
@@ -797,7 +816,10 @@ impl PipelineConfig {
             camera_name: self.camera_name().into(),
             noise: match self.camera.noise {
                 NoiseChoice::None => NoiseModel::None,
-                NoiseChoice::Realsense => NoiseModel::RealSense(RealSenseNoise::default()),
+                NoiseChoice::Realsense => NoiseModel::RealSense(RealSenseNoise {
+                    flying_pixels: self.camera.flying_pixels,
+                    ..RealSenseNoise::default()
+                }),
             },
             table: self.camera.table,
             keep_table: false,

@@ -63,6 +63,12 @@ fn out_of_range_values_name_their_key_and_the_fix() {
     );
     names_key("[camera]\ndistance = [1.0, 0.5]\n", "camera.distance", "low <= high");
     names_key("[camera]\nelevation_deg = [5.0, 95.0]\n", "camera.elevation_deg", "89");
+    names_key("[camera]\nflying_pixels = 1.5\n", "camera.flying_pixels", "from 0 to 1");
+    names_key(
+        "[camera]\nnoise = \"none\"\nflying_pixels = 0.3\n",
+        "camera.flying_pixels",
+        "realsense",
+    );
     names_key(
         "[camera.intrinsics]\nwidth = 640\nheight = 480\nfx = 615.0\nfy = 615.0\ncx = -3.0\ncy = 240.0\n",
         "camera.intrinsics.cx",

@@ -553,6 +553,10 @@ fn pipeline(
         report.done("table", t, "no table: up direction from the camera's mounting");
         (prepared.points.clone(), Some(up), None)
     };
+    let (object_points, stray) = crate::cloud::stray::drop_stray_points(&object_points);
+    if stray > 0 {
+        report.notes.push(format!("dropped {stray} stray (flying-pixel) point(s) off the object"));
+    }
     if object_points.len() < MIN_CLOUD_POINTS {
         report.failed("table", None, format!("only {} object points", object_points.len()));
         return Ok(());

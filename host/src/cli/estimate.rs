@@ -57,6 +57,10 @@ pub struct Args {
     /// Skip the table and clutter checks.
     #[arg(long)]
     pub no_scene_checks: bool,
+    /// Keep the object's stray points (flying pixels, isolated returns) instead of dropping
+    /// the ones far from their neighbours before the pose fit.
+    #[arg(long)]
+    pub keep_stray: bool,
     /// Density (kg/m^3) the selection weighs the reconstruction with (ceramic by default;
     /// water 1000).
     #[arg(long, default_value_t = crate::transfer::pipeline::ASSUMED_DENSITY_KG_M3)]
@@ -165,6 +169,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         candidates: args.candidates,
         resolution: args.resolution,
         scene_checks: !args.no_scene_checks,
+        drop_stray: !args.keep_stray,
         selection: crate::transfer::pipeline::Selection {
             max_moment: args.max_moment,
             density_kg_m3: args.density,

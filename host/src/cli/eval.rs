@@ -87,6 +87,14 @@ pub struct Args {
     /// Depth noise of the rendered views: none or realsense.
     #[arg(long, default_value = "none", value_parser = ["none", "realsense"])]
     pub noise: String,
+    /// With `--noise realsense`: the probability that a pixel on a depth edge takes a mixed
+    /// depth between the two surfaces (a flying pixel), 0 to 1.
+    #[arg(long, default_value_t = 0.0, value_parser = parse_probability)]
+    pub flying_pixels: f32,
+    /// Keep the object's stray points (flying pixels) instead of dropping them before the
+    /// pose fit (to measure what the filter buys).
+    #[arg(long)]
+    pub keep_stray: bool,
     /// Up prior of Table 2: table (RANSAC on the rendered table), gravity (the true one) or none.
     #[arg(long, default_value = "table", value_parser = ["table", "gravity", "none"])]
     pub prior: String,
@@ -335,6 +343,14 @@ fn objects_of(
     Ok(out)
 }
 
+/// A probability flag: a finite number from 0 to 1.
+pub fn parse_probability(s: &str) -> Result<f32, String> {
+    match s.parse::<f32>() {
+        Ok(p) if (0.0..=1.0).contains(&p) => Ok(p),
+        _ => Err(format!("{s:?} is not a probability: give a number from 0 to 1, e.g. 0.3")),
+    }
+}
+
 /// The seed of the view `eval --seed seed` renders of its object `k` (also the seed of that
 /// object's estimate).
 pub fn view_seed(seed: u64, k: usize) -> u64 {
@@ -382,7 +398,10 @@ fn eval_object(
     };
 
     let noise = if args.noise == "realsense" {
-        NoiseModel::RealSense(RealSenseNoise::default())
+        NoiseModel::RealSense(RealSenseNoise {
+            flying_pixels: args.flying_pixels,
+            ..RealSenseNoise::default()
+        })
     } else {
         NoiseModel::None
     };
@@ -509,6 +528,7 @@ fn eval_object(
             max_moment: args.max_moment,
             density_kg_m3: args.density,
         },
+        drop_stray: !args.keep_stray,
         seed,
         ..EstimateOptions::default()
     };
@@ -519,6 +539,7 @@ fn eval_object(
     let (t2, perr) = match estimate(assets, cloud, &opts) {
         Ok(out) => {
             est_pose = Some(out.pose.pose);
+            notes.extend(out.notes.iter().filter(|n| n.contains("stray")).cloned());
             timing.entry("t2 estimate total").or_default().push(t.elapsed().as_secs_f64() * 1e3);
             for (k, v) in &out.timings {
                 timing.entry(*k).or_default().push(*v);
@@ -704,6 +725,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     super::check_moment_flags(args.density, args.max_moment)?;
     if args.objects == 0 || args.candidates == 0 {
         return Err(BadInput("--objects and --candidates must be at least 1".into()).into());
+    }
+    if args.flying_pixels > 0.0 && args.noise != "realsense" {
+        return Err(BadInput(
+            "--flying-pixels is part of the RealSense noise: add --noise realsense".into(),
+        )
+        .into());
     }
     let protocol = Protocol::from_name(&args.protocol).map_err(|e| BadInput(e.to_string()))?;
     let refine_cfg = eval_refine_config(&args)?;
@@ -958,4 +985,20 @@ fn write_json(path: &Path, doc: &serde_json::Value) -> anyhow::Result<()> {
     let mut s = serde_json::to_string_pretty(doc)?;
     s.push('\n');
     std::fs::write(path, s).with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_probability;
+
+    #[test]
+    fn a_probability_flag_takes_0_to_1_and_names_the_fix_otherwise() {
+        assert_eq!(parse_probability("0.3"), Ok(0.3));
+        assert_eq!(parse_probability("0"), Ok(0.0));
+        assert_eq!(parse_probability("1"), Ok(1.0));
+        for bad in ["1.5", "-0.1", "nan", "inf", "often"] {
+            let e = parse_probability(bad).unwrap_err();
+            assert!(e.contains("from 0 to 1"), "{bad}: {e}");
+        }
+    }
 }

@@ -8,6 +8,11 @@
 //!   depth jump, so pixels within `edge_radius` pixels of a depth discontinuity (a neighbour
 //!   without depth, or more than `edge_jump` metres nearer or farther) lose their depth with
 //!   probability `edge_dropout`.
+//! - Flying pixels (`flying_pixels`, 0 by default): a pixel on a depth edge whose window mixes
+//!   the two surfaces takes a depth between its own and its neighbour's across the jump
+//!   (`z + u (z_n - z)`, `u` uniform), so that a streak of points hangs between an object's
+//!   silhouette and the table behind it, the D400's best-known artefact where the left-right
+//!   check lets mixed matches through.
 //! - Random dropout of isolated pixels (`random_dropout`), and quantisation to the depth unit
 //!   (1 mm, the D400 default).
 //!
@@ -38,6 +43,12 @@ pub struct RealSenseNoise {
     pub random_dropout: f32,
     /// Depth quantum (metres), 0 for none.
     pub depth_unit: f32,
+    /// Probability that a pixel on a depth edge (a 4-neighbour with depth more than
+    /// `edge_jump` away) that kept its depth takes a mixed one, uniformly between its own and
+    /// that neighbour's (the farthest such neighbour's jump); 0: none (the default, so that
+    /// the figures measured before it stand).
+    #[serde(default)]
+    pub flying_pixels: f32,
 }
 
 impl Default for RealSenseNoise {
@@ -50,6 +61,7 @@ impl Default for RealSenseNoise {
             edge_dropout: 0.5,
             random_dropout: 0.002,
             depth_unit: 0.001,
+            flying_pixels: 0.0,
         }
     }
 }
@@ -78,8 +90,10 @@ pub fn apply_noise(img: &mut DepthImage, model: &NoiseModel, focal: f32, rng: &m
         return;
     };
     let (w, h) = (img.width as usize, img.height as usize);
-    // 1. Edges on the clean image, dilated by edge_radius.
+    // 1. Edges on the clean image, dilated by edge_radius; per jump pixel, the depth across
+    // its largest jump to a neighbour with depth (the flying pixels' other surface).
     let mut edge = vec![false; w * h];
+    let mut across = vec![f32::NAN; w * h];
     for v in 0..h {
         for u in 0..w {
             let i = v * w + u;
@@ -95,6 +109,24 @@ pub fn apply_noise(img: &mut DepthImage, model: &NoiseModel, focal: f32, rng: &m
                 || (v > 0 && jump(i - w))
                 || (v + 1 < h && jump(i + w));
             edge[i] = is_edge;
+            if is_edge && n.flying_pixels > 0.0 {
+                let neighbours = [
+                    (u > 0).then(|| i - 1),
+                    (u + 1 < w).then(|| i + 1),
+                    (v > 0).then(|| i - w),
+                    (v + 1 < h).then(|| i + w),
+                ];
+                let mut best = 0.0f32;
+                for j in neighbours.into_iter().flatten() {
+                    let d = img.depth[j] - z;
+                    if img.label[j] != PixelLabel::Empty && d.abs() > n.edge_jump.max(best.abs()) {
+                        best = d;
+                    }
+                }
+                if best != 0.0 {
+                    across[i] = z + best;
+                }
+            }
         }
     }
     let r = n.edge_radius as usize;
@@ -129,7 +161,12 @@ pub fn apply_noise(img: &mut DepthImage, model: &NoiseModel, focal: f32, rng: &m
             img.label[i] = PixelLabel::Empty;
             continue;
         }
-        let z = img.depth[i];
+        let mut z = img.depth[i];
+        // Drawn only where a pixel can fly, so that `flying_pixels = 0` keeps every other
+        // draw (and image) as it was.
+        if n.flying_pixels > 0.0 && across[i].is_finite() && rng.random::<f32>() < n.flying_pixels {
+            z += rng.random::<f32>() * (across[i] - z);
+        }
         let noise: f32 = StandardNormal.sample(rng);
         let mut zn = z + n.sigma(z, focal) * noise;
         if n.depth_unit > 0.0 {
@@ -190,5 +227,70 @@ mod tests {
         let mut none = clean.clone();
         apply_noise(&mut none, &NoiseModel::None, 615.0, &mut rng);
         assert_eq!(none, clean);
+    }
+
+    /// A 64x64 image: a 32x32 square at 0.9 m in front of a wall at 1.2 m.
+    fn square_before_wall() -> DepthImage {
+        let mut img = DepthImage {
+            width: 64,
+            height: 64,
+            depth: vec![1.2; 64 * 64],
+            label: vec![PixelLabel::Table; 64 * 64],
+        };
+        for v in 16..48 {
+            for u in 16..48 {
+                img.depth[v * 64 + u] = 0.9;
+                img.label[v * 64 + u] = PixelLabel::Object;
+            }
+        }
+        img
+    }
+
+    #[test]
+    fn flying_pixels_hang_between_the_surfaces_of_an_edge_and_nowhere_else() {
+        let exact = RealSenseNoise {
+            subpixel: 0.0,
+            depth_unit: 0.0,
+            edge_dropout: 0.0,
+            random_dropout: 0.0,
+            ..RealSenseNoise::default()
+        };
+        let mut img = square_before_wall();
+        let model = NoiseModel::RealSense(RealSenseNoise { flying_pixels: 1.0, ..exact });
+        apply_noise(&mut img, &model, 615.0, &mut ChaCha8Rng::seed_from_u64(3));
+        let between = |d: f32| d > 0.9 + 1e-4 && d < 1.2 - 1e-4;
+        let edge = |u: usize, v: usize| {
+            let inside = |u: usize, v: usize| (16..48).contains(&u) && (16..48).contains(&v);
+            let i = inside(u, v);
+            i != inside(u - 1, v)
+                || i != inside(u + 1, v)
+                || i != inside(u, v - 1)
+                || i != inside(u, v + 1)
+        };
+        let (mut flying, mut edges) = (0, 0);
+        for v in 1..63 {
+            for u in 1..63 {
+                let d = img.depth[v * 64 + u];
+                if edge(u, v) {
+                    edges += 1;
+                    flying += usize::from(between(d));
+                } else {
+                    assert!(d == 0.9 || d == 1.2, "({u}, {v}) off an edge moved: {d}");
+                }
+            }
+        }
+        // Both sides of the silhouette (the square's rim, corners once, and the wall's ring
+        // beside its sides), every one mixed but the few whose draw lands within 0.1 mm of an end.
+        assert_eq!(edges, (4 * 32 - 4) + 4 * 32);
+        assert!(flying > edges * 95 / 100, "{flying} of {edges} edge pixels fly");
+        // Without them (the default) nothing on the edges leaves its surface.
+        let mut plain = square_before_wall();
+        apply_noise(
+            &mut plain,
+            &NoiseModel::RealSense(exact),
+            615.0,
+            &mut ChaCha8Rng::seed_from_u64(3),
+        );
+        assert!(plain.depth.iter().all(|&d| !between(d)), "no flying pixel by default");
     }
 }

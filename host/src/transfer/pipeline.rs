@@ -596,6 +596,9 @@ pub struct EstimateOptions {
     pub refine: RefineConfig,
     /// Reject grasps that collide with the table or clutter.
     pub scene_checks: bool,
+    /// Drop the object's stray points (flying pixels; [`crate::cloud::stray`]) before the
+    /// pose fit.
+    pub drop_stray: bool,
     /// How the grasps are ranked for the selection.
     pub selection: Selection,
     /// Seed of every random choice.
@@ -611,6 +614,7 @@ impl Default for EstimateOptions {
             pose: PoseOptions::default(),
             refine: RefineConfig::default(),
             scene_checks: true,
+            drop_stray: true,
             selection: Selection::default(),
             seed: 0,
         }
@@ -908,6 +912,23 @@ pub fn estimate(
         }
     };
     timings.push(("table/gravity", t.elapsed().as_secs_f64() * 1e3));
+
+    let t = Instant::now();
+    let (object_points, stray) = if opts.drop_stray {
+        crate::cloud::stray::drop_stray_points(&object_points)
+    } else {
+        (object_points, 0)
+    };
+    if stray > 0 {
+        notes.push(format!("dropped {stray} stray (flying-pixel) point(s) off the object"));
+    }
+    if object_points.len() < MIN_CLOUD_POINTS {
+        return Err(PipelineError::Cloud(format!(
+            "only {} object points are left once the stray ones go: move the camera closer",
+            object_points.len()
+        )));
+    }
+    timings.push(("stray points", t.elapsed().as_secs_f64() * 1e3));
 
     let t = Instant::now();
     let encoder = assets
