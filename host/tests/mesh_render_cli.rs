@@ -151,6 +151,31 @@ fn bad_input_exits_with_code_two_and_a_message() {
 }
 
 #[test]
+fn flying_pixels_need_the_realsense_noise_and_a_probability() {
+    let dir = temp_dir("flying");
+    let mesh = dir.join("box.obj");
+    save_mesh(&TriMesh::cuboid([0.3, 0.2, 0.05], [0.04, 0.03, 0.05]), &mesh).unwrap();
+    let out = dir.join("out");
+    let render = |extra: &[&str]| {
+        let mut args =
+            vec!["render", "--mesh", mesh.to_str().unwrap(), "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        transgrasp(&args)
+    };
+    for (extra, needle) in [
+        (&["--flying-pixels", "0.3"][..], "add --noise realsense"),
+        (&["--noise", "realsense", "--flying-pixels", "2"][..], "from 0 to 1"),
+    ] {
+        let o = render(extra);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(2), "{extra:?}: {err}");
+        assert!(err.contains(needle) && !err.contains("panicked"), "{extra:?}: {err}");
+    }
+    let o = render(&["--table", "--noise", "realsense", "--flying-pixels", "0.5"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
+#[test]
 fn import_writes_object_frame_meshes_and_a_manifest() {
     let dir = temp_dir("import");
     let src = dir.join("src/abc/models");

@@ -1,5 +1,5 @@
 //! `transgrasp render --mesh M --views K --seed S --out DIR [--camera d435|paper] [--table]
-//! [--keep-table] [--noise none|realsense] [--up z|y] [--ascii]`: partial views of a mesh.
+//! [--keep-table] [--noise none|realsense [--flying-pixels P]] [--up z|y] [--ascii]`: partial views of a mesh.
 //!
 //! The mesh is loaded, welded and brought into the object frame first (z up, centred on its
 //! bounding box); each view `i` writes `DIR/view_iii.ply` (the segmented cloud in the camera
@@ -44,6 +44,10 @@ pub struct Args {
     /// Depth noise: none or realsense (z-dependent Gaussian, dropout at silhouette edges).
     #[arg(long, default_value = "none", value_parser = ["none", "realsense"])]
     pub noise: String,
+    /// With `--noise realsense`: the probability that a pixel on a depth edge takes a mixed
+    /// depth between the two surfaces (a flying pixel), 0 to 1.
+    #[arg(long, default_value_t = 0.0, value_parser = super::eval::parse_probability)]
+    pub flying_pixels: f32,
     /// Up axis of the mesh file: z or y.
     #[arg(long, default_value = "z", value_parser = ["z", "y"])]
     pub up: String,
@@ -73,8 +77,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "paper" => (Intrinsics::paper(), "paper"),
         _ => (Intrinsics::d435(), "d435"),
     };
+    if args.flying_pixels > 0.0 && args.noise != "realsense" {
+        return Err(BadInput(
+            "--flying-pixels is part of the RealSense noise: add --noise realsense".into(),
+        )
+        .into());
+    }
     let noise = match args.noise.as_str() {
-        "realsense" => NoiseModel::RealSense(RealSenseNoise::default()),
+        "realsense" => NoiseModel::RealSense(RealSenseNoise {
+            flying_pixels: args.flying_pixels,
+            ..RealSenseNoise::default()
+        }),
         _ => NoiseModel::None,
     };
     let options = RenderOptions {
