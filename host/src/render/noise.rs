@@ -191,20 +191,8 @@ mod tests {
         let n = RealSenseNoise::default();
         assert!((n.sigma(1.0, 615.0) - 0.0026).abs() < 1e-4, "2.6 mm at 1 m");
         assert!((n.sigma(2.0, 615.0) / n.sigma(1.0, 615.0) - 4.0).abs() < 1e-5);
-        // A 64x64 image with a 32x32 square at 0.9 m.
-        let (w, h) = (64u32, 64u32);
-        let mut img = DepthImage {
-            width: w,
-            height: h,
-            depth: vec![0.0; 64 * 64],
-            label: vec![PixelLabel::Empty; 64 * 64],
-        };
-        for v in 16..48 {
-            for u in 16..48 {
-                img.depth[v * 64 + u] = 0.9;
-                img.label[v * 64 + u] = PixelLabel::Object;
-            }
-        }
+        // A 64x64 image with a 32x32 square at 0.9 m, nothing behind it.
+        let mut img = square_before(0.0, PixelLabel::Empty);
         let clean = img.clone();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
         let model = NoiseModel::RealSense(n);
@@ -229,13 +217,13 @@ mod tests {
         assert_eq!(none, clean);
     }
 
-    /// A 64x64 image: a 32x32 square at 0.9 m in front of a wall at 1.2 m.
-    fn square_before_wall() -> DepthImage {
+    /// A 64x64 image: a 32x32 square at 0.9 m in front of a background at `depth` (`label`).
+    fn square_before(depth: f32, label: PixelLabel) -> DepthImage {
         let mut img = DepthImage {
             width: 64,
             height: 64,
-            depth: vec![1.2; 64 * 64],
-            label: vec![PixelLabel::Table; 64 * 64],
+            depth: vec![depth; 64 * 64],
+            label: vec![label; 64 * 64],
         };
         for v in 16..48 {
             for u in 16..48 {
@@ -255,7 +243,7 @@ mod tests {
             random_dropout: 0.0,
             ..RealSenseNoise::default()
         };
-        let mut img = square_before_wall();
+        let mut img = square_before(1.2, PixelLabel::Table);
         let model = NoiseModel::RealSense(RealSenseNoise { flying_pixels: 1.0, ..exact });
         apply_noise(&mut img, &model, 615.0, &mut ChaCha8Rng::seed_from_u64(3));
         let between = |d: f32| d > 0.9 + 1e-4 && d < 1.2 - 1e-4;
@@ -284,7 +272,7 @@ mod tests {
         assert_eq!(edges, (4 * 32 - 4) + 4 * 32);
         assert!(flying > edges * 95 / 100, "{flying} of {edges} edge pixels fly");
         // Without them (the default) nothing on the edges leaves its surface.
-        let mut plain = square_before_wall();
+        let mut plain = square_before(1.2, PixelLabel::Table);
         apply_noise(
             &mut plain,
             &NoiseModel::RealSense(exact),
