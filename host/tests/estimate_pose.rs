@@ -111,6 +111,40 @@ fn recovers_a_known_bowl_pose_standing_on_the_found_table() {
     }
 }
 
+#[test]
+fn flying_pixels_off_a_bowl_go_before_the_fit_and_the_pose_is_recovered() {
+    // The pipeline's path under the RealSense noise with half the silhouette pixels flying:
+    // the object's cluster above the table carries points hanging towards the table behind
+    // the bowl; the stray-point filter drops them, and the fit recovers the pose.
+    use transgrasp::cloud::stray::drop_stray_points;
+    use transgrasp::render::{NoiseModel, RealSenseNoise};
+    let shape = GeneratedShape::sample(Category::Bowl, 3).unwrap();
+    let mesh = shape.mesh(64).unwrap();
+    let flying = RealSenseNoise { flying_pixels: 0.5, ..RealSenseNoise::default() };
+    let noisy = RenderOptions { noise: NoiseModel::RealSense(flying), ..on_a_table() };
+    let clean = Renderer::new(&mesh, shape.size(), on_a_table()).unwrap();
+    let renderer = Renderer::new(&mesh, shape.size(), noisy).unwrap();
+    let prior = ExactPrior::new(shape);
+    let (view, seed) = (0, 5);
+    // The same camera placement without noise: the object's true points.
+    let truth = clean.render_view(view, seed).object_points();
+    let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&truth).unwrap();
+    let off = |p: &[f32; 3]| {
+        tree.query(p).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute().distance.sqrt()
+    };
+    let v = renderer.render_view(view, seed);
+    let gt = ObjectPose::of_view(&v.meta);
+    let fit = found_table(&v.cloud.points);
+    let object = fit.points_above(&v.cloud.points);
+    let hanging = object.iter().filter(|p| off(p) > 0.02).count();
+    assert!(hanging >= 20, "{hanging} of {} cluster points hang 2 cm or more off", object.len());
+    let (kept, dropped) = drop_stray_points(&object);
+    let left = kept.iter().filter(|p| off(p) > 0.02).count();
+    assert!(left * 10 <= hanging, "{left} of {hanging} hanging points left ({dropped} dropped)");
+    assert!(dropped < hanging * 3, "{dropped} dropped for {hanging} hanging: the surface goes too");
+    assert_recovers(&prior, &kept, fit.plane.normal, Some(&fit.plane), &gt, true, view);
+}
+
 /// 1500 surface points of generated `shape` (meshed) after turning it by `yaw` about z and
 /// moving it by `shift`, and the canonical frame fitted to them against the shape's own SDF.
 fn fit_moved(
