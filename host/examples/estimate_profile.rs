@@ -9,7 +9,8 @@
 //! surface samples are cached after the first cloud, as in `eval`). `NOPALM=1` turns the
 //! refinement's palm back-off off (`RefineConfig::palm_clearance = 0`), `NOSPLIT=1` the pose's
 //! yaw double-well split (`PoseOptions::yaw_well_depth = 0`), `KEEPSTRAY=1` the stray-point
-//! filter (`EstimateOptions::drop_stray = false`), to see their costs.
+//! filter (`EstimateOptions::drop_stray = false`), `NOSMOOTH=1` the range smoothing
+//! (`smooth_ranges = false`), to see their costs.
 use std::collections::BTreeMap;
 use std::time::Instant;
 
@@ -56,6 +57,9 @@ fn main() -> anyhow::Result<()> {
         }
         if std::env::var_os("KEEPSTRAY").is_some() {
             opts.drop_stray = false;
+        }
+        if std::env::var_os("NOSMOOTH").is_some() {
+            opts.smooth_ranges = false;
         }
         for _ in 0..repeat {
             let t = Instant::now();

@@ -554,6 +554,7 @@ fn pipeline(
         (prepared.points.clone(), Some(up), None)
     };
     let (object_points, stray) = crate::cloud::stray::drop_stray_points(&object_points);
+    let object_points = crate::cloud::smooth::smooth_ranges(&object_points);
     if stray > 0 {
         report.notes.push(format!("dropped {stray} stray (flying-pixel) point(s) off the object"));
     }

@@ -61,6 +61,10 @@ pub struct Args {
     /// the ones far from their neighbours before the pose fit.
     #[arg(long)]
     pub keep_stray: bool,
+    /// Keep the object points' ranges as measured instead of smoothing each along its view
+    /// ray to the median of its neighbours' (a depth camera's noise is along the rays).
+    #[arg(long)]
+    pub no_smooth: bool,
     /// Density (kg/m^3) the selection weighs the reconstruction with (ceramic by default;
     /// water 1000).
     #[arg(long, default_value_t = crate::transfer::pipeline::ASSUMED_DENSITY_KG_M3)]
@@ -170,6 +174,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         resolution: args.resolution,
         scene_checks: !args.no_scene_checks,
         drop_stray: !args.keep_stray,
+        smooth_ranges: !args.no_smooth,
         selection: crate::transfer::pipeline::Selection {
             max_moment: args.max_moment,
             density_kg_m3: args.density,

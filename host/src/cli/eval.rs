@@ -91,10 +91,17 @@ pub struct Args {
     /// depth between the two surfaces (a flying pixel), 0 to 1.
     #[arg(long, default_value_t = 0.0, value_parser = parse_probability)]
     pub flying_pixels: f32,
+    /// Camera distance range from the object's centre (m), LO,HI, drawn uniformly per view.
+    #[arg(long, default_value = "0.6,1.1", value_parser = parse_distance_range)]
+    pub distance: [f32; 2],
     /// Keep the object's stray points (flying pixels) instead of dropping them before the
     /// pose fit (to measure what the filter buys).
     #[arg(long)]
     pub keep_stray: bool,
+    /// Keep the object points' ranges as measured instead of smoothing each along its view
+    /// ray to its neighbourhood's median (to measure what the smoothing buys).
+    #[arg(long)]
+    pub no_smooth: bool,
     /// Up prior of Table 2: table (RANSAC on the rendered table), gravity (the true one) or none.
     #[arg(long, default_value = "table", value_parser = ["table", "gravity", "none"])]
     pub prior: String,
@@ -351,6 +358,17 @@ pub fn parse_probability(s: &str) -> Result<f32, String> {
     }
 }
 
+/// A camera distance range `LO,HI` (m): finite, 0.1 to 5 m, LO <= HI.
+pub fn parse_distance_range(s: &str) -> Result<[f32; 2], String> {
+    let v: Vec<f32> = s.split(',').filter_map(|x| x.trim().parse().ok()).collect();
+    match v[..] {
+        [lo, hi] if (0.1..=5.0).contains(&lo) && (0.1..=5.0).contains(&hi) && lo <= hi => {
+            Ok([lo, hi])
+        }
+        _ => Err(format!("{s:?}: give LO,HI in metres, 0.1 to 5 with LO <= HI, e.g. 0.6,1.1")),
+    }
+}
+
 /// The seed of the view `eval --seed seed` renders of its object `k` (also the seed of that
 /// object's estimate).
 pub fn view_seed(seed: u64, k: usize) -> u64 {
@@ -405,8 +423,10 @@ fn eval_object(
     } else {
         NoiseModel::None
     };
-    let renderer = Renderer::new(&obj.mesh, obj.size, view_options(noise))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let mut options = view_options(noise);
+    options.views.distance = args.distance;
+    let renderer =
+        Renderer::new(&obj.mesh, obj.size, options).map_err(|e| anyhow::anyhow!("{e}"))?;
     let view = renderer.render_view(0, seed);
     let object_pts = view.object_points();
     let gt = ObjectPose::of_view(&view.meta);
@@ -529,6 +549,7 @@ fn eval_object(
             density_kg_m3: args.density,
         },
         drop_stray: !args.keep_stray,
+        smooth_ranges: !args.no_smooth,
         seed,
         ..EstimateOptions::default()
     };
@@ -989,7 +1010,17 @@ fn write_json(path: &Path, doc: &serde_json::Value) -> anyhow::Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::parse_probability;
+    use super::{parse_distance_range, parse_probability};
+
+    #[test]
+    fn a_distance_range_takes_two_ordered_distances_and_names_the_fix_otherwise() {
+        assert_eq!(parse_distance_range("0.6,1.1"), Ok([0.6, 1.1]));
+        assert_eq!(parse_distance_range("1.5, 1.5"), Ok([1.5, 1.5]));
+        for bad in ["1.1,0.6", "0.6", "0.6,1.1,2", "0,1", "1,9", "a,b", "nan,1"] {
+            let e = parse_distance_range(bad).unwrap_err();
+            assert!(e.contains("LO,HI"), "{bad}: {e}");
+        }
+    }
 
     #[test]
     fn a_probability_flag_takes_0_to_1_and_names_the_fix_otherwise() {

@@ -6,6 +6,7 @@
 //! point.
 
 pub mod pcd;
+pub mod smooth;
 pub mod stray;
 
 use std::path::{Path, PathBuf};

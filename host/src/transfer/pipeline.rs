@@ -599,6 +599,9 @@ pub struct EstimateOptions {
     /// Drop the object's stray points (flying pixels; [`crate::cloud::stray`]) before the
     /// pose fit.
     pub drop_stray: bool,
+    /// Move each object point along its view ray to its neighbourhood's median range
+    /// ([`crate::cloud::smooth::smooth_ranges`]) before the pose fit.
+    pub smooth_ranges: bool,
     /// How the grasps are ranked for the selection.
     pub selection: Selection,
     /// Seed of every random choice.
@@ -615,6 +618,7 @@ impl Default for EstimateOptions {
             refine: RefineConfig::default(),
             scene_checks: true,
             drop_stray: true,
+            smooth_ranges: true,
             selection: Selection::default(),
             seed: 0,
         }
@@ -929,6 +933,14 @@ pub fn estimate(
         )));
     }
     timings.push(("stray points", t.elapsed().as_secs_f64() * 1e3));
+
+    let t = Instant::now();
+    let object_points = if opts.smooth_ranges {
+        crate::cloud::smooth::smooth_ranges(&object_points)
+    } else {
+        object_points
+    };
+    timings.push(("range smoothing", t.elapsed().as_secs_f64() * 1e3));
 
     let t = Instant::now();
     let encoder = assets
