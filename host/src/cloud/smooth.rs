@@ -54,7 +54,7 @@ pub fn smooth_ranges(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
     let mut offsets: Vec<f32> = ranges.iter().zip(&medians).map(|(r, m)| (r - m).abs()).collect();
     offsets.sort_unstable_by(f32::total_cmp);
     let sigma = 1.4826 * offsets[offsets.len() / 2];
-    if !(sigma >= MIN_NOISE_M) {
+    if sigma.is_nan() || sigma < MIN_NOISE_M {
         return points.to_vec();
     }
     let limit = EDGE_SIGMAS * sigma;
