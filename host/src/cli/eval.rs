@@ -41,7 +41,7 @@ use crate::nn::data::{spec, test_plan_shapes};
 use crate::pose::ObjectPose;
 use crate::pose::metrics::{PoseErrors, PoseSummary, handle_seen, pose_errors, symmetric_about_z};
 use crate::pose::scene::grasp_to_object;
-use crate::render::{Intrinsics, NoiseModel, RealSenseNoise, RenderOptions, Renderer};
+use crate::render::{Intrinsics, NoiseModel, RenderOptions, Renderer};
 use crate::shapes::Category;
 use crate::shapes::dataset::{build, test_objects};
 use crate::transfer::pipeline::{
@@ -415,14 +415,7 @@ fn eval_object(
         Some(prepared)
     };
 
-    let noise = if args.noise == "realsense" {
-        NoiseModel::RealSense(RealSenseNoise {
-            flying_pixels: args.flying_pixels,
-            ..RealSenseNoise::default()
-        })
-    } else {
-        NoiseModel::None
-    };
+    let noise = NoiseModel::from_flags(&args.noise, args.flying_pixels).map_err(BadInput)?;
     let mut options = view_options(noise);
     options.views.distance = args.distance;
     let renderer =
@@ -560,7 +553,9 @@ fn eval_object(
     let (t2, perr) = match estimate(assets, cloud, &opts) {
         Ok(out) => {
             est_pose = Some(out.pose.pose);
-            notes.extend(out.notes.iter().filter(|n| n.contains("stray")).cloned());
+            if out.stray_points > 0 {
+                notes.push(format!("dropped {} stray (flying-pixel) point(s)", out.stray_points));
+            }
             timing.entry("t2 estimate total").or_default().push(t.elapsed().as_secs_f64() * 1e3);
             for (k, v) in &out.timings {
                 timing.entry(*k).or_default().push(*v);
@@ -747,12 +742,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     if args.objects == 0 || args.candidates == 0 {
         return Err(BadInput("--objects and --candidates must be at least 1".into()).into());
     }
-    if args.flying_pixels > 0.0 && args.noise != "realsense" {
-        return Err(BadInput(
-            "--flying-pixels is part of the RealSense noise: add --noise realsense".into(),
-        )
-        .into());
-    }
+    NoiseModel::from_flags(&args.noise, args.flying_pixels).map_err(BadInput)?;
     let protocol = Protocol::from_name(&args.protocol).map_err(|e| BadInput(e.to_string()))?;
     let refine_cfg = eval_refine_config(&args)?;
     let spec_g = crate::gripper::load(&args.assets.gripper).map_err(|e| BadInput(e.to_string()))?;

@@ -15,7 +15,7 @@ use anyhow::Context;
 use super::BadInput;
 use crate::cloud::{CloudFormat, encode_cloud};
 use crate::mesh::{UpAxis, clean_mesh, load_mesh, to_object_frame};
-use crate::render::{Intrinsics, NoiseModel, RealSenseNoise, RenderOptions, Renderer};
+use crate::render::{Intrinsics, NoiseModel, RenderOptions, Renderer};
 
 /// Arguments of `transgrasp render`.
 #[derive(Debug, clap::Args)]
@@ -77,19 +77,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "paper" => (Intrinsics::paper(), "paper"),
         _ => (Intrinsics::d435(), "d435"),
     };
-    if args.flying_pixels > 0.0 && args.noise != "realsense" {
-        return Err(BadInput(
-            "--flying-pixels is part of the RealSense noise: add --noise realsense".into(),
-        )
-        .into());
-    }
-    let noise = match args.noise.as_str() {
-        "realsense" => NoiseModel::RealSense(RealSenseNoise {
-            flying_pixels: args.flying_pixels,
-            ..RealSenseNoise::default()
-        }),
-        _ => NoiseModel::None,
-    };
+    let noise = NoiseModel::from_flags(&args.noise, args.flying_pixels).map_err(BadInput)?;
     let options = RenderOptions {
         intrinsics,
         camera_name: camera_name.into(),

@@ -11,6 +11,8 @@
 //! distance and the range smoothing".
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
+
+use super::stray::median_of;
 /// Neighbours (by direction from the camera) whose ranges smooth a point's range (the point
 /// itself is one more).
 pub const SMOOTH_NEIGHBOURS: usize = 12;
@@ -42,18 +44,15 @@ pub fn smooth_ranges(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
         .iter()
         .map(|d| {
             let found = tree.query(d).nearest_n::<SquaredEuclidean<f32>>(k).execute();
-            let mut r: Vec<f32> = found.iter().map(|n| ranges[n.item as usize]).collect();
-            r.sort_unstable_by(f32::total_cmp);
-            r[r.len() / 2]
+            median_of(found.iter().map(|n| ranges[n.item as usize]).collect())
         })
         .collect();
     // The cloud's own axial noise, robustly: the median absolute offset from the
     // neighbourhoods' ranges. A point farther off than EDGE_SIGMAS of it sits on a depth edge
     // (its neighbourhood is mostly another surface, a rim's far side seen past its near one)
     // and keeps its range.
-    let mut offsets: Vec<f32> = ranges.iter().zip(&medians).map(|(r, m)| (r - m).abs()).collect();
-    offsets.sort_unstable_by(f32::total_cmp);
-    let sigma = 1.4826 * offsets[offsets.len() / 2];
+    let offsets: Vec<f32> = ranges.iter().zip(&medians).map(|(r, m)| (r - m).abs()).collect();
+    let sigma = 1.4826 * median_of(offsets);
     if sigma.is_nan() || sigma < MIN_NOISE_M {
         return points.to_vec();
     }

@@ -39,9 +39,7 @@ pub fn drop_stray_points(points: &[[f32; 3]]) -> (Vec<[f32; 3]>, usize) {
             found.iter().map(|n| n.distance.sqrt()).sum::<f32>() / NEIGHBOURS as f32
         })
         .collect();
-    let mut sorted = spread.clone();
-    sorted.sort_unstable_by(f32::total_cmp);
-    let median = sorted[sorted.len() / 2];
+    let median = median_of(spread.clone());
     if !(median.is_finite() && median > 0.0) {
         return (points.to_vec(), 0);
     }
@@ -50,6 +48,16 @@ pub fn drop_stray_points(points: &[[f32; 3]]) -> (Vec<[f32; 3]>, usize) {
         points.iter().zip(&spread).filter(|(_, s)| **s <= limit).map(|(p, _)| *p).collect();
     let dropped = points.len() - kept.len();
     (kept, dropped)
+}
+
+/// The element at the middle of `v` in order (the upper of the two middles of an even count),
+/// NaN for an empty `v`.
+pub(crate) fn median_of(mut v: Vec<f32>) -> f32 {
+    let mid = v.len() / 2;
+    if v.is_empty() {
+        return f32::NAN;
+    }
+    *v.select_nth_unstable_by(mid, f32::total_cmp).1
 }
 
 #[cfg(test)]

@@ -77,6 +77,23 @@ pub enum NoiseModel {
     RealSense(RealSenseNoise),
 }
 
+impl NoiseModel {
+    /// The model of a command's `--noise NAME` (`none` or `realsense`) and `--flying-pixels P`
+    /// flags; an error naming the fix for flying pixels without the RealSense model.
+    pub fn from_flags(name: &str, flying_pixels: f32) -> Result<Self, String> {
+        match name {
+            "realsense" => Ok(NoiseModel::RealSense(RealSenseNoise {
+                flying_pixels,
+                ..RealSenseNoise::default()
+            })),
+            _ if flying_pixels > 0.0 => {
+                Err("--flying-pixels is part of the RealSense noise: add --noise realsense".into())
+            }
+            _ => Ok(NoiseModel::None),
+        }
+    }
+}
+
 impl RealSenseNoise {
     /// Standard deviation of the depth at `z` metres for focal length `f` pixels.
     pub fn sigma(&self, z: f32, f: f32) -> f32 {
@@ -93,7 +110,7 @@ pub fn apply_noise(img: &mut DepthImage, model: &NoiseModel, focal: f32, rng: &m
     // 1. Edges on the clean image, dilated by edge_radius; per jump pixel, the depth across
     // its largest jump to a neighbour with depth (the flying pixels' other surface).
     let mut edge = vec![false; w * h];
-    let mut across = vec![f32::NAN; w * h];
+    let mut across = if n.flying_pixels > 0.0 { vec![f32::NAN; w * h] } else { Vec::new() };
     for v in 0..h {
         for u in 0..w {
             let i = v * w + u;
@@ -123,8 +140,8 @@ pub fn apply_noise(img: &mut DepthImage, model: &NoiseModel, focal: f32, rng: &m
                         best = d;
                     }
                 }
-                if best != 0.0 {
-                    across[i] = z + best;
+                if let Some(a) = across.get_mut(i).filter(|_| best != 0.0) {
+                    *a = z + best;
                 }
             }
         }
@@ -164,8 +181,10 @@ pub fn apply_noise(img: &mut DepthImage, model: &NoiseModel, focal: f32, rng: &m
         let mut z = img.depth[i];
         // Drawn only where a pixel can fly, so that `flying_pixels = 0` keeps every other
         // draw (and image) as it was.
-        if n.flying_pixels > 0.0 && across[i].is_finite() && rng.random::<f32>() < n.flying_pixels {
-            z += rng.random::<f32>() * (across[i] - z);
+        // (`across` is empty without flying pixels: no draw.)
+        let other = across.get(i).copied().filter(|a| a.is_finite());
+        if let Some(other) = other.filter(|_| rng.random::<f32>() < n.flying_pixels) {
+            z += rng.random::<f32>() * (other - z);
         }
         let noise: f32 = StandardNormal.sample(rng);
         let mut zn = z + n.sigma(z, focal) * noise;

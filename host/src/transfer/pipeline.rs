@@ -852,6 +852,8 @@ pub struct EstimateOutput {
     pub dropped: usize,
     /// Grasps rejected by the scene checks.
     pub scene_rejected: usize,
+    /// The object's stray points dropped before the pose fit ([`EstimateOptions::drop_stray`]).
+    pub stray_points: usize,
     /// The reconstruction as a solid (object frame under `pose`; [`TransferStage::solid`]).
     pub solid: Option<SolidEstimate>,
     /// Per-stage wall time (ms), in order.
@@ -1013,6 +1015,7 @@ pub fn estimate(
         grasps,
         dropped: transferred.dropped.total(),
         scene_rejected,
+        stray_points: stray,
         solid: stage.solid,
         timings,
     })
