@@ -14,11 +14,12 @@
 
 use core::fmt;
 
-use super::format::{DEFORM_OUT, MAX_LAYERS, MAX_WIDTH, Model, NetView, POINT_DIM};
+use super::format::{Activation, DEFORM_OUT, MAX_LAYERS, MAX_WIDTH, Model, NetView, POINT_DIM};
 use super::kernels::{
     Arithmetic, Lanes, activate, activate_taped, add_bias, dense_i8_backward, dense_i8_with,
     point_layer, point_layer_backward, scale_by_tape,
 };
+use super::phase::{INV_Q15, RowPhase, row_phase, sine_point_layer};
 use crate::sdf::{Sdf, Vec3};
 
 /// Points per block in the batched [`Sdf`] methods (a measured choice: see
@@ -31,6 +32,11 @@ pub const BLOCK: usize = 8;
 /// 64-wide ones shipped before 2026-12-22 8 320; larger models pack what fits and make the
 /// rest's words as they go, four rows at a time).
 pub const PACKED_WORDS: usize = 8_448;
+
+/// Hidden dense rows whose integer phase maps ([`super::phase::row_phase`]) a decoder keeps:
+/// every hidden dense layer (layers 1 .. n-2) of both networks of any model the format
+/// allows.
+const PHASE_ROWS: usize = 2 * (MAX_LAYERS - 2) * MAX_WIDTH;
 
 /// Points per block of [`Sdf::distance_batch`] (value-only blocks need no tape, so they can
 /// be wider: each weight is then used on more points).
@@ -97,22 +103,49 @@ fn hidden_neurons(net: &NetView<'_>) -> usize {
     layers.iter().take(layers.len().saturating_sub(1)).map(|l| l.out_dim).sum()
 }
 
-/// Activates a hidden layer's output and records the derivatives on `tape` from row `*at`
-/// on, advancing `*at`. A layer that does not fit (never: [`Decoder::reverse_mode`] checks
-/// first) is left as NaN.
+/// Activates a hidden layer's output (float or per-point fixed-point arithmetic) and, with
+/// `tape`, records the derivatives there.
 #[inline(always)]
-fn record<const P: usize, const C: usize>(
-    act: super::Activation,
+fn activate_hidden<const P: usize, const C: usize>(
+    act: Activation,
     out: &mut [Lanes<P, C>],
-    tape: &mut [[f32; P]],
-    at: &mut usize,
+    tape: Option<&mut [[f32; P]]>,
 ) {
-    let end = *at + out.len();
-    match tape.get_mut(*at..end) {
+    match tape {
         Some(rows) => activate_taped(act, out, rows),
-        None => out.iter_mut().for_each(|ch| *ch = [[f32::NAN; P]; C]),
+        None => activate(act, out),
     }
-    *at = end;
+}
+
+/// A dense layer after layer 0 of a sine network's value block in integers: its Q15 inputs
+/// back to integers, then, for a hidden layer, the integer phases and Q15 sines (and
+/// cosines onto `tape`), or, for the output layer, the sums rescaled to f32 and the bias.
+#[inline(always)]
+fn integer_layer<const P: usize, const C: usize>(
+    layer: &super::format::LayerView<'_>,
+    words: Option<&[u32]>,
+    phases: &[Option<RowPhase>],
+    hidden_layer: bool,
+    input: &[Lanes<P, C>],
+    out: &mut [Lanes<P, C>],
+    tape: Option<&mut [[f32; P]]>,
+) {
+    let run = |pairs: &mut [[[i16; 2]; P]], out: &mut [Lanes<P, C>]| {
+        let poison = super::fixed::quantize_q15(input, pairs);
+        let (w, stride, n) = (layer.weights, layer.stride, layer.in_dim);
+        if hidden_layer {
+            super::fixed::dense_sine(w, stride, words, n, pairs, phases, &poison, out, tape);
+        } else {
+            let scale = poison.map(|p| INV_Q15 + p);
+            super::fixed::dense(w, stride, layer.scales, words, n, pairs, &scale, out);
+            add_bias(out, layer.biases());
+        }
+    };
+    match input.len().div_ceil(2) {
+        0..=16 => run(&mut [[[0i16; 2]; P]; 16], out),
+        17..=32 => run(&mut [[[0i16; 2]; P]; 32], out),
+        _ => run(&mut [[[0i16; 2]; P]; MAX_WIDTH / 2], out),
+    }
 }
 
 /// What [`run_net`] does after each hidden layer: activate, or activate and record the
@@ -160,6 +193,7 @@ pub struct Decoder<'a> {
     deform_bias0: [f32; MAX_WIDTH],
     arithmetic: Arithmetic,
     packed: Packed,
+    phases: Phases,
     /// The widest layer input or output of both networks (how many channels a block's
     /// buffers need).
     widest: usize,
@@ -208,6 +242,50 @@ impl fmt::Debug for Packed {
     }
 }
 
+/// The integer phase maps of every hidden dense row of the sine networks (`None`: a row whose
+/// scale or bias the integers cannot carry, whose outputs are NaN), and where each layer's
+/// are (`(start, len)`), Deform-Net first.
+#[derive(Clone)]
+struct Phases {
+    rows: [Option<RowPhase>; PHASE_ROWS],
+    spans: [[(usize, usize); MAX_LAYERS]; 2],
+}
+
+impl Phases {
+    fn new(model: &Model<'_>) -> Self {
+        let mut phases = Phases { rows: [None; PHASE_ROWS], spans: [[(0, 0); MAX_LAYERS]; 2] };
+        let mut at = 0;
+        for (spans, net) in phases.spans.iter_mut().zip([model.deform(), model.template()]) {
+            if net.activation != Activation::Sine {
+                continue;
+            }
+            let layers = net.layers();
+            let hidden = layers.get(1..layers.len().saturating_sub(1)).unwrap_or(&[]);
+            for (span, layer) in spans.iter_mut().skip(1).zip(hidden) {
+                let Some(out) = phases.rows.get_mut(at..at + layer.out_dim) else { break };
+                for (dst, (s, b)) in out.iter_mut().zip(layer.row_scales().zip(layer.biases())) {
+                    *dst = row_phase(s, b);
+                }
+                *span = (at, layer.out_dim);
+                at += layer.out_dim;
+            }
+        }
+        phases
+    }
+
+    /// Hidden layer `layer` of network `net` (0 Deform, 1 Template).
+    fn rows(&self, net: usize, layer: usize) -> &[Option<RowPhase>] {
+        let span = self.spans.get(net).and_then(|s| s.get(layer)).copied();
+        span.and_then(|(start, len)| self.rows.get(start..start + len)).unwrap_or(&[])
+    }
+}
+
+impl fmt::Debug for Phases {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.debug_struct("Phases").field("spans", &self.spans).finish_non_exhaustive()
+    }
+}
+
 impl<'a> Decoder<'a> {
     /// Sets up the decoder for the object with latent code `latent`.
     pub fn new(model: Model<'a>, latent: &[f32]) -> Result<Self, SetupError> {
@@ -223,6 +301,7 @@ impl<'a> Decoder<'a> {
             deform_bias0: [0.0; MAX_WIDTH],
             arithmetic: Arithmetic::default(),
             packed: Packed::new(&model),
+            phases: Phases::new(&model),
             widest,
             hidden,
             #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -490,26 +569,49 @@ impl<'a> Decoder<'a> {
         let mut at = 0;
         let nan = [[[f32::NAN; P]; C]; 3];
         let layers = net.layers();
+        // Value blocks of a sine network run their hidden layers in integers
+        // ([`super::phase`]): Q15 sines from integer phases, no float between the layers.
+        let integer = C == 1
+            && self.arithmetic == Arithmetic::FixedPointValues
+            && net.activation == Activation::Sine;
         let (mut src, mut dst) = (a, b);
         for (i, layer) in layers.iter().enumerate() {
             let Some(out) = dst.get_mut(..layer.out_dim) else { return nan };
+            let hidden_layer = i + 1 < layers.len();
+            // The tape rows of this layer's derivatives, when it has them.
+            let end = at + if hidden_layer { layer.out_dim } else { 0 };
+            let tape = match &mut hidden {
+                Hidden::Record(tape) if hidden_layer => match tape.get_mut(at..end) {
+                    Some(rows) => Some(rows),
+                    None => return nan,
+                },
+                _ => None,
+            };
+            at = end;
             if i == 0 {
                 point_layer(layer.point_rows(), input, out);
                 match bias0 {
                     Some(b) => add_bias(out, b.iter().copied()),
                     None => add_bias(out, layer.biases()),
                 }
+                if integer && hidden_layer {
+                    sine_point_layer(out, tape);
+                } else if hidden_layer {
+                    activate_hidden(net.activation, out, tape);
+                }
             } else {
                 let Some(inp) = src.get(..layer.in_dim) else { return nan };
                 let words = self.packed.rows(net_index, i);
                 let (w, stride, scales) = (layer.weights, layer.stride, layer.scales);
-                dense_i8_with(self.arithmetic, w, stride, scales, words, inp, out);
-                add_bias(out, layer.biases());
-            }
-            if i + 1 < layers.len() {
-                match &mut hidden {
-                    Hidden::Activate => activate(net.activation, out),
-                    Hidden::Record(tape) => record(net.activation, out, tape, &mut at),
+                if integer {
+                    let phases = self.phases.rows(net_index, i);
+                    integer_layer(layer, words, phases, hidden_layer, inp, out, tape);
+                } else {
+                    dense_i8_with(self.arithmetic, w, stride, scales, words, inp, out);
+                    add_bias(out, layer.biases());
+                    if hidden_layer {
+                        activate_hidden(net.activation, out, tape);
+                    }
                 }
             }
             core::mem::swap(&mut src, &mut dst);

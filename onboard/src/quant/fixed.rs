@@ -8,8 +8,9 @@
 //! to every point of a vector. The decoder packs those words once at setup ([`pack_rows`],
 //! `decoder::PACKED_WORDS`); rows it could not keep are packed here, four at a time.
 //!
-//! A value block's activations (a SIREN's sines, in [-1, 1]; any activation in general) are
-//! quantized per point: each point's largest |a| maps to 32 767, so a lane's rounding error is
+//! A sine network's hidden layers take Q15 activations as they are ([`quantize_q15`]: the
+//! integer sines of [`super::phase`], exact as f32) and map their sums to phases
+//! ([`dense_sine`]). Any other activation is quantized per point ([`quantize`]): each point's largest |a| maps to 32 767, so a lane's rounding error is
 //! at most 1.5e-5 of its own largest activation and one point never sets another's scale. The
 //! sum of at most [`MAX_WIDTH`] products of an int8 and an int16 stays below 2^29, so the i32
 //! accumulators cannot overflow. Integer sums are exact: the SIMD and the scalar paths (blocks
@@ -153,17 +154,38 @@ pub fn dense<const P: usize, const C: usize>(
     point_scale: &[f32; P],
     out: &mut [Lanes<P, C>],
 ) {
+    let rows = out.len().min(scales.len() / 4).min(weights.len() / stride.max(1));
+    let mut outs = out.iter_mut();
+    let mut row_scales = scales.chunks_exact(4).map(le_f32);
+    for_each_row_sums(weights, stride, packed, in_dim, pairs, rows, |sum| {
+        if let (Some(o), Some(s)) = (outs.next(), row_scales.next()) {
+            write_row(o, sum, s, point_scale);
+        }
+    });
+}
+
+/// Calls `f` with the integer sums of each of the first `rows` rows of `weights` (each
+/// `stride` bytes, `in_dim` inputs used) with the activation `pairs`, in row order, four rows
+/// at a time: the rows' pair words come from `packed` (made once per decoder, [`pack_rows`])
+/// or, for a model too large for that, are made here.
+#[inline(always)]
+fn for_each_row_sums<const P: usize>(
+    weights: &[u8],
+    stride: usize,
+    packed: Option<&[u32]>,
+    in_dim: usize,
+    pairs: &[[[i16; 2]; P]],
+    rows: usize,
+    mut f: impl FnMut(&[i32; P]),
+) {
     let stride = stride.max(1);
     let per_row = in_dim.div_ceil(2).max(1);
     let pairs = pairs.get(..in_dim.div_ceil(2)).unwrap_or(pairs);
-    // The rows' pair words, four rows at a time (a last group of fewer repeats its first row,
-    // whose extra sums are not written): `packed` (made once per decoder, [`pack_rows`]) or,
-    // for a model too large for that, made here.
+    // A last group of fewer than four rows repeats its first row, whose extra sums are not
+    // passed on.
     let mut local = [[0u32; MAX_WIDTH / 2]; 4];
-    let rows = out.len().min(scales.len() / 4).min(weights.len() / stride);
-    let groups = out.get_mut(..rows).unwrap_or(&mut []).chunks_mut(4).zip(scales.chunks(16));
-    for (g, (o4, s4)) in groups.enumerate() {
-        let (r, m) = (4 * g, o4.len());
+    for r in (0..rows).step_by(4) {
+        let m = (rows - r).min(4);
         let words: [&[u32]; 4] = match packed.and_then(|p| p.get(r * per_row..(r + m) * per_row)) {
             Some(rows) => {
                 let (first, mut it) =
@@ -181,10 +203,77 @@ pub fn dense<const P: usize, const C: usize>(
             }
         };
         let sums = dot4(words, pairs);
-        for ((o, sum), s) in o4.iter_mut().zip(&sums).zip(s4.chunks_exact(4).map(le_f32)) {
-            write_row(o, sum, s, point_scale);
+        for sum in sums.iter().take(m) {
+            f(sum);
         }
     }
+}
+
+/// Quantizes channels whose values are Q15 activations (the integer sines of
+/// [`super::phase`], exact as f32) back to their integers, in `pairs` as [`quantize`] does,
+/// and returns each point's poison: NaN for a point with a non-finite activation, else 0.
+#[inline(always)]
+pub fn quantize_q15<const P: usize, const C: usize>(
+    input: &[Lanes<P, C>],
+    pairs: &mut [[[i16; 2]; P]],
+) -> [f32; P] {
+    let mut probe = [0.0f32; P];
+    for ch in input.iter().filter_map(|c| c.first()) {
+        for (z, v) in probe.iter_mut().zip(ch) {
+            *z += *v * 0.0;
+        }
+    }
+    let mut channels = input.chunks(2);
+    for pair in pairs.iter_mut() {
+        const Q: f32 = super::phase::Q15;
+        match channels
+            .next()
+            .map(|c| (c.first().and_then(|l| l.first()), c.get(1).and_then(|h| h.first())))
+        {
+            Some((Some(lo), Some(hi))) => {
+                for (q, (a, b)) in pair.iter_mut().zip(lo.iter().zip(hi)) {
+                    *q = [round_to_i16(a * Q), round_to_i16(b * Q)];
+                }
+            }
+            Some((Some(lo), None)) => {
+                for (q, a) in pair.iter_mut().zip(lo) {
+                    *q = [round_to_i16(a * Q), 0];
+                }
+            }
+            _ => break,
+        }
+    }
+    probe
+}
+
+/// A hidden sine layer in integers: each row's sums through its phase map (`phases[r]`;
+/// `None`: NaN outputs) to its Q15 sines ([`super::phase::sine_row`]), written as exact f32
+/// into column 0 of `out`, with each point's `poison` added; with `tape`, the cosines into
+/// `tape[r]`.
+#[inline(always)]
+#[allow(clippy::too_many_arguments)]
+pub fn dense_sine<const P: usize, const C: usize>(
+    weights: &[u8],
+    stride: usize,
+    packed: Option<&[u32]>,
+    in_dim: usize,
+    pairs: &[[[i16; 2]; P]],
+    phases: &[Option<super::phase::RowPhase>],
+    poison: &[f32; P],
+    out: &mut [Lanes<P, C>],
+    mut tape: Option<&mut [[f32; P]]>,
+) {
+    let rows = out.len().min(phases.len()).min(weights.len() / stride.max(1));
+    let mut outs = out.iter_mut().filter_map(|ch| ch.first_mut());
+    let mut row_phases = phases.iter();
+    let mut r = 0;
+    for_each_row_sums(weights, stride, packed, in_dim, pairs, rows, |sum| {
+        let deriv = tape.as_deref_mut().and_then(|t| t.get_mut(r));
+        if let (Some(o), Some(ph)) = (outs.next(), row_phases.next()) {
+            super::phase::sine_row(sum, *ph, poison, o, deriv);
+        }
+        r += 1;
+    });
 }
 
 #[inline(always)]

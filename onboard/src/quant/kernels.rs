@@ -412,7 +412,9 @@ pub fn dense_i8_with<const P: usize, const C: usize>(
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum Arithmetic {
     /// Value-only blocks (the distances, and the forward pass of a reverse-mode gradient) in
-    /// int16 fixed point with i32 sums ([`super::fixed`]); forward-mode tangent blocks in f32.
+    /// integers with i32 sums: a sine network's hidden layers as integer phases and Q15 sines
+    /// ([`super::phase`]), other activations per-point int16 ([`super::fixed`]); forward-mode
+    /// tangent blocks in f32.
     #[default]
     FixedPointValues,
     /// Every block in f32 (each int8 weight converted to f32).

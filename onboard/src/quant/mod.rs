@@ -5,6 +5,7 @@
 //!   `&[u8]` ([`Model::parse`]) and written by [`emit`] (the host's `export-onboard` uses it).
 //! - [`kernels`]: the blocked int8 x f32 kernels, the branchless sine, the activations.
 //! - [`fixed`]: the int8 x int16 value layers.
+//! - [`phase`]: integer phases and Q15 sines, the hidden layers of a SIREN's value blocks.
 //! - `narrow` (feature `std`, x86-64 with AVX2): the same arithmetic point-major, one point's
 //!   channels in the lanes, for models at most 32 wide (the shipped ones): the batched
 //!   queries' default there.
@@ -22,33 +23,38 @@
 //!
 //! Activations ([`Arithmetic`], per [`Decoder`]; [`Arithmetic::FixedPointValues`] by default):
 //! - *value-only blocks* (every distance, and the forward pass of a reverse-mode gradient) go
-//!   through the dense layers in int16 fixed point ([`fixed`]): each point's activations are
-//!   scaled so that its largest is 32 767 (a SIREN's sines are in [-1, 1], so nothing is
-//!   lost to range), multiplied by the int8 weights in pairs with i32 sums (`pmaddwd` on
-//!   SSE2/AVX2, `vpdpwssd` with AVX-512 VNNI, `smull`+`addp` on NEON; on a Cortex-M4/M7 the
-//!   pair layout is `SMLAD`'s), and scaled back to f32 once per output;
+//!   through the dense layers in integers. For a sine network (the shipped ones) the hidden
+//!   layers never leave them ([`phase`]): Q15 activations times the int8 weights in pairs
+//!   with i32 sums (`pmaddwd` on SSE2/AVX2, `vpdpwssd` with AVX-512 VNNI, `smull`+`addp` on
+//!   NEON; on a Cortex-M4/M7 the pair layout is `SMLAD`'s), each row's sum mapped to its phase
+//!   in Q32 turns by integer multiply-adds (whose wrap is the reduction modulo a turn), and a
+//!   Q15 polynomial sine of the phase's high half, which is the next layer's input as it
+//!   comes; layer 0 turns its f32 pre-activation into a phase, the output layer rescales its
+//!   sums to f32. Other activations are quantized per point (each point's largest |a| to
+//!   32 767) and go through their f32 activation ([`fixed`]);
 //! - *gradient tangents* (forward mode) and the *backward pass* stay f32: their ranges change
 //!   by ~w0 per layer and from block to block, so fixed point there would need a rescaling
-//!   after every layer, and a refinement evaluates ~8 times more distances than gradients
-//!   (most gripper points are outside the object and need no gradient).
+//!   after every layer, and a refinement evaluates ~4 times more distances than gradients
+//!   (most gripper points are outside the object and need no gradient). The backward pass
+//!   reads the taped Q15 cosines as f32.
 //!
-//! Measured (docs/MEASUREMENTS.md, issue 5): on the (64-wide) shipped mug model of 2026-12-21 the SDF and normal
-//! errors against the float decoder are unchanged to the digits reported (mean |dSDF| on the
-//! band 0.028% of the object size, median normal angle 0.30 deg; the activations' rounding is
-//! ~1e-5 of the int8 weights' error), and the refinement is as fast or faster than with f32
-//! activations at every kernel level (`onboard/examples/refine_profile.rs`), so fixed point is
-//! the default. With `std` on x86-64 the blocks run a copy compiled for AVX2 + FMA when the CPU
-//! has them (`isa`), and models at most 32 wide take the point-major kernels (`narrow`: one
-//! point's channels in the lanes, 1.5x on the refine bench); every level and layout gives the
-//! same bits.
+//! Measured (docs/MEASUREMENTS.md, issue 5, "Integer phases"): against the float decoder the
+//! SDF and normal errors of the integer hidden layers are those of the int8 weights (an
+//! activation is within ~1e-4 of the float sine of the same pre-activation, the weights move
+//! a phase by ~1%), and the refinement's instructions fell 19% (the sines' range reduction,
+//! the per-point quantization and the rescale between layers are gone). With `std` on x86-64
+//! the blocks run a copy compiled for AVX2 + FMA when the CPU has them (`isa`), and models at
+//! most 32 wide take the point-major kernels (`narrow`: one point's channels in the lanes);
+//! every level and layout gives the same bits.
 //!
 //! # Non-finite and out-of-range input
 //!
 //! A point with a NaN or infinite coordinate gets a NaN distance and a NaN gradient; the
 //! other points of its block are unaffected (lanes are independent). Finite points always get
-//! an answer after the same amount of work; a sine pre-activation beyond
+//! an answer after the same amount of work; a layer-0 sine pre-activation beyond
 //! [`kernels::MAX_SINE_ARG`] (a point thousands of shape units away) yields NaN rather than a
-//! wrong number. The decoder works in shape space (points in [-0.5, 0.5]^3 for the object).
+//! wrong number (the integer hidden phases are exact modulo a turn for any input; the float
+//! arithmetic range-checks every sine). The decoder works in shape space (points in [-0.5, 0.5]^3 for the object).
 
 pub mod decoder;
 pub mod fixed;
@@ -58,6 +64,7 @@ pub mod isa;
 pub mod kernels;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub mod narrow;
+pub mod phase;
 #[cfg(feature = "std")]
 pub mod synth;
 

@@ -11,29 +11,34 @@
 //!
 //! The arithmetic is the blocked path's, operation for operation, so the results are the same
 //! bits (tests `the_narrow_kernels_give_the_blocked_bits`): layer 0 in f32 (`((wx x + wy y) +
-//! wz z) + b`), the dense layers in fixed point (each point's activations to int16 with its
-//! largest |a| at 32 767, exact i32 sums of weight pairs by `vpmaddwd`, `sum * (s_point *
-//! s_row) + b`), the sine of [`super::kernels::sin`] (value passes) or
-//! [`super::kernels::sincos`] (the taped forward pass of a gradient), and the reverse-mode
-//! backward pass in f32 with the blocked path's grouping of rows (four at a time, then one by
-//! one), from zero.
+//! wz z) + b`) turned into Q16 phases ([`super::phase::phase_of_radians`]), the hidden dense
+//! layers in integers (exact i32 sums of weight pairs by `vpmaddwd`, the row's phase map by
+//! `vpmulld` and `vpaddd`, its high half, and the Q15 sine of [`super::phase::sin_q15`] on 16
+//! lanes by `vpmulhrsw`: the next layer's operand as it comes), the output layer's sums
+//! rescaled to f32 (`sum * (2^-15 * s_row) + b`), and the reverse-mode backward pass in f32
+//! with the blocked path's grouping of rows (four at a time, then one by one), from zero.
+//! A point whose layer-0 pre-activation is out of the sine's range or NaN is poisoned (its
+//! outputs and tape NaN) as the blocked path's NaN lanes poison it.
 //!
 //! Tables ([`Narrow`], made once per decoder, 38 KiB): per dense layer the weight pair words
 //! transposed (input pair `k`, then the rows: one vector holds eight rows' words for one
 //! pair) for the forward pass, and the int8 rows as f32 for the backward pass.
 
 use core::arch::x86_64::{
-    __m256, __m256i, _CMP_LE_OQ, _mm256_add_epi32, _mm256_add_ps, _mm256_and_ps, _mm256_and_si256,
-    _mm256_andnot_ps, _mm256_andnot_si256, _mm256_castps_si256, _mm256_castsi256_ps, _mm256_cmp_ps,
-    _mm256_cvtepi32_ps, _mm256_cvtss_f32, _mm256_madd_epi16, _mm256_max_ps, _mm256_mul_ps,
-    _mm256_or_si256, _mm256_packs_epi32, _mm256_permute_ps, _mm256_permute2f128_ps,
-    _mm256_permute4x64_epi64, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps,
-    _mm256_setzero_si256, _mm256_slli_epi32, _mm256_sub_epi32, _mm256_sub_ps, _mm256_xor_si256,
+    __m256, __m256i, _CMP_LE_OQ, _mm256_add_epi16, _mm256_add_epi32, _mm256_add_ps,
+    _mm256_adds_epi16, _mm256_and_ps, _mm256_andnot_ps, _mm256_castps_si256,
+    _mm256_castsi256_si128, _mm256_cmp_ps, _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps,
+    _mm256_cvtss_f32, _mm256_extracti128_si256, _mm256_madd_epi16, _mm256_max_epi16,
+    _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_mullo_epi32, _mm256_packs_epi32,
+    _mm256_permute_ps, _mm256_permute2f128_ps, _mm256_permute4x64_epi64, _mm256_set1_epi16,
+    _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_setzero_si256, _mm256_srai_epi32,
+    _mm256_sub_epi16, _mm256_sub_epi32, _mm256_sub_ps,
 };
 
 use super::fixed::pair_word;
 use super::format::{Activation, DEFORM_OUT, MAX_WIDTH, Model, NetView, POINT_DIM};
-use super::kernels::{COS_QUARTER, MAX_SINE_ARG, PIO2_PARTS, ROUND_MAGIC, SIN_HALF, SIN_QUARTER};
+use super::kernels::{MAX_SINE_ARG, ROUND_MAGIC};
+use super::phase::{INV_Q15, INV_TAU, QUARTER, SIN_POLY, row_phase};
 use crate::sdf::Vec3;
 
 /// Channels of every layer of a narrow model (narrower layers are padded with zero weights,
@@ -48,9 +53,6 @@ const BLOCKS: usize = WIDTH / 8;
 pub const DENSE_LAYERS: usize = 3;
 /// Hidden layers per network (layer 0 and every dense layer but the last).
 const HIDDEN: usize = DENSE_LAYERS;
-
-/// The largest quantized activation (as [`super::fixed`]).
-const Q_MAX: f32 = 32_767.0;
 
 /// [`WIDTH`] f32 values as the four vectors a point's channels are.
 type Row = [[f32; 8]; BLOCKS];
@@ -72,6 +74,11 @@ struct Dense {
     rows_f32: [Row; WIDTH],
     scales: Row,
     biases: Row,
+    /// A hidden layer's integer phase maps ([`super::phase::RowPhase`]), per row; zero past
+    /// the layer's rows (phase 0, sine 0) and in the output layer.
+    phase_mul: [[i32; 8]; BLOCKS],
+    phase_frac: [[i32; 8]; BLOCKS],
+    phase_add: [[u32; 8]; BLOCKS],
     /// Output rows (the backward pass groups them as the blocked path does).
     rows: usize,
 }
@@ -88,10 +95,6 @@ struct Net {
     dense: [Dense; DENSE_LAYERS],
     /// Dense layers in use (the last is the output layer, at most 8 rows).
     count: usize,
-    /// Every hidden dense layer's pre-activations provably within the sine's range
-    /// ([`hidden_in_range`]): their sines skip the range check, and their inputs' NaN probe
-    /// looks at one channel.
-    bounded: bool,
 }
 
 /// The point-major tables of a narrow model (the Deform-Net first).
@@ -109,17 +112,12 @@ impl core::fmt::Debug for Narrow {
 impl Narrow {
     /// The tables of `model` with the Deform-Net's layer-0 bias `deform_bias0`, if it is
     /// narrow: sine activations, every layer at most [`WIDTH`] wide, an output layer of at
-    /// most 8 rows, 2 to [`DENSE_LAYERS`] + 1 layers per network.
+    /// most 8 rows, 2 to [`DENSE_LAYERS`] + 1 layers per network, and every hidden row's scale
+    /// and bias within the integer phases' reach ([`row_phase`]).
     pub fn new(model: &Model<'_>, deform_bias0: &[f32; MAX_WIDTH]) -> Option<Self> {
         let deform = Net::new(model.deform(), Some(deform_bias0))?;
         let template = Net::new(model.template(), None)?;
         Some(Narrow { nets: [deform, template] })
-    }
-
-    /// Per network (the Deform-Net first), whether its hidden sines skip the range check.
-    #[cfg(test)]
-    pub(crate) fn bounded(&self) -> [bool; 2] {
-        self.nets.each_ref().map(|n| n.bounded)
     }
 
     /// Replaces the Deform-Net's layer-0 bias (a new latent code).
@@ -150,7 +148,6 @@ impl Net {
             rows0: first.out_dim,
             dense: core::array::from_fn(|_| Dense::zero()),
             count: dense.len(),
-            bounded: false,
         };
         for (r, w) in first.point_rows().enumerate().take(WIDTH) {
             for (col, wk) in out.point.iter_mut().zip(w) {
@@ -197,27 +194,24 @@ impl Net {
                 if let (Some(ds), Some(db)) = (at(&mut dst.scales, r), at(&mut dst.biases, r)) {
                     (*ds, *db) = (sc, b);
                 }
+                if !last {
+                    let phase = row_phase(sc, b)?;
+                    let (i, j) = (r / 8, r % 8);
+                    let slot = |t: &mut [[i32; 8]; BLOCKS], v| {
+                        if let Some(d) = t.get_mut(i).and_then(|b| b.get_mut(j)) {
+                            *d = v;
+                        }
+                    };
+                    slot(&mut dst.phase_mul, phase.mul);
+                    slot(&mut dst.phase_frac, phase.frac);
+                    if let Some(d) = dst.phase_add.get_mut(i).and_then(|b| b.get_mut(j)) {
+                        *d = phase.offset;
+                    }
+                }
             }
         }
-        let hidden = out.dense.get(..out.count.saturating_sub(1)).unwrap_or(&[]);
-        out.bounded = hidden.iter().all(hidden_in_range);
         Some(out)
     }
-}
-
-/// Whether a hidden dense layer's pre-activations lie within the sine's range
-/// ([`MAX_SINE_ARG`], with a factor 2 to spare) for every input of activations in [-1, 1]:
-/// `|sum * (s_point * s_row) + b| <= s_row * sum_j |q_rj| + |b_r|`, since `s_point * |q_j|` is at
-/// most the point's largest |a|. Inputs of a hidden layer are sines (or all NaN: the probe of
-/// the layer before made them so), so a bounded layer's sines need no range check.
-fn hidden_in_range(layer: &Dense) -> bool {
-    let flat = |r: &Row| -> [f32; WIDTH] { bytemuck::cast(*r) };
-    let (scales, biases) = (flat(&layer.scales), flat(&layer.biases));
-    layer.rows_f32.iter().zip(scales).zip(biases).take(layer.rows).all(|((row, s), b)| {
-        let sum: f32 = flat(row).iter().map(|q| q.abs()).sum();
-        let bound = s.abs() * sum + b.abs();
-        bound.is_finite() && bound <= 0.5 * MAX_SINE_ARG
-    })
 }
 
 impl Dense {
@@ -227,6 +221,9 @@ impl Dense {
             rows_f32: [[[0.0; 8]; BLOCKS]; WIDTH],
             scales: [[0.0; 8]; BLOCKS],
             biases: [[0.0; 8]; BLOCKS],
+            phase_mul: [[0; 8]; BLOCKS],
+            phase_frac: [[0; 8]; BLOCKS],
+            phase_add: [[0; 8]; BLOCKS],
             rows: 0,
         }
     }
@@ -256,90 +253,20 @@ fn store(v: Channels) -> Row {
     v.map(bytemuck::cast::<__m256, [f32; 8]>)
 }
 
-/// The sine of [`super::kernels::sin`] on eight lanes (the same operations: the same bits).
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn sin8(x: __m256) -> __m256 {
-    add(sin8_in_range(x), out_of_range(x))
-}
-
-/// [`sin8`] without the range check, for arguments known to lie within [`MAX_SINE_ARG`] (or
-/// NaN, which stays NaN): the same bits but for the sign of a zero.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn sin8_in_range(x: __m256) -> __m256 {
-    let [pi_1, pi_2, pi_3] = PIO2_PARTS.map(|c| _mm256_set1_ps(2.0 * c));
-    let [p0, p1, p2, p3] = SIN_HALF.map(splat);
-    let magic = _mm256_set1_ps(ROUND_MAGIC);
-    let t = _mm256_add_ps(_mm256_mul_ps(x, _mm256_set1_ps(core::f32::consts::FRAC_1_PI)), magic);
-    let k = _mm256_sub_ps(t, magic);
-    // The integer in t's low mantissa bits is k: its parity, shifted to the sign bit.
-    let sign = _mm256_slli_epi32::<31>(_mm256_castps_si256(t));
-    let r =
-        _mm256_sub_ps(_mm256_sub_ps(_mm256_sub_ps(x, mul(k, pi_1)), mul(k, pi_2)), mul(k, pi_3));
-    let r2 = mul(r, r);
-    let poly = add(p0, mul(r2, add(p1, mul(r2, add(p2, mul(r2, p3))))));
-    let p = add(r, mul(mul(r, r2), poly));
-    _mm256_castsi256_ps(_mm256_xor_si256(_mm256_castps_si256(p), sign))
-}
-
-/// [`super::kernels::sincos`] on eight lanes (the operations of `sincos_lanes`: the same bits).
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn sincos8(x: __m256) -> (__m256, __m256) {
-    let (sin, cos) = sincos8_in_range(x);
-    let bad = out_of_range(x);
-    (add(sin, bad), add(cos, bad))
-}
-
-/// [`sincos8`] without the range check (as [`sin8_in_range`]).
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn sincos8_in_range(x: __m256) -> (__m256, __m256) {
-    let [pio2_1, pio2_2, pio2_3] = PIO2_PARTS.map(splat);
-    let [a0, a1, a2] = SIN_QUARTER.map(splat);
-    let [b0, b1, b2] = COS_QUARTER.map(splat);
-    let magic = _mm256_set1_ps(ROUND_MAGIC);
-    let t = add(mul(x, _mm256_set1_ps(core::f32::consts::FRAC_2_PI)), magic);
-    let k = _mm256_sub_ps(t, magic);
-    let q = _mm256_castps_si256(t);
-    let r = _mm256_sub_ps(
-        _mm256_sub_ps(_mm256_sub_ps(x, mul(k, pio2_1)), mul(k, pio2_2)),
-        mul(k, pio2_3),
-    );
-    let r2 = mul(r, r);
-    let s = add(r, mul(mul(r, r2), add(a0, mul(r2, add(a1, mul(r2, a2))))));
-    let c = add(
-        _mm256_sub_ps(_mm256_set1_ps(1.0), mul(_mm256_set1_ps(0.5), r2)),
-        mul(mul(r2, r2), add(b0, mul(r2, add(b1, mul(r2, b2))))),
-    );
-    let swap = _mm256_sub_epi32(_mm256_setzero_si256(), _mm256_and_si256(q, one_bit()));
-    let (sb, cb) = (_mm256_castps_si256(s), _mm256_castps_si256(c));
-    let s0 = _mm256_or_si256(_mm256_andnot_si256(swap, sb), _mm256_and_si256(cb, swap));
-    let c0 = _mm256_or_si256(_mm256_andnot_si256(swap, cb), _mm256_and_si256(sb, swap));
-    let one = _mm256_set1_epi32(1.0f32.to_bits() as i32);
-    let two = _mm256_set1_epi32(2);
-    let sin_sign = _mm256_or_si256(one, _mm256_slli_epi32::<30>(_mm256_and_si256(q, two)));
-    let q1 = _mm256_add_epi32(q, one_bit());
-    let cos_sign = _mm256_or_si256(one, _mm256_slli_epi32::<30>(_mm256_and_si256(q1, two)));
-    let sin = mul(_mm256_castsi256_ps(s0), _mm256_castsi256_ps(sin_sign));
-    let cos = mul(_mm256_castsi256_ps(c0), _mm256_castsi256_ps(cos_sign));
-    (sin, cos)
-}
-
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn one_bit() -> __m256i {
-    _mm256_set1_epi32(1)
-}
-
 /// 0 where `|x| <= MAX_SINE_ARG`, NaN elsewhere (and for NaN).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 fn out_of_range(x: __m256) -> __m256 {
-    let abs = _mm256_and_ps(x, _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff)));
+    let abs = _mm256_and_ps(x, abs_mask());
     let ok = _mm256_cmp_ps::<_CMP_LE_OQ>(abs, _mm256_set1_ps(MAX_SINE_ARG));
     _mm256_andnot_ps(ok, _mm256_set1_ps(f32::NAN))
+}
+
+/// The mask of an f32's magnitude bits.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn abs_mask() -> __m256 {
+    bytemuck::cast([0x7fff_ffff_u32; 8])
 }
 
 #[target_feature(enable = "avx2,fma")]
@@ -368,16 +295,6 @@ fn point_layer(net: &Net, p: &[f32; POINT_DIM]) -> Channels {
     h
 }
 
-/// The largest lane of `v` (NaN lanes aside: any NaN is the probe's business).
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn max_lane(v: __m256) -> f32 {
-    let m = _mm256_max_ps(v, _mm256_permute2f128_ps::<1>(v, v));
-    let m = _mm256_max_ps(m, _mm256_permute_ps::<0b01_00_11_10>(m));
-    let m = _mm256_max_ps(m, _mm256_permute_ps::<0b10_11_00_01>(m));
-    _mm256_cvtss_f32(m)
-}
-
 /// The sum of the lanes of `v`, in some order (only whether it is NaN matters here).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
@@ -388,46 +305,115 @@ fn sum_lanes(v: __m256) -> f32 {
     _mm256_cvtss_f32(s)
 }
 
-/// A point's activations quantized as in [`super::fixed::quantize`]: the int16 pair words
-/// (channels `2k`, `2k + 1` in word `k`) and the point's scale. The scale is NaN if an
-/// activation is not finite (the probe, a sum of `a * 0`), as there; the largest |a| is the
-/// same number whatever the order of the comparisons.
-///
-/// With `whole`, every channel is probed; without, only the first: for inputs whose channels
-/// are all finite or all NaN (a bounded layer's sines of a layer whose own input was probed),
-/// the same scale.
+/// A point's poison from its layer-0 pre-activations: NaN if any is out of the sine's range
+/// or NaN (the blocked path's NaN lane, which the next layer's probe spreads to the point),
+/// else 0.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn quantize(a: &Channels, whole: bool) -> ([u32; PAIRS], f32) {
-    let abs_mask = _mm256_castsi256_ps(_mm256_set1_epi32(0x7fff_ffff));
-    let zero = _mm256_setzero_ps();
-    let mut m = zero;
-    for v in a {
-        m = _mm256_max_ps(m, _mm256_and_ps(*v, abs_mask));
+fn poison(h: &Channels) -> f32 {
+    let mut bad = _mm256_setzero_ps();
+    for v in h {
+        bad = add(bad, out_of_range(*v));
     }
-    let probe = if whole {
-        let mut probe = zero;
-        for v in a {
-            probe = add(probe, mul(*v, zero));
-        }
-        sum_lanes(probe)
-    } else {
-        a.first().map_or(0.0, |v| _mm256_cvtss_f32(*v) * 0.0)
-    };
-    let max = max_lane(m);
-    let inv = if max > 0.0 && max.is_finite() { Q_MAX / max } else { 0.0 };
-    let scale = max / Q_MAX + probe;
-    let (inv, magic) = (splat(inv), splat(ROUND_MAGIC));
-    let magic_bits = _mm256_set1_epi32(ROUND_MAGIC.to_bits() as i32);
-    let mut q = [_mm256_setzero_si256(); BLOCKS];
-    for (qv, v) in q.iter_mut().zip(a) {
-        *qv = _mm256_sub_epi32(_mm256_castps_si256(add(mul(*v, inv), magic)), magic_bits);
-    }
+    if sum_lanes(bad).is_nan() { f32::NAN } else { 0.0 }
+}
+
+/// 32 channels' i32 values as two vectors of 16 saturated i16, in channel order (`packs`
+/// interleaves 128-bit halves; the permutation restores the order).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn pack(q: [__m256i; BLOCKS]) -> [__m256i; 2] {
     let [q0, q1, q2, q3] = q;
-    // packs interleaves 128-bit halves; the permutation restores the channel order.
     let lo = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packs_epi32(q0, q1));
     let hi = _mm256_permute4x64_epi64::<0b11_01_10_00>(_mm256_packs_epi32(q2, q3));
-    (bytemuck::cast([lo, hi]), scale)
+    [lo, hi]
+}
+
+/// Layer 0's pre-activations (radians) as Q16 phases: [`super::phase::phase_of_radians`].
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn point_phases(h: &Channels) -> [__m256i; 2] {
+    let (inv_tau, magic, unit) = (splat(INV_TAU), splat(ROUND_MAGIC), splat(65_536.0));
+    let magic_bits = _mm256_set1_epi32(ROUND_MAGIC.to_bits() as i32);
+    // Loops, not `map`: a closure is compiled without the target features, so `map` would
+    // call it out of line.
+    let mut q = [_mm256_setzero_si256(); BLOCKS];
+    for (qv, v) in q.iter_mut().zip(h) {
+        let u = mul(*v, inv_tau);
+        let f = _mm256_sub_ps(u, _mm256_sub_ps(add(u, magic), magic));
+        *qv = _mm256_sub_epi32(_mm256_castps_si256(add(mul(f, unit), magic)), magic_bits);
+    }
+    pack(q)
+}
+
+/// A hidden dense layer's Q16 phases from its integer sums: `(sum * mul + ((sum >> 13) *
+/// frac) >> 1 + offset) >> 16` per row ([`super::phase::phase_of_sum`]).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn layer_phases(layer: &Dense, sums: &[__m256i; BLOCKS]) -> [__m256i; 2] {
+    let mut q = [_mm256_setzero_si256(); BLOCKS];
+    let maps = layer.phase_mul.iter().zip(&layer.phase_frac).zip(&layer.phase_add);
+    for ((qv, s), ((m, f), a)) in q.iter_mut().zip(sums).zip(maps) {
+        let (m, f, a): (__m256i, __m256i, __m256i) =
+            (bytemuck::cast(*m), bytemuck::cast(*f), bytemuck::cast(*a));
+        let fine = _mm256_srai_epi32::<1>(_mm256_mullo_epi32(_mm256_srai_epi32::<13>(*s), f));
+        let q32 = _mm256_add_epi32(_mm256_mullo_epi32(*s, m), fine);
+        *qv = _mm256_srai_epi32::<16>(_mm256_add_epi32(q32, a));
+    }
+    pack(q)
+}
+
+/// [`super::phase::sin_q15`] on 16 lanes (the same operations: the same bits).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sin16(phase: __m256i) -> __m256i {
+    let [c7, c5, c3, c1] = SIN_POLY;
+    let (c7, c5, c3, c1) = (
+        _mm256_set1_epi16(c7),
+        _mm256_set1_epi16(c5),
+        _mm256_set1_epi16(c3),
+        _mm256_set1_epi16(c1),
+    );
+    let (quarter, neg_quarter) = (_mm256_set1_epi16(QUARTER), _mm256_set1_epi16(-QUARTER));
+    let f =
+        _mm256_add_epi16(_mm256_max_epi16(phase, quarter), _mm256_min_epi16(phase, neg_quarter));
+    let y = _mm256_sub_epi16(phase, _mm256_add_epi16(f, f));
+    let t = _mm256_max_epi16(_mm256_adds_epi16(y, y), _mm256_set1_epi16(-i16::MAX));
+    let t2 = _mm256_mulhrs_epi16(t, t);
+    let p = _mm256_add_epi16(_mm256_mulhrs_epi16(c7, t2), c5);
+    let p = _mm256_add_epi16(_mm256_mulhrs_epi16(p, t2), c3);
+    let p = _mm256_add_epi16(_mm256_mulhrs_epi16(p, t2), c1);
+    _mm256_adds_epi16(t, _mm256_mulhrs_epi16(t, p))
+}
+
+/// A point's 32 channels of Q16 phases to their Q15 sines, as the next layer's pair words.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn sines(phase: &[__m256i; 2]) -> [u32; PAIRS] {
+    let [lo, hi] = phase;
+    bytemuck::cast([sin16(*lo), sin16(*hi)])
+}
+
+/// A point's Q15 cosines (the sines' derivatives) as f32 channels plus its `poison`: the
+/// blocked path's tape values.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn cosines(phase: &[__m256i; 2], poison: f32) -> Channels {
+    let quarter = _mm256_set1_epi16(QUARTER);
+    let (unit, poison) = (splat(INV_Q15), splat(poison));
+    let [lo, hi] = phase;
+    let (lo, hi) = (sin16(_mm256_add_epi16(*lo, quarter)), sin16(_mm256_add_epi16(*hi, quarter)));
+    let halves = [
+        _mm256_castsi256_si128(lo),
+        _mm256_extracti128_si256::<1>(lo),
+        _mm256_castsi256_si128(hi),
+        _mm256_extracti128_si256::<1>(hi),
+    ];
+    let mut out = [_mm256_setzero_ps(); BLOCKS];
+    for (o, h) in out.iter_mut().zip(halves) {
+        *o = add(mul(_mm256_cvtepi32_ps(_mm256_cvtepi16_epi32(h)), unit), poison);
+    }
+    out
 }
 
 /// `sum * (s_point * s_row) + b` for the first `N` vectors of rows (the rest zero).
@@ -443,16 +429,15 @@ fn finish<const N: usize>(layer: &Dense, acc: &[__m256i; N], point_scale: f32) -
     out
 }
 
-/// A dense layer at two points: `sum * (s_point * s_row) + b` in the first `N` vectors of
-/// rows (the rest left zero); `whole`: as [`quantize`].
+/// A dense layer's integer sums at two points (their Q15 pair words `a`), the first `N`
+/// vectors of rows.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn dense2<const N: usize>(layer: &Dense, a: [&Channels; 2], whole: bool) -> [Channels; 2] {
-    let [a0, a1] = a;
-    let ((w0, s0), (w1, s1)) = (quantize(a0, whole), quantize(a1, whole));
+fn sums2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N]; 2] {
+    let [w0, w1] = a;
     let mut acc0 = [_mm256_setzero_si256(); N];
     let mut acc1 = [_mm256_setzero_si256(); N];
-    for ((words, &x0), &x1) in layer.words.iter().zip(&w0).zip(&w1) {
+    for ((words, &x0), &x1) in layer.words.iter().zip(w0).zip(w1) {
         let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
         for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
             let w: __m256i = bytemuck::cast(*w);
@@ -460,27 +445,7 @@ fn dense2<const N: usize>(layer: &Dense, a: [&Channels; 2], whole: bool) -> [Cha
             *a1 = _mm256_add_epi32(*a1, _mm256_madd_epi16(b1, w));
         }
     }
-    [finish(layer, &acc0, s0), finish(layer, &acc1, s1)]
-}
-
-/// The sine of both points' channels (`checked`: with the range check).
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn activate(h: &mut [Channels; 2], checked: bool) {
-    for v in h.iter_mut().flatten() {
-        *v = if checked { sin8(*v) } else { sin8_in_range(*v) };
-    }
-}
-
-/// The sine of both points' channels, the derivatives (cosines) into `tape`.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn activate_taped(h: &mut [Channels; 2], tape: [&mut Channels; 2], checked: bool) {
-    for (hp, tp) in h.iter_mut().zip(tape) {
-        for (v, d) in hp.iter_mut().zip(tp.iter_mut()) {
-            (*v, *d) = if checked { sincos8(*v) } else { sincos8_in_range(*v) };
-        }
-    }
+    [acc0, acc1]
 }
 
 /// Per point, the derivatives of a network's hidden layers (layer 0 first).
@@ -492,29 +457,31 @@ type Tape = [Channels; HIDDEN];
 #[inline]
 fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -> [[f32; 8]; 2] {
     let [x0, x1] = &x;
-    let mut h = [point_layer(net, x0), point_layer(net, x1)];
+    let h = [point_layer(net, x0), point_layer(net, x1)];
+    let poisons = [poison(&h[0]), poison(&h[1])];
+    let mut phases = [point_phases(&h[0]), point_phases(&h[1])];
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
     let Some((last, inner)) = layers.split_last() else { return [[f32::NAN; 8]; 2] };
-    // Layer 0's sines (of a point anywhere) and every sine of an unbounded network are range
-    // checked, and the quantization of their outputs probes every channel for a NaN; the
-    // sines of a bounded network's hidden dense layers are not, and need not be.
-    let mut checked = true;
+    let mut words = [[0u32; PAIRS]; 2];
     for hidden in 0..=inner.len() {
-        checked = hidden == 0 || !net.bounded;
-        match tape.as_deref_mut() {
-            Some([t0, t1]) => match (t0.get_mut(hidden), t1.get_mut(hidden)) {
-                (Some(d0), Some(d1)) => activate_taped(&mut h, [d0, d1], checked),
+        words = [sines(&phases[0]), sines(&phases[1])];
+        if let Some([t0, t1]) = tape.as_deref_mut() {
+            match (t0.get_mut(hidden), t1.get_mut(hidden)) {
+                (Some(d0), Some(d1)) => {
+                    *d0 = cosines(&phases[0], poisons[0]);
+                    *d1 = cosines(&phases[1], poisons[1]);
+                }
                 _ => return [[f32::NAN; 8]; 2],
-            },
-            None => activate(&mut h, checked),
+            }
         }
         if let Some(layer) = inner.get(hidden) {
-            let [h0, h1] = &h;
-            h = dense2::<BLOCKS>(layer, [h0, h1], checked);
+            let [s0, s1] = sums2::<BLOCKS>(layer, [&words[0], &words[1]]);
+            phases = [layer_phases(layer, &s0), layer_phases(layer, &s1)];
         }
     }
-    let [h0, h1] = &h;
-    let [[o0, ..], [o1, ..]] = dense2::<1>(last, [h0, h1], checked);
+    let [s0, s1] = sums2::<1>(last, [&words[0], &words[1]]);
+    let [[o0, ..], [o1, ..]] =
+        [finish(last, &s0, INV_Q15 + poisons[0]), finish(last, &s1, INV_Q15 + poisons[1])];
     [bytemuck::cast(o0), bytemuck::cast(o1)]
 }
 
@@ -699,10 +666,6 @@ mod tests {
         slow.set_point_major(false);
         assert!(fast.point_major(), "the model should take the point-major kernels");
         assert!(!slow.point_major());
-        // Every model here has its hidden pre-activations well within the sine's range: the
-        // unchecked sines and the one-channel probes are what is compared.
-        let bounded = fast.point_major_tables().map(|n| n.bounded());
-        assert_eq!(bounded, Some([true, true]));
         let mut pts = points(5, 17, 0.6);
         pts.extend([
             Vec3::new(f32::NAN, 0.0, 0.0),
@@ -783,27 +746,6 @@ mod tests {
                 .expect("assets/onboard/mug.tgq");
         let dim = Model::parse(&bytes).expect("parse").latent_dim();
         check(&bytes, &[std::vec![0.0; dim], random_latent(14, dim)]);
-    }
-
-    #[test]
-    fn a_layer_is_bounded_only_when_no_input_can_leave_the_sines_range() {
-        let mut layer = Dense::zero();
-        layer.rows = 2;
-        // Row 1: 32 weights of 127 at scale 8, bias 1: |h| <= 8 * 32 * 127 + 1 = 32 513.
-        layer.rows_f32[1] = [[127.0; 8]; BLOCKS];
-        layer.scales[0][1] = 8.0;
-        layer.biases[0][1] = -1.0;
-        assert!(hidden_in_range(&layer));
-        // At scale 9 the bound, 36 577, passes half the sine's range.
-        layer.scales[0][1] = 9.0;
-        assert!(!hidden_in_range(&layer));
-        // A non-finite scale or bias is never bounded; rows past the layer's do not count.
-        layer.scales[0][1] = 1.0;
-        layer.biases[0][0] = f32::NAN;
-        assert!(!hidden_in_range(&layer));
-        layer.biases[0][0] = 0.0;
-        layer.scales[0][2] = f32::INFINITY;
-        assert!(hidden_in_range(&layer));
     }
 
     #[test]
