@@ -25,14 +25,15 @@
 //! pair) for the forward pass, and the int8 rows as f32 for the backward pass.
 
 use core::arch::x86_64::{
-    __m256, __m256i, _CMP_LE_OQ, _mm256_add_epi16, _mm256_add_epi32, _mm256_add_ps,
-    _mm256_adds_epi16, _mm256_and_ps, _mm256_andnot_ps, _mm256_castps_si256,
-    _mm256_castsi256_si128, _mm256_cmp_ps, _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps,
-    _mm256_cvtss_f32, _mm256_extracti128_si256, _mm256_madd_epi16, _mm256_max_epi16,
-    _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_mullo_epi32, _mm256_packs_epi32,
-    _mm256_permute_ps, _mm256_permute2f128_ps, _mm256_permute4x64_epi64, _mm256_set1_epi16,
-    _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_setzero_si256, _mm256_srai_epi32,
-    _mm256_sub_epi16, _mm256_sub_epi32, _mm256_sub_ps,
+    __m256, __m256i, _CMP_LE_OQ, _mm_add_ps, _mm_mul_ps, _mm_set1_ps, _mm_setzero_ps,
+    _mm256_add_epi16, _mm256_add_epi32, _mm256_add_ps, _mm256_adds_epi16, _mm256_and_ps,
+    _mm256_andnot_ps, _mm256_castps_si256, _mm256_castsi256_si128, _mm256_cmp_ps,
+    _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps, _mm256_cvtss_f32, _mm256_extracti128_si256,
+    _mm256_madd_epi16, _mm256_max_epi16, _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16,
+    _mm256_mullo_epi32, _mm256_packs_epi32, _mm256_permute_ps, _mm256_permute2f128_ps,
+    _mm256_permute4x64_epi64, _mm256_set1_epi16, _mm256_set1_epi32, _mm256_set1_ps,
+    _mm256_setzero_ps, _mm256_setzero_si256, _mm256_srai_epi32, _mm256_sub_epi16, _mm256_sub_epi32,
+    _mm256_sub_ps,
 };
 
 use super::fixed::pair_word;
@@ -88,6 +89,8 @@ struct Dense {
 struct Net {
     /// `point[k]`: layer 0's weights of point coordinate `k`, per row.
     point: [Row; POINT_DIM],
+    /// Layer 0's weights by row, `[wx, wy, wz, 0]` (its backward pass).
+    point_rows: [[f32; 4]; WIDTH],
     /// Layer 0's bias (the Deform-Net's includes the latent code's columns).
     bias0: Row,
     /// Layer 0's rows (its backward pass sums them in order).
@@ -144,6 +147,7 @@ impl Net {
         }
         let mut out = Net {
             point: [[[0.0; 8]; BLOCKS]; POINT_DIM],
+            point_rows: [[0.0; 4]; WIDTH],
             bias0: [[0.0; 8]; BLOCKS],
             rows0: first.out_dim,
             dense: core::array::from_fn(|_| Dense::zero()),
@@ -154,6 +158,10 @@ impl Net {
                 if let Some(dst) = at(col, r) {
                     *dst = wk;
                 }
+            }
+            if let Some(dst) = out.point_rows.get_mut(r) {
+                let [x, y, z] = w;
+                *dst = [x, y, z, 0.0];
             }
         }
         let biases: &mut dyn Iterator<Item = f32> = match bias0 {
@@ -437,12 +445,16 @@ fn sums2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N];
     let [w0, w1] = a;
     let mut acc0 = [_mm256_setzero_si256(); N];
     let mut acc1 = [_mm256_setzero_si256(); N];
-    for ((words, &x0), &x1) in layer.words.iter().zip(w0).zip(w1) {
-        let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
-        for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
-            let w: __m256i = bytemuck::cast(*w);
-            *a0 = _mm256_add_epi32(*a0, _mm256_madd_epi16(b0, w));
-            *a1 = _mm256_add_epi32(*a1, _mm256_madd_epi16(b1, w));
+    // Two input pairs per iteration (LLVM keeps the loop; this halves its overhead).
+    let quads = layer.words.chunks_exact(2).zip(w0.chunks_exact(2)).zip(w1.chunks_exact(2));
+    for ((words, x0), x1) in quads {
+        for ((words, &x0), &x1) in words.iter().zip(x0).zip(x1) {
+            let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
+            for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
+                let w: __m256i = bytemuck::cast(*w);
+                *a0 = _mm256_add_epi32(*a0, _mm256_madd_epi16(b0, w));
+                *a1 = _mm256_add_epi32(*a1, _mm256_madd_epi16(b1, w));
+            }
         }
     }
     [acc0, acc1]
@@ -554,17 +566,15 @@ fn backward(net: &Net, tape: &Tape, grad_out: [f32; 3]) -> [f32; POINT_DIM] {
     if let Some(d) = tape.first() {
         g = store(mul_blocks(load_blocks(&g), d));
     }
-    let mut grad_in = [0.0f32; POINT_DIM];
-    let [gx, gy, gz] = &mut grad_in;
-    let flat = |r: &Row| -> [f32; WIDTH] { bytemuck::cast(*r) };
-    let (g, [px, py, pz]) = (flat(&g), net.point.each_ref().map(flat));
-    let rows = g.iter().zip(&px).zip(&py).zip(&pz).take(net.rows0);
-    for (((gv, wx), wy), wz) in rows {
-        *gx += wx * gv;
-        *gy += wy * gv;
-        *gz += wz * gv;
+    // The three coordinates in the lanes of one vector, the rows in order (each lane's sum is
+    // the blocked path's, from zero).
+    let g: [f32; WIDTH] = bytemuck::cast(g);
+    let mut acc = _mm_setzero_ps();
+    for (gv, w) in g.iter().zip(&net.point_rows).take(net.rows0) {
+        acc = _mm_add_ps(acc, _mm_mul_ps(bytemuck::cast(*w), _mm_set1_ps(*gv)));
     }
-    grad_in
+    let [gx, gy, gz, _]: [f32; 4] = bytemuck::cast(acc);
+    [gx, gy, gz]
 }
 
 /// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows: four rows at a time
@@ -590,8 +600,9 @@ fn dense_backward(layer: &Dense, g: &Row) -> Row {
             *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
         }
     }
-    let tail = layer.rows_f32.iter().zip(&u).take(rows).skip(4 * groups);
-    for (w, &ur) in tail {
+    // By index: `take(rows).skip(..)` left `Skip::next` out of line (1% of a refinement).
+    for r in 4 * groups..rows {
+        let (Some(w), Some(&ur)) = (layer.rows_f32.get(r), u.get(r)) else { continue };
         let uv = splat(ur);
         for (gv, wv) in gi.iter_mut().zip(load_blocks(w)) {
             *gv = add(*gv, mul(wv, uv));
