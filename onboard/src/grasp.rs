@@ -238,6 +238,7 @@ impl GraspPose {
     }
 
     /// A point given in the gripper frame, expressed in the pose's frame: `R q + t`.
+    #[inline]
     pub fn transform_point(&self, q: &Vec3) -> Vec3 {
         self.rotation * q + self.translation
     }

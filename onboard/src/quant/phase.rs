@@ -8,9 +8,9 @@
 //! phase_r = sum_j q_rj A_j * (s_r 2^-15 / 2pi) + b_r / 2pi   (turns)
 //! ```
 //!
-//! In Q32 turns (a `u32` is a whole turn) the multiplier `M_r = round(s_r 2^17 / 2pi)` and the
-//! offset `B_r = round(frac(b_r / 2pi) 2^32)` are integers, and the wrapping arithmetic of
-//! `sum * M_r + B_r` *is* the reduction modulo a turn: no range reduction, no range check (a
+//! In Q32 turns (a `u32` is a whole turn) the multiplier `M_r = s_r 2^17 / 2pi` (an integer
+//! and a Q14 fraction) and the offset `B_r = round(frac(b_r / 2pi) 2^32)` are integers, and the
+//! wrapping arithmetic of `sum * M_r + B_r` *is* the reduction modulo a turn: no range reduction, no range check (a
 //! hidden phase cannot leave its range), two integer operations per channel. The phase's high
 //! 16 bits (Q16 turns, rounded: `B_r` carries half a unit) feed a quarter-wave fold and an odd
 //! degree-7 polynomial in Q15 ([`sin_q15`], `vpmulhrsw` on 16 lanes, `SMMULR`-class on a
@@ -20,9 +20,9 @@
 //! Errors (tests below, exhaustive over the 65 536 phases): [`sin_q15`] within 1.8 units of
 //! the exact sine in Q15 (5.4e-5); with the phase's rounding to Q16 (half a unit, 4.8e-5 of a
 //! sine) an activation is within about 1e-4 of the float sine of the same `h_r`, against the
-//! int8 weights' error of about 1% of the phase. The rounding of `M_r` is a relative error
-//! of at most `0.5 / |M_r|` of the row's scale (1e-4 for the shipped models' rows), a fixed
-//! change of the weights like their quantization.
+//! int8 weights' error of about 1% of the phase. `M_r` is kept to 2^-14 ([`RowPhase`]): a
+//! relative error below 1e-6 of the row's scale for the shipped models' rows (multipliers
+//! mostly 40 to 400), a fixed change of the weights far below their quantization's.
 //!
 //! Layer 0 (f32 weights on the point) keeps its float pre-activation and turns it into a
 //! phase with one float reduction ([`phase_of_radians`]); the output layer is linear and
@@ -83,8 +83,8 @@ pub fn cos_q15(phase: i16) -> i16 {
 /// A hidden row's integer affine map to its phase, for Q15 inputs: Q32 turns =
 /// `sum * mul + ((sum >> 13) * frac) >> 1 + offset`, every add wrapping (a wrap is a turn).
 /// The multiplier `s_r 2^17 / 2pi` is `mul + frac / 2^14`: its integer part alone would be
-/// a few per cent off for the small scales of trained rows (their multipliers are about 50
-/// to 200), and the fraction's product cannot overflow (`|sum| < 2^29` for any model the
+/// up to 1% off for the small scales of trained rows (their multipliers are mostly 40 to
+/// 400), and the fraction's product cannot overflow (`|sum| < 2^29` for any model the
 /// format allows, so `|sum >> 13| <= 2^16` and the product stays below 2^30). Dropping the
 /// sum's low 13 bits there costs at most 2^13 units of 2^-32 turn (1.2e-5 rad).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -244,7 +244,7 @@ mod tests {
 
     #[test]
     fn a_rows_integer_phase_is_its_float_phase_modulo_a_turn() {
-        // Trained rows' scales are about 2e-3 to 1e-2 (multipliers of 40 to 200).
+        // Trained rows' scales are about 2e-3 to 2e-2 (multipliers of 40 to 400).
         let rows = [(0.05f32, 0.3f32), (0.4, -7.9), (1.5e-3, 100.0), (-0.2, 2.0), (2.7e-3, -0.4)];
         for (scale, bias) in rows {
             let row = row_phase(scale, bias).expect("finite");
