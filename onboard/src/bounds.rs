@@ -93,10 +93,21 @@ impl<const N: usize> KnownDistances<N> {
         for (m, lane) in margins.iter_mut().zip(lanes) {
             *m = self.margin(p, lane);
         }
-        let (j, _) = margins
-            .iter()
-            .enumerate()
-            .fold((usize::MAX, 0.0f32), |(bj, bm), (j, &m)| if m < bm { (j, m) } else { (bj, bm) });
+        // The first index of the smallest negative margin: the smallest by eight lanes (a
+        // select per lane, which vectorises; NaN never wins), then its first position (the
+        // scalar fold that carried the index was 5% of a refinement).
+        const L: usize = 8;
+        let mut lanes = [0.0f32; L];
+        for chunk in margins.chunks(L) {
+            for (l, &m) in lanes.iter_mut().zip(chunk) {
+                *l = if m < *l { m } else { *l };
+            }
+        }
+        let least = lanes.iter().fold(0.0f32, |a, &m| if m < a { m } else { a });
+        if least >= 0.0 {
+            return None;
+        }
+        let j = margins.iter().position(|&m| m == least)?;
         Some((Vec3::new(*self.x.get(j)?, *self.y.get(j)?, *self.z.get(j)?), *self.d.get(j)?))
     }
 }
@@ -104,6 +115,39 @@ impl<const N: usize> KnownDistances<N> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_best_pair_is_the_first_with_the_most_room() {
+        // 41 pairs (a pivot set's size: not a multiple of eight lanes), equal margins
+        // included: the answer of a sequential first-minimum search.
+        let mut rng = crate::gripper_points::SplitMix64::new(3);
+        for round in 0..300 {
+            let mut k = KnownDistances::<41>::new(0.0, 2.0);
+            let mut pairs = std::vec::Vec::new();
+            // Points on a coarse grid and few distinct distances: equal margins happen.
+            let mut grid = || (rng.next_f32() * 4.0).floor() * 0.25;
+            for _ in 0..(round % 41 + 1) {
+                let q = Vec3::new(grid(), grid(), 0.0);
+                let s = grid();
+                k.push(&q, s);
+                pairs.push((q, s));
+            }
+            let p = Vec3::new(grid(), grid(), 0.0);
+            let (mut want, mut best) = (None, 0.0f32);
+            for &(q, s) in &pairs {
+                let reach = s / 2.0;
+                let r2 = if reach > 0.0 { reach * reach } else { -1.0 };
+                let (dx, dy, dz) = (p.x - q.x, p.y - q.y, p.z - q.z);
+                let m = dx * dx + dy * dy + dz * dz - r2;
+                if m < best {
+                    (best, want) = (m, Some((q, s)));
+                }
+            }
+            assert_eq!(k.best(&p), want, "round {round}");
+        }
+        let k = KnownDistances::<4>::new(0.0, 1.0);
+        assert_eq!(k.best(&Vec3::new(f32::NAN, 0.0, 0.0)), None);
+    }
 
     #[test]
     fn a_pair_proves_the_field_within_its_reach_and_nothing_beyond() {

@@ -10,7 +10,7 @@
 
 use core::fmt;
 
-use transgrasp_protocol::gripper::{BoxShape, Finger, GripperError, GripperGeometry};
+use transgrasp_protocol::gripper::{Finger, GripperError, GripperGeometry};
 
 use crate::sdf::Vec3;
 
@@ -125,10 +125,9 @@ pub struct GripperPoints<const N: usize> {
     len: usize,
 }
 
-/// One uniform point on the surface of `b`.
-fn sample_box_surface(b: &BoxShape, rng: &mut SplitMix64) -> Vec3 {
-    let [hx, hy, hz] = b.half_extents;
-    let [cx, cy, cz] = b.center;
+/// One uniform point on the surface of a box of half extents `half`, centred at the origin.
+fn sample_box_local(half: [f32; 3], rng: &mut SplitMix64) -> Vec3 {
+    let [hx, hy, hz] = half;
     // Face areas (each face pair): x-faces 4 hy hz, y-faces 4 hx hz, z-faces 4 hx hy.
     let ax = hy * hz;
     let ay = hx * hz;
@@ -138,14 +137,99 @@ fn sample_box_surface(b: &BoxShape, rng: &mut SplitMix64) -> Vec3 {
     let side = if rng.next_f32() < 0.5 { -1.0 } else { 1.0 };
     let u = 2.0 * rng.next_f32() - 1.0;
     let w = 2.0 * rng.next_f32() - 1.0;
-    let local = if pick < ax {
+    if pick < ax {
         Vec3::new(side * hx, u * hy, w * hz)
     } else if pick < ax + ay {
         Vec3::new(u * hx, side * hy, w * hz)
     } else {
         Vec3::new(u * hx, w * hy, side * hz)
+    }
+}
+
+/// The center of a part's box with the fingers' inner faces `opening` apart.
+fn part_center(gripper: &GripperGeometry, part: GripperPart, opening: f32) -> Vec3 {
+    let b = match part {
+        GripperPart::Palm => gripper.palm,
+        GripperPart::Finger(f) => gripper.finger_box(f, opening),
     };
-    local + Vec3::new(cx, cy, cz)
+    let [cx, cy, cz] = b.center;
+    Vec3::new(cx, cy, cz)
+}
+
+/// Gripper points drawn once, before the fingers are placed: each point's offset from its
+/// box's center. The boxes' sizes do not depend on the opening, only the fingers' centers,
+/// so [`SurfaceSample::place`] at any opening gives the points [`GripperPoints::sample`] draws
+/// there from the same seed, bit for bit; a batch of grasps draws once and places per grasp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SurfaceSample<const N: usize> {
+    offsets: [Vec3; N],
+    parts: [GripperPart; N],
+    len: usize,
+}
+
+impl<const N: usize> SurfaceSample<N> {
+    /// Draws `counts` points on the palm and the two fingers of `gripper` from `seed` (in
+    /// order: palm, `-y` finger, `+y` finger).
+    pub fn new(
+        gripper: &GripperGeometry,
+        counts: PointCounts,
+        seed: u64,
+    ) -> Result<Self, SampleError> {
+        let requested = counts.total();
+        if requested > N {
+            return Err(SampleError::TooManyPoints { requested, capacity: N });
+        }
+        gripper.validate().map_err(SampleError::Gripper)?;
+        let mut out =
+            SurfaceSample { offsets: [Vec3::zeros(); N], parts: [GripperPart::Palm; N], len: 0 };
+        let mut rng = SplitMix64::new(seed);
+        let boxes = [
+            (GripperPart::Palm, gripper.palm.half_extents, counts.palm),
+            (GripperPart::Finger(Finger::Negative), gripper.finger_half_extents, counts.per_finger),
+            (GripperPart::Finger(Finger::Positive), gripper.finger_half_extents, counts.per_finger),
+        ];
+        let mut slots = out.offsets.iter_mut().zip(out.parts.iter_mut()).take(requested);
+        for (part, half, count) in boxes {
+            for _ in 0..count {
+                if let Some((p, k)) = slots.next() {
+                    *p = sample_box_local(half, &mut rng);
+                    *k = part;
+                }
+            }
+        }
+        out.len = requested;
+        Ok(out)
+    }
+
+    /// The points with the fingers' inner faces `opening` apart (clamped to `[0, stroke]`),
+    /// for the `gripper` the sample was drawn for.
+    pub fn place(
+        &self,
+        gripper: &GripperGeometry,
+        opening: f32,
+    ) -> Result<GripperPoints<N>, SampleError> {
+        if !opening.is_finite() {
+            return Err(SampleError::NonFiniteOpening);
+        }
+        let centers = [
+            part_center(gripper, GripperPart::Palm, opening),
+            part_center(gripper, GripperPart::Finger(Finger::Negative), opening),
+            part_center(gripper, GripperPart::Finger(Finger::Positive), opening),
+        ];
+        let mut out = GripperPoints::empty();
+        let src = self.offsets.iter().zip(&self.parts).take(self.len);
+        for ((p, k), (local, part)) in out.points.iter_mut().zip(out.parts.iter_mut()).zip(src) {
+            let c = match part {
+                GripperPart::Palm => centers[0],
+                GripperPart::Finger(Finger::Negative) => centers[1],
+                GripperPart::Finger(Finger::Positive) => centers[2],
+            };
+            *p = local + c;
+            *k = *part;
+        }
+        out.len = self.len;
+        Ok(out)
+    }
 }
 
 impl<const N: usize> GripperPoints<N> {
@@ -170,34 +254,7 @@ impl<const N: usize> GripperPoints<N> {
         if !opening.is_finite() {
             return Err(SampleError::NonFiniteOpening);
         }
-        gripper.validate().map_err(SampleError::Gripper)?;
-        let mut out = Self::empty();
-        let mut rng = SplitMix64::new(seed);
-        let boxes = [
-            (GripperPart::Palm, gripper.palm, counts.palm),
-            (
-                GripperPart::Finger(Finger::Negative),
-                gripper.finger_box(Finger::Negative, opening),
-                counts.per_finger,
-            ),
-            (
-                GripperPart::Finger(Finger::Positive),
-                gripper.finger_box(Finger::Positive, opening),
-                counts.per_finger,
-            ),
-        ];
-        let slots = out.points.iter_mut().zip(out.parts.iter_mut());
-        let mut slots = slots.take(requested);
-        for (part, b, count) in boxes {
-            for _ in 0..count {
-                if let Some((p, k)) = slots.next() {
-                    *p = sample_box_surface(&b, &mut rng);
-                    *k = part;
-                }
-            }
-        }
-        out.len = requested;
-        Ok(out)
+        SurfaceSample::new(gripper, counts, seed)?.place(gripper, opening)
     }
 
     /// The points, in the gripper frame.
@@ -228,7 +285,7 @@ mod tests {
     /// Slack for a point lying on a box face (m).
     const ON_FACE_TOLERANCE: f32 = 1e-6;
 
-    fn on_surface(b: &BoxShape, p: &Vec3) -> bool {
+    fn on_surface(b: &transgrasp_protocol::gripper::BoxShape, p: &Vec3) -> bool {
         let lo = b.min();
         let hi = b.max();
         let inside =
@@ -237,6 +294,35 @@ mod tests {
             (p[i] - lo[i]).abs() < ON_FACE_TOLERANCE || (p[i] - hi[i]).abs() < ON_FACE_TOLERANCE
         });
         inside && on_face
+    }
+
+    #[test]
+    fn a_placed_sample_moves_only_its_fingers_with_the_opening() {
+        // A batch draws once and places per grasp: at every opening each point lies on its
+        // part's box, the palm's points stay put and a finger's keep their offset from its box.
+        for gripper in [GripperGeometry::FRANKA, GripperGeometry::JACO2_2F] {
+            let sample = SurfaceSample::<MAX_GRIPPER_POINTS>::new(&gripper, PointCounts::PAPER, 9)
+                .expect("sample");
+            let closed = sample.place(&gripper, 0.0).expect("place");
+            for opening in [0.013, 0.05, 0.5 * gripper.stroke, 2.0 * gripper.stroke] {
+                let placed = sample.place(&gripper, opening).expect("place");
+                assert_eq!(placed.len(), PointCounts::PAPER.total());
+                for ((p, q), part) in
+                    placed.points().iter().zip(closed.points()).zip(placed.parts())
+                {
+                    let (b, b0) = match part {
+                        GripperPart::Palm => (gripper.palm, gripper.palm),
+                        GripperPart::Finger(f) => {
+                            (gripper.finger_box(*f, opening), gripper.finger_box(*f, 0.0))
+                        }
+                    };
+                    assert!(on_surface(&b, p), "{p:?} off its box at opening {opening}");
+                    let (c, c0) = (Vec3::from(b.center), Vec3::from(b0.center));
+                    assert!(((p - c) - (q - c0)).norm() < 1e-6, "{part:?} at {opening}");
+                }
+            }
+            assert_eq!(sample.place(&gripper, f32::NAN), Err(SampleError::NonFiniteOpening));
+        }
     }
 
     #[test]

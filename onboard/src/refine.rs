@@ -81,7 +81,9 @@ use transgrasp_protocol::gripper::{GripperError, GripperGeometry};
 
 use crate::bounds::KnownDistances;
 use crate::grasp::{Algorithm2, GraspPoints, GraspPose};
-use crate::gripper_points::{GripperPoints, MAX_GRIPPER_POINTS, PointCounts, SampleError};
+use crate::gripper_points::{
+    GripperPoints, MAX_GRIPPER_POINTS, PointCounts, SampleError, SurfaceSample,
+};
 use crate::sdf::{Sdf, Vec3};
 
 /// Every this many gripper points one is measured first when the culling's anchors are set
@@ -583,9 +585,24 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         config.validate()?;
         culling.validate()?;
         gripper.validate().map_err(RefineError::Gripper)?;
-        let opening = Self::opening(gripper, initial, config);
-        let points = GripperPoints::sample(gripper, opening, config.point_counts, config.seed)
+        let sample = SurfaceSample::new(gripper, config.point_counts, config.seed)
             .map_err(RefineError::Points)?;
+        Self::with_sample(sdf, gripper, initial, config, culling, &sample)
+    }
+
+    /// [`GraspObjective::with_culling`] with the gripper points of `sample` (drawn for
+    /// `gripper` from `config`'s counts and seed: a batch draws them once), placed at this
+    /// grasp's opening.
+    fn with_sample(
+        sdf: &'a S,
+        gripper: &GripperGeometry,
+        initial: &GraspPoints,
+        config: &RefineConfig,
+        culling: Culling,
+        sample: &SurfaceSample<MAX_GRIPPER_POINTS>,
+    ) -> Result<Self, RefineError> {
+        let opening = Self::opening(gripper, initial, config);
+        let points = sample.place(gripper, opening).map_err(RefineError::Points)?;
         let mut objective = GraspObjective {
             sdf,
             config: *config,
@@ -1099,7 +1116,17 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
     config: &RefineConfig,
     culling: Culling,
 ) -> Result<RefinedGrasp, RefineError> {
-    let mut objective = GraspObjective::with_culling(sdf, gripper, initial, config, culling)?;
+    let objective = GraspObjective::with_culling(sdf, gripper, initial, config, culling)?;
+    refine_objective(objective, gripper, initial, config)
+}
+
+/// Adam on `objective` (made for `initial`), the kept state and its result.
+fn refine_objective<S: Sdf + ?Sized>(
+    mut objective: GraspObjective<'_, S>,
+    gripper: &GripperGeometry,
+    initial: &GraspPoints,
+    config: &RefineConfig,
+) -> Result<RefinedGrasp, RefineError> {
     let mut result = RefinedGrasp { grasp: *initial, ..RefinedGrasp::default() };
     let mut params = [0.0f32; PARAMS];
     let mut m = [0.0f32; PARAMS];
@@ -1159,7 +1186,7 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
         let known_points = objective.anchor_point.get(..n).unwrap_or(&[]);
         let known_distances = objective.anchor_distance.get(..n).unwrap_or(&[]);
         if crate::palm::clear_palm_known(
-            sdf,
+            objective.sdf,
             gripper,
             &mut g,
             config.palm_trigger,
@@ -1221,8 +1248,12 @@ pub fn refine_batch_with<S: Sdf + ?Sized>(
     config.validate()?;
     culling.validate()?;
     gripper.validate().map_err(RefineError::Gripper)?;
+    // The gripper points are drawn once; each grasp places them at its own opening.
+    let sample = SurfaceSample::new(gripper, config.point_counts, config.seed)
+        .map_err(RefineError::Points)?;
     for (g, o) in grasps.iter().zip(out.iter_mut()) {
-        *o = refine_grasp_with(sdf, gripper, g, config, culling)?;
+        let objective = GraspObjective::with_sample(sdf, gripper, g, config, culling, &sample)?;
+        *o = refine_objective(objective, gripper, g, config)?;
     }
     Ok(grasps.len())
 }

@@ -25,15 +25,15 @@
 //! pair) for the forward pass, and the int8 rows as f32 for the backward pass.
 
 use core::arch::x86_64::{
-    __m256, __m256i, _CMP_LE_OQ, _mm_add_ps, _mm_mul_ps, _mm_set1_ps, _mm_setzero_ps,
-    _mm256_add_epi16, _mm256_add_epi32, _mm256_add_ps, _mm256_adds_epi16, _mm256_and_ps,
-    _mm256_andnot_ps, _mm256_castps_si256, _mm256_castsi256_si128, _mm256_cmp_ps,
-    _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps, _mm256_cvtss_f32, _mm256_extracti128_si256,
-    _mm256_madd_epi16, _mm256_max_epi16, _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16,
-    _mm256_mullo_epi32, _mm256_packs_epi32, _mm256_permute_ps, _mm256_permute2f128_ps,
-    _mm256_permute4x64_epi64, _mm256_set1_epi16, _mm256_set1_epi32, _mm256_set1_ps,
-    _mm256_setzero_ps, _mm256_setzero_si256, _mm256_srai_epi32, _mm256_sub_epi16, _mm256_sub_epi32,
-    _mm256_sub_ps,
+    __m256, __m256i, _CMP_LE_OQ, _mm_add_epi32, _mm_add_ps, _mm_cvtsi128_si32, _mm_mul_ps,
+    _mm_set1_ps, _mm_setzero_ps, _mm_shuffle_epi32, _mm256_add_epi16, _mm256_add_epi32,
+    _mm256_add_ps, _mm256_adds_epi16, _mm256_and_ps, _mm256_andnot_ps, _mm256_castps_si256,
+    _mm256_castsi256_si128, _mm256_cmp_ps, _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps,
+    _mm256_cvtss_f32, _mm256_extracti128_si256, _mm256_madd_epi16, _mm256_max_epi16,
+    _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_mullo_epi32, _mm256_packs_epi32,
+    _mm256_permute_ps, _mm256_permute2f128_ps, _mm256_permute4x64_epi64, _mm256_set1_epi16,
+    _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_setzero_si256, _mm256_srai_epi32,
+    _mm256_sub_epi16, _mm256_sub_epi32, _mm256_sub_ps,
 };
 
 use super::fixed::pair_word;
@@ -75,6 +75,9 @@ struct Dense {
     rows_f32: [Row; WIDTH],
     scales: Row,
     biases: Row,
+    /// The rows' pair words row by row (`out_words[r]`: row `r`'s input pairs), for an output
+    /// layer (at most 8 rows), whose sums are dot products of a point's channels.
+    out_words: [[u32; PAIRS]; 8],
     /// A hidden layer's integer phase maps ([`super::phase::RowPhase`]), per row; zero past
     /// the layer's rows (phase 0, sine 0) and in the output layer.
     phase_mul: [[i32; 8]; BLOCKS],
@@ -196,6 +199,9 @@ impl Net {
                     if let Some(w) = slot.and_then(|b| b.get_mut(r % 8)) {
                         *w = word;
                     }
+                    if let Some(w) = dst.out_words.get_mut(r).and_then(|row| row.get_mut(k)) {
+                        *w = word;
+                    }
                 }
             }
             for (r, (sc, b)) in layer.row_scales().zip(layer.biases()).enumerate().take(WIDTH) {
@@ -229,6 +235,7 @@ impl Dense {
             rows_f32: [[[0.0; 8]; BLOCKS]; WIDTH],
             scales: [[0.0; 8]; BLOCKS],
             biases: [[0.0; 8]; BLOCKS],
+            out_words: [[0; PAIRS]; 8],
             phase_mul: [[0; 8]; BLOCKS],
             phase_frac: [[0; 8]; BLOCKS],
             phase_add: [[0; 8]; BLOCKS],
@@ -491,10 +498,31 @@ fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -
             phases = [layer_phases(layer, &s0), layer_phases(layer, &s1)];
         }
     }
-    let [s0, s1] = sums2::<1>(last, [&words[0], &words[1]]);
+    let (s0, s1) = (output_sums(last, &words[0]), output_sums(last, &words[1]));
     let [[o0, ..], [o1, ..]] =
-        [finish(last, &s0, INV_Q15 + poisons[0]), finish(last, &s1, INV_Q15 + poisons[1])];
+        [finish(last, &[s0], INV_Q15 + poisons[0]), finish(last, &[s1], INV_Q15 + poisons[1])];
     [bytemuck::cast(o0), bytemuck::cast(o1)]
+}
+
+/// An output layer's integer sums at one point (its Q15 pair words `a`), its (at most 8) rows
+/// in the lanes: each a dot product of the point's two vectors of channels with the row's,
+/// summed across the lanes (the same integers as the column-wise sums: i32 addition cannot
+/// overflow here, so its order does not matter). 1 or 3 rows cost about a fifth of a
+/// column-wise pass over 8.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn output_sums(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
+    let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
+    let mut sums = [0i32; 8];
+    for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
+        let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
+        let v = _mm256_add_epi32(_mm256_madd_epi16(a0, w0), _mm256_madd_epi16(a1, w1));
+        let h = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+        let h = _mm_add_epi32(h, _mm_shuffle_epi32::<0b01_00_11_10>(h));
+        let h = _mm_add_epi32(h, _mm_shuffle_epi32::<0b10_11_00_01>(h));
+        *s = _mm_cvtsi128_si32(h);
+    }
+    bytemuck::cast(sums)
 }
 
 /// y = x + D(z, x) for a point, from the Deform-Net's outputs.
