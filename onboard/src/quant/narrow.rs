@@ -20,9 +20,10 @@
 //! A point whose layer-0 pre-activation is out of the sine's range or NaN is poisoned (its
 //! outputs and tape NaN) as the blocked path's NaN lanes poison it.
 //!
-//! Tables ([`Narrow`], made once per decoder, 38 KiB): per dense layer the weight pair words
-//! transposed (input pair `k`, then the rows: one vector holds eight rows' words for one
-//! pair) for the forward pass, and the int8 rows as f32 for the backward pass.
+//! Tables ([`Narrow`], made once per decoder, about 45 KiB): per dense layer the weight pair
+//! words transposed (input pair `k`, then the rows: one vector holds eight rows' words for one
+//! pair) for the forward pass, row by row for an output layer's dot products, the hidden
+//! rows' phase maps, and the int8 rows as f32 for the backward pass.
 
 use core::arch::x86_64::{
     __m256, __m256i, _CMP_LE_OQ, _mm_add_epi32, _mm_add_ps, _mm_cvtsi128_si32, _mm_mul_ps,
