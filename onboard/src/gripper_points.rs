@@ -247,13 +247,6 @@ impl<const N: usize> GripperPoints<N> {
         counts: PointCounts,
         seed: u64,
     ) -> Result<Self, SampleError> {
-        let requested = counts.total();
-        if requested > N {
-            return Err(SampleError::TooManyPoints { requested, capacity: N });
-        }
-        if !opening.is_finite() {
-            return Err(SampleError::NonFiniteOpening);
-        }
         SurfaceSample::new(gripper, counts, seed)?.place(gripper, opening)
     }
 
