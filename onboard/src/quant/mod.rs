@@ -470,6 +470,34 @@ mod tests {
     }
 
     #[test]
+    fn a_hidden_row_beyond_the_integer_phases_gives_nan_not_a_panic() {
+        let bytes = random_model(21, &SynthShape::siren(32, 8)).expect("emit");
+        let z = random_latent(21, 8);
+        let p = Vec3::new(0.1, -0.2, 0.05);
+        let offset = {
+            let model = Model::parse(&bytes).expect("parse");
+            let layer = model.template().layers()[1];
+            layer.scales.as_ptr() as usize - bytes.as_ptr() as usize
+        };
+        let fine = Decoder::new(Model::parse(&bytes).expect("parse"), &z).expect("setup");
+        assert!(fine.distance(&p).is_finite());
+        // A hidden row scale of 1e6 (the integer phases carry up to ~51 000): the image is
+        // valid, the row has no phase map, and every answer is NaN.
+        let mut bad = bytes.clone();
+        bad[offset..offset + 4].copy_from_slice(&1.0e6f32.to_le_bytes());
+        recrc(&mut bad);
+        let model = Model::parse(&bad).expect("still a valid image");
+        let d = Decoder::new(model, &z).expect("setup");
+        assert!(!d.point_major(), "no point-major tables for a row the integers cannot carry");
+        assert!(d.distance(&p).is_nan());
+        let (v, g) = d.distance_gradient(&p);
+        assert!(v.is_nan() && g.iter().all(|c| c.is_nan()));
+        let mut out = [0.0f32; 5];
+        d.distance_batch(&[p; 5], &mut out);
+        assert!(out.iter().all(|v| v.is_nan()));
+    }
+
+    #[test]
     fn malformed_images_give_typed_errors() {
         let good = random_model(11, &shape(Activation::Sine, 16, 3)).expect("emit");
         assert!(matches!(Model::parse(&good[..10]), Err(FormatError::Truncated { .. })));
