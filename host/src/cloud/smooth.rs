@@ -23,6 +23,11 @@ pub const SMOOTH_NEIGHBOURS: usize = 12;
 /// at most [`SMOOTH_NEIGHBOURS`] points, or with a point not in front of the camera (`z <= 0`:
 /// not a camera-frame cloud), or whose noise is below [`MIN_NOISE_M`], is returned as it is.
 pub fn smooth_ranges(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
+    smooth_ranges_with(points, true)
+}
+
+/// [`smooth_ranges`]; `probe`: whether a sample of the points estimates the noise first.
+fn smooth_ranges_with(points: &[[f32; 3]], probe: bool) -> Vec<[f32; 3]> {
     if points.len() <= SMOOTH_NEIGHBOURS {
         return points.to_vec();
     }
@@ -40,13 +45,25 @@ pub fn smooth_ranges(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
         std::num::NonZeroUsize::new(SMOOTH_NEIGHBOURS + 1).unwrap_or(std::num::NonZeroUsize::MIN);
     let range = |p: &[f32; 3]| (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
     let ranges: Vec<f32> = points.iter().map(range).collect();
-    let medians: Vec<f32> = dirs
-        .iter()
-        .map(|d| {
-            let found = tree.query(d).nearest_n::<SquaredEuclidean<f32>>(k).execute();
-            median_of(found.iter().map(|n| ranges[n.item as usize]).collect())
-        })
-        .collect();
+    let median_at = |d: &[f32; 2]| {
+        let found = tree.query(d).nearest_n::<SquaredEuclidean<f32>>(k).execute();
+        median_of(found.iter().map(|n| ranges[n.item as usize]).collect())
+    };
+    // The noise of every PROBE_STRIDE-th point first: a cloud under half the floor there is
+    // left as it is without the other neighbourhoods (most clouds within 1.2 m of a D435;
+    // the full estimate below decides every other cloud, so the result is the same unless a
+    // cloud's sample and its whole disagree by a factor of two).
+    if probe && points.len() >= PROBE_STRIDE * MIN_PROBE_POINTS {
+        let probe: Vec<f32> = (0..points.len())
+            .step_by(PROBE_STRIDE)
+            .map(|i| (ranges[i] - median_at(&dirs[i])).abs())
+            .collect();
+        let sigma = 1.4826 * median_of(probe);
+        if sigma < 0.5 * MIN_NOISE_M {
+            return points.to_vec();
+        }
+    }
+    let medians: Vec<f32> = dirs.iter().map(median_at).collect();
     // The cloud's own axial noise, robustly: the median absolute offset from the
     // neighbourhoods' ranges. A point farther off than EDGE_SIGMAS of it sits on a depth edge
     // (its neighbourhood is mostly another surface, a rim's far side seen past its near one)
@@ -67,6 +84,12 @@ pub fn smooth_ranges(points: &[[f32; 3]]) -> Vec<[f32; 3]> {
         )
         .collect()
 }
+
+/// Every this many points, one estimates the cloud's noise before the others are smoothed.
+const PROBE_STRIDE: usize = 8;
+
+/// The fewest points that estimate (fewer: every neighbourhood is measured).
+const MIN_PROBE_POINTS: usize = 64;
 
 /// A point whose range is more than this many of the cloud's noise deviations off its
 /// neighbourhood's median is on a depth edge and is not moved.
@@ -122,6 +145,17 @@ mod tests {
         assert_eq!(smooth_ranges(&clean), clean);
         let near = tilted_patch(0.002, &mut rng);
         assert_eq!(smooth_ranges(&near), near);
+    }
+
+    #[test]
+    fn the_noise_probe_changes_nothing_but_the_work() {
+        // Below half the floor the probe returns early; above it the full estimate decides:
+        // either way the cloud the full estimate alone gives.
+        let mut rng = ChaCha8Rng::seed_from_u64(10);
+        for sigma in [0.0005, 0.001, 0.0019, 0.0021, 0.003, 0.0039, 0.0041, 0.006, 0.012] {
+            let pts = tilted_patch(sigma, &mut rng);
+            assert_eq!(smooth_ranges(&pts), smooth_ranges_with(&pts, false), "sigma {sigma}");
+        }
     }
 
     #[test]
