@@ -20,6 +20,7 @@
 use core::fmt;
 
 use transgrasp_protocol::gripper::GripperGeometry;
+use wide::f32x4;
 
 use crate::sdf::{Sdf, Vec3};
 
@@ -238,9 +239,23 @@ impl GraspPose {
     }
 
     /// A point given in the gripper frame, expressed in the pose's frame: `R q + t`.
+    ///
+    /// In four-lane vectors, the columns scaled by `q`'s coordinates: per row
+    /// `((r0 qx + r1 qy) + r2 qz) + t`, nalgebra's own order of operations for `R * q + t`, so
+    /// the same bits in half the arithmetic (this runs for every gripper point of every
+    /// evaluation).
     #[inline]
     pub fn transform_point(&self, q: &Vec3) -> Vec3 {
-        self.rotation * q + self.translation
+        let lanes = |v: &Vec3| f32x4::from([v.x, v.y, v.z, 0.0]);
+        let r = &self.rotation;
+        let (c0, c1, c2) = (
+            lanes(&r.column(0).into_owned()),
+            lanes(&r.column(1).into_owned()),
+            lanes(&r.column(2).into_owned()),
+        );
+        let v = ((c0 * q.x + c1 * q.y) + c2 * q.z) + lanes(&self.translation);
+        let [x, y, z, _] = v.to_array();
+        Vec3::new(x, y, z)
     }
 
     /// A point of the pose's frame expressed in the gripper frame: `R^T (p - t)`.
@@ -638,6 +653,29 @@ mod tests {
     use super::*;
     use crate::sdf::Sphere;
     use crate::shapes::{Cuboid, Cylinder};
+
+    #[test]
+    fn transform_point_gives_nalgebras_bits() {
+        // Random rotations (by Algorithm 2 from random grasps), translations and points: the
+        // vector form must be `R * q + t` to the bit, the refinement's digests rely on it.
+        let mut rng = crate::gripper_points::SplitMix64::new(17);
+        let mut u = || 2.0 * rng.next_f32() - 1.0;
+        for _ in 0..2_000 {
+            let g = GraspPoints {
+                p1: Vec3::new(u(), u(), u()),
+                p2: Vec3::new(u(), u(), u()),
+                depth: 0.05 + 0.05 * u(),
+                approach: Vec3::new(u(), u(), u()),
+            };
+            let Ok(pose) = g.to_pose() else { continue };
+            let q = Vec3::new(u() * 0.1, u() * 0.1, u() * 0.2);
+            let want = pose.rotation * q + pose.translation;
+            let got = pose.transform_point(&q);
+            for k in 0..3 {
+                assert_eq!(got[k].to_bits(), want[k].to_bits(), "{got:?} vs {want:?}");
+            }
+        }
+    }
 
     /// The bound on the g -> (R, t) -> g round trip (m).
     const ROUND_TRIP_TOLERANCE: f32 = 1e-5;
