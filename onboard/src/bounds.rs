@@ -79,10 +79,19 @@ impl<const N: usize> KnownDistances<N> {
         dx * dx + dy * dy + dz * dz - reach2
     }
 
-    /// True when a pair proves the field more than the limit at `p`.
+    /// True when a pair proves the field more than the limit at `p`: eight pairs at a time,
+    /// branch-free within them (they vectorise), stopping at the first eight with a proof
+    /// (the palm's face points are proven by the palm's own points, which come first).
     pub(crate) fn proves(&self, p: &Vec3) -> bool {
-        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
-        lanes.fold(false, |any, lane| any | (self.margin(p, lane) < 0.0))
+        const L: usize = 8;
+        let chunks = self.x.chunks(L).zip(self.y.chunks(L)).zip(self.z.chunks(L));
+        for (((x, y), z), r) in chunks.zip(self.reach2.chunks(L)) {
+            let lanes = x.iter().zip(y).zip(z).zip(r);
+            if lanes.fold(false, |any, lane| any | (self.margin(p, lane) < 0.0)) {
+                return true;
+            }
+        }
+        false
     }
 
     /// The pair that proves the field more than the limit at `p` with the most room (the
