@@ -1117,16 +1117,18 @@ pub fn refine_grasp_with<S: Sdf + ?Sized>(
     culling: Culling,
 ) -> Result<RefinedGrasp, RefineError> {
     let objective = GraspObjective::with_culling(sdf, gripper, initial, config, culling)?;
-    refine_objective(objective, gripper, initial, config)
+    refine_objective(objective, gripper)
 }
 
-/// Adam on `objective` (made for `initial`), the kept state and its result.
+/// Adam on `objective` (made for `gripper`), from its initial grasp with its configuration;
+/// the kept state and its result.
 fn refine_objective<S: Sdf + ?Sized>(
     mut objective: GraspObjective<'_, S>,
     gripper: &GripperGeometry,
-    initial: &GraspPoints,
-    config: &RefineConfig,
 ) -> Result<RefinedGrasp, RefineError> {
+    // Copies: the objective is borrowed mutably below.
+    let (initial, config) = (objective.initial, objective.config);
+    let (initial, config) = (&initial, &config);
     let mut result = RefinedGrasp { grasp: *initial, ..RefinedGrasp::default() };
     let mut params = [0.0f32; PARAMS];
     let mut m = [0.0f32; PARAMS];
@@ -1253,7 +1255,7 @@ pub fn refine_batch_with<S: Sdf + ?Sized>(
         .map_err(RefineError::Points)?;
     for (g, o) in grasps.iter().zip(out.iter_mut()) {
         let objective = GraspObjective::with_sample(sdf, gripper, g, config, culling, &sample)?;
-        *o = refine_objective(objective, gripper, g, config)?;
+        *o = refine_objective(objective, gripper)?;
     }
     Ok(grasps.len())
 }

@@ -130,7 +130,7 @@ fn integer_layer<const P: usize, const C: usize>(
     out: &mut [Lanes<P, C>],
     tape: Option<&mut [[f32; P]]>,
 ) {
-    let run = |pairs: &mut [[[i16; 2]; P]], out: &mut [Lanes<P, C>]| {
+    super::fixed::with_pairs(input.len(), |pairs| {
         let poison = super::fixed::quantize_q15(input, pairs);
         let (w, stride, n) = (layer.weights, layer.stride, layer.in_dim);
         if hidden_layer {
@@ -140,12 +140,7 @@ fn integer_layer<const P: usize, const C: usize>(
             super::fixed::dense(w, stride, layer.scales, words, n, pairs, &scale, out);
             add_bias(out, layer.biases());
         }
-    };
-    match input.len().div_ceil(2) {
-        0..=16 => run(&mut [[[0i16; 2]; P]; 16], out),
-        17..=32 => run(&mut [[[0i16; 2]; P]; 32], out),
-        _ => run(&mut [[[0i16; 2]; P]; MAX_WIDTH / 2], out),
-    }
+    });
 }
 
 /// What [`run_net`] does after each hidden layer: activate, or activate and record the

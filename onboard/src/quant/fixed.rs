@@ -10,8 +10,9 @@
 //!
 //! A sine network's hidden layers take Q15 activations as they are ([`quantize_q15`]: the
 //! integer sines of [`super::phase`], exact as f32) and map their sums to phases
-//! ([`dense_sine`]). Any other activation is quantized per point ([`quantize`]): each point's largest |a| maps to 32 767, so a lane's rounding error is
-//! at most 1.5e-5 of its own largest activation and one point never sets another's scale. The
+//! ([`dense_sine`]). Any other activation is quantized per point ([`quantize`]): each point's
+//! largest |a| maps to 32 767, so a lane's rounding error is at most 1.5e-5 of its own
+//! largest activation and one point never sets another's scale. The
 //! sum of at most [`MAX_WIDTH`] products of an int8 and an int16 stays below 2^29, so the i32
 //! accumulators cannot overflow. Integer sums are exact: the SIMD and the scalar paths (blocks
 //! whose point count is not a multiple of 4) give the same bits.
@@ -116,6 +117,19 @@ pub fn quantize<const P: usize, const C: usize>(
         *i = if m > 0.0 && m.is_finite() { Q_MAX / m } else { 0.0 };
         *s = m / Q_MAX + z;
     }
+    fill_pairs(input, pairs, &inv);
+    scale
+}
+
+/// Each point's channels (their value column) times its `inv`, rounded to int16, into
+/// `pairs` (channels `2i`, `2i + 1` in entry `i`; the channel past an odd count is zero;
+/// channels past `pairs`' end are not written).
+#[inline(always)]
+fn fill_pairs<const P: usize, const C: usize>(
+    input: &[Lanes<P, C>],
+    pairs: &mut [[[i16; 2]; P]],
+    inv: &[f32; P],
+) {
     let mut channels = input.chunks(2);
     for pair in pairs.iter_mut() {
         match channels
@@ -135,7 +149,20 @@ pub fn quantize<const P: usize, const C: usize>(
             _ => break,
         }
     }
-    scale
+}
+
+/// Runs `f` with a zeroed pair buffer (see [`Pairs`]) large enough for `channels` input
+/// channels: 16 or 32 pairs when they fit (it is zeroed per block), else [`MAX_WIDTH`]'s.
+#[inline(always)]
+pub fn with_pairs<const P: usize, R>(
+    channels: usize,
+    f: impl FnOnce(&mut [[[i16; 2]; P]]) -> R,
+) -> R {
+    match channels.div_ceil(2) {
+        0..=16 => f(&mut [[[0i16; 2]; P]; 16]),
+        17..=32 => f(&mut [[[0i16; 2]; P]; 32]),
+        _ => f(&mut [[[0i16; 2]; P]; MAX_WIDTH / 2]),
+    }
 }
 
 /// `out[r] = scale_r * sum_j q_rj * a_j` over the first `in_dim` channels of `pairs` (with
@@ -223,26 +250,7 @@ pub fn quantize_q15<const P: usize, const C: usize>(
             *z += *v * 0.0;
         }
     }
-    let mut channels = input.chunks(2);
-    for pair in pairs.iter_mut() {
-        const Q: f32 = super::phase::Q15;
-        match channels
-            .next()
-            .map(|c| (c.first().and_then(|l| l.first()), c.get(1).and_then(|h| h.first())))
-        {
-            Some((Some(lo), Some(hi))) => {
-                for (q, (a, b)) in pair.iter_mut().zip(lo.iter().zip(hi)) {
-                    *q = [round_to_i16(a * Q), round_to_i16(b * Q)];
-                }
-            }
-            Some((Some(lo), None)) => {
-                for (q, a) in pair.iter_mut().zip(lo) {
-                    *q = [round_to_i16(a * Q), 0];
-                }
-            }
-            _ => break,
-        }
-    }
+    fill_pairs(input, pairs, &[super::phase::Q15; P]);
     probe
 }
 

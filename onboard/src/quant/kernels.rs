@@ -10,8 +10,6 @@
 /// One channel of a block: `C` columns of `P` points.
 pub type Lanes<const P: usize, const C: usize> = [[f32; P]; C];
 
-use super::format::MAX_WIDTH;
-
 /// Largest |argument| for which [`sincos`] is accurate (Cody-Waite reduction with a
 /// three-part pi/2); beyond it [`sincos`] returns NaN. A SIREN's pre-activations are a few
 /// tens inside the shape box.
@@ -393,16 +391,11 @@ pub fn dense_i8_with<const P: usize, const C: usize>(
 ) {
     if C == 1 && arithmetic == Arithmetic::FixedPointValues {
         // The pair buffer is zeroed per layer: no larger than the layer needs.
-        let layer = |pairs: &mut [[[i16; 2]; P]], out: &mut [Lanes<P, C>]| {
+        let n = input.len();
+        super::fixed::with_pairs(n, |pairs| {
             let point_scale = super::fixed::quantize(input, pairs);
-            let n = input.len();
             super::fixed::dense(weights, stride, scales, packed, n, pairs, &point_scale, out);
-        };
-        match input.len().div_ceil(2) {
-            0..=16 => layer(&mut [[[0i16; 2]; P]; 16], out),
-            17..=32 => layer(&mut [[[0i16; 2]; P]; 32], out),
-            _ => layer(&mut [[[0i16; 2]; P]; MAX_WIDTH / 2], out),
-        }
+        });
     } else {
         dense_i8(weights, stride, scales, input, out);
     }
