@@ -53,17 +53,27 @@ fn smooth_ranges_with(points: &[[f32; 3]], probe: bool) -> Vec<[f32; 3]> {
     // left as it is without the other neighbourhoods (most clouds within 1.2 m of a D435;
     // the full estimate below decides every other cloud, so the result is the same unless a
     // cloud's sample and its whole disagree by a factor of two).
-    if probe && points.len() >= PROBE_STRIDE * MIN_PROBE_POINTS {
+    let probing = probe && points.len() >= PROBE_STRIDE * MIN_PROBE_POINTS;
+    let mut medians = vec![f32::NAN; points.len()];
+    if probing {
+        for i in (0..points.len()).step_by(PROBE_STRIDE) {
+            medians[i] = median_at(&dirs[i]);
+        }
         let probe: Vec<f32> = (0..points.len())
             .step_by(PROBE_STRIDE)
-            .map(|i| (ranges[i] - median_at(&dirs[i])).abs())
+            .map(|i| (ranges[i] - medians[i]).abs())
             .collect();
         let sigma = 1.4826 * median_of(probe);
         if sigma < 0.5 * MIN_NOISE_M {
             return points.to_vec();
         }
     }
-    let medians: Vec<f32> = dirs.iter().map(median_at).collect();
+    // The rest (the probe's own neighbourhoods are measured once).
+    for (i, (m, d)) in medians.iter_mut().zip(&dirs).enumerate() {
+        if !(probing && i % PROBE_STRIDE == 0) {
+            *m = median_at(d);
+        }
+    }
     // The cloud's own axial noise, robustly: the median absolute offset from the
     // neighbourhoods' ranges. A point farther off than EDGE_SIGMAS of it sits on a depth edge
     // (its neighbourhood is mostly another surface, a rim's far side seen past its near one)
