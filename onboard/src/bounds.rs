@@ -5,6 +5,8 @@
 //! back-off (`palm`) use such pairs to spare queries; both keep the pairs by coordinate, so
 //! that a search over them runs in vector lanes.
 
+use wide::f32x4;
+
 use crate::sdf::Vec3;
 
 /// Up to `N` measured `(point, distance)` pairs, each with the squared radius within which it
@@ -38,20 +40,6 @@ impl<const N: usize> KnownDistances<N> {
         }
     }
 
-    /// The pairs `(points[i], distances[i])` (up to `N`).
-    pub(crate) fn from_slices(
-        points: &[Vec3],
-        distances: &[f32],
-        limit: f32,
-        lipschitz: f32,
-    ) -> Self {
-        let mut known = Self::new(limit, lipschitz);
-        for (q, &s) in points.iter().zip(distances) {
-            known.push(q, s);
-        }
-        known
-    }
-
     /// Adds the pair `(q, s)` (ignored when full).
     pub(crate) fn push(&mut self, q: &Vec3, s: f32) {
         let i = self.len;
@@ -82,10 +70,13 @@ impl<const N: usize> KnownDistances<N> {
     /// True when a pair proves the field more than the limit at `p`: eight pairs at a time,
     /// branch-free within them (they vectorise), stopping at the first eight with a proof
     /// (the palm's face points are proven by the palm's own points, which come first).
-    pub(crate) fn proves(&self, p: &Vec3) -> bool {
+    pub(crate) fn proves<'a>(&'a self, p: &Vec3) -> bool {
         const L: usize = 8;
-        let chunks = self.x.chunks(L).zip(self.y.chunks(L)).zip(self.z.chunks(L));
-        for (((x, y), z), r) in chunks.zip(self.reach2.chunks(L)) {
+        // The pairs in use, to a whole chunk (the lanes past them never prove).
+        let used = (self.len.div_ceil(L) * L).min(N);
+        let part = |v: &'a [f32; N]| v.get(..used).unwrap_or(&[]).chunks(L);
+        let chunks = part(&self.x).zip(part(&self.y)).zip(part(&self.z));
+        for (((x, y), z), r) in chunks.zip(part(&self.reach2)) {
             let lanes = x.iter().zip(y).zip(z).zip(r);
             if lanes.fold(false, |any, lane| any | (self.margin(p, lane) < 0.0)) {
                 return true;
@@ -102,21 +93,30 @@ impl<const N: usize> KnownDistances<N> {
         for (m, lane) in margins.iter_mut().zip(lanes) {
             *m = self.margin(p, lane);
         }
-        // The first index of the smallest negative margin: the smallest by eight lanes (a
-        // select per lane, which vectorises; NaN never wins), then its first position (the
-        // scalar fold that carried the index was 5% of a refinement).
-        const L: usize = 8;
-        let mut lanes = [0.0f32; L];
-        for chunk in margins.chunks(L) {
-            for (l, &m) in lanes.iter_mut().zip(chunk) {
-                *l = if m < *l { m } else { *l };
-            }
+        // The first index of the smallest negative margin: the smallest by four lanes
+        // (`minps`' select, `m < l ? m : l`: NaN never wins; a scalar select chain was a third
+        // of this function), then its first position (the scalar fold that carried the index
+        // was 5% of a refinement). The least negative value is the same in any order.
+        let (chunks, rest) = margins.as_chunks::<4>();
+        let mut lanes = f32x4::splat(0.0);
+        for chunk in chunks {
+            lanes = f32x4::from(*chunk).fast_min(lanes);
         }
-        let least = lanes.iter().fold(0.0f32, |a, &m| if m < a { m } else { a });
+        let least =
+            lanes.to_array().iter().chain(rest).fold(0.0f32, |a, &m| if m < a { m } else { a });
         if least >= 0.0 {
             return None;
         }
-        let j = margins.iter().position(|&m| m == least)?;
+        let splat = f32x4::splat(least);
+        let first = |(c, chunk): (usize, &[f32; 4])| {
+            let bits = f32x4::from(*chunk).simd_eq(splat).to_bitmask();
+            (bits != 0).then(|| 4 * c + bits.trailing_zeros() as usize)
+        };
+        let j = chunks
+            .iter()
+            .enumerate()
+            .find_map(first)
+            .or_else(|| rest.iter().position(|&m| m == least).map(|i| 4 * chunks.len() + i))?;
         Some((Vec3::new(*self.x.get(j)?, *self.y.get(j)?, *self.z.get(j)?), *self.d.get(j)?))
     }
 }

@@ -108,12 +108,7 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
     let mut which = [0usize; FACE_POINTS];
     let mut world = [Vec3::zeros(); FACE_POINTS];
     let mut measured = [0.0f32; FACE_POINTS];
-    let known = KnownDistances::<MAX_KNOWN>::from_slices(
-        known_points,
-        known_distances,
-        trigger,
-        FACE_LIPSCHITZ,
-    );
+    let known = near_face(gripper, grasp, known_points, known_distances, trigger);
     let mut moved = 0.0f32;
     for round in 0..ROUNDS {
         let Ok(pose) = grasp.to_pose() else { break };
@@ -153,6 +148,37 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
         grasp.depth = depth;
     }
     grasp.depth != start
+}
+
+/// The known pairs that can prove some point of the palm's face (at `grasp`'s pose) clear of
+/// `trigger`: those whose reach `(s - trigger) / FACE_LIPSCHITZ` comes within the face
+/// rectangle (a relative slack of 1e-3 keeps rounding from dropping one at the edge), in
+/// their order. The face's proof search then scans a few dozen pairs, not all 150.
+fn near_face(
+    gripper: &GripperGeometry,
+    grasp: &GraspPoints,
+    points: &[Vec3],
+    distances: &[f32],
+    trigger: f32,
+) -> KnownDistances<MAX_KNOWN> {
+    let mut known = KnownDistances::new(trigger, FACE_LIPSCHITZ);
+    let Ok(pose) = grasp.to_pose() else { return known };
+    let [_, _, centre_z] = gripper.palm.center;
+    let [hx, hy, hz] = gripper.palm.half_extents;
+    let face_z = centre_z + hz;
+    for (q, &s) in points.iter().zip(distances) {
+        let reach = (s - trigger) / FACE_LIPSCHITZ;
+        // NaN and non-positive reaches prove nothing.
+        if reach.is_nan() || reach <= 0.0 {
+            continue;
+        }
+        let g = pose.inverse_transform_point(q);
+        let (ex, ey, ez) = ((g.x.abs() - hx).max(0.0), (g.y.abs() - hy).max(0.0), g.z - face_z);
+        if ex * ex + ey * ey + ez * ez <= reach * reach * 1.001 {
+            known.push(q, s);
+        }
+    }
+    known
 }
 
 #[cfg(test)]

@@ -85,6 +85,7 @@ use crate::gripper_points::{
     GripperPoints, MAX_GRIPPER_POINTS, PointCounts, SampleError, SurfaceSample,
 };
 use crate::sdf::{Sdf, Vec3};
+use wide::f32x4;
 
 /// Every this many gripper points one is measured first when the culling's anchors are set
 /// (`GraspObjective::set_anchors`); the others are measured only where those do not prove
@@ -555,10 +556,100 @@ pub struct GraspObjective<'a, S: ?Sized> {
     culling: Culling,
     initial: GraspPoints,
     points: GripperPoints<MAX_GRIPPER_POINTS>,
-    /// Field distance at each gripper point posed at the initial grasp (NaN: not known).
-    anchor_distance: [f32; MAX_GRIPPER_POINTS],
-    /// Those posed points.
-    anchor_point: [Vec3; MAX_GRIPPER_POINTS],
+    /// `points` by coordinate (zero beyond them), for the posing and culling in lanes.
+    lanes: Lanes,
+    /// The culling bound's measured pairs, one per gripper point.
+    anchors: Anchors,
+}
+
+/// Points by coordinate: four-lane chunks of the evaluation's posing and culling loop read
+/// them so.
+#[derive(Debug, Clone)]
+struct Lanes {
+    x: [f32; MAX_GRIPPER_POINTS],
+    y: [f32; MAX_GRIPPER_POINTS],
+    z: [f32; MAX_GRIPPER_POINTS],
+}
+
+impl Lanes {
+    const ZERO: Lanes = Lanes {
+        x: [0.0; MAX_GRIPPER_POINTS],
+        y: [0.0; MAX_GRIPPER_POINTS],
+        z: [0.0; MAX_GRIPPER_POINTS],
+    };
+
+    fn of(points: &[Vec3]) -> Lanes {
+        let mut lanes = Lanes::ZERO;
+        for (k, q) in points.iter().enumerate() {
+            lanes.set(k, q);
+        }
+        lanes
+    }
+
+    fn set(&mut self, k: usize, q: &Vec3) {
+        if let (Some(x), Some(y), Some(z)) =
+            (self.x.get_mut(k), self.y.get_mut(k), self.z.get_mut(k))
+        {
+            (*x, *y, *z) = (q.x, q.y, q.z);
+        }
+    }
+
+    fn get(&self, k: usize) -> Option<Vec3> {
+        Some(Vec3::new(*self.x.get(k)?, *self.y.get(k)?, *self.z.get(k)?))
+    }
+
+    /// Points `4 c .. 4 c + 4` as lanes `[x, y, z]` (zero beyond the capacity).
+    #[inline(always)]
+    fn chunk(&self, c: usize) -> [f32x4; 3] {
+        [lanes4(&self.x, c, 0.0), lanes4(&self.y, c, 0.0), lanes4(&self.z, c, 0.0)]
+    }
+}
+
+/// Gripper point `k`'s anchor of the culling bound: a point `point[k]` where the field was
+/// measured `distance[k]` (NaN: none, the point is evaluated).
+#[derive(Debug, Clone)]
+struct Anchors {
+    point: Lanes,
+    distance: [f32; MAX_GRIPPER_POINTS],
+}
+
+impl Anchors {
+    const NONE: Anchors = Anchors { point: Lanes::ZERO, distance: [f32::NAN; MAX_GRIPPER_POINTS] };
+
+    fn set(&mut self, k: usize, q: &Vec3, d: f32) {
+        if let Some(s) = self.distance.get_mut(k) {
+            *s = d;
+            self.point.set(k, q);
+        }
+    }
+
+    #[inline(always)]
+    fn distance_chunk(&self, c: usize) -> f32x4 {
+        lanes4(&self.distance, c, f32::NAN)
+    }
+}
+
+/// `v[4 c .. 4 c + 4]` as one vector (`fill` beyond the capacity).
+#[inline(always)]
+fn lanes4(v: &[f32; MAX_GRIPPER_POINTS], c: usize, fill: f32) -> f32x4 {
+    f32x4::from(v.as_chunks::<4>().0.get(c).copied().unwrap_or([fill; 4]))
+}
+
+/// Lane-wise square root, correctly rounded like `libm::sqrtf` (the vector instruction where
+/// the target has one).
+#[inline]
+fn sqrt4(v: f32x4) -> f32x4 {
+    #[cfg(any(target_feature = "sse", all(target_feature = "neon", target_arch = "aarch64")))]
+    {
+        v.sqrt()
+    }
+    #[cfg(not(any(
+        target_feature = "sse",
+        all(target_feature = "neon", target_arch = "aarch64")
+    )))]
+    {
+        f32x4::from(v.to_array().map(libm::sqrtf))
+    }
 }
 
 impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
@@ -608,9 +699,9 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             config: *config,
             culling,
             initial: *initial,
+            lanes: Lanes::of(points.points()),
             points,
-            anchor_distance: [f32::NAN; MAX_GRIPPER_POINTS],
-            anchor_point: [Vec3::zeros(); MAX_GRIPPER_POINTS],
+            anchors: Anchors::NONE,
         };
         objective.set_anchors();
         Ok(objective)
@@ -626,7 +717,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     /// itself; most of the 150 points lie centimetres from the object, so two batches measure
     /// a fraction of them.
     fn set_anchors(&mut self) {
-        self.anchor_distance = [f32::NAN; MAX_GRIPPER_POINTS];
+        self.anchors = Anchors::NONE;
         let Culling::Lipschitz { constant } = self.culling else { return };
         if !self.initial.is_finite() {
             return;
@@ -634,7 +725,8 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let Ok(frame) = Algorithm2::new(&self.initial) else { return };
         let pose = frame.pose(self.initial.depth);
         let n = self.points.len();
-        for (a, q) in self.anchor_point.iter_mut().zip(self.points.points()) {
+        let mut posed = [Vec3::zeros(); MAX_GRIPPER_POINTS];
+        for (a, q) in posed.iter_mut().zip(self.points.points()) {
             *a = pose.transform_point(q);
         }
         let mut batch = [Vec3::zeros(); MAX_GRIPPER_POINTS];
@@ -642,8 +734,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let mut measured = [0.0f32; MAX_GRIPPER_POINTS];
         // The pivots.
         let mut m = 0;
-        for ((k, q), (b, w)) in self
-            .anchor_point
+        for ((k, q), (b, w)) in posed
             .iter()
             .enumerate()
             .take(n)
@@ -656,23 +747,15 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         self.measure_anchors(&batch, &which, &mut measured, m);
         // Pairs that prove a point outside (the field > 0).
         let mut pivots = KnownDistances::<MAX_PIVOTS>::new(self.config.collision_margin, constant);
-        for (&k, &d) in which.iter().zip(&measured).take(m) {
-            if let Some(q) = self.anchor_point.get(k) {
-                pivots.push(q, d);
-            }
+        for (q, &d) in batch.iter().zip(&measured).take(m) {
+            pivots.push(q, d);
         }
         // The others: anchored to a pivot that proves them outside, else measured.
         let mut rest = 0;
         for k in (0..n).filter(|k| k % ANCHOR_PIVOT_STRIDE != 0) {
-            let Some(&q) = self.anchor_point.get(k) else { continue };
+            let Some(&q) = posed.get(k) else { continue };
             match pivots.best(&q) {
-                Some((p, d)) => {
-                    if let (Some(a), Some(s)) =
-                        (self.anchor_point.get_mut(k), self.anchor_distance.get_mut(k))
-                    {
-                        (*a, *s) = (p, d);
-                    }
-                }
+                Some((p, d)) => self.anchors.set(k, &p, d),
                 None => {
                     if let (Some(b), Some(w)) = (batch.get_mut(rest), which.get_mut(rest)) {
                         (*b, *w) = (q, k);
@@ -695,10 +778,8 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     ) {
         let (Some(pts), Some(out)) = (batch.get(..m), measured.get_mut(..m)) else { return };
         self.sdf.distance_batch(pts, out);
-        for (&k, &d) in which.iter().zip(out.iter()) {
-            if let Some(s) = self.anchor_distance.get_mut(k) {
-                *s = d;
-            }
+        for ((&k, q), &d) in which.iter().zip(pts).zip(out.iter()) {
+            self.anchors.set(k, q, d);
         }
     }
 
@@ -715,6 +796,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         let opening = Self::opening(gripper, &self.initial, &self.config);
         self.points = GripperPoints::sample(gripper, opening, self.config.point_counts, seed)
             .map_err(RefineError::Points)?;
+        self.lanes = Lanes::of(self.points.points());
         self.set_anchors();
         Ok(())
     }
@@ -729,16 +811,35 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         self.culling
     }
 
-    /// True unless the culling bound proves that gripper point `k`, now at `posed`, is outside
-    /// the object.
-    fn may_penetrate(&self, k: usize, posed: &Vec3) -> bool {
-        let Culling::Lipschitz { constant } = self.culling else { return true };
-        let (Some(&s0), Some(q0)) = (self.anchor_distance.get(k), self.anchor_point.get(k)) else {
-            return true;
+    /// Gripper points `4 c .. 4 c + 4` posed by `pose` (lanes `[x, y, z]`; per coordinate
+    /// `((r0 qx + r1 qy) + r2 qz) + t`, [`GraspPose::transform_point`]'s operations: the same
+    /// bits), and a mask of those the culling bound cannot prove outside the object (bit `l`
+    /// for point `4 c + l`: not `s0 - lambda |p - q0| > margin` for its anchor `(q0, s0)`, the
+    /// norm summed as nalgebra's, `(dx^2 + dy^2) + dz^2`). Points beyond the sample are in no
+    /// mask.
+    fn pose_and_cull(&self, pose: &GraspPose, c: usize) -> ([f32x4; 3], u32) {
+        let [qx, qy, qz] = self.lanes.chunk(c);
+        let (r, t) = (&pose.rotation, &pose.translation);
+        let row = |[r0, r1, r2]: [f32; 3], t: f32| {
+            let s = f32x4::splat;
+            ((s(r0) * qx + s(r1) * qy) + s(r2) * qz) + s(t)
         };
+        let posed = [
+            row([r.m11, r.m12, r.m13], t.x),
+            row([r.m21, r.m22, r.m23], t.y),
+            row([r.m31, r.m32, r.m33], t.z),
+        ];
+        let n = self.points.len();
+        let valid = if 4 * c + 4 <= n { 0b1111 } else { (1u32 << n.saturating_sub(4 * c)) - 1 };
+        let Culling::Lipschitz { constant } = self.culling else { return (posed, valid) };
+        let [ax, ay, az] = self.anchors.point.chunk(c);
+        let [px, py, pz] = posed;
+        let (dx, dy, dz) = (px - ax, py - ay, pz - az);
+        let norm = sqrt4((dx * dx + dy * dy) + dz * dz);
+        let slack = self.anchors.distance_chunk(c) - f32x4::splat(constant) * norm;
         // NaN (no anchor) compares false: the point is evaluated.
-        let outside = s0 - constant * (posed - q0).norm() > self.config.collision_margin;
-        !outside
+        let outside = slack.simd_gt(f32x4::splat(self.config.collision_margin)).to_bitmask();
+        (posed, !outside & valid)
     }
 
     /// Losses at the offsets `params`; with `gradient`, also writes `dL/dparams` into it.
@@ -747,7 +848,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         params: &[f32; PARAMS],
         gradient: Option<&mut [f32; PARAMS]>,
     ) -> Result<LossTerms, InvalidReason> {
-        self.evaluate_at(params, gradient, None)
+        self.evaluate_at(params, gradient, &mut Scratch::new())
     }
 
     /// [`GraspObjective::evaluate`], then the gripper points it evaluated become the culling
@@ -760,18 +861,23 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         params: &[f32; PARAMS],
         gradient: Option<&mut [f32; PARAMS]>,
     ) -> Result<LossTerms, InvalidReason> {
-        let mut seen = Seen::new();
-        let terms = self.evaluate_at(params, gradient, Some(&mut seen))?;
+        self.evaluate_and_reanchor_with(params, gradient, &mut Scratch::new())
+    }
+
+    /// [`GraspObjective::evaluate_and_reanchor`] in `scratch`'s buffers (a refinement passes
+    /// the same ones to each of its evaluations).
+    fn evaluate_and_reanchor_with(
+        &mut self,
+        params: &[f32; PARAMS],
+        gradient: Option<&mut [f32; PARAMS]>,
+        scratch: &mut Scratch,
+    ) -> Result<LossTerms, InvalidReason> {
+        let terms = self.evaluate_at(params, gradient, scratch)?;
         if self.culling != Culling::Off {
-            for ((&k, q), &d) in
-                seen.which.iter().zip(&seen.points).zip(&seen.distances).take(seen.count)
-            {
-                if let (Some(a), Some(s)) =
-                    (self.anchor_point.get_mut(k), self.anchor_distance.get_mut(k))
-                {
-                    *a = *q;
-                    *s = d;
-                }
+            let posed = scratch.query.get(CONTACTS..scratch.n).unwrap_or(&[]);
+            let measured = scratch.dist.get(CONTACTS..scratch.n).unwrap_or(&[]);
+            for ((&k, q), &d) in scratch.which.iter().zip(posed).zip(measured) {
+                self.anchors.set(k, q, d);
             }
         }
         Ok(terms)
@@ -781,8 +887,9 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         &self,
         params: &[f32; PARAMS],
         gradient: Option<&mut [f32; PARAMS]>,
-        seen: Option<&mut Seen>,
+        scratch: &mut Scratch,
     ) -> Result<LossTerms, InvalidReason> {
+        scratch.n = 0;
         if params.iter().any(|p| !p.is_finite()) {
             return Err(InvalidReason::NonFiniteGrasp);
         }
@@ -796,11 +903,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             gradient.is_some() && self.config.normal_derivative != NormalDerivative::ConstantNormal;
 
         // One batch: p1, p2, the gripper points the culling bound cannot rule out.
-        let mut query = [Vec3::zeros(); MAX_QUERY_POINTS];
-        let mut dist = [0.0f32; MAX_QUERY_POINTS];
-        let mut grad = [Vec3::zeros(); MAX_QUERY_POINTS];
-        // The gripper point (index into `self.points`) of each query slot from 2 on.
-        let mut which = [0usize; MAX_GRIPPER_POINTS];
+        let Scratch { query, dist, grad, which, n: filled, batch } = scratch;
         let mut n = 0usize;
         let mut push = |q: Vec3, n: &mut usize| {
             if let Some(slot) = query.get_mut(*n) {
@@ -810,20 +913,31 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         };
         push(g.p1, &mut n);
         push(g.p2, &mut n);
+        // `CONTACTS`: the buffers hold far more.
         let gripper_start = n;
-        for (k, q) in self.points.points().iter().enumerate() {
-            let posed = pose.transform_point(q);
-            if self.may_penetrate(k, &posed) {
-                if let Some(w) = which.get_mut(n - gripper_start) {
-                    *w = k;
+        for c in 0..self.points.len().div_ceil(4).min(MAX_GRIPPER_POINTS / 4) {
+            let ([px, py, pz], mut mask) = self.pose_and_cull(&pose, c);
+            let (px, py, pz) = (px.to_array(), py.to_array(), pz.to_array());
+            while mask != 0 {
+                let l = mask.trailing_zeros() as usize;
+                mask &= mask - 1;
+                if let (Some(w), Some(&x), Some(&y), Some(&z)) =
+                    (which.get_mut(n - gripper_start), px.get(l), py.get(l), pz.get(l))
+                {
+                    *w = 4 * c + l;
+                    push(Vec3::new(x, y, z), &mut n);
                 }
-                push(posed, &mut n);
             }
         }
         let (Some(qs), Some(ds), Some(gs)) = (query.get(..n), dist.get_mut(..n), grad.get_mut(..n))
         else {
             return Err(InvalidReason::NonFiniteField);
         };
+        // The buffers hold the last evaluation's values: what the field calls below do not
+        // write reads as zero, as in fresh buffers.
+        ds.fill(0.0);
+        gs.fill(Vec3::zeros());
+        *filled = n;
         // The contacts need their normals; the gripper points their distances, and their
         // gradients only where they are inside (L_collision's gradient is zero outside), so
         // the gradient pass (twice a distance's cost) runs on the penetrating points alone.
@@ -833,20 +947,11 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         self.sdf.distance_batch(points, point_d);
         let margin = self.config.collision_margin;
         let inside = if gradient.is_some() { Some((point_g, margin)) } else { None };
-        contacts_and_inside(self.sdf, contacts, contact_d, contact_g, points, point_d, inside);
+        contacts_and_inside(
+            self.sdf, batch, contacts, contact_d, contact_g, points, point_d, inside,
+        );
         if ds.iter().any(|d| !d.is_finite()) || gs.iter().any(|g| !finite3(g)) {
             return Err(InvalidReason::NonFiniteField);
-        }
-        if let Some(seen) = seen {
-            let posed = qs.get(gripper_start..).unwrap_or(&[]);
-            let measured = ds.get(gripper_start..).unwrap_or(&[]);
-            let evaluated = which.iter().zip(posed).zip(measured).take(n - gripper_start);
-            for (((&k, q), &d), ((w, p), s)) in evaluated.zip(
-                seen.which.iter_mut().zip(seen.points.iter_mut()).zip(seen.distances.iter_mut()),
-            ) {
-                (*w, *p, *s) = (k, *q, d);
-                seen.count += 1;
-            }
         }
         let at = |i: usize| {
             (dist.get(i).copied().unwrap_or(0.0), grad.get(i).copied().unwrap_or_else(Vec3::zeros))
@@ -1020,23 +1125,48 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
 /// Capacity of the pivots of `GraspObjective::set_anchors`.
 const MAX_PIVOTS: usize = MAX_GRIPPER_POINTS / ANCHOR_PIVOT_STRIDE + 1;
 
-/// The gripper points one evaluation measured: index, posed point, distance.
-struct Seen {
-    count: usize,
+/// The contacts `p1`, `p2`: the first queries of an evaluation's batch.
+const CONTACTS: usize = 2;
+
+/// The buffers of an evaluation, which a refinement reuses across its evaluations (filling
+/// some 12 KB of fresh arrays each time was 3% of a refinement): the query batch (`p1`, `p2`,
+/// then the gripper points the culling bound cannot rule out), its distances and gradients,
+/// the gripper point of each slot after the contacts, and the gradient batch.
+struct Scratch {
+    query: [Vec3; MAX_QUERY_POINTS],
+    dist: [f32; MAX_QUERY_POINTS],
+    grad: [Vec3; MAX_QUERY_POINTS],
     which: [usize; MAX_GRIPPER_POINTS],
-    points: [Vec3; MAX_GRIPPER_POINTS],
-    distances: [f32; MAX_GRIPPER_POINTS],
+    /// Queries in the batch of the last evaluation that reached the field.
+    n: usize,
+    batch: GradientBatch,
 }
 
-impl Seen {
+impl Scratch {
     fn new() -> Self {
-        Seen {
-            count: 0,
+        Scratch {
+            query: [Vec3::zeros(); MAX_QUERY_POINTS],
+            dist: [0.0; MAX_QUERY_POINTS],
+            grad: [Vec3::zeros(); MAX_QUERY_POINTS],
             which: [0; MAX_GRIPPER_POINTS],
-            points: [Vec3::zeros(); MAX_GRIPPER_POINTS],
-            distances: [0.0; MAX_GRIPPER_POINTS],
+            n: 0,
+            batch: GradientBatch {
+                query: [Vec3::zeros(); MAX_QUERY_POINTS],
+                slot: [usize::MAX; MAX_QUERY_POINTS],
+                d: [0.0; MAX_QUERY_POINTS],
+                g: [Vec3::zeros(); MAX_QUERY_POINTS],
+            },
         }
     }
+}
+
+/// [`contacts_and_inside`]'s batch: its points, the gripper slot of each after the contacts,
+/// their distances and gradients.
+struct GradientBatch {
+    query: [Vec3; MAX_QUERY_POINTS],
+    slot: [usize; MAX_QUERY_POINTS],
+    d: [f32; MAX_QUERY_POINTS],
+    g: [Vec3; MAX_QUERY_POINTS],
 }
 
 /// One gradient batch (so that its blocks are full): distances and gradients at the
@@ -1044,8 +1174,10 @@ impl Seen {
 /// whose distance (in `distances`) is below `margin`; the other gripper points keep theirs,
 /// and the gripper points' distances stay those given, so that the loss and its gradient count
 /// the same points.
+#[allow(clippy::too_many_arguments)]
 fn contacts_and_inside<S: Sdf + ?Sized>(
     sdf: &S,
+    batch: &mut GradientBatch,
     contacts: &[Vec3],
     contact_d: &mut [f32],
     contact_g: &mut [Vec3],
@@ -1053,8 +1185,7 @@ fn contacts_and_inside<S: Sdf + ?Sized>(
     distances: &[f32],
     inside_gradients: Option<(&mut [Vec3], f32)>,
 ) {
-    let mut query = [Vec3::zeros(); MAX_QUERY_POINTS];
-    let mut slot = [usize::MAX; MAX_QUERY_POINTS];
+    let GradientBatch { query, slot, d, g } = batch;
     let mut m = 0usize;
     let mut push = |q: Vec3, s: usize, m: &mut usize| {
         if let (Some(dst), Some(ds)) = (query.get_mut(*m), slot.get_mut(*m)) {
@@ -1074,11 +1205,12 @@ fn contacts_and_inside<S: Sdf + ?Sized>(
             }
         }
     }
-    let mut d = [0.0f32; MAX_QUERY_POINTS];
-    let mut g = [Vec3::zeros(); MAX_QUERY_POINTS];
     let (Some(q), Some(dm), Some(gm)) = (query.get(..m), d.get_mut(..m), g.get_mut(..m)) else {
         return;
     };
+    // Zero, as in fresh buffers, what the field call might not write.
+    dm.fill(0.0);
+    gm.fill(Vec3::zeros());
     sdf.distance_gradient_batch(q, dm, gm);
     for (((cd, cg), dv), gv) in contact_d.iter_mut().zip(contact_g.iter_mut()).zip(&*dm).zip(&*gm) {
         (*cd, *cg) = (*dv, *gv);
@@ -1139,13 +1271,17 @@ fn refine_objective<S: Sdf + ?Sized>(
     let mut best: Option<([f32; PARAMS], LossTerms, u32, bool)> = None;
     let (b1, b2) = (config.beta1, config.beta2);
     let (mut b1t, mut b2t) = (1.0f32, 1.0f32);
+    let mut scratch = Scratch::new();
     for step in 0..=config.steps {
         if step > 0 && config.point_schedule == PointSchedule::ResampleEveryStep {
             objective.resample(gripper, step_seed(config.seed, step))?;
         }
         let last = step == config.steps;
-        let evaluated =
-            objective.evaluate_and_reanchor(&params, if last { None } else { Some(&mut grad) });
+        let evaluated = objective.evaluate_and_reanchor_with(
+            &params,
+            if last { None } else { Some(&mut grad) },
+            &mut scratch,
+        );
         let loss = match evaluated {
             Ok(loss) => loss,
             Err(reason) => {
@@ -1185,8 +1321,12 @@ fn refine_objective<S: Sdf + ?Sized>(
         // The anchors (every gripper point's last measured distance) clear most of the palm's
         // face without a query.
         let n = objective.points.len();
-        let known_points = objective.anchor_point.get(..n).unwrap_or(&[]);
-        let known_distances = objective.anchor_distance.get(..n).unwrap_or(&[]);
+        let mut known = [Vec3::zeros(); MAX_GRIPPER_POINTS];
+        for (k, q) in known.iter_mut().enumerate().take(n) {
+            *q = objective.anchors.point.get(k).unwrap_or_else(Vec3::zeros);
+        }
+        let known_points = known.get(..n).unwrap_or(&[]);
+        let known_distances = objective.anchors.distance.get(..n).unwrap_or(&[]);
         if crate::palm::clear_palm_known(
             objective.sdf,
             gripper,
@@ -1199,7 +1339,7 @@ fn refine_objective<S: Sdf + ?Sized>(
             if let Some(depth) = p.get_mut(6) {
                 *depth = g.depth - initial.depth;
             }
-            if let Ok(backed_off) = objective.evaluate_and_reanchor(&p, None) {
+            if let Ok(backed_off) = objective.evaluate_and_reanchor_with(&p, None, &mut scratch) {
                 loss = backed_off;
             }
         }

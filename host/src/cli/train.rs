@@ -74,6 +74,13 @@ pub struct Args {
     /// refinement about width^2 less per point.
     #[arg(long)]
     pub width: Option<usize>,
+    /// SIREN frequency w0 of the Deform-Net's sine layers (default 30, REFERENCE's): a lower
+    /// one limits the deformation to smoother, lower-frequency fields.
+    #[arg(long)]
+    pub deform_w0: Option<f32>,
+    /// SIREN frequency w0 of the Template-Net's sine layers (default 30, REFERENCE's).
+    #[arg(long)]
+    pub template_w0: Option<f32>,
     /// With `--evaluate-only`: take the held-out shapes of a dataset plan with this many
     /// training shapes (at least the model's own, so that none is a training shape), to
     /// measure two models trained on different counts on the same shapes.
@@ -117,21 +124,40 @@ pub enum GradientChoice {
     Fd,
 }
 
-/// The default model of `category`, its DIF-Decoder's hidden layers `width` wide if given.
+/// The default model of `category`, its DIF-Decoder's hidden layers `width` wide and its
+/// sine layers' frequencies `[deform, template]` w0 where given (`--width`, `--deform-w0`,
+/// `--template-w0`).
 fn model_config(
     category: &str,
     width: Option<usize>,
+    w0: [Option<f32>; 2],
 ) -> anyhow::Result<crate::nn::io::ModelConfig> {
     let mut config = default_model_config(category);
     if let Some(w) = width {
         if !(4..=transgrasp_onboard::quant::format::MAX_WIDTH).contains(&w) {
-            anyhow::bail!(
+            return Err(BadInput(format!(
                 "--width {w}: give a width from 4 to {} (the onboard format's widest layer)",
                 transgrasp_onboard::quant::format::MAX_WIDTH
-            );
+            ))
+            .into());
         }
         for mlp in [&mut config.template.mlp, &mut config.deform.mlp] {
             mlp.hidden = vec![w; mlp.hidden.len()];
+        }
+    }
+    let [deform_w0, template_w0] = w0;
+    for (flag, w0, mlp) in [
+        ("--deform-w0", deform_w0, &mut config.deform.mlp),
+        ("--template-w0", template_w0, &mut config.template.mlp),
+    ] {
+        if let Some(w0) = w0 {
+            if !(w0.is_finite() && (0.5..=100.0).contains(&w0)) {
+                return Err(BadInput(format!(
+                    "{flag} {w0}: give a SIREN frequency from 0.5 to 100 (default 30)"
+                ))
+                .into());
+            }
+            mlp.w0 = w0;
         }
     }
     Ok(config)
@@ -400,9 +426,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let mut model =
-        train_model(name, &model_config(name, args.width)?, &samples, &views, &cfg, &mut progress)
-            .with_context(|| format!("training the {name} model"))?;
+    let mut model = train_model(
+        name,
+        &model_config(name, args.width, [args.deform_w0, args.template_w0])?,
+        &samples,
+        &views,
+        &cfg,
+        &mut progress,
+    )
+    .with_context(|| format!("training the {name} model"))?;
     dec_bar.finish();
     enc_bar.finish();
     if let Some(r) = model.config.report.as_mut() {
@@ -439,6 +471,26 @@ mod tests {
             let err = training_counts(Some(bad)).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad:?}: {err}");
             assert!(err.to_string().contains("TIGHT,WIDE"), "{bad:?}: {err}");
+        }
+    }
+
+    #[test]
+    fn width_and_frequencies_reach_the_model_config_and_bad_ones_name_the_range() {
+        let config = model_config("bowl", Some(16), [Some(10.0), None]).unwrap();
+        assert_eq!(config.deform.mlp.hidden, vec![16; 3]);
+        assert_eq!(config.template.mlp.hidden, vec![16; 3]);
+        assert_eq!((config.deform.mlp.w0, config.template.mlp.w0), (10.0, 30.0));
+        let config = model_config("mug", None, [None, Some(45.0)]).unwrap();
+        assert_eq!((config.deform.mlp.w0, config.template.mlp.w0), (30.0, 45.0));
+        for (width, w0, names) in [
+            (Some(2), [None, None], "from 4 to"),
+            (None, [Some(0.0), None], "--deform-w0"),
+            (None, [None, Some(f32::NAN)], "--template-w0"),
+            (None, [Some(500.0), None], "from 0.5 to 100"),
+        ] {
+            let err = model_config("mug", width, w0).unwrap_err();
+            assert!(err.downcast_ref::<BadInput>().is_some(), "{width:?} {w0:?}: {err}");
+            assert!(err.to_string().contains(names), "{width:?} {w0:?}: {err}");
         }
     }
 }
