@@ -26,7 +26,7 @@
 //! rows' phase maps, and the int8 rows as f32 for the backward pass.
 
 use core::arch::x86_64::{
-    __m256, __m256i, _CMP_LE_OQ, _mm_add_epi32, _mm_add_ps, _mm_cvtsi128_si32, _mm_mul_ps,
+    __m128, __m256, __m256i, _CMP_LE_OQ, _mm_add_epi32, _mm_add_ps, _mm_cvtsi128_si32, _mm_mul_ps,
     _mm_set1_ps, _mm_setzero_ps, _mm_shuffle_epi32, _mm256_add_epi16, _mm256_add_epi32,
     _mm256_add_ps, _mm256_adds_epi16, _mm256_and_ps, _mm256_andnot_ps, _mm256_castps_si256,
     _mm256_castsi256_si128, _mm256_cmp_ps, _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps,
@@ -599,11 +599,26 @@ fn backward(net: &Net, tape: &Tape, grad_out: [f32; 3]) -> [f32; POINT_DIM] {
     // the blocked path's, from zero).
     let g: [f32; WIDTH] = bytemuck::cast(g);
     let mut acc = _mm_setzero_ps();
-    for (gv, w) in g.iter().zip(&net.point_rows).take(net.rows0) {
-        acc = _mm_add_ps(acc, _mm_mul_ps(bytemuck::cast(*w), _mm_set1_ps(*gv)));
+    if net.rows0 == WIDTH {
+        // Every row: a fixed count, so the loop unrolls without a test per row (the counted
+        // loop's tests were half its instructions).
+        for (gv, w) in g.iter().zip(&net.point_rows) {
+            acc = row_product(acc, *gv, w);
+        }
+    } else {
+        for (gv, w) in g.iter().zip(&net.point_rows).take(net.rows0) {
+            acc = row_product(acc, *gv, w);
+        }
     }
     let [gx, gy, gz, _]: [f32; 4] = bytemuck::cast(acc);
     [gx, gy, gz]
+}
+
+/// `acc + w g`: one row of layer 0's backward pass.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn row_product(acc: __m128, g: f32, w: &[f32; 4]) -> __m128 {
+    _mm_add_ps(acc, _mm_mul_ps(bytemuck::cast(*w), _mm_set1_ps(g)))
 }
 
 /// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows: four rows at a time
