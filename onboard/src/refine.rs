@@ -913,7 +913,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         };
         push(g.p1, &mut n);
         push(g.p2, &mut n);
-        // `CONTACTS`: the buffers hold far more.
+        // `CONTACTS` (both pushes land: the buffers hold `MAX_QUERY_POINTS`).
         let gripper_start = n;
         for c in 0..self.points.len().div_ceil(4).min(MAX_GRIPPER_POINTS / 4) {
             let ([px, py, pz], mut mask) = self.pose_and_cull(&pose, c);
@@ -1127,6 +1127,9 @@ const MAX_PIVOTS: usize = MAX_GRIPPER_POINTS / ANCHOR_PIVOT_STRIDE + 1;
 
 /// The contacts `p1`, `p2`: the first queries of an evaluation's batch.
 const CONTACTS: usize = 2;
+
+// The posing and culling loop reads the gripper points in whole chunks of four.
+const _: () = assert!(MAX_GRIPPER_POINTS % 4 == 0);
 
 /// The buffers of an evaluation, which a refinement reuses across its evaluations (filling
 /// some 12 KB of fresh arrays each time was 3% of a refinement): the query batch (`p1`, `p2`,
@@ -1745,6 +1748,42 @@ mod tests {
             refine_grasp_with(&sphere, &franka(), &perturbed(0.03), &RefineConfig::default(), bad),
             Err(RefineError::InvalidConfig(_))
         ));
+    }
+
+    /// Reused buffers give what fresh ones do: the losses, gradients and anchors of a sequence
+    /// of evaluations through one scratch equal those of fresh buffers each time, through
+    /// states whose batches grow and shrink (so that stale slots would show).
+    #[test]
+    fn a_reused_scratch_gives_what_fresh_buffers_give() {
+        let block = Cuboid { center: Vec3::zeros(), half_extents: Vec3::new(0.02, 0.03, 0.1) };
+        let g = antipodal(Vec3::zeros(), Vec3::y(), 0.03, -Vec3::x(), 0.066 + 0.005);
+        let config = RefineConfig::default();
+        let mut reused = GraspObjective::new(&block, &franka(), &g, &config).unwrap();
+        let mut fresh = reused.clone();
+        let mut scratch = Scratch::new();
+        let mut sizes = std::vec::Vec::new();
+        for k in 0..12 {
+            let mut params = [0.0f32; PARAMS];
+            // The depth in and out: the palm in the block, then clear of it, then in again.
+            params[6] = [0.0, 0.03, -0.01, 0.05, 0.0, 0.02][k % 6];
+            params[0] = 0.001 * k as f32;
+            let (mut ga, mut gb) = ([0.0f32; PARAMS], [0.0f32; PARAMS]);
+            let with_gradient = k % 3 != 2;
+            let a = reused.evaluate_and_reanchor_with(
+                &params,
+                with_gradient.then_some(&mut ga),
+                &mut scratch,
+            );
+            let b = fresh.evaluate_and_reanchor(&params, with_gradient.then_some(&mut gb));
+            assert_eq!(a, b, "evaluation {k}");
+            assert_eq!(ga, gb, "evaluation {k}");
+            assert_eq!(
+                reused.anchors.distance.map(f32::to_bits),
+                fresh.anchors.distance.map(f32::to_bits)
+            );
+            sizes.push(scratch.n);
+        }
+        assert!(sizes.iter().max() > sizes.iter().min(), "batches {sizes:?}");
     }
 
     #[test]
