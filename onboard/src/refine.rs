@@ -1129,7 +1129,7 @@ const MAX_PIVOTS: usize = MAX_GRIPPER_POINTS / ANCHOR_PIVOT_STRIDE + 1;
 const CONTACTS: usize = 2;
 
 // The posing and culling loop reads the gripper points in whole chunks of four.
-const _: () = assert!(MAX_GRIPPER_POINTS % 4 == 0);
+const _: () = assert!(MAX_GRIPPER_POINTS.is_multiple_of(4));
 
 /// The buffers of an evaluation, which a refinement reuses across its evaluations (filling
 /// some 12 KB of fresh arrays each time was 3% of a refinement): the query batch (`p1`, `p2`,
