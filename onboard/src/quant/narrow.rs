@@ -99,6 +99,10 @@ struct Net {
     bias0: Row,
     /// Layer 0's rows (its backward pass sums them in order).
     rows0: usize,
+    /// A point whose coordinates are all within this (in magnitude) has every layer-0
+    /// pre-activation within the sine's range, by `|h_r| <= sum_k |w_rk| |x_k| + |b_r|` with a
+    /// factor 2 for rounding: its range check is skipped (0 where the bias is too large).
+    in_range: f32,
     dense: [Dense; DENSE_LAYERS],
     /// Dense layers in use (the last is the output layer, at most 8 rows).
     count: usize,
@@ -122,8 +126,10 @@ impl Narrow {
     /// most 8 rows, 2 to [`DENSE_LAYERS`] + 1 layers per network, and every hidden row's scale
     /// and bias within the integer phases' reach ([`row_phase`]).
     pub fn new(model: &Model<'_>, deform_bias0: &[f32; MAX_WIDTH]) -> Option<Self> {
-        let deform = Net::new(model.deform(), Some(deform_bias0))?;
-        let template = Net::new(model.template(), None)?;
+        let mut deform = Net::new(model.deform(), Some(deform_bias0))?;
+        let mut template = Net::new(model.template(), None)?;
+        deform.set_in_range();
+        template.set_in_range();
         Some(Narrow { nets: [deform, template] })
     }
 
@@ -135,10 +141,26 @@ impl Narrow {
                 *dst = *b;
             }
         }
+        deform.set_in_range();
     }
 }
 
 impl Net {
+    /// Sets [`Net::in_range`] from layer 0's weights and bias.
+    fn set_in_range(&mut self) {
+        let (mut weights, mut bias) = (0.0f32, 0.0f32);
+        let bias0: [f32; WIDTH] = bytemuck::cast(self.bias0);
+        let [wx, wy, wz]: [[f32; WIDTH]; POINT_DIM] = self.point.map(bytemuck::cast);
+        for r in 0..self.rows0.min(WIDTH) {
+            let w = |c: &[f32; WIDTH]| c.get(r).map_or(f32::INFINITY, |v| v.abs());
+            weights = weights.max(w(&wx) + w(&wy) + w(&wz));
+            bias = bias.max(bias0.get(r).map_or(f32::INFINITY, |v| v.abs()));
+        }
+        let reach = (0.5 * MAX_SINE_ARG - bias) / weights;
+        // NaN (a NaN weight or bias) and negative reaches skip nothing.
+        self.in_range = if reach >= 0.0 { reach } else { 0.0 };
+    }
+
     fn new(net: &NetView<'_>, bias0: Option<&[f32; MAX_WIDTH]>) -> Option<Self> {
         let layers = net.layers();
         let (first, dense) = layers.split_first()?;
@@ -151,6 +173,7 @@ impl Net {
         }
         let mut out = Net {
             point: [[[0.0; 8]; BLOCKS]; POINT_DIM],
+            in_range: 0.0,
             point_rows: [[0.0; 4]; WIDTH],
             bias0: [[0.0; 8]; BLOCKS],
             rows0: first.out_dim,
@@ -334,6 +357,16 @@ fn poison(h: &Channels) -> f32 {
     if sum_lanes(bad).is_nan() { f32::NAN } else { 0.0 }
 }
 
+/// [`poison`] of a point's layer 0, but 0 at once for coordinates within the net's
+/// [`Net::in_range`] (NaN is not within it).
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn point_poison(net: &Net, p: &[f32; POINT_DIM], h: &Channels) -> f32 {
+    let [x, y, z] = *p;
+    let r = net.in_range;
+    if (x.abs() <= r) & (y.abs() <= r) & (z.abs() <= r) { 0.0 } else { poison(h) }
+}
+
 /// 32 channels' i32 values as two vectors of 16 saturated i16, in channel order (`packs`
 /// interleaves 128-bit halves; the permutation restores the order).
 #[target_feature(enable = "avx2,fma")]
@@ -478,7 +511,7 @@ type Tape = [Channels; HIDDEN];
 fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -> [[f32; 8]; 2] {
     let [x0, x1] = &x;
     let h = [point_layer(net, x0), point_layer(net, x1)];
-    let poisons = [poison(&h[0]), poison(&h[1])];
+    let poisons = [point_poison(net, x0, &h[0]), point_poison(net, x1, &h[1])];
     let mut phases = [point_phases(&h[0]), point_phases(&h[1])];
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
     let Some((last, inner)) = layers.split_last() else { return [[f32::NAN; 8]; 2] };
@@ -801,6 +834,41 @@ mod tests {
                 .expect("assets/onboard/mug.tgq");
         let dim = Model::parse(&bytes).expect("parse").latent_dim();
         check(&bytes, &[std::vec![0.0; dim], random_latent(14, dim)]);
+    }
+
+    /// Within a net's coordinate reach every layer-0 pre-activation is within the sine's
+    /// range (so skipping the check there is exact), and the shipped models' reach covers
+    /// the shape space (about a unit cube) and more.
+    #[test]
+    fn the_coordinate_reach_keeps_every_layer_0_channel_in_range() {
+        let shipped =
+            std::fs::read(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/onboard/mug.tgq"))
+                .expect("assets/onboard/mug.tgq");
+        let synthetic = random_model(11, &SynthShape::siren(32, 32)).expect("emit");
+        for (name, bytes) in [("mug.tgq", &shipped), ("synthetic", &synthetic)] {
+            let model = Model::parse(bytes).expect("parse");
+            // The Deform-Net's layer-0 bias as a latent code would set it (any bias: the bound
+            // holds for each), here within +-10.
+            let mut bias = [0.0f32; MAX_WIDTH];
+            for (b, v) in bias.iter_mut().zip(points(21, MAX_WIDTH, 10.0)) {
+                *b = v.x;
+            }
+            let narrow = Narrow::new(&model, &bias).expect("narrow");
+            for net in &narrow.nets {
+                let r = net.in_range;
+                assert!(r > 1.0, "{name}: reach {r}");
+                let [wx, wy, wz]: [[f32; WIDTH]; POINT_DIM] = net.point.map(bytemuck::cast);
+                let b: [f32; WIDTH] = bytemuck::cast(net.bias0);
+                for corner in 0..8 {
+                    let s = |bit: usize| if corner >> bit & 1 == 1 { r } else { -r };
+                    let (x, y, z) = (s(0), s(1), s(2));
+                    for row in 0..net.rows0 {
+                        let h = ((wx[row] * x + wy[row] * y) + wz[row] * z) + b[row];
+                        assert!(h.abs() <= MAX_SINE_ARG, "{name}: row {row} at {r}: {h}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]
