@@ -71,9 +71,10 @@
 //! At most [`MAX_GRASPS_PER_BATCH`] grasps per call and [`MAX_GRIPPER_POINTS`] gripper points;
 //! results go into a caller-provided slice. Per grasp and step, at most [`MAX_QUERY_POINTS`]
 //! points are evaluated: the contacts with [`Sdf::distance_gradient_batch`], the gripper points
-//! with [`Sdf::distance_batch`] and again, where inside, with the gradient. No
-//! allocation, no panic on any input: a non-finite grasp or field value marks the grasp
-//! invalid ([`GraspStatus`]) instead of propagating NaN.
+//! with [`Sdf::distance_batch`] and again, where inside, with the gradient; a refinement keeps
+//! those batches' buffers (about 12 KB with `MAX_GRIPPER_POINTS` = 160) in its own stack frame
+//! and reuses them across its evaluations. No allocation, no panic on any input: a non-finite
+//! grasp or field value marks the grasp invalid ([`GraspStatus`]) instead of propagating NaN.
 
 use core::fmt;
 
