@@ -339,7 +339,7 @@ impl<'a> Decoder<'a> {
     }
 
     /// Whether the batched queries ([`Sdf::distance_batch`], [`Sdf::distance_gradient_batch`]
-    /// and the single-point ones) take the point-major kernels ([`super::narrow`]: a model
+    /// and the single-point ones) take the point-major kernels (`super::narrow`: a model
     /// at most 32 wide, fixed-point value layers, AVX2 on x86-64 with `std`, and neither
     /// [`Decoder::set_point_major`]`(false)` nor `TRANSGRASP_LAYOUT=blocked`); they give the
     /// blocked kernels' bits.
