@@ -40,9 +40,8 @@ pub const MAX_DEPTH_FRACTION: f32 = 0.85;
 /// The points of the palm's face towards the fingers (gripper frame) that [`clear_palm`]
 /// measures: [`FACE_SAMPLES`] across its extents.
 pub fn palm_face(gripper: &GripperGeometry) -> [Vec3; FACE_POINTS] {
-    let [_, _, centre_z] = gripper.palm.center;
-    let [hx, hy, hz] = gripper.palm.half_extents;
-    let face_z = centre_z + hz;
+    let [hx, hy, _] = gripper.palm.half_extents;
+    let face_z = face_z(gripper);
     let (nx, ny) = FACE_SAMPLES;
     let mut face = [Vec3::zeros(); FACE_POINTS];
     for (k, f) in face.iter_mut().enumerate() {
@@ -150,6 +149,13 @@ pub fn clear_palm_known<S: Sdf + ?Sized>(
     grasp.depth != start
 }
 
+/// The height of the palm's face towards the fingers (gripper frame).
+fn face_z(gripper: &GripperGeometry) -> f32 {
+    let [_, _, centre_z] = gripper.palm.center;
+    let [_, _, hz] = gripper.palm.half_extents;
+    centre_z + hz
+}
+
 /// The known pairs that can prove some point of the palm's face (at `grasp`'s pose) clear of
 /// `trigger`: those whose reach `(s - trigger) / FACE_LIPSCHITZ` comes within the face
 /// rectangle (a relative slack of 1e-3 keeps rounding from dropping one at the edge), in
@@ -163,9 +169,8 @@ fn near_face(
 ) -> KnownDistances<MAX_KNOWN> {
     let mut known = KnownDistances::new(trigger, FACE_LIPSCHITZ);
     let Ok(pose) = grasp.to_pose() else { return known };
-    let [_, _, centre_z] = gripper.palm.center;
-    let [hx, hy, hz] = gripper.palm.half_extents;
-    let face_z = centre_z + hz;
+    let [hx, hy, _] = gripper.palm.half_extents;
+    let face_z = face_z(gripper);
     for (q, &s) in points.iter().zip(distances) {
         let reach = (s - trigger) / FACE_LIPSCHITZ;
         // NaN and non-positive reaches prove nothing.

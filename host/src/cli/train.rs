@@ -151,7 +151,7 @@ fn model_config(
         ("--template-w0", template_w0, &mut config.template.mlp),
     ] {
         if let Some(w0) = w0 {
-            if !(w0.is_finite() && (0.5..=100.0).contains(&w0)) {
+            if !(0.5..=100.0).contains(&w0) {
                 return Err(BadInput(format!(
                     "{flag} {w0}: give a SIREN frequency from 0.5 to 100 (default 30)"
                 ))

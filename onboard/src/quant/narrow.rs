@@ -101,7 +101,8 @@ struct Net {
     rows0: usize,
     /// A point whose coordinates are all within this (in magnitude) has every layer-0
     /// pre-activation within the sine's range, by `|h_r| <= sum_k |w_rk| |x_k| + |b_r|` with a
-    /// factor 2 for rounding: its range check is skipped (0 where the bias is too large).
+    /// factor 2 for rounding: its range check is skipped (negative, so no point is within it,
+    /// where the bias is too large or a weight NaN).
     in_range: f32,
     dense: [Dense; DENSE_LAYERS],
     /// Dense layers in use (the last is the output layer, at most 8 rows).
@@ -126,10 +127,8 @@ impl Narrow {
     /// most 8 rows, 2 to [`DENSE_LAYERS`] + 1 layers per network, and every hidden row's scale
     /// and bias within the integer phases' reach ([`row_phase`]).
     pub fn new(model: &Model<'_>, deform_bias0: &[f32; MAX_WIDTH]) -> Option<Self> {
-        let mut deform = Net::new(model.deform(), Some(deform_bias0))?;
-        let mut template = Net::new(model.template(), None)?;
-        deform.set_in_range();
-        template.set_in_range();
+        let deform = Net::new(model.deform(), Some(deform_bias0))?;
+        let template = Net::new(model.template(), None)?;
         Some(Narrow { nets: [deform, template] })
     }
 
@@ -151,14 +150,16 @@ impl Net {
         let (mut weights, mut bias) = (0.0f32, 0.0f32);
         let bias0: [f32; WIDTH] = bytemuck::cast(self.bias0);
         let [wx, wy, wz]: [[f32; WIDTH]; POINT_DIM] = self.point.map(bytemuck::cast);
-        for r in 0..self.rows0.min(WIDTH) {
-            let w = |c: &[f32; WIDTH]| c.get(r).map_or(f32::INFINITY, |v| v.abs());
-            weights = weights.max(w(&wx) + w(&wy) + w(&wz));
-            bias = bias.max(bias0.get(r).map_or(f32::INFINITY, |v| v.abs()));
+        let rows = wx.iter().zip(&wy).zip(&wz).zip(&bias0).take(self.rows0);
+        // The largest, NaN winning (`f32::max` would drop it).
+        let max = |a: f32, b: f32| if b > a || b.is_nan() { b } else { a };
+        for (((x, y), z), b) in rows {
+            weights = max(weights, x.abs() + y.abs() + z.abs());
+            bias = max(bias, b.abs());
         }
         let reach = (0.5 * MAX_SINE_ARG - bias) / weights;
         // NaN (a NaN weight or bias) and negative reaches skip nothing.
-        self.in_range = if reach >= 0.0 { reach } else { 0.0 };
+        self.in_range = if reach >= 0.0 { reach } else { -1.0 };
     }
 
     fn new(net: &NetView<'_>, bias0: Option<&[f32; MAX_WIDTH]>) -> Option<Self> {
@@ -173,7 +174,7 @@ impl Net {
         }
         let mut out = Net {
             point: [[[0.0; 8]; BLOCKS]; POINT_DIM],
-            in_range: 0.0,
+            in_range: -1.0,
             point_rows: [[0.0; 4]; WIDTH],
             bias0: [[0.0; 8]; BLOCKS],
             rows0: first.out_dim,
@@ -248,6 +249,7 @@ impl Net {
                 }
             }
         }
+        out.set_in_range();
         Some(out)
     }
 }
