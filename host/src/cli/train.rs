@@ -63,6 +63,14 @@ pub struct Args {
     /// Weight of the template eikonal term, | |grad T(x + D)| - 1 | on every point (default 0).
     #[arg(long)]
     pub template_eikonal_weight: Option<f32>,
+    /// The gradient norm the template eikonal term asks of T (default 1, a distance field;
+    /// 0.5 asks for a template whose walls are twice as thick as the instances').
+    #[arg(long)]
+    pub template_eikonal_target: Option<f32>,
+    /// Weight of a deformation-offset term, mean |D(z, x)|^2 on every point (default 0;
+    /// REFERENCE has none).
+    #[arg(long)]
+    pub deform_offset_weight: Option<f32>,
     /// Standard deviations of the training samples' near-surface noise, tight and wide, in
     /// shape-space units (fractions of the object size; default 0.008,0.025). Training only
     /// (the measurements keep the default). A bowl's 4 mm wall is about 0.017: tighter noise
@@ -352,6 +360,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             &mut cfg.weights.template_eikonal,
             "0",
         ),
+        ("--deform-offset-weight", args.deform_offset_weight, &mut cfg.weights.deform_offset, "0"),
     ] {
         if let Some(w) = weight {
             if !(w.is_finite() && w >= 0.0) {
@@ -363,6 +372,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             *slot = w;
         }
     }
+    cfg.weights.template_eikonal_target = template_eikonal_target(args.template_eikonal_target)?;
     if args.evaluate_only {
         if args.eval == 0 && args.meshes.is_none() {
             return Err(BadInput(
@@ -457,9 +467,32 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--template-eikonal-target`: a finite gradient norm > 0, 1 without the flag.
+fn template_eikonal_target(g: Option<f32>) -> anyhow::Result<f32> {
+    match g {
+        None => Ok(1.0),
+        Some(g) if g.is_finite() && g > 0.0 => Ok(g),
+        Some(g) => Err(BadInput(format!(
+            "--template-eikonal-target {g}: give a finite gradient norm > 0 (1 is the default)"
+        ))
+        .into()),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_template_eikonal_target_is_a_positive_norm_and_a_bad_one_names_the_fix() {
+        assert_eq!(template_eikonal_target(None).unwrap(), 1.0);
+        assert_eq!(template_eikonal_target(Some(0.5)).unwrap(), 0.5);
+        for bad in [0.0, -1.0, f32::NAN, f32::INFINITY] {
+            let err = template_eikonal_target(Some(bad)).unwrap_err();
+            assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
+            assert!(err.to_string().contains("--template-eikonal-target"), "{bad}: {err}");
+        }
+    }
 
     #[test]
     fn near_sigma_takes_two_positive_finite_deviations_and_names_the_fix_otherwise() {

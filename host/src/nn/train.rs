@@ -75,6 +75,18 @@ pub struct LossWeights {
     /// keeps distances across a surface (0 before 2026-12-23: REFERENCE has no such term).
     #[serde(default)]
     pub template_eikonal: f32,
+    /// The gradient norm the template eikonal term asks of T (1: a distance field; below 1,
+    /// a template whose thin walls are thicker than the instances', by its inverse).
+    #[serde(default = "unit")]
+    pub template_eikonal_target: f32,
+    /// mean |D(z, x)|^2: how far the deformation moves a point (0 by default, REFERENCE has
+    /// no such term), against instances sliding their faces along the template differently.
+    #[serde(default)]
+    pub deform_offset: f32,
+}
+
+fn unit() -> f32 {
+    1.0
 }
 
 impl Default for LossWeights {
@@ -88,6 +100,8 @@ impl Default for LossWeights {
             template_normal: 100.0,
             deform_smooth: 5.0,
             template_eikonal: 0.0,
+            template_eikonal_target: 1.0,
+            deform_offset: 0.0,
         }
     }
 }
@@ -425,11 +439,13 @@ fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [
             .sum_dim(1)
             .add_scalar(NORM_EPS)
             .sqrt()
-            .sub_scalar(1.0)
+            .sub_scalar(w.template_eikonal_target)
             .abs()
             .mean()
             .mul_scalar(w.template_eikonal)
     });
+    let offset = (w.deform_offset != 0.0)
+        .then(|| eval.offset.clone().square().sum_dim(1).mean().mul_scalar(w.deform_offset));
     let lat = codes.select(0, batch.shapes.clone()).square().mean();
     let terms = [
         sdf.mul_scalar(w.sdf),
@@ -441,7 +457,10 @@ fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [
         },
         lat.mul_scalar(w.latent),
         tn.mul_scalar(w.template_normal),
-        smooth.mul_scalar(w.deform_smooth),
+        match offset {
+            Some(o) => smooth.mul_scalar(w.deform_smooth) + o,
+            None => smooth.mul_scalar(w.deform_smooth),
+        },
     ];
     let total = terms
         .iter()
