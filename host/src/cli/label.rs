@@ -40,9 +40,7 @@ use crate::grasps_file::{
 use crate::label::{LabelSettings, Surface, label, load_object_mesh};
 use crate::mesh::{UpAxis, clean_mesh, load_mesh};
 use crate::nn::io::ShapeModel;
-use crate::shapes::{
-    Augmentation, BottleParams, BowlParams, Category, GeneratedShape, MugParams, ShapeParams,
-};
+use crate::shapes::{Augmentation, Category, GeneratedShape, ShapeParams};
 
 /// Arguments of `transgrasp label`.
 #[derive(Debug, clap::Args)]
@@ -129,14 +127,6 @@ struct SourceRecord {
     triangles: usize,
 }
 
-fn typical(category: Category) -> ShapeParams {
-    match category {
-        Category::Mug => ShapeParams::Mug(MugParams::typical()),
-        Category::Bottle => ShapeParams::Bottle(BottleParams::typical()),
-        Category::Bowl => ShapeParams::Bowl(BowlParams::typical()),
-    }
-}
-
 /// The SHA-256 of `bytes`, hex (what a grasps file's `mesh_sha256` holds).
 pub(crate) fn sha256_hex(bytes: &[u8]) -> String {
     Sha256::digest(bytes).iter().fold(String::new(), |mut s, b| {
@@ -151,7 +141,7 @@ fn write_generated_source(
     dir: &Path,
     resolution: usize,
 ) -> anyhow::Result<(PathBuf, String)> {
-    let params = typical(category);
+    let params = ShapeParams::typical(category);
     let shape = GeneratedShape::new(params.clone(), Augmentation::IDENTITY)
         .with_context(|| format!("cannot build the typical {category}"))?;
     let mesh = shape.mesh(resolution).with_context(|| {

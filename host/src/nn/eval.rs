@@ -12,7 +12,10 @@
 //! part label (and height fraction) of the nearest of 16 000 source surface points mapped at
 //! the source's code ([`CORRESPONDENCE_SOURCE_POINTS`]: with 2000, as until 2026-12-22, the
 //! sampling alone capped a bowl's agreement at 0.86). The same over every ordered pair of test
-//! shapes is reported too (`part_agreement_all_pairs`).
+//! shapes is reported too (`part_agreement_all_pairs`), and with the labels' source, the
+//! category's typical instance (`transgrasp label`'s default, the shipped labels' source), as
+//! the source of every test shape (`part_agreement_labels_source`: the correspondence the
+//! transfer uses).
 
 use std::time::Instant;
 
@@ -31,6 +34,7 @@ use super::{NnError, Result};
 use crate::mesh::TriMesh;
 use crate::mesh::marching::{Grid, march_precomputed};
 use crate::samples::{ShapeSamples, SurfaceSampler};
+use crate::shapes::GeneratedShape;
 
 /// Points per surface in the Chamfer and normal-consistency measures.
 pub const CHAMFER_POINTS: usize = 4000;
@@ -334,17 +338,17 @@ pub const CORRESPONDENCE_TARGET_POINTS: usize = 2000;
 /// shape space, and their outward normals.
 #[allow(clippy::type_complexity)]
 fn correspondence_source(
-    src: &SampledShape,
+    src: &GeneratedShape,
     n: usize,
     seed: u64,
 ) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
-    let res = src.shape.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
-    let mesh = src.shape.mesh(res).map_err(|e| NnError::Data(format!("source shape: {e}")))?;
+    let res = src.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
+    let mesh = src.mesh(res).map_err(|e| NnError::Data(format!("source shape: {e}")))?;
     let sampler = SurfaceSampler::new(&mesh)
         .map_err(|e| NnError::Data(format!("source shape's surface: {e}")))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC0_44E5);
     let (points, normals) = sampler.sample_n(n, &mut rng);
-    let inv = 1.0 / src.shape.size();
+    let inv = 1.0 / src.size();
     Ok((points.into_iter().map(|p| p.map(|c| c * inv)).collect(), normals))
 }
 
@@ -375,7 +379,7 @@ impl CorrespondenceSource {
     /// `n` points of `src` mapped into template space by `map`.
     fn new(
         map: &dyn crate::transfer::TemplateMap,
-        src: &SampledShape,
+        src: &GeneratedShape,
         n: usize,
         seed: u64,
     ) -> Result<Self> {
@@ -442,7 +446,7 @@ impl<'a> CorrespondenceTarget<'a> {
         let points = &t.samples.surface[..m];
         Self {
             mapped: map.to_template(points),
-            parts: points.iter().map(|p| semantics(t, p)).collect(),
+            parts: points.iter().map(|p| semantics(&t.shape, p)).collect(),
             normals: &t.samples.normals,
         }
     }
@@ -466,17 +470,17 @@ pub fn exact_correspondence_agreement(
     source_points: usize,
     seed: u64,
 ) -> Result<f32> {
-    let source = CorrespondenceSource::new(&Identity, shape, source_points, seed)?;
+    let source = CorrespondenceSource::new(&Identity, &shape.shape, source_points, seed)?;
     Ok(source.agreement(&CorrespondenceTarget::new(&Identity, shape)).agreement)
 }
 
 /// The generator's part label and canonical coordinates of a shape-space point of `s`.
 fn semantics(
-    s: &SampledShape,
+    shape: &GeneratedShape,
     p: &[f32; 3],
 ) -> (crate::shapes::Part, crate::shapes::CanonicalCoords) {
-    let size = s.shape.size();
-    s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size))
+    let size = shape.size();
+    shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size))
 }
 
 /// Nearest neighbour of every point of `a` among `b`: `(index, distance)`.
@@ -570,6 +574,11 @@ pub struct EvalReport {
     /// Part-label agreement over every ordered pair of test shapes (each in turn the source).
     #[serde(default)]
     pub part_agreement_all_pairs: Stats,
+    /// Part-label agreement with the labels' source as the source of every test shape: the
+    /// category's typical instance (`transgrasp label`'s default source, the shipped labels'),
+    /// its code fitted as the test shapes' are.
+    #[serde(default)]
+    pub part_agreement_labels_source: Stats,
     /// Height-fraction error of the matched points (mean over test pairs of the mean).
     pub height_error: Stats,
     /// Where the first shape's matches go wrong: per (target part, nearest source part) pair of
@@ -736,7 +745,8 @@ pub fn evaluate(
     let targets: Vec<CorrespondenceTarget<'_>> =
         shapes.iter().zip(&decoders).map(|(t, d)| CorrespondenceTarget::new(d, t)).collect();
     for (i, (src, map)) in shapes.iter().zip(&decoders).enumerate() {
-        let source = CorrespondenceSource::new(map, src, CORRESPONDENCE_SOURCE_POINTS, seed)?;
+        let source =
+            CorrespondenceSource::new(map, &src.shape, CORRESPONDENCE_SOURCE_POINTS, seed)?;
         for (j, target) in targets.iter().enumerate() {
             if i == j {
                 continue;
@@ -750,6 +760,34 @@ pub fn evaluate(
                 first_points += target.mapped.len();
                 mismatches.extend(pair.mismatches);
             }
+        }
+    }
+    // The labels' source (the category's typical instance, `transgrasp label`'s default) as
+    // the source of every test shape: the correspondence the transfer uses.
+    let mut agree_typical = Vec::new();
+    if let Some(first) = shapes.first() {
+        let category = first.shape.params().category();
+        let typical = GeneratedShape::new(
+            crate::shapes::ShapeParams::typical(category),
+            crate::shapes::Augmentation::IDENTITY,
+        )
+        .map_err(|e| NnError::Data(format!("the typical {category}: {e}")))?;
+        let res = typical.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
+        let mesh =
+            typical.mesh(res).map_err(|e| NnError::Data(format!("the typical {category}: {e}")))?;
+        let samples = crate::samples::sample_shape(
+            &mesh,
+            &typical,
+            typical.size(),
+            &crate::samples::SampleCounts::default(),
+            seed ^ 0x7E_91CA,
+        )
+        .map_err(|e| NnError::Data(format!("the typical {category}'s samples: {e}")))?;
+        let (z, _) = frozen.fit(FitTarget::Dense(&samples), fit)?;
+        let map = model.dif.decoder(&z)?;
+        let source = CorrespondenceSource::new(&map, &typical, CORRESPONDENCE_SOURCE_POINTS, seed)?;
+        for target in &targets {
+            agree_typical.push(source.agreement(target).agreement);
         }
     }
     // Throughput: 150k SDF+gradient queries (the onboard refinement's budget) near the surface.
@@ -781,6 +819,7 @@ pub fn evaluate(
         part_agreement: Stats::of(&agree),
         part_agreement_facing: Stats::of(&agree_facing),
         part_agreement_all_pairs: Stats::of(&agree_all),
+        part_agreement_labels_source: Stats::of(&agree_typical),
         height_error: Stats::of(&height),
         part_confusion: confusion(&mismatches, first_points),
         encode_and_extract_ms: Stats::of(&t_enc),
@@ -911,7 +950,8 @@ mod tests {
         )
         .unwrap();
         let bowl = &shapes[0];
-        let source = CorrespondenceSource::new(&Identity, bowl, CORRESPONDENCE_SOURCE_POINTS, 1);
+        let source =
+            CorrespondenceSource::new(&Identity, &bowl.shape, CORRESPONDENCE_SOURCE_POINTS, 1);
         let dense = source.unwrap().agreement(&CorrespondenceTarget::new(&Identity, bowl));
         assert!(dense.agreement > 0.97, "16 000 source points: {}", dense.agreement);
         assert!(dense.facing >= dense.agreement - 0.005, "facing {}", dense.facing);

@@ -234,6 +234,16 @@ impl ShapeParams {
         }
     }
 
+    /// The category's typical instance: every generator parameter mid-range (the shipped
+    /// labels' source shape).
+    pub fn typical(category: Category) -> Self {
+        match category {
+            Category::Mug => ShapeParams::Mug(MugParams::typical()),
+            Category::Bottle => ShapeParams::Bottle(BottleParams::typical()),
+            Category::Bowl => ShapeParams::Bowl(BowlParams::typical()),
+        }
+    }
+
     /// Parameters drawn from the category's distribution with `rng`.
     pub fn sample(category: Category, rng: &mut ChaCha8Rng) -> Self {
         match category {
