@@ -67,6 +67,11 @@ pub struct Args {
     /// 0.5 asks for a template whose walls are twice as thick as the instances').
     #[arg(long)]
     pub template_eikonal_target: Option<f32>,
+    /// The evaluation's latent fitting: weight of mean(z^2) (default: the model's training
+    /// weight, 1e4). Evaluation only (`--eval`, `--meshes`); lower trusts dense samples more
+    /// (MEASUREMENTS issue 4: the bowl's part agreement 0.891 at 1e4, 0.923 at 100).
+    #[arg(long)]
+    pub fit_latent_weight: Option<f32>,
     /// Weight of a deformation-offset term, mean |D(z, x)|^2 on every point (default 0;
     /// REFERENCE has none).
     #[arg(long)]
@@ -204,7 +209,7 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
     let report = evaluate(
         model,
         &test,
-        &FitConfig::for_model(model),
+        &eval_fit(model, args.fit_latent_weight)?,
         args.resolution,
         args.seed,
         &mut || pb.inc(1),
@@ -250,7 +255,7 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
     let report = evaluate_meshes(
         model,
         &meshes,
-        &FitConfig::for_model(model),
+        &eval_fit(model, args.fit_latent_weight)?,
         args.resolution,
         args.seed,
         &mut || pb.inc(1),
@@ -465,6 +470,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         run_eval(&model, &dataset, &args)?;
     }
     Ok(())
+}
+
+/// The evaluation's fitting: the model's training balance ([`FitConfig::for_model`]), with
+/// `--fit-latent-weight` (finite, >= 0) in place of its latent weight if given.
+fn eval_fit(model: &ShapeModel, latent_weight: Option<f32>) -> anyhow::Result<FitConfig> {
+    let mut fit = FitConfig::for_model(model);
+    if let Some(w) = latent_weight {
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(BadInput(format!(
+                "--fit-latent-weight {w}: give a finite weight >= 0 (the model's training \
+                 weight, {}, is the default)",
+                fit.latent_weight
+            ))
+            .into());
+        }
+        fit.latent_weight = w;
+    }
+    Ok(fit)
 }
 
 /// `--template-eikonal-target`: a finite gradient norm > 0, 1 without the flag.
