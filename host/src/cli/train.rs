@@ -507,6 +507,21 @@ mod tests {
     use super::*;
 
     #[test]
+    fn the_evaluations_latent_weight_is_the_models_unless_given_and_a_bad_one_names_the_flag() {
+        let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models"));
+        let model = ShapeModel::load(dir, "bowl").unwrap();
+        let trained = model.config.train.as_ref().map(|t| t.weights.latent).unwrap();
+        assert_eq!(eval_fit(&model, None).unwrap().latent_weight, trained);
+        assert_eq!(eval_fit(&model, Some(100.0)).unwrap().latent_weight, 100.0);
+        assert_eq!(eval_fit(&model, Some(0.0)).unwrap().latent_weight, 0.0);
+        for bad in [-1.0, f32::NAN, f32::INFINITY] {
+            let err = eval_fit(&model, Some(bad)).unwrap_err();
+            assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
+            assert!(err.to_string().contains("--fit-latent-weight"), "{bad}: {err}");
+        }
+    }
+
+    #[test]
     fn the_template_eikonal_target_is_a_positive_norm_and_a_bad_one_names_the_fix() {
         assert_eq!(template_eikonal_target(None).unwrap(), 1.0);
         assert_eq!(template_eikonal_target(Some(0.5)).unwrap(), 0.5);
