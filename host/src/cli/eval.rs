@@ -65,7 +65,7 @@ pub struct Args {
     /// Write the results as JSON here.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Evaluate on the meshes in DIR/<category>/ (OBJ, STL, PLY; z up, metres) instead.
+    /// Evaluate on the meshes in DIR/CATEGORY/ (OBJ, STL, PLY; z up, metres) instead.
     #[arg(long)]
     pub meshes: Option<PathBuf>,
     /// With --meshes, the frame a mesh's "true" pose is taken in: fit (the category's

@@ -17,7 +17,7 @@ use crate::export::{
 /// Arguments of `export-onboard`.
 #[derive(Debug, Parser)]
 pub struct Args {
-    /// Category whose model to export (reads <models>/<category>.safetensors + .json).
+    /// Category whose model to export (reads MODELS/CATEGORY.safetensors + .json).
     #[arg(long, default_value = "mug")]
     pub category: String,
     /// Folder of the trained models.
@@ -27,7 +27,7 @@ pub struct Args {
     /// same path with a .json extension).
     #[arg(long)]
     pub model: Option<PathBuf>,
-    /// Output image [default: assets/onboard/<category>.tgq].
+    /// Output image [default: assets/onboard/CATEGORY.tgq].
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Points for the quantized-vs-float check (0 skips it).

@@ -54,7 +54,7 @@ pub struct Args {
     /// With --source, the frame the labels are made in: fit (the category's canonical frame,
     /// where the pipeline fits the source's code: the bounding box centred and, for a mug, the
     /// body's axis at the origin and the handle along +x, fitted with the category's model;
-    /// the placed mesh is written as <dir>/<category>-source.obj) or file (the file's own
+    /// the placed mesh is written as DIR/CATEGORY-source.obj) or file (the file's own
     /// coordinates, for a mesh already in that frame).
     #[arg(long, value_enum, default_value_t = MeshFrame::Fit)]
     pub mesh_frame: MeshFrame,

@@ -28,7 +28,7 @@ const TRIM: f32 = 0.02;
 /// are those beyond the body's radius at their height within 45 deg of `+x`, or, when the
 /// densest 45-degree sector of such points lies more than 60 deg from `+x` (the fit took the
 /// wrong side of the mug), within 45 deg of that sector. `None` when the view cannot tell:
-/// fewer than [`MIN_POINTS`] handle points, or the camera more than `max_azimuth_deg` from the
+/// fewer than `MIN_POINTS` handle points, or the camera more than `max_azimuth_deg` from the
 /// handle's direction about the axis (beside or behind it, where one side's silhouette is out
 /// of view), or a middle more than `max_turn_deg` off the handle's direction.
 pub fn handle_plane_offset(

@@ -8,7 +8,7 @@
 //! - **the arm**: the simulated JACO (`transgrasp_sim::bus::Server`) on a second pty, served by
 //!   a thread of this process in real time: the runner's actuator bus. Until a grasp is chosen
 //!   its fingers close on nothing; then they meet the object where the physics trial of the
-//!   chosen grasp on the true object says ([`PhysicsContact`]);
+//!   chosen grasp on the true object says ([`transgrasp_sim::bus::PhysicsContact`]);
 //! - **the host**: this process, through [`LinkClient`]: hello, the object (latent code, size,
 //!   identity pose, so the runner's base frame is the estimated object frame), the transferred
 //!   grasps in batches of [`MAX_GRASPS_PER_BATCH`], then the execution of the chosen grasp.
@@ -200,7 +200,7 @@ pub struct LinkExecution {
 #[derive(Debug, Clone, Copy)]
 pub struct LinkSettings {
     /// Longest wait for each answer of the runner (`link.timeout_ms`): hello, acknowledgements,
-    /// the gripper getting ready. A batch's refinement may take [`BATCH_TIMEOUT`] or this,
+    /// the gripper getting ready. A batch's refinement may take `BATCH_TIMEOUT` or this,
     /// whichever is longer.
     pub answer_timeout: Duration,
     /// The host heartbeat's period (`link.heartbeat_ms`).
