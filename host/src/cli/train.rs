@@ -378,6 +378,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     cfg.weights.template_eikonal_target = template_eikonal_target(args.template_eikonal_target)?;
+    fit_latent_weight(args.fit_latent_weight)?;
     if args.evaluate_only {
         if args.eval == 0 && args.meshes.is_none() {
             return Err(BadInput(
@@ -476,18 +477,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// `--fit-latent-weight` (finite, >= 0) in place of its latent weight if given.
 fn eval_fit(model: &ShapeModel, latent_weight: Option<f32>) -> anyhow::Result<FitConfig> {
     let mut fit = FitConfig::for_model(model);
-    if let Some(w) = latent_weight {
-        if !(w.is_finite() && w >= 0.0) {
-            return Err(BadInput(format!(
-                "--fit-latent-weight {w}: give a finite weight >= 0 (the model's training \
-                 weight, {}, is the default)",
-                fit.latent_weight
-            ))
-            .into());
-        }
+    if let Some(w) = fit_latent_weight(latent_weight)? {
         fit.latent_weight = w;
     }
     Ok(fit)
+}
+
+/// `--fit-latent-weight`, checked: finite and >= 0 (checked before training, so that a bad
+/// value does not wait for the evaluation after it).
+fn fit_latent_weight(w: Option<f32>) -> anyhow::Result<Option<f32>> {
+    match w {
+        Some(w) if !(w.is_finite() && w >= 0.0) => Err(BadInput(format!(
+            "--fit-latent-weight {w}: give a finite weight >= 0 (the model's training weight \
+             is the default)"
+        ))
+        .into()),
+        w => Ok(w),
+    }
 }
 
 /// `--template-eikonal-target`: a finite gradient norm > 0, 1 without the flag.

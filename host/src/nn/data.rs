@@ -141,14 +141,10 @@ pub fn sample_planned(
     planned
         .par_iter()
         .map(|p| {
-            let shape =
-                build(category, p).map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
-            let res = shape.recommended_resolution(SAMPLING_RESOLUTION_FLOOR);
-            let mesh =
-                shape.mesh(res).map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
-            let samples =
-                sample_shape(&mesh, &shape, shape.size(), counts, p.base_seed ^ p.index as u64)
-                    .map_err(|e| NnError::Data(format!("shape {}: {e}", p.index)))?;
+            let what = format!("shape {}", p.index);
+            let shape = build(category, p).map_err(|e| NnError::Data(format!("{what}: {e}")))?;
+            let (mesh, samples) =
+                mesh_and_sample(&shape, counts, p.base_seed ^ p.index as u64, &what)?;
             let views = render_views(
                 &mesh,
                 shape.size(),
@@ -159,6 +155,21 @@ pub fn sample_planned(
             Ok(SampledShape { planned: *p, shape, samples, views })
         })
         .collect()
+}
+
+/// `shape` meshed at its recommended resolution and sampled in shape space with `seed`
+/// (errors name it as `what`).
+pub fn mesh_and_sample(
+    shape: &GeneratedShape,
+    counts: &SampleCounts,
+    seed: u64,
+    what: &str,
+) -> Result<(crate::mesh::TriMesh, ShapeSamples)> {
+    let res = shape.recommended_resolution(SAMPLING_RESOLUTION_FLOOR);
+    let mesh = shape.mesh(res).map_err(|e| NnError::Data(format!("{what}: {e}")))?;
+    let samples = sample_shape(&mesh, shape, shape.size(), counts, seed)
+        .map_err(|e| NnError::Data(format!("{what}: {e}")))?;
+    Ok((mesh, samples))
 }
 
 /// A mesh that is not one of the generators' shapes (a scan), sampled for the reconstruction

@@ -334,17 +334,16 @@ pub const CORRESPONDENCE_SOURCE_POINTS: usize = 16_000;
 /// Target points per target shape of the correspondence measure.
 pub const CORRESPONDENCE_TARGET_POINTS: usize = 2000;
 
-/// `n` area-weighted points of `src`'s generated surface (meshed as for its samples), in
-/// shape space, and their outward normals.
+/// `n` area-weighted points of `src`'s generated surface `mesh` (meshed as for its samples),
+/// in shape space, and their outward normals.
 #[allow(clippy::type_complexity)]
 fn correspondence_source(
     src: &GeneratedShape,
+    mesh: &TriMesh,
     n: usize,
     seed: u64,
 ) -> Result<(Vec<[f32; 3]>, Vec<[f32; 3]>)> {
-    let res = src.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
-    let mesh = src.mesh(res).map_err(|e| NnError::Data(format!("source shape: {e}")))?;
-    let sampler = SurfaceSampler::new(&mesh)
+    let sampler = SurfaceSampler::new(mesh)
         .map_err(|e| NnError::Data(format!("source shape's surface: {e}")))?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xC0_44E5);
     let (points, normals) = sampler.sample_n(n, &mut rng);
@@ -383,7 +382,20 @@ impl CorrespondenceSource {
         n: usize,
         seed: u64,
     ) -> Result<Self> {
-        let (points, normals) = correspondence_source(src, n, seed)?;
+        let res = src.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
+        let mesh = src.mesh(res).map_err(|e| NnError::Data(format!("source shape: {e}")))?;
+        Self::with_mesh(map, src, &mesh, n, seed)
+    }
+
+    /// [`CorrespondenceSource::new`] with `src` already meshed as for its samples.
+    fn with_mesh(
+        map: &dyn crate::transfer::TemplateMap,
+        src: &GeneratedShape,
+        mesh: &TriMesh,
+        n: usize,
+        seed: u64,
+    ) -> Result<Self> {
+        let (points, normals) = correspondence_source(src, mesh, n, seed)?;
         let mapped = map.to_template(&points);
         let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&mapped)
             .map_err(|e| NnError::Data(format!("kd-tree of the source: {e:?}")))?;
@@ -772,20 +784,21 @@ pub fn evaluate(
             crate::shapes::Augmentation::IDENTITY,
         )
         .map_err(|e| NnError::Data(format!("the typical {category}: {e}")))?;
-        let res = typical.recommended_resolution(super::data::SAMPLING_RESOLUTION_FLOOR);
-        let mesh =
-            typical.mesh(res).map_err(|e| NnError::Data(format!("the typical {category}: {e}")))?;
-        let samples = crate::samples::sample_shape(
-            &mesh,
+        let (mesh, samples) = super::data::mesh_and_sample(
             &typical,
-            typical.size(),
             &crate::samples::SampleCounts::default(),
             seed ^ 0x7E_91CA,
-        )
-        .map_err(|e| NnError::Data(format!("the typical {category}'s samples: {e}")))?;
+            &format!("the typical {category}"),
+        )?;
         let (z, _) = frozen.fit(FitTarget::Dense(&samples), fit)?;
         let map = model.dif.decoder(&z)?;
-        let source = CorrespondenceSource::new(&map, &typical, CORRESPONDENCE_SOURCE_POINTS, seed)?;
+        let source = CorrespondenceSource::with_mesh(
+            &map,
+            &typical,
+            &mesh,
+            CORRESPONDENCE_SOURCE_POINTS,
+            seed,
+        )?;
         for target in &targets {
             agree_typical.push(source.agreement(target).agreement);
         }
