@@ -86,6 +86,11 @@ pub struct NetConfig {
     /// Softplus sharpness (the networks code's default, 100, when absent).
     #[serde(default = "default_beta")]
     pub beta: f32,
+    /// The code conditions every layer of the Deform-Net (`train --deform-condition-all`),
+    /// which the onboard format does not carry yet: such a model is refused, not exported
+    /// without its code's later columns.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub condition_all: bool,
 }
 
 fn default_beta() -> f32 {
@@ -95,7 +100,12 @@ fn default_beta() -> f32 {
 impl NetConfig {
     /// A SIREN net with `depth` hidden layers of `width`.
     pub fn siren(width: usize, depth: usize) -> Self {
-        Self { hidden: vec![width; depth], activation: ActivationName::Sine, beta: 100.0 }
+        Self {
+            hidden: vec![width; depth],
+            activation: ActivationName::Sine,
+            beta: 100.0,
+            condition_all: false,
+        }
     }
 
     fn onboard_activation(&self) -> Activation {
@@ -262,6 +272,14 @@ impl FloatModel {
     pub fn from_bytes(safetensors: &[u8], config: ExportConfig) -> Result<Self> {
         let st = SafeTensors::deserialize(safetensors)
             .map_err(|e| ExportError::Weights(format!("not a safetensors file: {e}")))?;
+        if config.deform.condition_all {
+            return Err(ExportError::Config(
+                "the model's code conditions every Deform-Net layer (`train \
+                 --deform-condition-all`), which the onboard format (version 1) does not carry: \
+                 export a model trained without that flag"
+                    .into(),
+            ));
+        }
         let net = |prefix: &str, c: &NetConfig, input: usize, output: usize| -> Result<FloatNet> {
             let layers = dims(input, &c.hidden, output)
                 .into_iter()
@@ -719,7 +737,12 @@ mod tests {
     const FD_TOL: f32 = 1e-2;
 
     fn config(act: ActivationName, width: usize, latent: usize) -> ExportConfig {
-        let net = NetConfig { hidden: vec![width; 3], activation: act, beta: 100.0 };
+        let net = NetConfig {
+            hidden: vec![width; 3],
+            activation: act,
+            beta: 100.0,
+            condition_all: false,
+        };
         ExportConfig { latent_dim: latent, template: net.clone(), deform: net }
     }
 
@@ -802,6 +825,14 @@ mod tests {
             FloatModel::from_bytes(b"nonsense", m.config.clone()),
             Err(ExportError::Weights(_))
         ));
+        // A model the onboard format cannot carry is refused, not exported without a part.
+        let mut conditioned = m.config.clone();
+        conditioned.deform.condition_all = true;
+        let refused = FloatModel::from_bytes(&bytes, conditioned);
+        assert!(
+            matches!(&refused, Err(ExportError::Config(m)) if m.contains("--deform-condition-all")),
+            "{refused:?}"
+        );
         let too_wide = FloatModel::random(&config(ActivationName::Relu, 200, 4), 9);
         assert!(matches!(quantize(&too_wide), Err(ExportError::Format(_))));
         let missing = FloatModel::load(

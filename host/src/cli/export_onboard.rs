@@ -68,7 +68,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 SyntheticActivation::Relu => ActivationName::Relu,
                 SyntheticActivation::Softplus => ActivationName::Softplus,
             };
-            let net = NetConfig { hidden: vec![args.width; 3], activation, beta: 100.0 };
+            let net = NetConfig {
+                hidden: vec![args.width; 3],
+                activation,
+                beta: 100.0,
+                condition_all: false,
+            };
             let config =
                 ExportConfig { latent_dim: args.latent_dim, template: net.clone(), deform: net };
             FloatModel::random(&config, args.seed)

@@ -94,6 +94,9 @@ pub struct Args {
     /// SIREN frequency w0 of the Template-Net's sine layers (default 30, REFERENCE's).
     #[arg(long)]
     pub template_w0: Option<f32>,
+    /// The code conditions every Deform-Net layer (a per-object bias each), not only the first.
+    #[arg(long)]
+    pub deform_condition_all: bool,
     /// With `--evaluate-only`: take the held-out shapes of a dataset plan with this many
     /// training shapes (at least the model's own, so that none is a training shape), to
     /// measure two models trained on different counts on the same shapes.
@@ -442,15 +445,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let mut model = train_model(
-        name,
-        &model_config(name, args.width, [args.deform_w0, args.template_w0])?,
-        &samples,
-        &views,
-        &cfg,
-        &mut progress,
-    )
-    .with_context(|| format!("training the {name} model"))?;
+    let mut config = model_config(name, args.width, [args.deform_w0, args.template_w0])?;
+    config.deform.condition_all = args.deform_condition_all;
+    let mut model = train_model(name, &config, &samples, &views, &cfg, &mut progress)
+        .with_context(|| format!("training the {name} model"))?;
     dec_bar.finish();
     enc_bar.finish();
     if let Some(r) = model.config.report.as_mut() {

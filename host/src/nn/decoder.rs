@@ -231,9 +231,24 @@ impl FloatMlp {
     /// pre-activation (`[n, n_out]` of layer 0; times layer 0's weights it is the input's).
     #[inline(always)]
     fn backward(&self, gout: &[f32], n: usize, tape: &[Vec<f32>], s: &mut Scratch) -> Vec<f32> {
+        self.backward_visiting(gout, n, tape, s, |_, _| {})
+    }
+
+    /// [`Self::backward`], handing `visit` the gradient with respect to each layer l >= 1's
+    /// pre-activation (`[n, out_l]`), last layer first.
+    #[inline(always)]
+    fn backward_visiting(
+        &self,
+        gout: &[f32],
+        n: usize,
+        tape: &[Vec<f32>],
+        s: &mut Scratch,
+        mut visit: impl FnMut(usize, &[f32]),
+    ) -> Vec<f32> {
         s.t.clear();
         s.t.extend_from_slice(gout);
         for (l, layer) in self.layers.iter().enumerate().skip(1).rev() {
+            visit(l, &s.t);
             layer.apply_transposed(&s.t, n, &mut s.tz);
             if let Some(d) = tape.get(l - 1) {
                 for (g, dv) in s.tz.iter_mut().zip(d) {
@@ -255,6 +270,9 @@ pub struct DifWeights {
     pub template: FloatMlp,
     /// Deform-Net (3 + L) -> 3.
     pub deform: FloatMlp,
+    /// The code's columns of Deform-Net layers 1.. (`[out_l, L]` each, folded), when the code
+    /// conditions every layer.
+    pub deform_cond: Vec<FloatLayer>,
 }
 
 impl DifWeights {
@@ -286,7 +304,31 @@ impl DifWeights {
             .collect();
         let mut deform = self.deform.clone();
         deform.layers[0] = FloatLayer { weight, bias, n_in: 3, n_out: first.n_out };
-        Ok(Decoder { template: self.template.clone(), deform, code: z.to_vec(), latent_weight })
+        if !self.deform_cond.is_empty() {
+            let expected: Vec<usize> = deform.layers[1..].iter().map(|l| l.n_out).collect();
+            let got: Vec<usize> = self.deform_cond.iter().map(|c| c.n_out).collect();
+            if got != expected || self.deform_cond.iter().any(|c| c.n_in != self.latent_dim) {
+                return Err(NnError::Shape {
+                    name: "Deform-Net code columns of layers 1..".into(),
+                    got,
+                    expected,
+                });
+            }
+        }
+        // The code's share of layers 1.. (when it conditions every layer) is a bias too.
+        for (layer, c) in deform.layers[1..].iter_mut().zip(&self.deform_cond) {
+            for o in 0..c.n_out.min(layer.n_out) {
+                let row = &c.weight[o * c.n_in..(o + 1) * c.n_in];
+                layer.bias[o] += c.bias[o] + row.iter().zip(z).map(|(w, v)| w * v).sum::<f32>();
+            }
+        }
+        Ok(Decoder {
+            template: self.template.clone(),
+            deform,
+            code: z.to_vec(),
+            latent_weight,
+            cond: self.deform_cond.clone(),
+        })
     }
 }
 
@@ -302,6 +344,9 @@ pub struct Decoder {
     code: Vec<f32>,
     /// Deform-Net layer 0's code columns, `[n_out, latent]` row-major.
     latent_weight: Vec<f32>,
+    /// The code's columns of layers 1.. when the code conditions every layer (already folded
+    /// into `deform`'s biases; kept for the gradient with respect to the code).
+    cond: Vec<FloatLayer>,
 }
 
 /// One block's outputs of a reverse-mode evaluation: SDF, gradient in x, and (when asked)
@@ -406,18 +451,31 @@ impl Decoder {
         let mut gy = Vec::new();
         t0.apply_transposed(&gt, n, &mut gy);
         // d sdf / dx = g_y + (dD/dx)^T g_y.
-        let gd = self.deform.backward(&gy, n, &tape_d, s);
+        // With a code in every layer, its gradient gathers each layer's share on the way.
+        let l = self.code.len();
+        let mut gz = vec![0.0f32; if want_latent { n * l } else { 0 }];
+        let gd = self.deform.backward_visiting(&gy, n, &tape_d, s, |layer, g| {
+            if let Some(c) = self.cond.get(layer - 1).filter(|_| want_latent) {
+                for (row, gp) in gz.chunks_exact_mut(l).zip(g.chunks_exact(c.n_out)) {
+                    for (o, &go) in gp.iter().enumerate() {
+                        let w = &c.weight[o * c.n_in..(o + 1) * c.n_in];
+                        row.iter_mut().zip(w).for_each(|(r, w)| *r += go * w);
+                    }
+                }
+            }
+        });
         let mut gx = Vec::new();
         d0.apply_transposed(&gd, n, &mut gx);
         let grad = (0..n).map(|p| [0, 1, 2].map(|k| gy[3 * p + k] + gx[3 * p + k])).collect();
-        let latent = if want_latent && !self.code.is_empty() {
-            let (h, l) = (d0.n_out, self.code.len());
-            let mut gz = vec![0.0f32; n * l];
+        let latent = if want_latent && l > 0 {
+            let h = d0.n_out;
+            let mut g0 = vec![0.0f32; n * l];
             gemm(
-                &mut gz,
+                &mut g0,
                 faer::MatRef::from_row_major_slice(&gd[..n * h], n, h),
                 faer::MatRef::from_row_major_slice(&self.latent_weight, h, l),
             );
+            gz.iter_mut().zip(g0).for_each(|(a, b)| *a += b);
             gz
         } else {
             Vec::new()
@@ -621,8 +679,12 @@ pub(crate) mod tests {
         }
     }
 
-    /// A small SIREN DIF-Decoder (latent 4) and 300 points (three blocks, the last short).
-    fn decoder_and_points(kind: ActivationKind) -> (DifWeights, Vec<f32>, Vec<[f32; 3]>) {
+    /// A small SIREN DIF-Decoder (latent 4; with `conditioned`, the code in every Deform-Net
+    /// layer) and 300 points (three blocks, the last short).
+    fn decoder_and_points(
+        kind: ActivationKind,
+        conditioned: bool,
+    ) -> (DifWeights, Vec<f32>, Vec<[f32; 3]>) {
         let act = Activation { kind, w0: 30.0, beta: 100.0 };
         let l = 4;
         let dif = DifWeights {
@@ -635,6 +697,7 @@ pub(crate) mod tests {
                 layers: vec![layer(3 + l, 16, 3), layer(16, 16, 6), layer(16, 3, 4)],
                 activation: act,
             },
+            deform_cond: if conditioned { vec![layer(l, 16, 7), layer(l, 3, 8)] } else { vec![] },
         };
         let z = vec![0.1, -0.2, 0.05, 0.3];
         let pts = (0..300)
@@ -677,8 +740,10 @@ pub(crate) mod tests {
 
     #[test]
     fn reverse_mode_agrees_with_forward_tangents_and_finite_differences_in_the_code() {
-        for kind in [ActivationKind::Sine, ActivationKind::Softplus] {
-            let (dif, z, pts) = decoder_and_points(kind);
+        let cases =
+            [ActivationKind::Sine, ActivationKind::Softplus].map(|k| [(k, false), (k, true)]);
+        for (kind, conditioned) in cases.into_iter().flatten() {
+            let (dif, z, pts) = decoder_and_points(kind, conditioned);
             let dec = dif.decoder(&z).unwrap();
             let (s_f, g_f) = dec.sdf_gradient_tangents(&pts);
             let (s_r, g_r, gz) = dec.sdf_gradient_latent_many(&pts);

@@ -11,7 +11,7 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 use super::MlpConfig;
-use super::tangent::Mlp;
+use super::tangent::{Dense, Mlp};
 use super::template_net::TemplateNet;
 
 /// Scale of the last layer's initial weights: the deformation starts near zero, so the template
@@ -24,11 +24,15 @@ pub struct DeformNetConfig {
     /// Hidden widths and activation.
     #[serde(flatten)]
     pub mlp: MlpConfig,
+    /// The code conditions every layer, not only the first: layer l >= 1 takes `[h, z]`, so
+    /// each gets a per-object bias (free per point once folded).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub condition_all: bool,
 }
 
 impl Default for DeformNetConfig {
     fn default() -> Self {
-        Self { mlp: MlpConfig::siren(32, 3) }
+        Self { mlp: MlpConfig::siren(32, 3), condition_all: false }
     }
 }
 
@@ -37,6 +41,8 @@ impl Default for DeformNetConfig {
 pub struct DeformNet {
     /// The MLP (3 + L) -> hidden -> 3.
     pub mlp: Mlp,
+    /// With `condition_all`: the code's columns of layers 1.. (L -> out_l each, training form).
+    pub cond: Vec<Dense>,
 }
 
 impl DeformNet {
@@ -47,19 +53,44 @@ impl DeformNet {
         rng: &mut ChaCha8Rng,
         device: &Device,
     ) -> Self {
-        Self { mlp: Mlp::init(&cfg.mlp, 3 + latent_dim, 3, DEFORM_INIT_SCALE, rng, device) }
+        let mlp = Mlp::init(&cfg.mlp, 3 + latent_dim, 3, DEFORM_INIT_SCALE, rng, device);
+        let cond = if cfg.condition_all {
+            let sizes = cfg.mlp.layer_sizes(3 + latent_dim, 3);
+            let last = sizes.len() - 1;
+            // As layer 0's code columns: U(-1/fan, 1/fan), the last layer's scaled down.
+            let bound = 1.0 / (3 + latent_dim) as f32;
+            sizes[1..]
+                .iter()
+                .enumerate()
+                .map(|(i, &(_, o))| {
+                    let scale = if i + 1 == last { DEFORM_INIT_SCALE } else { 1.0 };
+                    let w = super::tangent::uniform(rng, latent_dim * o, bound * scale);
+                    Dense::from_values(w, vec![0.0; o], latent_dim, o, device)
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        Self { mlp, cond }
+    }
+
+    /// The code's share of layers 1.. (`[N, out_l]` each; none without `condition_all`).
+    fn shifts(&self, z: &Tensor<2>) -> Vec<Tensor<2>> {
+        self.cond.iter().map(|c| c.forward(z.clone())).collect()
     }
 
     /// Offsets dx at points `x` (`[N, 3]`) of the shapes with codes `z` (`[N, L]`, one row per
     /// point).
     pub fn forward(&self, x: Tensor<2>, z: Tensor<2>) -> Tensor<2> {
-        self.mlp.forward(Tensor::cat(vec![x, z], 1))
+        let shifts = self.shifts(&z);
+        self.mlp.forward_shifted(Tensor::cat(vec![x, z], 1), &shifts)
     }
 
     /// Offsets and their Jacobian with respect to x: `([N, 3], [3, N, 3])`, block j of the
     /// Jacobian being d dx / d x_j.
     pub fn forward_with_jacobian(&self, x: Tensor<2>, z: Tensor<2>) -> (Tensor<2>, Tensor<3>) {
-        self.mlp.forward_with_tangents(Tensor::cat(vec![x, z], 1), 3)
+        let shifts = self.shifts(&z);
+        self.mlp.forward_with_tangents_shifted(Tensor::cat(vec![x, z], 1), 3, &shifts)
     }
 }
 

@@ -108,6 +108,7 @@ impl ShapeModel {
         let mut tensors = Vec::new();
         push_layers(&mut tensors, "template", &self.dif.template.layers);
         push_layers(&mut tensors, "deform", &self.dif.deform.layers);
+        push_layers(&mut tensors, "deform.cond", &self.dif.deform_cond);
         if !self.latents.is_empty() {
             let flat: Vec<f32> = self.latents.iter().flatten().copied().collect();
             tensors.push((
@@ -162,6 +163,13 @@ impl ShapeModel {
             layers: reader.layers("deform", &config.deform.mlp.layer_sizes(3 + l, 3))?,
             activation: config.deform.mlp.activation(),
         };
+        let deform_cond = if config.deform.condition_all {
+            let sizes: Vec<(usize, usize)> =
+                config.deform.mlp.layer_sizes(3 + l, 3)[1..].iter().map(|&(_, o)| (l, o)).collect();
+            reader.layers("deform.cond", &sizes)?
+        } else {
+            Vec::new()
+        };
         let latents = if st.names().contains(&"latents") {
             let (shape, flat) = reader.tensor("latents")?;
             if shape.len() != 2 || shape[1] != l {
@@ -194,7 +202,12 @@ impl ShapeModel {
             }
             None => None,
         };
-        Ok(Self { dif: DifWeights { latent_dim: l, template, deform }, latents, encoder, config })
+        Ok(Self {
+            dif: DifWeights { latent_dim: l, template, deform, deform_cond },
+            latents,
+            encoder,
+            config,
+        })
     }
 }
 

@@ -56,6 +56,33 @@ impl Dense {
         let [i, o] = self.weight.val().dims();
         (i, o)
     }
+
+    /// The layer in model-file form (`[out, in]`), weights and bias times `scale`.
+    pub fn to_float(&self, scale: f32) -> Result<FloatLayer> {
+        let (n_in, n_out) = self.dims();
+        let w = values(self.weight.val())?;
+        let b = values(self.bias.val())?;
+        let mut weight = vec![0.0; n_in * n_out];
+        for i in 0..n_in {
+            for o in 0..n_out {
+                weight[o * n_in + i] = w[i * n_out + o] * scale;
+            }
+        }
+        let bias = b.iter().map(|v| v * scale).collect();
+        Ok(FloatLayer { weight, bias, n_in, n_out })
+    }
+
+    /// The inverse of [`Dense::to_float`].
+    pub fn from_float(fl: &FloatLayer, scale: f32, device: &Device) -> Self {
+        let mut w = vec![0.0; fl.n_in * fl.n_out];
+        for o in 0..fl.n_out {
+            for i in 0..fl.n_in {
+                w[i * fl.n_out + o] = fl.weight[o * fl.n_in + i] / scale;
+            }
+        }
+        let b = fl.bias.iter().map(|v| v / scale).collect();
+        Self::from_values(w, b, fl.n_in, fl.n_out, device)
+    }
 }
 
 /// Uniform samples in `[-bound, bound]`.
@@ -68,6 +95,14 @@ pub(crate) fn values<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
     t.into_data()
         .try_to_vec::<f32>()
         .map_err(|e| NnError::Data(format!("reading a tensor back failed: {e:?}")))
+}
+
+/// Layer `l`'s pre-activation `z` plus `shifts[l - 1]` where there is one.
+fn shifted(z: Tensor<2>, l: usize, shifts: &[Tensor<2>]) -> Tensor<2> {
+    match l.checked_sub(1).and_then(|i| shifts.get(i)) {
+        Some(s) => z + s.clone(),
+        None => z,
+    }
 }
 
 /// An MLP whose hidden layers apply `activation` and whose last layer is linear.
@@ -155,10 +190,16 @@ impl Mlp {
     }
 
     /// The output at `a` (`[N, in]` -> `[N, out]`).
-    pub fn forward(&self, mut a: Tensor<2>) -> Tensor<2> {
+    pub fn forward(&self, a: Tensor<2>) -> Tensor<2> {
+        self.forward_shifted(a, &[])
+    }
+
+    /// [`Mlp::forward`] with `shifts[l - 1]` (`[N, out_l]`) added to the pre-activation of
+    /// layer l >= 1 (a per-shape bias: a conditioned layer's share of the code).
+    pub fn forward_shifted(&self, mut a: Tensor<2>, shifts: &[Tensor<2>]) -> Tensor<2> {
         let last = self.layers.len() - 1;
         for (l, layer) in self.layers.iter().enumerate() {
-            let z = layer.forward(a);
+            let z = shifted(layer.forward(a), l, shifts);
             a = if l == last { z } else { self.act(z) };
         }
         a
@@ -167,13 +208,24 @@ impl Mlp {
     /// The output at `a` (`[N, in]`) and its derivatives with respect to the first `k` input
     /// columns, as tangents `[k, N, out]` (block j = d output / d a_j).
     pub fn forward_with_tangents(&self, a: Tensor<2>, k: usize) -> (Tensor<2>, Tensor<3>) {
+        self.forward_with_tangents_shifted(a, k, &[])
+    }
+
+    /// [`Mlp::forward_with_tangents`] with the shifts of [`Mlp::forward_shifted`] (which do not
+    /// depend on the input, so the tangents pass them by).
+    pub fn forward_with_tangents_shifted(
+        &self,
+        a: Tensor<2>,
+        k: usize,
+        shifts: &[Tensor<2>],
+    ) -> (Tensor<2>, Tensor<3>) {
         let [n, _] = a.dims();
         let last = self.layers.len() - 1;
         let mut value = a;
         let mut tangents: Option<Tensor<3>> = None;
         for (l, layer) in self.layers.iter().enumerate() {
             let (_, n_out) = layer.dims();
-            let z = layer.forward(value);
+            let z = shifted(layer.forward(value), l, shifts);
             // Pre-activation tangents: t W (the first layer's input tangents are the basis
             // vectors, so t W is row j of W, broadcast over the points).
             let t_pre: Tensor<3> = match tangents {
@@ -202,22 +254,16 @@ impl Mlp {
     /// layers of a sine net.
     pub fn to_folded(&self) -> Result<Vec<FloatLayer>> {
         let last = self.layers.len() - 1;
-        let mut out = Vec::with_capacity(self.layers.len());
-        for (l, layer) in self.layers.iter().enumerate() {
-            let (n_in, n_out) = layer.dims();
-            let scale = if l == last { 1.0 } else { self.activation.fold_scale() };
-            let w = values(layer.weight.val())?;
-            let b = values(layer.bias.val())?;
-            let mut weight = vec![0.0; n_in * n_out];
-            for i in 0..n_in {
-                for o in 0..n_out {
-                    weight[o * n_in + i] = w[i * n_out + o] * scale;
-                }
-            }
-            let bias = b.iter().map(|v| v * scale).collect();
-            out.push(FloatLayer { weight, bias, n_in, n_out });
-        }
-        Ok(out)
+        self.layers
+            .iter()
+            .enumerate()
+            .map(|(l, layer)| layer.to_float(self.fold(l, last)))
+            .collect()
+    }
+
+    /// The factor layer `l` of `last + 1` is folded by (w0 for a sine layer, else 1).
+    pub fn fold(&self, l: usize, last: usize) -> f32 {
+        if l == last { 1.0 } else { self.activation.fold_scale() }
     }
 
     /// The inverse of [`Mlp::to_folded`].
@@ -227,15 +273,7 @@ impl Mlp {
             .iter()
             .enumerate()
             .map(|(l, fl)| {
-                let scale = if l == last { 1.0 } else { activation.fold_scale() };
-                let mut w = vec![0.0; fl.n_in * fl.n_out];
-                for o in 0..fl.n_out {
-                    for i in 0..fl.n_in {
-                        w[i * fl.n_out + o] = fl.weight[o * fl.n_in + i] / scale;
-                    }
-                }
-                let b = fl.bias.iter().map(|v| v / scale).collect();
-                Dense::from_values(w, b, fl.n_in, fl.n_out, device)
+                Dense::from_float(fl, if l == last { 1.0 } else { activation.fold_scale() }, device)
             })
             .collect();
         Self { layers, activation }

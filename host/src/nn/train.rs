@@ -556,6 +556,12 @@ pub fn dif_weights(model: &DifModel, cfg: &ModelConfig) -> Result<DifWeights> {
             layers: model.deform.mlp.to_folded()?,
             activation: cfg.deform.mlp.activation(),
         },
+        deform_cond: {
+            let last = model.deform.mlp.layers.len() - 1;
+            (model.deform.cond.iter().enumerate())
+                .map(|(i, c)| c.to_float(model.deform.mlp.fold(i + 1, last)))
+                .collect::<Result<_>>()?
+        },
     })
 }
 
@@ -952,7 +958,15 @@ mod tests {
 
     #[test]
     fn float_decoder_matches_burn_and_finite_differences() {
-        let cfg = small_config();
+        for condition_all in [false, true] {
+            let mut cfg = small_config();
+            cfg.deform.condition_all = condition_all;
+            float_decoder_matches_burn(&cfg);
+        }
+    }
+
+    fn float_decoder_matches_burn(cfg: &ModelConfig) {
+        let cfg = cfg.clone();
         let data = data(3, 256);
         let device = Device::flex().autodiff();
         let (model, _) =
@@ -992,7 +1006,9 @@ mod tests {
 
     #[test]
     fn model_files_round_trip() {
-        let cfg = small_config();
+        let mut cfg = small_config();
+        // The code in every Deform-Net layer: the files carry its later columns too.
+        cfg.deform.condition_all = true;
         let data = data(3, 256);
         let tc = TrainConfig { encoder_steps: 3, ..small_train(3, 4) };
         let model = train_model("toy", &cfg, &data, &[], &tc, &mut |_| {}).unwrap();

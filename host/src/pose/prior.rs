@@ -245,6 +245,7 @@ mod tests {
                 layers: vec![layer(3 + l, 16, 3), layer(16, 3, 4)],
                 activation: act,
             },
+            deform_cond: Vec::new(),
         };
         let prior = DifPrior::new(&dif);
         let z = vec![0.1, -0.2, 0.05, 0.3];
