@@ -591,6 +591,11 @@ pub struct EvalReport {
     /// its code fitted as the test shapes' are.
     #[serde(default)]
     pub part_agreement_labels_source: Stats,
+    /// Per test shape (in the test split's order), its mean agreement as the target of every
+    /// other test shape (none with a single test shape): the instances the model corresponds
+    /// badly whatever the source.
+    #[serde(default)]
+    pub part_agreement_by_target: Vec<Option<f32>>,
     /// Height-fraction error of the matched points (mean over test pairs of the mean).
     pub height_error: Stats,
     /// Where the first shape's matches go wrong: per (target part, nearest source part) pair of
@@ -751,6 +756,7 @@ pub fn evaluate(
     // measure's figures since 2026-12-16), and every ordered pair of test shapes.
     let (mut agree, mut agree_facing, mut height) = (Vec::new(), Vec::new(), Vec::new());
     let mut agree_all = Vec::new();
+    let mut by_target = vec![(0.0f32, 0usize); shapes.len()];
     let (mut mismatches, mut first_points) = (Vec::new(), 0usize);
     let decoders: Vec<Decoder> =
         codes.iter().map(|z| model.dif.decoder(z)).collect::<Result<_>>()?;
@@ -765,6 +771,10 @@ pub fn evaluate(
             }
             let pair = source.agreement(target);
             agree_all.push(pair.agreement);
+            if let Some((sum, n)) = by_target.get_mut(j) {
+                *sum += pair.agreement;
+                *n += 1;
+            }
             if i == 0 {
                 agree.push(pair.agreement);
                 agree_facing.push(pair.facing);
@@ -833,6 +843,10 @@ pub fn evaluate(
         part_agreement_facing: Stats::of(&agree_facing),
         part_agreement_all_pairs: Stats::of(&agree_all),
         part_agreement_labels_source: Stats::of(&agree_typical),
+        part_agreement_by_target: by_target
+            .iter()
+            .map(|&(sum, n)| (n > 0).then(|| sum / n as f32))
+            .collect(),
         height_error: Stats::of(&height),
         part_confusion: confusion(&mismatches, first_points),
         encode_and_extract_ms: Stats::of(&t_enc),
