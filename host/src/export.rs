@@ -91,6 +91,10 @@ pub struct NetConfig {
     /// without its code's later columns.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub condition_all: bool,
+    /// The model's per-object level offset (`train --level-offset`): refused as
+    /// `condition_all` is.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub level: bool,
 }
 
 fn default_beta() -> f32 {
@@ -105,6 +109,7 @@ impl NetConfig {
             activation: ActivationName::Sine,
             beta: 100.0,
             condition_all: false,
+            level: false,
         }
     }
 
@@ -272,13 +277,20 @@ impl FloatModel {
     pub fn from_bytes(safetensors: &[u8], config: ExportConfig) -> Result<Self> {
         let st = SafeTensors::deserialize(safetensors)
             .map_err(|e| ExportError::Weights(format!("not a safetensors file: {e}")))?;
-        if config.deform.condition_all {
-            return Err(ExportError::Config(
-                "the model's code conditions every Deform-Net layer (`train \
-                 --deform-condition-all`), which the onboard format (version 1) does not carry: \
-                 export a model trained without that flag"
-                    .into(),
-            ));
+        for (set, flag, what) in [
+            (
+                config.deform.condition_all,
+                "--deform-condition-all",
+                "the code in every Deform-Net layer",
+            ),
+            (config.deform.level, "--level-offset", "a per-object level offset"),
+        ] {
+            if set {
+                return Err(ExportError::Config(format!(
+                    "the model has {what} (`train {flag}`), which the onboard format \
+                     (version 1) does not carry: export a model trained without that flag"
+                )));
+            }
         }
         let net = |prefix: &str, c: &NetConfig, input: usize, output: usize| -> Result<FloatNet> {
             let layers = dims(input, &c.hidden, output)
@@ -742,6 +754,7 @@ mod tests {
             activation: act,
             beta: 100.0,
             condition_all: false,
+            level: false,
         };
         ExportConfig { latent_dim: latent, template: net.clone(), deform: net }
     }
@@ -831,6 +844,13 @@ mod tests {
         let refused = FloatModel::from_bytes(&bytes, conditioned);
         assert!(
             matches!(&refused, Err(ExportError::Config(m)) if m.contains("--deform-condition-all")),
+            "{refused:?}"
+        );
+        let mut levelled = m.config.clone();
+        levelled.deform.level = true;
+        let refused = FloatModel::from_bytes(&bytes, levelled);
+        assert!(
+            matches!(&refused, Err(ExportError::Config(m)) if m.contains("--level-offset")),
             "{refused:?}"
         );
         let too_wide = FloatModel::random(&config(ActivationName::Relu, 200, 4), 9);

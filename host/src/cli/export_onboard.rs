@@ -73,6 +73,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 activation,
                 beta: 100.0,
                 condition_all: false,
+                level: false,
             };
             let config =
                 ExportConfig { latent_dim: args.latent_dim, template: net.clone(), deform: net };

@@ -97,6 +97,10 @@ pub struct Args {
     /// The code conditions every Deform-Net layer (a per-object bias each), not only the first.
     #[arg(long)]
     pub deform_condition_all: bool,
+    /// A per-object level offset of the SDF from the code, sdf = T(x + D) + c(z) (a wall
+    /// thinner or thicker than the template's without a deformation across it).
+    #[arg(long)]
+    pub level_offset: bool,
     /// With `--evaluate-only`: take the held-out shapes of a dataset plan with this many
     /// training shapes (at least the model's own, so that none is a training shape), to
     /// measure two models trained on different counts on the same shapes.
@@ -447,6 +451,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let mut config = model_config(name, args.width, [args.deform_w0, args.template_w0])?;
     config.deform.condition_all = args.deform_condition_all;
+    config.deform.level = args.level_offset;
     let mut model = train_model(name, &config, &samples, &views, &cfg, &mut progress)
         .with_context(|| format!("training the {name} model"))?;
     dec_bar.finish();

@@ -273,6 +273,8 @@ pub struct DifWeights {
     /// The code's columns of Deform-Net layers 1.. (`[out_l, L]` each, folded), when the code
     /// conditions every layer.
     pub deform_cond: Vec<FloatLayer>,
+    /// The per-object level offset c(z) = w z + b (`[1, L]`), when the model has one.
+    pub level: Option<FloatLayer>,
 }
 
 impl DifWeights {
@@ -322,12 +324,27 @@ impl DifWeights {
                 layer.bias[o] += c.bias[o] + row.iter().zip(z).map(|(w, v)| w * v).sum::<f32>();
             }
         }
+        let level = match &self.level {
+            Some(c) if c.n_in == self.latent_dim && c.n_out == 1 => {
+                c.bias[0] + c.weight.iter().zip(z).map(|(w, v)| w * v).sum::<f32>()
+            }
+            Some(c) => {
+                return Err(NnError::Shape {
+                    name: "level offset".into(),
+                    got: vec![c.n_out, c.n_in],
+                    expected: vec![1, self.latent_dim],
+                });
+            }
+            None => 0.0,
+        };
         Ok(Decoder {
             template: self.template.clone(),
             deform,
             code: z.to_vec(),
             latent_weight,
             cond: self.deform_cond.clone(),
+            level,
+            level_weight: self.level.as_ref().map(|c| c.weight.clone()),
         })
     }
 }
@@ -347,6 +364,10 @@ pub struct Decoder {
     /// The code's columns of layers 1.. when the code conditions every layer (already folded
     /// into `deform`'s biases; kept for the gradient with respect to the code).
     cond: Vec<FloatLayer>,
+    /// The object's level offset (0 without one), added to every SDF value.
+    level: f32,
+    /// The level offset's weights `[L]`, for the gradient in the code.
+    level_weight: Option<Vec<f32>>,
 }
 
 /// One block's outputs of a reverse-mode evaluation: SDF, gradient in x, and (when asked)
@@ -399,7 +420,8 @@ impl Decoder {
         }
         let y: Vec<f32> = x.iter().zip(&dx).map(|(a, b)| a + b).collect();
         let mut gt = Vec::new();
-        let sdf = self.template.eval(&y, n, want_grad.then_some(&mut gt), s);
+        let mut sdf = self.template.eval(&y, n, want_grad.then_some(&mut gt), s);
+        sdf.iter_mut().for_each(|v| *v += self.level);
         let grad = if want_grad {
             (0..n)
                 .map(|p| {
@@ -476,12 +498,18 @@ impl Decoder {
                 faer::MatRef::from_row_major_slice(&self.latent_weight, h, l),
             );
             gz.iter_mut().zip(g0).for_each(|(a, b)| *a += b);
+            if let Some(w) = &self.level_weight {
+                for row in gz.chunks_exact_mut(l) {
+                    row.iter_mut().zip(w).for_each(|(r, w)| *r += w);
+                }
+            }
             gz
         } else {
             Vec::new()
         };
         s.tape = [tape_d, tape_t];
-        ReverseOut { sdf: out.into_iter().step_by(no).collect(), grad, latent }
+        let sdf = out.into_iter().step_by(no).map(|v| v + self.level).collect();
+        ReverseOut { sdf, grad, latent }
     }
 
     /// SDF, exact gradient and the gradient with respect to the code (`[n, latent]`
@@ -698,6 +726,7 @@ pub(crate) mod tests {
                 activation: act,
             },
             deform_cond: if conditioned { vec![layer(l, 16, 7), layer(l, 3, 8)] } else { vec![] },
+            level: conditioned.then(|| layer(l, 1, 9)),
         };
         let z = vec![0.1, -0.2, 0.05, 0.3];
         let pts = (0..300)

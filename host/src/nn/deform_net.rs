@@ -28,11 +28,15 @@ pub struct DeformNetConfig {
     /// each gets a per-object bias (free per point once folded).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub condition_all: bool,
+    /// A per-object level offset of the SDF from the code, sdf = T(x + D) + c(z): a shell's
+    /// wall thinner or thicker than the template's without a deformation across it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub level: bool,
 }
 
 impl Default for DeformNetConfig {
     fn default() -> Self {
-        Self { mlp: MlpConfig::siren(32, 3), condition_all: false }
+        Self { mlp: MlpConfig::siren(32, 3), condition_all: false, level: false }
     }
 }
 
@@ -43,6 +47,8 @@ pub struct DeformNet {
     pub mlp: Mlp,
     /// With `condition_all`: the code's columns of layers 1.. (L -> out_l each, training form).
     pub cond: Vec<Dense>,
+    /// With `level`: the level offset c(z) = z w + b, L -> 1 (zero at the start).
+    pub level: Option<Dense>,
 }
 
 impl DeformNet {
@@ -71,7 +77,18 @@ impl DeformNet {
         } else {
             Vec::new()
         };
-        Self { mlp, cond }
+        let level = cfg
+            .level
+            .then(|| Dense::from_values(vec![0.0; latent_dim], vec![0.0], latent_dim, 1, device));
+        Self { mlp, cond, level }
+    }
+
+    /// `sdf + c(z)` where the net has a level offset.
+    pub fn with_level(&self, sdf: Tensor<2>, z: Tensor<2>) -> Tensor<2> {
+        match &self.level {
+            Some(c) => sdf + c.forward(z),
+            None => sdf,
+        }
     }
 
     /// The code's share of layers 1.. (`[N, out_l]` each; none without `condition_all`).
@@ -116,16 +133,17 @@ pub fn dif_sdf(
     x: Tensor<2>,
     z: Tensor<2>,
 ) -> Tensor<2> {
-    let dx = deform.forward(x.clone(), z);
-    template.forward(x + dx)
+    let dx = deform.forward(x.clone(), z.clone());
+    deform.with_level(template.forward(x + dx), z)
 }
 
 /// The DIF-Decoder with exact input derivatives: three tangents through each net, then the chain
 /// rule d sdf / d x_j = dT/dy_j + sum_i dT/dy_i * d dx_i / d x_j.
 pub fn dif_eval(template: &TemplateNet, deform: &DeformNet, x: Tensor<2>, z: Tensor<2>) -> DifEval {
     let [n, _] = x.dims();
-    let (dx, jacobian) = deform.forward_with_jacobian(x.clone(), z);
+    let (dx, jacobian) = deform.forward_with_jacobian(x.clone(), z.clone());
     let (sdf, gt) = template.forward_with_gradient(x + dx.clone());
+    let sdf = deform.with_level(sdf, z);
     let through = (gt.clone().unsqueeze_dim::<3>(0) * jacobian.clone())
         .sum_dim(2)
         .reshape([3, n])

@@ -98,7 +98,8 @@ impl FrozenDecoder {
         let cond = (dif.deform_cond.iter().enumerate())
             .map(|(i, c)| Dense::from_float(c, mlp.fold(i + 1, last), &device))
             .collect();
-        let deform = DeformNet { mlp, cond }.no_grad();
+        let level = dif.level.as_ref().map(|c| Dense::from_float(c, 1.0, &device));
+        let deform = DeformNet { mlp, cond, level }.no_grad();
         let l = dif.latent_dim;
         // Start from the mean training code (zero without codes).
         let mut init = vec![0.0f32; l];

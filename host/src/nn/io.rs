@@ -109,6 +109,9 @@ impl ShapeModel {
         push_layers(&mut tensors, "template", &self.dif.template.layers);
         push_layers(&mut tensors, "deform", &self.dif.deform.layers);
         push_layers(&mut tensors, "deform.cond", &self.dif.deform_cond);
+        if let Some(c) = &self.dif.level {
+            push_layers(&mut tensors, "deform.level", std::slice::from_ref(c));
+        }
         if !self.latents.is_empty() {
             let flat: Vec<f32> = self.latents.iter().flatten().copied().collect();
             tensors.push((
@@ -170,6 +173,11 @@ impl ShapeModel {
         } else {
             Vec::new()
         };
+        let level = if config.deform.level {
+            reader.layers("deform.level", &[(l, 1)])?.pop()
+        } else {
+            None
+        };
         let latents = if st.names().contains(&"latents") {
             let (shape, flat) = reader.tensor("latents")?;
             if shape.len() != 2 || shape[1] != l {
@@ -203,7 +211,7 @@ impl ShapeModel {
             None => None,
         };
         Ok(Self {
-            dif: DifWeights { latent_dim: l, template, deform, deform_cond },
+            dif: DifWeights { latent_dim: l, template, deform, deform_cond, level },
             latents,
             encoder,
             config,

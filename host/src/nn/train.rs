@@ -562,6 +562,7 @@ pub fn dif_weights(model: &DifModel, cfg: &ModelConfig) -> Result<DifWeights> {
                 .map(|(i, c)| c.to_float(model.deform.mlp.fold(i + 1, last)))
                 .collect::<Result<_>>()?
         },
+        level: model.deform.level.as_ref().map(|c| c.to_float(1.0)).transpose()?,
     })
 }
 
@@ -958,9 +959,10 @@ mod tests {
 
     #[test]
     fn float_decoder_matches_burn_and_finite_differences() {
-        for condition_all in [false, true] {
+        for conditioned in [false, true] {
             let mut cfg = small_config();
-            cfg.deform.condition_all = condition_all;
+            cfg.deform.condition_all = conditioned;
+            cfg.deform.level = conditioned;
             float_decoder_matches_burn(&cfg);
         }
     }
@@ -1009,6 +1011,7 @@ mod tests {
         let mut cfg = small_config();
         // The code in every Deform-Net layer: the files carry its later columns too.
         cfg.deform.condition_all = true;
+        cfg.deform.level = true;
         let data = data(3, 256);
         let tc = TrainConfig { encoder_steps: 3, ..small_train(3, 4) };
         let model = train_model("toy", &cfg, &data, &[], &tc, &mut |_| {}).unwrap();

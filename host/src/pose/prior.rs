@@ -246,6 +246,7 @@ mod tests {
                 activation: act,
             },
             deform_cond: Vec::new(),
+            level: None,
         };
         let prior = DifPrior::new(&dif);
         let z = vec![0.1, -0.2, 0.05, 0.3];
