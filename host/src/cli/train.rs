@@ -183,6 +183,21 @@ fn model_config(
     Ok(config)
 }
 
+/// The network-shape flags given (`--evaluate-only` takes the networks from the model file,
+/// so there they would be silently ignored).
+fn architecture_flags(args: &Args) -> Vec<&'static str> {
+    [
+        ("--width", args.width.is_some()),
+        ("--deform-w0", args.deform_w0.is_some()),
+        ("--template-w0", args.template_w0.is_some()),
+        ("--deform-condition-all", args.deform_condition_all),
+        ("--level-offset", args.level_offset),
+    ]
+    .into_iter()
+    .filter_map(|(flag, given)| given.then_some(flag))
+    .collect()
+}
+
 /// The training samples' counts, with `--near-sigma` if given.
 fn training_counts(near_sigma: Option<&[f32]>) -> anyhow::Result<SampleCounts> {
     let mut counts = SampleCounts::default();
@@ -387,6 +402,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.weights.template_eikonal_target = template_eikonal_target(args.template_eikonal_target)?;
     fit_latent_weight(args.fit_latent_weight)?;
     if args.evaluate_only {
+        let fixed = architecture_flags(&args);
+        if !fixed.is_empty() {
+            return Err(BadInput(format!(
+                "{}: with --evaluate-only the networks are the model file's (in --out); drop \
+                 them, or train a model with them first",
+                fixed.join(", ")
+            ))
+            .into());
+        }
         if args.eval == 0 && args.meshes.is_none() {
             return Err(BadInput(
                 "--evaluate-only needs --eval N (N held-out shapes) or --meshes DIR".into(),
@@ -552,6 +576,30 @@ mod tests {
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad:?}: {err}");
             assert!(err.to_string().contains("TIGHT,WIDE"), "{bad:?}: {err}");
         }
+    }
+
+    #[test]
+    fn network_flags_are_listed_for_the_evaluate_only_refusal() {
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: Args,
+        }
+        let parse = |extra: &[&str]| {
+            let mut argv = vec!["train", "--category", "bowl", "--evaluate-only", "--eval", "4"];
+            argv.extend_from_slice(extra);
+            <Cli as clap::Parser>::try_parse_from(argv).unwrap().args
+        };
+        assert!(architecture_flags(&parse(&[])).is_empty());
+        assert!(architecture_flags(&parse(&["--fit-latent-weight", "100"])).is_empty());
+        assert_eq!(
+            architecture_flags(&parse(&["--width", "16", "--level-offset"])),
+            ["--width", "--level-offset"]
+        );
+        assert_eq!(
+            architecture_flags(&parse(&["--deform-condition-all", "--template-w0", "20"])),
+            ["--template-w0", "--deform-condition-all"]
+        );
     }
 
     #[test]
