@@ -4,6 +4,11 @@
 //! the code is concatenated to the point (DeepSDF / Deep Implicit Templates style): layer 0 takes
 //! `[x0, x1, x2, z0..z_{L-1}]`, so the latent's share of the first layer is a per-object bias,
 //! computed once per object by the onboard core. Default (3 + 32) -> 32 x 3 -> 3.
+//!
+//! Two options, off in the shipped models and refused by `export-onboard` until the onboard
+//! format carries them (measured in docs/MEASUREMENTS.md, issue 4): `condition_all`, the code
+//! in every layer (each layer's share is again a per-object bias), and `level`, a per-object
+//! SDF level c(z) added to the template's value.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
