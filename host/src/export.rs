@@ -839,20 +839,19 @@ mod tests {
             Err(ExportError::Weights(_))
         ));
         // A model the onboard format cannot carry is refused, not exported without a part.
-        let mut conditioned = m.config.clone();
-        conditioned.deform.condition_all = true;
-        let refused = FloatModel::from_bytes(&bytes, conditioned);
-        assert!(
-            matches!(&refused, Err(ExportError::Config(m)) if m.contains("--deform-condition-all")),
-            "{refused:?}"
-        );
-        let mut levelled = m.config.clone();
-        levelled.deform.level = true;
-        let refused = FloatModel::from_bytes(&bytes, levelled);
-        assert!(
-            matches!(&refused, Err(ExportError::Config(m)) if m.contains("--level-offset")),
-            "{refused:?}"
-        );
+        let options: [(fn(&mut NetConfig), &str); 2] = [
+            (|d| d.condition_all = true, "--deform-condition-all"),
+            (|d| d.level = true, "--level-offset"),
+        ];
+        for (set, flag) in options {
+            let mut config = m.config.clone();
+            set(&mut config.deform);
+            let refused = FloatModel::from_bytes(&bytes, config);
+            assert!(
+                matches!(&refused, Err(ExportError::Config(m)) if m.contains(flag)),
+                "{flag}: {refused:?}"
+            );
+        }
         let too_wide = FloatModel::random(&config(ActivationName::Relu, 200, 4), 9);
         assert!(matches!(quantize(&too_wide), Err(ExportError::Format(_))));
         let missing = FloatModel::load(
