@@ -839,13 +839,10 @@ mod tests {
             Err(ExportError::Weights(_))
         ));
         // A model the onboard format cannot carry is refused, not exported without a part.
-        let options: [(fn(&mut NetConfig), &str); 2] = [
-            (|d| d.condition_all = true, "--deform-condition-all"),
-            (|d| d.level = true, "--level-offset"),
-        ];
-        for (set, flag) in options {
+        let options = [(true, false, "--deform-condition-all"), (false, true, "--level-offset")];
+        for (condition_all, level, flag) in options {
             let mut config = m.config.clone();
-            set(&mut config.deform);
+            (config.deform.condition_all, config.deform.level) = (condition_all, level);
             let refused = FloatModel::from_bytes(&bytes, config);
             assert!(
                 matches!(&refused, Err(ExportError::Config(m)) if m.contains(flag)),
