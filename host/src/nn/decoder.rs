@@ -34,6 +34,12 @@ impl FloatLayer {
         self.weight.len() + self.bias.len()
     }
 
+    /// `b[o] + W[o, :] . v`: output `o` at one input `v` (`[n_in]`).
+    fn row_at(&self, o: usize, v: &[f32]) -> f32 {
+        let row = &self.weight[o * self.n_in..(o + 1) * self.n_in];
+        self.bias[o] + row.iter().zip(v).map(|(w, x)| w * x).sum::<f32>()
+    }
+
     /// `out = a W^T + b` for the `n` rows of `a` (`[n, n_in]` row-major): one GEMM.
     pub(crate) fn forward_rows(&self, a: &[f32], n: usize, out: &mut Vec<f32>) {
         self.apply(a, n, true, out);
@@ -80,13 +86,27 @@ impl FloatLayer {
 /// input). An empty inner dimension gives zeros.
 #[inline(always)]
 fn gemm(out: &mut [f32], lhs: faer::MatRef<'_, f32>, rhs: faer::MatRef<'_, f32>) {
+    gemm_into(out, lhs, rhs, faer::Accum::Replace);
+}
+
+/// [`gemm`] with faer's `accum`: `Add` adds the product to `out` (an empty inner dimension
+/// then leaves it as it is).
+#[inline(always)]
+fn gemm_into(
+    out: &mut [f32],
+    lhs: faer::MatRef<'_, f32>,
+    rhs: faer::MatRef<'_, f32>,
+    accum: faer::Accum,
+) {
     let (n, m) = (lhs.nrows(), rhs.ncols());
     if lhs.ncols() == 0 {
-        out.fill(0.0);
+        if matches!(accum, faer::Accum::Replace) {
+            out.fill(0.0);
+        }
         return;
     }
     let dst = faer::MatMut::from_row_major_slice_mut(&mut out[..n * m], n, m);
-    faer::linalg::matmul::matmul(dst, faer::Accum::Replace, lhs, rhs, 1.0f32, faer::Par::Seq);
+    faer::linalg::matmul::matmul(dst, accum, lhs, rhs, 1.0f32, faer::Par::Seq);
 }
 
 /// An MLP in model-file form: hidden layers apply `activation`, the last is linear.
@@ -320,14 +340,11 @@ impl DifWeights {
         // The code's share of layers 1.. (when it conditions every layer) is a bias too.
         for (layer, c) in deform.layers[1..].iter_mut().zip(&self.deform_cond) {
             for o in 0..c.n_out.min(layer.n_out) {
-                let row = &c.weight[o * c.n_in..(o + 1) * c.n_in];
-                layer.bias[o] += c.bias[o] + row.iter().zip(z).map(|(w, v)| w * v).sum::<f32>();
+                layer.bias[o] += c.row_at(o, z);
             }
         }
         let level = match &self.level {
-            Some(c) if c.n_in == self.latent_dim && c.n_out == 1 => {
-                c.bias[0] + c.weight.iter().zip(z).map(|(w, v)| w * v).sum::<f32>()
-            }
+            Some(c) if c.n_in == self.latent_dim && c.n_out == 1 => c.row_at(0, z),
             Some(c) => {
                 return Err(NnError::Shape {
                     name: "level offset".into(),
@@ -491,13 +508,14 @@ impl Decoder {
         let grad = (0..n).map(|p| [0, 1, 2].map(|k| gy[3 * p + k] + gx[3 * p + k])).collect();
         let latent = if want_latent && l > 0 {
             let h = d0.n_out;
-            let mut g0 = vec![0.0f32; n * l];
-            gemm(
-                &mut g0,
+            // Layer 0's share on top of the later layers' (or alone: then in place).
+            let accum = if self.cond.is_empty() { faer::Accum::Replace } else { faer::Accum::Add };
+            gemm_into(
+                &mut gz,
                 faer::MatRef::from_row_major_slice(&gd[..n * h], n, h),
                 faer::MatRef::from_row_major_slice(&self.latent_weight, h, l),
+                accum,
             );
-            gz.iter_mut().zip(g0).for_each(|(a, b)| *a += b);
             if let Some(w) = &self.level_weight {
                 for row in gz.chunks_exact_mut(l) {
                     row.iter_mut().zip(w).for_each(|(r, w)| *r += w);

@@ -15,9 +15,10 @@ use burn::tensor::{Device, Tensor};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use super::MlpConfig;
+use super::decoder::{DifWeights, FloatLayer};
 use super::tangent::{Dense, Mlp};
 use super::template_net::TemplateNet;
+use super::{MlpConfig, Result};
 
 /// Scale of the last layer's initial weights: the deformation starts near zero, so the template
 /// first learns the category's mean shape.
@@ -85,6 +86,28 @@ impl DeformNet {
         let level = cfg
             .level
             .then(|| Dense::from_values(vec![0.0; latent_dim], vec![0.0], latent_dim, 1, device));
+        Self { mlp, cond, level }
+    }
+
+    /// The options' layers in model-file form: the code's columns of layers 1.. (folded as
+    /// their layers are) and the level offset.
+    pub fn options_to_float(&self) -> Result<(Vec<FloatLayer>, Option<FloatLayer>)> {
+        let last = self.mlp.layers.len() - 1;
+        let cond = (self.cond.iter().enumerate())
+            .map(|(i, c)| c.to_float(self.mlp.fold(i + 1, last)))
+            .collect::<Result<_>>()?;
+        Ok((cond, self.level.as_ref().map(|c| c.to_float(1.0)).transpose()?))
+    }
+
+    /// The Deform-Net of model-file weights (the inverse of [`Mlp::to_folded`] and
+    /// [`DeformNet::options_to_float`]).
+    pub fn from_float(dif: &DifWeights, device: &Device) -> Self {
+        let mlp = Mlp::from_folded(&dif.deform.layers, dif.deform.activation, device);
+        let last = mlp.layers.len() - 1;
+        let cond = (dif.deform_cond.iter().enumerate())
+            .map(|(i, c)| Dense::from_float(c, mlp.fold(i + 1, last), device))
+            .collect();
+        let level = dif.level.as_ref().map(|c| Dense::from_float(c, 1.0, device));
         Self { mlp, cond, level }
     }
 

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use super::deform_net::{DeformNet, dif_sdf};
 use super::io::ShapeModel;
-use super::tangent::{Dense, Mlp, values};
+use super::tangent::{Mlp, values};
 use super::template_net::TemplateNet;
 use super::{NnError, Result};
 use crate::samples::ShapeSamples;
@@ -93,13 +93,7 @@ impl FrozenDecoder {
             mlp: Mlp::from_folded(&dif.template.layers, dif.template.activation, &device),
         }
         .no_grad();
-        let mlp = Mlp::from_folded(&dif.deform.layers, dif.deform.activation, &device);
-        let last = mlp.layers.len() - 1;
-        let cond = (dif.deform_cond.iter().enumerate())
-            .map(|(i, c)| Dense::from_float(c, mlp.fold(i + 1, last), &device))
-            .collect();
-        let level = dif.level.as_ref().map(|c| Dense::from_float(c, 1.0, &device));
-        let deform = DeformNet { mlp, cond, level }.no_grad();
+        let deform = DeformNet::from_float(dif, &device).no_grad();
         let l = dif.latent_dim;
         // Start from the mean training code (zero without codes).
         let mut init = vec![0.0f32; l];

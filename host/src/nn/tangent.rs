@@ -263,7 +263,7 @@ impl Mlp {
 
     /// The factor layer `l` of `last + 1` is folded by (w0 for a sine layer, else 1).
     pub fn fold(&self, l: usize, last: usize) -> f32 {
-        if l == last { 1.0 } else { self.activation.fold_scale() }
+        layer_fold(self.activation, l, last)
     }
 
     /// The inverse of [`Mlp::to_folded`].
@@ -272,12 +272,16 @@ impl Mlp {
         let layers = layers
             .iter()
             .enumerate()
-            .map(|(l, fl)| {
-                Dense::from_float(fl, if l == last { 1.0 } else { activation.fold_scale() }, device)
-            })
+            .map(|(l, fl)| Dense::from_float(fl, layer_fold(activation, l, last), device))
             .collect();
         Self { layers, activation }
     }
+}
+
+/// The factor layer `l` of an MLP whose last layer is `last` is folded by: the activation's
+/// (w0 for sines) for a hidden layer, 1 for the linear output layer.
+fn layer_fold(activation: Activation, l: usize, last: usize) -> f32 {
+    if l == last { 1.0 } else { activation.fold_scale() }
 }
 
 #[cfg(test)]

@@ -546,6 +546,7 @@ pub fn train_decoder(
 
 /// The float form of a trained model's networks.
 pub fn dif_weights(model: &DifModel, cfg: &ModelConfig) -> Result<DifWeights> {
+    let (deform_cond, level) = model.deform.options_to_float()?;
     Ok(DifWeights {
         latent_dim: cfg.latent_dim,
         template: FloatMlp {
@@ -556,13 +557,8 @@ pub fn dif_weights(model: &DifModel, cfg: &ModelConfig) -> Result<DifWeights> {
             layers: model.deform.mlp.to_folded()?,
             activation: cfg.deform.mlp.activation(),
         },
-        deform_cond: {
-            let last = model.deform.mlp.layers.len() - 1;
-            (model.deform.cond.iter().enumerate())
-                .map(|(i, c)| c.to_float(model.deform.mlp.fold(i + 1, last)))
-                .collect::<Result<_>>()?
-        },
-        level: model.deform.level.as_ref().map(|c| c.to_float(1.0)).transpose()?,
+        deform_cond,
+        level,
     })
 }
 
@@ -963,12 +959,11 @@ mod tests {
             let mut cfg = small_config();
             cfg.deform.condition_all = conditioned;
             cfg.deform.level = conditioned;
-            float_decoder_matches_burn(&cfg);
+            float_decoder_matches_burn(cfg);
         }
     }
 
-    fn float_decoder_matches_burn(cfg: &ModelConfig) {
-        let cfg = cfg.clone();
+    fn float_decoder_matches_burn(cfg: ModelConfig) {
         let data = data(3, 256);
         let device = Device::flex().autodiff();
         let (model, _) =
