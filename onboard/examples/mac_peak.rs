@@ -8,7 +8,10 @@
 //!   summed in i16 by `vpaddsw` (the most an int8 kernel could reach, if its sums never
 //!   saturated) or widened by `vpmaddwd` with ones and summed by `vpaddd` (an exact int8 kernel
 //!   without VNNI): the ceiling of narrower weights and activations on this core;
-//! - f32: `vfmadd231ps` on 256 bits (8 MACs), what an f32 kernel with FMA could reach.
+//! - f32: `vfmadd231ps` on 256 bits (8 MACs), what an f32 kernel with FMA could reach;
+//! - with AVX-512 F, VL and VNNI: int16 pairs by `vpdpwssd` (the multiply and the sum in one
+//!   instruction) on 256 and 512 bits, and f32 `vfmadd231ps` on 512 bits (faer's GEMM, the
+//!   host's float path, takes AVX-512 where it finds it).
 //!
 //! Run: `cargo run --release -p transgrasp-onboard --example mac_peak`
 //! (x86-64 with AVX2 and FMA; elsewhere it says so and exits).
@@ -16,8 +19,10 @@
 #[cfg(target_arch = "x86_64")]
 mod peak {
     use core::arch::x86_64::{
-        __m256, __m256i, _mm256_add_epi32, _mm256_adds_epi16, _mm256_fmadd_ps, _mm256_madd_epi16,
-        _mm256_maddubs_epi16, _mm256_set1_epi8, _mm256_set1_epi16, _mm256_set1_ps,
+        __m256, __m256i, __m512, __m512i, _mm256_add_epi32, _mm256_adds_epi16, _mm256_dpwssd_epi32,
+        _mm256_fmadd_ps, _mm256_madd_epi16, _mm256_maddubs_epi16, _mm256_set1_epi8,
+        _mm256_set1_epi16, _mm256_set1_ps, _mm512_dpwssd_epi32, _mm512_fmadd_ps, _mm512_set1_epi16,
+        _mm512_set1_ps,
     };
     use std::hint::black_box;
     use std::time::Instant;
@@ -81,6 +86,47 @@ mod peak {
         acc
     }
 
+    /// int16 pairs by `vpdpwssd` on 256 bits (AVX-512 VL + VNNI).
+    #[target_feature(enable = "avx2,avx512f,avx512vl,avx512vnni")]
+    fn vnni256(iterations: usize) -> [__m256i; CHAINS] {
+        let b = _mm256_set1_epi16(black_box(1));
+        let x = _mm256_set1_epi16(black_box(3));
+        let mut acc = [_mm256_set1_epi16(0); CHAINS];
+        for _ in 0..iterations {
+            for av in acc.iter_mut() {
+                *av = _mm256_dpwssd_epi32(*av, x, b);
+            }
+        }
+        acc
+    }
+
+    /// int16 pairs by `vpdpwssd` on 512 bits.
+    #[target_feature(enable = "avx512f,avx512vnni")]
+    fn vnni512(iterations: usize) -> [__m512i; CHAINS] {
+        let b = _mm512_set1_epi16(black_box(1));
+        let x = _mm512_set1_epi16(black_box(3));
+        let mut acc = [_mm512_set1_epi16(0); CHAINS];
+        for _ in 0..iterations {
+            for av in acc.iter_mut() {
+                *av = _mm512_dpwssd_epi32(*av, x, b);
+            }
+        }
+        acc
+    }
+
+    /// f32 `vfmadd231ps` on 512 bits (16 MACs).
+    #[target_feature(enable = "avx512f")]
+    fn f32_fma512(iterations: usize) -> [__m512; CHAINS] {
+        let (a, b) = (_mm512_set1_ps(black_box(1.000_001)), _mm512_set1_ps(black_box(1e-9)));
+        let mut acc = [_mm512_set1_ps(0.0); CHAINS];
+        for _ in 0..iterations {
+            for v in acc.iter_mut() {
+                *v = _mm512_fmadd_ps(a, *v, b);
+            }
+        }
+        acc
+    }
+
     /// The best of five runs, in G MAC/s.
     fn best(macs_per_iteration: f64, run: impl Fn(usize)) -> f64 {
         (0..5)
@@ -124,6 +170,35 @@ mod peak {
         println!(
             "best integer / f32 peak: {:.2}x",
             i16_rate.max(i8_rate).max(i8_wide_rate) / f32_rate
+        );
+        let avx512 = std::is_x86_feature_detected!("avx512f")
+            && std::is_x86_feature_detected!("avx512vl")
+            && std::is_x86_feature_detected!("avx512vnni");
+        if !avx512 {
+            println!("no AVX-512 F + VL + VNNI on this CPU");
+            return;
+        }
+        #[allow(unsafe_code)]
+        // SAFETY: AVX-512 F, VL and VNNI were detected above.
+        let vnni256_rate = best((CHAINS * 16) as f64, |n| {
+            black_box(unsafe { vnni256(n) });
+        });
+        #[allow(unsafe_code)]
+        // SAFETY: as above.
+        let vnni512_rate = best((CHAINS * 32) as f64, |n| {
+            black_box(unsafe { vnni512(n) });
+        });
+        #[allow(unsafe_code)]
+        // SAFETY: as above.
+        let f32_512_rate = best((CHAINS * 16) as f64, |n| {
+            black_box(unsafe { f32_fma512(n) });
+        });
+        println!("int16 pairs (vpdpwssd, 256 bits):          {vnni256_rate:.1} G MAC/s");
+        println!("int16 pairs (vpdpwssd, 512 bits):          {vnni512_rate:.1} G MAC/s");
+        println!("f32 FMA (vfmadd231ps, 512 bits):          {f32_512_rate:.1} G MAC/s");
+        println!(
+            "best VNNI / best f32 peak: {:.2}x",
+            vnni256_rate.max(vnni512_rate) / f32_rate.max(f32_512_rate)
         );
     }
 }

@@ -352,12 +352,13 @@ impl<'a> Decoder<'a> {
 
     /// The point-major tables when the queries take them ([`Decoder::point_major`]).
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
-    pub(crate) fn point_major_tables(&self) -> Option<&super::narrow::Narrow> {
+    pub(crate) fn point_major_tables(
+        &self,
+    ) -> Option<(&super::narrow::Narrow, super::narrow::Kernels)> {
         let on = self.point_major
             && super::isa::point_major()
-            && self.arithmetic == Arithmetic::FixedPointValues
-            && super::isa::level() >= super::isa::Level::Avx2;
-        if on { self.narrow.as_ref() } else { None }
+            && self.arithmetic == Arithmetic::FixedPointValues;
+        if on { self.narrow.as_ref().zip(super::narrow::Kernels::detect()) } else { None }
     }
 
     /// Turns the point-major kernels off (`false`: every query through the blocked kernels,
@@ -843,12 +844,8 @@ impl Sdf for Decoder<'_> {
     /// The same bits either way.
     fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if let Some(narrow) = self.point_major_tables() {
-            #[allow(unsafe_code)]
-            // SAFETY: `point_major_tables` found AVX2 and FMA on this CPU (`isa::level`).
-            unsafe {
-                super::narrow::distances(narrow, points, out)
-            };
+        if let Some((narrow, kernels)) = self.point_major_tables() {
+            kernels.distances(narrow, points, out);
             return;
         }
         let n = points.len().min(out.len());
@@ -875,12 +872,8 @@ impl Sdf for Decoder<'_> {
         gradients: &mut [Vec3],
     ) {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if let Some(narrow) = self.point_major_tables() {
-            #[allow(unsafe_code)]
-            // SAFETY: `point_major_tables` found AVX2 and FMA on this CPU (`isa::level`).
-            unsafe {
-                super::narrow::distances_gradients(narrow, points, distances, gradients)
-            };
+        if let Some((narrow, kernels)) = self.point_major_tables() {
+            kernels.distances_gradients(narrow, points, distances, gradients);
             return;
         }
         if self.fits(NARROW_WIDTH, NARROW_TAPE) {

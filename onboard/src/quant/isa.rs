@@ -4,7 +4,8 @@
 //!
 //! The portable build targets the baseline of its target (SSE2 on x86-64). With AVX2 and FMA
 //! the decoder's blocks run a copy compiled for them ([`Level::Avx2`]); with AVX-512 F, BW and
-//! VNNI as well, the fixed-point layers' integer sums use `vpdpwssd` ([`Level::Avx512`]). All
+//! VNNI as well, the fixed-point layers' integer sums use `vpdpwssd` ([`Level::Avx512`]: the
+//! blocked kernels on 512 bits, the point-major ones on 256 bits, which needs VL). All
 //! levels give the same bits: the integer sums are exact, and Rust never contracts `a * b + c`
 //! into an FMA, so wider f32 lanes change nothing but the speed (a test checks it).
 //!
@@ -26,7 +27,7 @@ pub enum Level {
     Portable,
     /// AVX2 and FMA.
     Avx2,
-    /// AVX2, FMA and AVX-512 F, BW, VNNI.
+    /// AVX2, FMA and AVX-512 F, BW, VL, VNNI.
     Avx512,
 }
 
@@ -38,6 +39,7 @@ pub fn level() -> Level {
         let avx512 = avx2
             && std::is_x86_feature_detected!("avx512f")
             && std::is_x86_feature_detected!("avx512bw")
+            && std::is_x86_feature_detected!("avx512vl")
             && std::is_x86_feature_detected!("avx512vnni");
         let detected = if avx512 {
             Level::Avx512

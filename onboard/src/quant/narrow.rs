@@ -1,5 +1,5 @@
-//! Point-major AVX2 kernels for narrow models (every layer at most [`WIDTH`] = 32 channels
-//! wide, sine activations: the shipped models), with `std` on x86-64.
+//! Point-major AVX2 and AVX-512 VNNI kernels for narrow models (every layer at most
+//! [`WIDTH`] = 32 channels wide, sine activations: the shipped models), with `std` on x86-64.
 //!
 //! The blocked kernels ([`super::kernels`], [`super::fixed`]) keep a block's activations per
 //! channel, `P` points in the lanes: right for wide layers, where each weight is used on many
@@ -17,6 +17,9 @@
 //! lanes by `vpmulhrsw`: the next layer's operand as it comes), the output layer's sums
 //! rescaled to f32 (`sum * (2^-15 * s_row) + b`), and the reverse-mode backward pass in f32
 //! with the blocked path's grouping of rows (four at a time, then one by one), from zero.
+//! With AVX-512 VNNI ([`Level::Avx512`]) the dense layers' multiply-adds are `vpdpwssd`, one
+//! instruction for `vpmaddwd` and `vpaddd` (the same i32 sums), on 256 bits: [`Kernels`]
+//! picks the build, and `TRANSGRASP_KERNELS=avx2` keeps the AVX2 one.
 //! A point whose layer-0 pre-activation is out of the sine's range or NaN is poisoned (its
 //! outputs and tape NaN) as the blocked path's NaN lanes poison it.
 //!
@@ -30,15 +33,16 @@ use core::arch::x86_64::{
     _mm_set1_ps, _mm_setzero_ps, _mm_shuffle_epi32, _mm256_add_epi16, _mm256_add_epi32,
     _mm256_add_ps, _mm256_adds_epi16, _mm256_and_ps, _mm256_andnot_ps, _mm256_castps_si256,
     _mm256_castsi256_si128, _mm256_cmp_ps, _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps,
-    _mm256_cvtss_f32, _mm256_extracti128_si256, _mm256_madd_epi16, _mm256_max_epi16,
-    _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_mullo_epi32, _mm256_packs_epi32,
-    _mm256_permute_ps, _mm256_permute2f128_ps, _mm256_permute4x64_epi64, _mm256_set1_epi16,
-    _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_setzero_si256, _mm256_srai_epi32,
-    _mm256_sub_epi16, _mm256_sub_epi32, _mm256_sub_ps,
+    _mm256_cvtss_f32, _mm256_dpwssd_epi32, _mm256_extracti128_si256, _mm256_madd_epi16,
+    _mm256_max_epi16, _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_mullo_epi32,
+    _mm256_packs_epi32, _mm256_permute_ps, _mm256_permute2f128_ps, _mm256_permute4x64_epi64,
+    _mm256_set1_epi16, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_setzero_si256,
+    _mm256_srai_epi32, _mm256_sub_epi16, _mm256_sub_epi32, _mm256_sub_ps,
 };
 
 use super::fixed::pair_word;
 use super::format::{Activation, DEFORM_OUT, MAX_WIDTH, Model, NetView, POINT_DIM};
+use super::isa::{self, Level};
 use super::kernels::{MAX_SINE_ARG, ROUND_MAGIC};
 use super::phase::{INV_Q15, INV_TAU, QUARTER, SIN_POLY, row_phase};
 use crate::sdf::Vec3;
@@ -481,10 +485,10 @@ fn finish<const N: usize>(layer: &Dense, acc: &[__m256i; N], point_scale: f32) -
 }
 
 /// A dense layer's integer sums at two points (their Q15 pair words `a`), the first `N`
-/// vectors of rows.
+/// vectors of rows: `vpmaddwd`, then `vpaddd` into the sums.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn sums2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N]; 2] {
+fn sums2_avx2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N]; 2] {
     let [w0, w1] = a;
     let mut acc0 = [_mm256_setzero_si256(); N];
     let mut acc1 = [_mm256_setzero_si256(); N];
@@ -503,60 +507,107 @@ fn sums2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N];
     [acc0, acc1]
 }
 
+/// [`sums2_avx2`]'s sums by a fused multiply-add `$dp` (`vpdpwssd`: AVX-512 VNNI on 256
+/// bits), which multiplies and adds into the sums in one instruction, but with the multiply's
+/// latency on the sum's chain: the even and the odd input pairs go into two sets of sums (16
+/// of AVX-512's 32 vector registers), added at the end. i32 sums wrap, so their order changes
+/// no bit. Stamped twice: by `vpdpwssd`, and for the tests by `vpmaddwd` + `vpaddd` (the same
+/// integers), so that the build's structure is checked on any AVX2 core.
+macro_rules! chained_sums {
+    ($(#[$attr:meta])* $sums2:ident, $output_sums:ident, $dp:ident) => {
+        $(#[$attr])*
+        #[inline]
+        fn $sums2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N]; 2] {
+            let [w0, w1] = a;
+            // `chains[c][point]`: the sums of the input pairs `k` with `k % 2 == c`.
+            let mut chains = [[[_mm256_setzero_si256(); N]; 2]; 2];
+            let quads =
+                layer.words.chunks_exact(2).zip(w0.chunks_exact(2)).zip(w1.chunks_exact(2));
+            for ((words, x0), x1) in quads {
+                for (((chain, words), &x0), &x1) in chains.iter_mut().zip(words).zip(x0).zip(x1)
+                {
+                    let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
+                    let [acc0, acc1] = chain;
+                    for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
+                        let w: __m256i = bytemuck::cast(*w);
+                        *a0 = $dp(*a0, b0, w);
+                        *a1 = $dp(*a1, b1, w);
+                    }
+                }
+            }
+            let [[mut e0, mut e1], [o0, o1]] = chains;
+            for (e, o) in e0.iter_mut().zip(o0).chain(e1.iter_mut().zip(o1)) {
+                *e = _mm256_add_epi32(*e, o);
+            }
+            [e0, e1]
+        }
+
+        /// [`output_sums_avx2`] with the second vector's products added by the fused
+        /// multiply-add.
+        $(#[$attr])*
+        #[inline]
+        fn $output_sums(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
+            let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
+            let mut sums = [0i32; 8];
+            for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
+                let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
+                *s = sum_lanes_i32($dp(_mm256_madd_epi16(a0, w0), a1, w1));
+            }
+            bytemuck::cast(sums)
+        }
+    };
+}
+
+chained_sums!(
+    #[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512vnni")]
+    sums2_vnni,
+    output_sums_vnni,
+    _mm256_dpwssd_epi32
+);
+
+/// `vpdpwssd`'s i32 lanes by AVX2: `acc + a.lo * b.lo + a.hi * b.hi`, wrapping (Intel's
+/// definition of the non-saturating form), which is `vpmaddwd`'s sum (it wraps in the one
+/// case that can: two products of -32768 squared) added by `vpaddd`.
+#[cfg(test)]
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn dpwssd_by_avx2(acc: __m256i, a: __m256i, b: __m256i) -> __m256i {
+    _mm256_add_epi32(acc, _mm256_madd_epi16(a, b))
+}
+
+chained_sums!(
+    #[cfg(test)]
+    #[target_feature(enable = "avx2,fma")]
+    sums2_chained_avx2,
+    output_sums_chained_avx2,
+    dpwssd_by_avx2
+);
+
 /// Per point, the derivatives of a network's hidden layers (layer 0 first).
 type Tape = [Channels; HIDDEN];
 
-/// Runs `net` at two points; returns each point's first eight outputs. With `tape`, the
-/// hidden layers' sine derivatives are recorded (hidden layer `i`'s in `tape[point][i]`).
+/// The sum of the eight i32 lanes of `v`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn run2(net: &Net, x: [[f32; POINT_DIM]; 2], mut tape: Option<&mut [Tape; 2]>) -> [[f32; 8]; 2] {
-    let [x0, x1] = &x;
-    let h = [point_layer(net, x0), point_layer(net, x1)];
-    let poisons = [point_poison(net, x0, &h[0]), point_poison(net, x1, &h[1])];
-    let mut phases = [point_phases(&h[0]), point_phases(&h[1])];
-    let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    let Some((last, inner)) = layers.split_last() else { return [[f32::NAN; 8]; 2] };
-    let mut words = [[0u32; PAIRS]; 2];
-    for hidden in 0..=inner.len() {
-        words = [sines(&phases[0]), sines(&phases[1])];
-        if let Some([t0, t1]) = tape.as_deref_mut() {
-            match (t0.get_mut(hidden), t1.get_mut(hidden)) {
-                (Some(d0), Some(d1)) => {
-                    *d0 = cosines(&phases[0], poisons[0]);
-                    *d1 = cosines(&phases[1], poisons[1]);
-                }
-                _ => return [[f32::NAN; 8]; 2],
-            }
-        }
-        if let Some(layer) = inner.get(hidden) {
-            let [s0, s1] = sums2::<BLOCKS>(layer, [&words[0], &words[1]]);
-            phases = [layer_phases(layer, &s0), layer_phases(layer, &s1)];
-        }
-    }
-    let (s0, s1) = (output_sums(last, &words[0]), output_sums(last, &words[1]));
-    let [[o0, ..], [o1, ..]] =
-        [finish(last, &[s0], INV_Q15 + poisons[0]), finish(last, &[s1], INV_Q15 + poisons[1])];
-    [bytemuck::cast(o0), bytemuck::cast(o1)]
+fn sum_lanes_i32(v: __m256i) -> i32 {
+    let h = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+    let h = _mm_add_epi32(h, _mm_shuffle_epi32::<0b01_00_11_10>(h));
+    let h = _mm_add_epi32(h, _mm_shuffle_epi32::<0b10_11_00_01>(h));
+    _mm_cvtsi128_si32(h)
 }
 
 /// An output layer's integer sums at one point (its Q15 pair words `a`), its (at most 8) rows
 /// in the lanes: each a dot product of the point's two vectors of channels with the row's,
-/// summed across the lanes (the same integers as the column-wise sums: i32 addition cannot
-/// overflow here, so its order does not matter). 1 or 3 rows cost about a fifth of a
-/// column-wise pass over 8.
+/// summed across the lanes (the same integers as the column-wise sums: i32 sums wrap, so
+/// their order does not matter). 1 or 3 rows cost about a fifth of a column-wise pass over 8.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn output_sums(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
+fn output_sums_avx2(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
     let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
     let mut sums = [0i32; 8];
     for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
         let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
-        let v = _mm256_add_epi32(_mm256_madd_epi16(a0, w0), _mm256_madd_epi16(a1, w1));
-        let h = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
-        let h = _mm_add_epi32(h, _mm_shuffle_epi32::<0b01_00_11_10>(h));
-        let h = _mm_add_epi32(h, _mm_shuffle_epi32::<0b10_11_00_01>(h));
-        *s = _mm_cvtsi128_si32(h);
+        *s = sum_lanes_i32(_mm256_add_epi32(_mm256_madd_epi16(a0, w0), _mm256_madd_epi16(a1, w1)));
     }
     bytemuck::cast(sums)
 }
@@ -574,23 +625,6 @@ fn displaced(x: &[f32; POINT_DIM], d: &[f32; 8]) -> [f32; POINT_DIM] {
 #[inline(always)]
 fn coords(p: &Vec3) -> [f32; POINT_DIM] {
     [p.x, p.y, p.z]
-}
-
-/// The signed distances of `points` into `out` (up to the shorter), two points at a time.
-/// Callers check AVX2 and FMA first (`isa::level`).
-#[target_feature(enable = "avx2,fma")]
-pub(crate) fn distances(narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
-    let [deform, template] = &narrow.nets;
-    for (pc, oc) in points.chunks(2).zip(out.chunks_mut(2)) {
-        let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
-        let x = [coords(p0), coords(p1)];
-        let [d0, d1] = run2(deform, x, None);
-        let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
-        let [[t0, ..], [t1, ..]] = run2(template, y, None);
-        for ((o, t), p) in oc.iter_mut().zip([t0, t1]).zip([p0, p1]).take(pc.len()) {
-            *o = if p.iter().all(|c| c.is_finite()) { t } else { f32::NAN };
-        }
-    }
 }
 
 #[target_feature(enable = "avx2,fma")]
@@ -690,43 +724,223 @@ fn dense_backward(layer: &Dense, g: &Row) -> Row {
     store(gi)
 }
 
-/// Signed distances and gradients (d sdf / dx) of `points`, two at a time: the taped forward
-/// pass of both networks, then the backward passes (template, then deform). Callers check
-/// AVX2 and FMA first (`isa::level`).
-#[target_feature(enable = "avx2,fma")]
-pub(crate) fn distances_gradients(
-    narrow: &Narrow,
-    points: &[Vec3],
-    distances: &mut [f32],
-    gradients: &mut [Vec3],
-) {
-    let [deform, template] = &narrow.nets;
-    let chunks = points.chunks(2).zip(distances.chunks_mut(2)).zip(gradients.chunks_mut(2));
-    for ((pc, dc), gc) in chunks {
-        let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
-        let x = [coords(p0), coords(p1)];
-        let mut deform_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
-        let mut template_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
-        let [d0, d1] = run2(deform, x, Some(&mut deform_tape));
-        let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
-        let [[t0, ..], [t1, ..]] = run2(template, y, Some(&mut template_tape));
-        let points = [(t0, p0), (t1, p1)].into_iter().zip(deform_tape.iter().zip(&template_tape));
-        let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(points).take(pc.len());
-        for ((d, g), ((value, p), (dt, tt))) in outputs {
-            let g_y = backward(template, tt, [1.0, 0.0, 0.0]);
-            let g_d = backward(deform, dt, g_y);
-            let mut grad = Vec3::zeros();
-            for ((c, a), b) in grad.iter_mut().zip(g_y).zip(g_d) {
-                *c = a + b;
-            }
-            (*d, *g) = if p.iter().all(|c| c.is_finite()) {
-                (value, grad)
-            } else {
-                (f32::NAN, Vec3::repeat(f32::NAN))
-            };
+/// A build of the point-major kernels that this CPU runs: made only by [`Kernels::detect`]
+/// (and [`Kernels::available`]), after [`isa::level`] has checked the features at run time,
+/// so that calling its `#[target_feature]` code is sound.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) struct Kernels(Build);
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Build {
+    /// AVX2 and FMA: the multiply-adds by `vpmaddwd` and `vpaddd`.
+    Avx2,
+    /// AVX-512 F, BW, VL and VNNI as well ([`Level::Avx512`]): by `vpdpwssd` on 256 bits.
+    Vnni,
+    /// The VNNI build's structure with `vpdpwssd` done by AVX2 (the tests run it on any
+    /// AVX2 core).
+    #[cfg(test)]
+    VnniByAvx2,
+}
+
+impl Kernels {
+    /// The best build this process runs ([`isa::level`]), if any.
+    pub(crate) fn detect() -> Option<Self> {
+        match isa::level() {
+            Level::Avx512 => Some(Kernels(Build::Vnni)),
+            Level::Avx2 => Some(Kernels(Build::Avx2)),
+            Level::Portable => None,
+        }
+    }
+
+    /// Every build this process runs (the tests compare them).
+    #[cfg(test)]
+    fn available() -> std::vec::Vec<Self> {
+        let level = isa::level();
+        let builds = [
+            (Level::Avx2, Build::Avx2),
+            (Level::Avx2, Build::VnniByAvx2),
+            (Level::Avx512, Build::Vnni),
+        ];
+        builds.into_iter().filter(|(l, _)| *l <= level).map(|(_, b)| Kernels(b)).collect()
+    }
+
+    /// The signed distances of `points` into `out` (up to the shorter), two points at a time.
+    pub(crate) fn distances(self, narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
+        #[allow(unsafe_code)]
+        match self.0 {
+            // SAFETY: a `Kernels` is made only where `isa::level` found AVX2 and FMA.
+            Build::Avx2 => unsafe { avx2::distances(narrow, points, out) },
+            // SAFETY: made only where `isa::level` found AVX-512 F, BW, VL and VNNI too.
+            Build::Vnni => unsafe { vnni::distances(narrow, points, out) },
+            // SAFETY: as `Build::Avx2`.
+            #[cfg(test)]
+            Build::VnniByAvx2 => unsafe { vnni_by_avx2::distances(narrow, points, out) },
+        }
+    }
+
+    /// Signed distances and gradients (d sdf / dx) of `points` (up to the shortest of the
+    /// three), two at a time.
+    pub(crate) fn distances_gradients(
+        self,
+        narrow: &Narrow,
+        points: &[Vec3],
+        distances: &mut [f32],
+        gradients: &mut [Vec3],
+    ) {
+        #[allow(unsafe_code)]
+        match self.0 {
+            // SAFETY: as in `Kernels::distances`.
+            Build::Avx2 => unsafe {
+                avx2::distances_gradients(narrow, points, distances, gradients)
+            },
+            // SAFETY: as in `Kernels::distances`.
+            Build::Vnni => unsafe {
+                vnni::distances_gradients(narrow, points, distances, gradients)
+            },
+            // SAFETY: as in `Kernels::distances`.
+            #[cfg(test)]
+            Build::VnniByAvx2 => unsafe {
+                vnni_by_avx2::distances_gradients(narrow, points, distances, gradients)
+            },
         }
     }
 }
+
+/// The kernels that call the multiply-adds, once per build: `$features` their target
+/// features, `$sums2` and `$output_sums` the build's dense-layer sums (everything they call
+/// is `avx2,fma` code, which inlines into either).
+macro_rules! build {
+    ($(#[$doc:meta])* $name:ident, $features:literal, $sums2:ident, $output_sums:ident) => {
+        $(#[$doc])*
+        mod $name {
+            use super::*;
+
+            /// Runs `net` at two points; returns each point's first eight outputs. With
+            /// `tape`, the hidden layers' sine derivatives are recorded (hidden layer `i`'s in
+            /// `tape[point][i]`).
+            #[target_feature(enable = $features)]
+            #[inline]
+            fn run2(
+                net: &Net,
+                x: [[f32; POINT_DIM]; 2],
+                mut tape: Option<&mut [Tape; 2]>,
+            ) -> [[f32; 8]; 2] {
+                let [x0, x1] = &x;
+                let h = [point_layer(net, x0), point_layer(net, x1)];
+                let poisons = [point_poison(net, x0, &h[0]), point_poison(net, x1, &h[1])];
+                let mut phases = [point_phases(&h[0]), point_phases(&h[1])];
+                let layers = net.dense.get(..net.count).unwrap_or(&[]);
+                let Some((last, inner)) = layers.split_last() else {
+                    return [[f32::NAN; 8]; 2];
+                };
+                let mut words = [[0u32; PAIRS]; 2];
+                for hidden in 0..=inner.len() {
+                    words = [sines(&phases[0]), sines(&phases[1])];
+                    if let Some([t0, t1]) = tape.as_deref_mut() {
+                        match (t0.get_mut(hidden), t1.get_mut(hidden)) {
+                            (Some(d0), Some(d1)) => {
+                                *d0 = cosines(&phases[0], poisons[0]);
+                                *d1 = cosines(&phases[1], poisons[1]);
+                            }
+                            _ => return [[f32::NAN; 8]; 2],
+                        }
+                    }
+                    if let Some(layer) = inner.get(hidden) {
+                        let [s0, s1] = $sums2::<BLOCKS>(layer, [&words[0], &words[1]]);
+                        phases = [layer_phases(layer, &s0), layer_phases(layer, &s1)];
+                    }
+                }
+                let (s0, s1) = ($output_sums(last, &words[0]), $output_sums(last, &words[1]));
+                let [[o0, ..], [o1, ..]] = [
+                    finish(last, &[s0], INV_Q15 + poisons[0]),
+                    finish(last, &[s1], INV_Q15 + poisons[1]),
+                ];
+                [bytemuck::cast(o0), bytemuck::cast(o1)]
+            }
+
+            /// The signed distances of `points` into `out` (up to the shorter), two points at
+            /// a time.
+            #[target_feature(enable = $features)]
+            pub(super) fn distances(narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
+                let [deform, template] = &narrow.nets;
+                for (pc, oc) in points.chunks(2).zip(out.chunks_mut(2)) {
+                    let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
+                    let x = [coords(p0), coords(p1)];
+                    let [d0, d1] = run2(deform, x, None);
+                    let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
+                    let [[t0, ..], [t1, ..]] = run2(template, y, None);
+                    let outputs = oc.iter_mut().zip([t0, t1]).zip([p0, p1]).take(pc.len());
+                    for ((o, t), p) in outputs {
+                        *o = if p.iter().all(|c| c.is_finite()) { t } else { f32::NAN };
+                    }
+                }
+            }
+
+            /// Signed distances and gradients (d sdf / dx) of `points`, two at a time: the
+            /// taped forward pass of both networks, then the backward passes (template, then
+            /// deform).
+            #[target_feature(enable = $features)]
+            pub(super) fn distances_gradients(
+                narrow: &Narrow,
+                points: &[Vec3],
+                distances: &mut [f32],
+                gradients: &mut [Vec3],
+            ) {
+                let [deform, template] = &narrow.nets;
+                let chunks =
+                    points.chunks(2).zip(distances.chunks_mut(2)).zip(gradients.chunks_mut(2));
+                for ((pc, dc), gc) in chunks {
+                    let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
+                    let x = [coords(p0), coords(p1)];
+                    let mut deform_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
+                    let mut template_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
+                    let [d0, d1] = run2(deform, x, Some(&mut deform_tape));
+                    let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
+                    let [[t0, ..], [t1, ..]] = run2(template, y, Some(&mut template_tape));
+                    let tapes = deform_tape.iter().zip(&template_tape);
+                    let points = [(t0, p0), (t1, p1)].into_iter().zip(tapes);
+                    let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(points).take(pc.len());
+                    for ((d, g), ((value, p), (dt, tt))) in outputs {
+                        let g_y = backward(template, tt, [1.0, 0.0, 0.0]);
+                        let g_d = backward(deform, dt, g_y);
+                        let mut grad = Vec3::zeros();
+                        for ((c, a), b) in grad.iter_mut().zip(g_y).zip(g_d) {
+                            *c = a + b;
+                        }
+                        (*d, *g) = if p.iter().all(|c| c.is_finite()) {
+                            (value, grad)
+                        } else {
+                            (f32::NAN, Vec3::repeat(f32::NAN))
+                        };
+                    }
+                }
+            }
+        }
+    };
+}
+
+build!(
+    /// The AVX2 + FMA build.
+    avx2,
+    "avx2,fma",
+    sums2_avx2,
+    output_sums_avx2
+);
+build!(
+    /// The AVX-512 VNNI build.
+    vnni,
+    "avx2,fma,avx512f,avx512vl,avx512vnni",
+    sums2_vnni,
+    output_sums_vnni
+);
+build!(
+    /// The VNNI build's structure by AVX2, for the tests.
+    #[cfg(test)]
+    vnni_by_avx2,
+    "avx2,fma",
+    sums2_chained_avx2,
+    output_sums_chained_avx2
+);
 
 #[cfg(test)]
 mod tests {
@@ -792,6 +1006,18 @@ mod tests {
                             );
                         }
                     }
+                    // Every build this CPU runs, not only the one the decoder picks.
+                    let (narrow, _) = fast.point_major_tables().expect("tables");
+                    let mut dk = std::vec![9.0f32; n];
+                    for kernels in Kernels::available() {
+                        let mut gk = std::vec![Vec3::zeros(); n];
+                        kernels.distances(narrow, p, &mut dk);
+                        assert!(dk.iter().zip(&ds).all(|(a, b)| same(*a, *b)), "{kernels:?}");
+                        kernels.distances_gradients(narrow, p, &mut dk, &mut gk);
+                        let bits = |(a, b): (&Vec3, &Vec3)| (0..3).all(|k| same(a[k], b[k]));
+                        assert!(dk.iter().zip(&ds).all(|(a, b)| same(*a, *b)), "{kernels:?}");
+                        assert!(gk.iter().zip(&gs).all(bits), "{kernels:?} gradients");
+                    }
                 }
             }
             for p in &pts {
@@ -817,6 +1043,9 @@ mod tests {
         {
             std::eprintln!("no AVX2 + FMA, or TRANSGRASP_LAYOUT=blocked: nothing to compare");
             return;
+        }
+        if !Kernels::available().contains(&Kernels(Build::Vnni)) {
+            std::eprintln!("no AVX-512 VNNI: its build is compared with `vpdpwssd` by AVX2 only");
         }
         // The shipped models' shape (32 wide, three hidden layers, latent 32) ...
         let bytes = random_model(11, &SynthShape::siren(32, 32)).expect("emit");
