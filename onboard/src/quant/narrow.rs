@@ -484,6 +484,16 @@ fn finish<const N: usize>(layer: &Dense, acc: &[__m256i; N], point_scale: f32) -
     out
 }
 
+/// `vpdpwssd`'s i32 lanes by AVX2: `acc + a.lo * b.lo + a.hi * b.hi`, wrapping (Intel's
+/// definition of the non-saturating form), which is `vpmaddwd`'s sum (it wraps in the one
+/// case that can: two products of -32768 squared) added by `vpaddd`: the AVX2 build's
+/// multiply-add, and in the tests the VNNI build's stand-in.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn dpwssd_by_avx2(acc: __m256i, a: __m256i, b: __m256i) -> __m256i {
+    _mm256_add_epi32(acc, _mm256_madd_epi16(a, b))
+}
+
 /// A dense layer's integer sums at two points (their Q15 pair words `a`), the first `N`
 /// vectors of rows: `vpmaddwd`, then `vpaddd` into the sums.
 #[target_feature(enable = "avx2,fma")]
@@ -499,8 +509,8 @@ fn sums2_avx2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i
             let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
             for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
                 let w: __m256i = bytemuck::cast(*w);
-                *a0 = _mm256_add_epi32(*a0, _mm256_madd_epi16(b0, w));
-                *a1 = _mm256_add_epi32(*a1, _mm256_madd_epi16(b1, w));
+                *a0 = dpwssd_by_avx2(*a0, b0, w);
+                *a1 = dpwssd_by_avx2(*a1, b1, w);
             }
         }
     }
@@ -514,7 +524,7 @@ fn sums2_avx2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i
 /// no bit. Stamped twice: by `vpdpwssd`, and for the tests by `vpmaddwd` + `vpaddd` (the same
 /// integers), so that the build's structure is checked on any AVX2 core.
 macro_rules! chained_sums {
-    ($(#[$attr:meta])* $sums2:ident, $output_sums:ident, $dp:ident) => {
+    ($(#[$attr:meta])* $sums2:ident, $dp:ident) => {
         $(#[$attr])*
         #[inline]
         fn $sums2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N]; 2] {
@@ -541,45 +551,19 @@ macro_rules! chained_sums {
             }
             [e0, e1]
         }
-
-        /// [`output_sums_avx2`] with the second vector's products added by the fused
-        /// multiply-add.
-        $(#[$attr])*
-        #[inline]
-        fn $output_sums(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
-            let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
-            let mut sums = [0i32; 8];
-            for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
-                let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
-                *s = sum_lanes_i32($dp(_mm256_madd_epi16(a0, w0), a1, w1));
-            }
-            bytemuck::cast(sums)
-        }
     };
 }
 
 chained_sums!(
     #[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512vnni")]
     sums2_vnni,
-    output_sums_vnni,
     _mm256_dpwssd_epi32
 );
-
-/// `vpdpwssd`'s i32 lanes by AVX2: `acc + a.lo * b.lo + a.hi * b.hi`, wrapping (Intel's
-/// definition of the non-saturating form), which is `vpmaddwd`'s sum (it wraps in the one
-/// case that can: two products of -32768 squared) added by `vpaddd`.
-#[cfg(test)]
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn dpwssd_by_avx2(acc: __m256i, a: __m256i, b: __m256i) -> __m256i {
-    _mm256_add_epi32(acc, _mm256_madd_epi16(a, b))
-}
 
 chained_sums!(
     #[cfg(test)]
     #[target_feature(enable = "avx2,fma")]
     sums2_chained_avx2,
-    output_sums_chained_avx2,
     dpwssd_by_avx2
 );
 
@@ -600,17 +584,33 @@ fn sum_lanes_i32(v: __m256i) -> i32 {
 /// in the lanes: each a dot product of the point's two vectors of channels with the row's,
 /// summed across the lanes (the same integers as the column-wise sums: i32 sums wrap, so
 /// their order does not matter). 1 or 3 rows cost about a fifth of a column-wise pass over 8.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn output_sums_avx2(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
-    let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
-    let mut sums = [0i32; 8];
-    for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
-        let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
-        *s = sum_lanes_i32(_mm256_add_epi32(_mm256_madd_epi16(a0, w0), _mm256_madd_epi16(a1, w1)));
-    }
-    bytemuck::cast(sums)
+/// The second vector's products are added by `$dp`: `vpdpwssd` or its AVX2 stand-in.
+macro_rules! output_sums {
+    ($(#[$attr:meta])* $name:ident, $dp:ident) => {
+        $(#[$attr])*
+        #[inline]
+        fn $name(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
+            let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
+            let mut sums = [0i32; 8];
+            for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
+                let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
+                *s = sum_lanes_i32($dp(_mm256_madd_epi16(a0, w0), a1, w1));
+            }
+            bytemuck::cast(sums)
+        }
+    };
 }
+
+output_sums!(
+    #[target_feature(enable = "avx2,fma")]
+    output_sums_avx2,
+    dpwssd_by_avx2
+);
+output_sums!(
+    #[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512vnni")]
+    output_sums_vnni,
+    _mm256_dpwssd_epi32
+);
 
 /// y = x + D(z, x) for a point, from the Deform-Net's outputs.
 #[inline(always)]
@@ -939,7 +939,7 @@ build!(
     vnni_by_avx2,
     "avx2,fma",
     sums2_chained_avx2,
-    output_sums_chained_avx2
+    output_sums_avx2
 );
 
 #[cfg(test)]
