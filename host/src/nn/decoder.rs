@@ -494,13 +494,14 @@ impl Decoder {
         let l = self.code.len();
         let mut gz = vec![0.0f32; if want_latent { n * l } else { 0 }];
         let gd = self.deform.backward_visiting(&gy, n, &tape_d, s, |layer, g| {
+            // gz += g W_c (`[n, out_l]` times the code's columns `[out_l, L]`), as layer 0's.
             if let Some(c) = self.cond.get(layer - 1).filter(|_| want_latent) {
-                for (row, gp) in gz.chunks_exact_mut(l).zip(g.chunks_exact(c.n_out)) {
-                    for (o, &go) in gp.iter().enumerate() {
-                        let w = &c.weight[o * c.n_in..(o + 1) * c.n_in];
-                        row.iter_mut().zip(w).for_each(|(r, w)| *r += go * w);
-                    }
-                }
+                gemm_into(
+                    &mut gz,
+                    faer::MatRef::from_row_major_slice(&g[..n * c.n_out], n, c.n_out),
+                    faer::MatRef::from_row_major_slice(&c.weight, c.n_out, l),
+                    faer::Accum::Add,
+                );
             }
         });
         let mut gx = Vec::new();
