@@ -4,8 +4,9 @@
 //!
 //! The portable build targets the baseline of its target (SSE2 on x86-64). With AVX2 and FMA
 //! the decoder's blocks run a copy compiled for them ([`Level::Avx2`]); with AVX-512 F, BW and
-//! VNNI as well, the fixed-point layers' integer sums use `vpdpwssd` ([`Level::Avx512`]: the
-//! blocked kernels on 512 bits, the point-major ones on 256 bits, which needs VL). All
+//! VNNI as well, the fixed-point layers' integer sums use `vpdpwssd` ([`Level::Avx512`]: both
+//! the blocked and the point-major kernels on 512 bits; VL for the 256-bit forms the
+//! point-major ones mix in). All
 //! levels give the same bits: the integer sums are exact, and Rust never contracts `a * b + c`
 //! into an FMA, so wider f32 lanes change nothing but the speed (a test checks it).
 //!

@@ -17,9 +17,11 @@
 //! lanes by `vpmulhrsw`: the next layer's operand as it comes), the output layer's sums
 //! rescaled to f32 (`sum * (2^-15 * s_row) + b`), and the reverse-mode backward pass in f32
 //! with the blocked path's grouping of rows (four at a time, then one by one), from zero.
-//! With AVX-512 VNNI ([`Level::Avx512`]) the dense layers' multiply-adds are `vpdpwssd`, one
-//! instruction for `vpmaddwd` and `vpaddd` (the same i32 sums), on 256 bits: [`Kernels`]
-//! picks the build, and `TRANSGRASP_KERNELS=avx2` keeps the AVX2 one.
+//! With AVX-512 F, BW, VL and VNNI ([`Level::Avx512`]) the same arithmetic runs on 512 bits
+//! ([`zmm`]: a point's channels in two vectors, its phases and sines in one) and the dense
+//! layers' multiply-adds are `vpdpwssd`, one instruction for `vpmaddwd` and `vpaddd` (the same
+//! i32 sums); one macro stamps the kernels' control flow for either ([`ymm`] or [`zmm`]).
+//! [`Kernels`] picks the build, and `TRANSGRASP_KERNELS=avx2` keeps the AVX2 one.
 //! A point whose layer-0 pre-activation is out of the sine's range or NaN is poisoned (its
 //! outputs and tape NaN) as the blocked path's NaN lanes poison it.
 //!
@@ -33,11 +35,11 @@ use core::arch::x86_64::{
     _mm_set1_ps, _mm_setzero_ps, _mm_shuffle_epi32, _mm256_add_epi16, _mm256_add_epi32,
     _mm256_add_ps, _mm256_adds_epi16, _mm256_and_ps, _mm256_andnot_ps, _mm256_castps_si256,
     _mm256_castsi256_si128, _mm256_cmp_ps, _mm256_cvtepi16_epi32, _mm256_cvtepi32_ps,
-    _mm256_cvtss_f32, _mm256_dpwssd_epi32, _mm256_extracti128_si256, _mm256_madd_epi16,
-    _mm256_max_epi16, _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_mullo_epi32,
-    _mm256_packs_epi32, _mm256_permute_ps, _mm256_permute2f128_ps, _mm256_permute4x64_epi64,
-    _mm256_set1_epi16, _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_setzero_si256,
-    _mm256_srai_epi32, _mm256_sub_epi16, _mm256_sub_epi32, _mm256_sub_ps,
+    _mm256_cvtss_f32, _mm256_extracti128_si256, _mm256_madd_epi16, _mm256_max_epi16,
+    _mm256_min_epi16, _mm256_mul_ps, _mm256_mulhrs_epi16, _mm256_mullo_epi32, _mm256_packs_epi32,
+    _mm256_permute_ps, _mm256_permute2f128_ps, _mm256_permute4x64_epi64, _mm256_set1_epi16,
+    _mm256_set1_epi32, _mm256_set1_ps, _mm256_setzero_ps, _mm256_setzero_si256, _mm256_srai_epi32,
+    _mm256_sub_epi16, _mm256_sub_epi32, _mm256_sub_ps,
 };
 
 use super::fixed::pair_word;
@@ -46,6 +48,8 @@ use super::isa::{self, Level};
 use super::kernels::{MAX_SINE_ARG, ROUND_MAGIC};
 use super::phase::{INV_Q15, INV_TAU, QUARTER, SIN_POLY, row_phase};
 use crate::sdf::Vec3;
+
+mod zmm;
 
 /// Channels of every layer of a narrow model (narrower layers are padded with zero weights,
 /// which leave the sums, the scales and the sines unchanged: sin 0 = 0).
@@ -484,24 +488,14 @@ fn finish<const N: usize>(layer: &Dense, acc: &[__m256i; N], point_scale: f32) -
     out
 }
 
-/// `vpdpwssd`'s i32 lanes by AVX2: `acc + a.lo * b.lo + a.hi * b.hi`, wrapping (Intel's
-/// definition of the non-saturating form), which is `vpmaddwd`'s sum (it wraps in the one
-/// case that can: two products of -32768 squared) added by `vpaddd`: the AVX2 build's
-/// multiply-add, and in the tests the VNNI build's stand-in.
+/// A hidden dense layer's integer sums at two points (their Q15 pair words `a`):
+/// `vpmaddwd`, then `vpaddd` into the sums.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn dpwssd_by_avx2(acc: __m256i, a: __m256i, b: __m256i) -> __m256i {
-    _mm256_add_epi32(acc, _mm256_madd_epi16(a, b))
-}
-
-/// A dense layer's integer sums at two points (their Q15 pair words `a`), the first `N`
-/// vectors of rows: `vpmaddwd`, then `vpaddd` into the sums.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn sums2_avx2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N]; 2] {
+fn sums2_avx2(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; BLOCKS]; 2] {
     let [w0, w1] = a;
-    let mut acc0 = [_mm256_setzero_si256(); N];
-    let mut acc1 = [_mm256_setzero_si256(); N];
+    let mut acc0 = [_mm256_setzero_si256(); BLOCKS];
+    let mut acc1 = [_mm256_setzero_si256(); BLOCKS];
     // Two input pairs per iteration (LLVM keeps the loop; this halves its overhead).
     let quads = layer.words.chunks_exact(2).zip(w0.chunks_exact(2)).zip(w1.chunks_exact(2));
     for ((words, x0), x1) in quads {
@@ -509,63 +503,13 @@ fn sums2_avx2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i
             let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
             for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
                 let w: __m256i = bytemuck::cast(*w);
-                *a0 = dpwssd_by_avx2(*a0, b0, w);
-                *a1 = dpwssd_by_avx2(*a1, b1, w);
+                *a0 = _mm256_add_epi32(*a0, _mm256_madd_epi16(b0, w));
+                *a1 = _mm256_add_epi32(*a1, _mm256_madd_epi16(b1, w));
             }
         }
     }
     [acc0, acc1]
 }
-
-/// [`sums2_avx2`]'s sums by a fused multiply-add `$dp` (`vpdpwssd`: AVX-512 VNNI on 256
-/// bits), which multiplies and adds into the sums in one instruction, but with the multiply's
-/// latency on the sum's chain: the even and the odd input pairs go into two sets of sums (16
-/// of AVX-512's 32 vector registers), added at the end. i32 sums wrap, so their order changes
-/// no bit. Stamped twice: by `vpdpwssd`, and for the tests by `vpmaddwd` + `vpaddd` (the same
-/// integers), so that the build's structure is checked on any AVX2 core.
-macro_rules! chained_sums {
-    ($(#[$attr:meta])* $sums2:ident, $dp:ident) => {
-        $(#[$attr])*
-        #[inline]
-        fn $sums2<const N: usize>(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; N]; 2] {
-            let [w0, w1] = a;
-            // `chains[c][point]`: the sums of the input pairs `k` with `k % 2 == c`.
-            let mut chains = [[[_mm256_setzero_si256(); N]; 2]; 2];
-            let quads =
-                layer.words.chunks_exact(2).zip(w0.chunks_exact(2)).zip(w1.chunks_exact(2));
-            for ((words, x0), x1) in quads {
-                for (((chain, words), &x0), &x1) in chains.iter_mut().zip(words).zip(x0).zip(x1)
-                {
-                    let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
-                    let [acc0, acc1] = chain;
-                    for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
-                        let w: __m256i = bytemuck::cast(*w);
-                        *a0 = $dp(*a0, b0, w);
-                        *a1 = $dp(*a1, b1, w);
-                    }
-                }
-            }
-            let [[mut e0, mut e1], [o0, o1]] = chains;
-            for (e, o) in e0.iter_mut().zip(o0).chain(e1.iter_mut().zip(o1)) {
-                *e = _mm256_add_epi32(*e, o);
-            }
-            [e0, e1]
-        }
-    };
-}
-
-chained_sums!(
-    #[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512vnni")]
-    sums2_vnni,
-    _mm256_dpwssd_epi32
-);
-
-chained_sums!(
-    #[cfg(test)]
-    #[target_feature(enable = "avx2,fma")]
-    sums2_chained_avx2,
-    dpwssd_by_avx2
-);
 
 /// Per point, the derivatives of a network's hidden layers (layer 0 first).
 type Tape = [Channels; HIDDEN];
@@ -584,33 +528,18 @@ fn sum_lanes_i32(v: __m256i) -> i32 {
 /// in the lanes: each a dot product of the point's two vectors of channels with the row's,
 /// summed across the lanes (the same integers as the column-wise sums: i32 sums wrap, so
 /// their order does not matter). 1 or 3 rows cost about a fifth of a column-wise pass over 8.
-/// The second vector's products are added by `$dp`: `vpdpwssd` or its AVX2 stand-in.
-macro_rules! output_sums {
-    ($(#[$attr:meta])* $name:ident, $dp:ident) => {
-        $(#[$attr])*
-        #[inline]
-        fn $name(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
-            let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
-            let mut sums = [0i32; 8];
-            for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
-                let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
-                *s = sum_lanes_i32($dp(_mm256_madd_epi16(a0, w0), a1, w1));
-            }
-            bytemuck::cast(sums)
-        }
-    };
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn output_sums_avx2(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
+    let [a0, a1]: [__m256i; 2] = bytemuck::cast(*a);
+    let mut sums = [0i32; 8];
+    for (s, w) in sums.iter_mut().zip(&layer.out_words).take(layer.rows) {
+        let [w0, w1]: [__m256i; 2] = bytemuck::cast(*w);
+        let products = _mm256_add_epi32(_mm256_madd_epi16(a0, w0), _mm256_madd_epi16(a1, w1));
+        *s = sum_lanes_i32(products);
+    }
+    bytemuck::cast(sums)
 }
-
-output_sums!(
-    #[target_feature(enable = "avx2,fma")]
-    output_sums_avx2,
-    dpwssd_by_avx2
-);
-output_sums!(
-    #[target_feature(enable = "avx2,fma,avx512f,avx512vl,avx512vnni")]
-    output_sums_vnni,
-    _mm256_dpwssd_epi32
-);
 
 /// y = x + D(z, x) for a point, from the Deform-Net's outputs.
 #[inline(always)]
@@ -645,14 +574,7 @@ fn mul_blocks(a: Channels, b: &Channels) -> Channels {
 #[inline]
 fn backward(net: &Net, tape: &Tape, grad_out: [f32; 3]) -> [f32; POINT_DIM] {
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    // The gradient at the current layer's output, per row.
-    let mut g: Row = [[0.0; 8]; BLOCKS];
-    let outputs = layers.last().map_or(0, |l| l.rows).min(3);
-    for (i, o) in grad_out.into_iter().enumerate().take(outputs) {
-        if let Some(v) = at(&mut g, i) {
-            *v = o;
-        }
-    }
+    let mut g = output_gradient(layers, grad_out);
     // Dense layer i (the network's layer i + 1) outputs hidden layer i + 1, but for the last.
     for (i, layer) in layers.iter().enumerate().rev() {
         if let (true, Some(d)) = (i + 1 < layers.len(), tape.get(i + 1)) {
@@ -660,13 +582,34 @@ fn backward(net: &Net, tape: &Tape, grad_out: [f32; 3]) -> [f32; POINT_DIM] {
         }
         g = dense_backward(layer, &g);
     }
-    // Through layer 0's sine, then its point columns, summed over the rows in order.
+    // Through layer 0's sine, then its point columns.
     if let Some(d) = tape.first() {
         g = store(mul_blocks(load_blocks(&g), d));
     }
+    point_backward(net, &bytemuck::cast(g))
+}
+
+/// The gradient at the output layer of `layers` (the dense layers in use): `grad_out` on its
+/// first three rows (those it has), zero elsewhere.
+#[inline(always)]
+fn output_gradient(layers: &[Dense], grad_out: [f32; 3]) -> Row {
+    let mut g: Row = [[0.0; 8]; BLOCKS];
+    let outputs = layers.last().map_or(0, |l| l.rows).min(3);
+    for (i, o) in grad_out.into_iter().enumerate().take(outputs) {
+        if let Some(v) = at(&mut g, i) {
+            *v = o;
+        }
+    }
+    g
+}
+
+/// Layer 0's point columns' share of the backward pass: the gradient `g` at its (post-sine)
+/// rows to the point's, summed over the rows in order.
+#[target_feature(enable = "avx2,fma")]
+#[inline]
+fn point_backward(net: &Net, g: &[f32; WIDTH]) -> [f32; POINT_DIM] {
     // The three coordinates in the lanes of one vector, the rows in order (each lane's sum is
     // the blocked path's, from zero).
-    let g: [f32; WIDTH] = bytemuck::cast(g);
     let mut acc = _mm_setzero_ps();
     if net.rows0 == WIDTH {
         // Every row: a fixed count, so the loop unrolls without a test per row (the counted
@@ -734,12 +677,9 @@ pub(crate) struct Kernels(Build);
 enum Build {
     /// AVX2 and FMA: the multiply-adds by `vpmaddwd` and `vpaddd`.
     Avx2,
-    /// AVX-512 F, BW, VL and VNNI as well ([`Level::Avx512`]): by `vpdpwssd` on 256 bits.
+    /// AVX-512 F, BW, VL and VNNI as well ([`Level::Avx512`]): everything on 512 bits
+    /// ([`zmm`]), the multiply-adds by `vpdpwssd`.
     Vnni,
-    /// The VNNI build's structure with `vpdpwssd` done by AVX2 (the tests run it on any
-    /// AVX2 core).
-    #[cfg(test)]
-    VnniByAvx2,
 }
 
 impl Kernels {
@@ -756,11 +696,7 @@ impl Kernels {
     #[cfg(test)]
     fn available() -> std::vec::Vec<Self> {
         let level = isa::level();
-        let builds = [
-            (Level::Avx2, Build::Avx2),
-            (Level::Avx2, Build::VnniByAvx2),
-            (Level::Avx512, Build::Vnni),
-        ];
+        let builds = [(Level::Avx2, Build::Avx2), (Level::Avx512, Build::Vnni)];
         builds.into_iter().filter(|(l, _)| *l <= level).map(|(_, b)| Kernels(b)).collect()
     }
 
@@ -772,9 +708,6 @@ impl Kernels {
             Build::Avx2 => unsafe { avx2::distances(narrow, points, out) },
             // SAFETY: made only where `isa::level` found AVX-512 F, BW, VL and VNNI too.
             Build::Vnni => unsafe { vnni::distances(narrow, points, out) },
-            // SAFETY: as `Build::Avx2`.
-            #[cfg(test)]
-            Build::VnniByAvx2 => unsafe { vnni_by_avx2::distances(narrow, points, out) },
         }
     }
 
@@ -797,23 +730,36 @@ impl Kernels {
             Build::Vnni => unsafe {
                 vnni::distances_gradients(narrow, points, distances, gradients)
             },
-            // SAFETY: as in `Kernels::distances`.
-            #[cfg(test)]
-            Build::VnniByAvx2 => unsafe {
-                vnni_by_avx2::distances_gradients(narrow, points, distances, gradients)
-            },
         }
     }
 }
 
-/// The kernels that call the multiply-adds, once per build: `$features` their target
-/// features, `$sums2` and `$output_sums` the build's dense-layer sums (everything they call
-/// is `avx2,fma` code, which inlines into either).
+/// The 256-bit lanes: a point's channels in four vectors ([`Channels`]), its phases and sines
+/// in two. The arithmetic a build's kernels call but the dense layers' sums.
+mod ymm {
+    pub(super) use super::{
+        Tape, backward, cosines, layer_phases, point_layer, point_phases, point_poison, sines,
+    };
+}
+
+/// The kernels, once per build: `$features` their target features, `$lanes` the module of
+/// their arithmetic ([`ymm`] or [`zmm`]: the vector types it names go with it), `$sums2` and
+/// `$output_sums` the build's dense-layer sums (everything they call is code of fewer
+/// features, which inlines into the build).
 macro_rules! build {
-    ($(#[$doc:meta])* $name:ident, $features:literal, $sums2:ident, $output_sums:ident) => {
+    (
+        $(#[$doc:meta])* $name:ident, $features:literal, $lanes:ident,
+        $sums2:path, $output_sums:path
+    ) => {
         $(#[$doc])*
         mod $name {
-            use super::*;
+            use super::{Narrow, Net, PAIRS, POINT_DIM, Vec3};
+            use super::{coords, displaced, finish, INV_Q15};
+            use super::$lanes::{
+                backward, cosines, layer_phases, point_layer, point_phases, point_poison, sines,
+                Tape,
+            };
+            use bytemuck::Zeroable;
 
             /// Runs `net` at two points; returns each point's first eight outputs. With
             /// `tape`, the hidden layers' sine derivatives are recorded (hidden layer `i`'s in
@@ -846,7 +792,7 @@ macro_rules! build {
                         }
                     }
                     if let Some(layer) = inner.get(hidden) {
-                        let [s0, s1] = $sums2::<BLOCKS>(layer, [&words[0], &words[1]]);
+                        let [s0, s1] = $sums2(layer, [&words[0], &words[1]]);
                         phases = [layer_phases(layer, &s0), layer_phases(layer, &s1)];
                     }
                 }
@@ -892,8 +838,8 @@ macro_rules! build {
                 for ((pc, dc), gc) in chunks {
                     let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
                     let x = [coords(p0), coords(p1)];
-                    let mut deform_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
-                    let mut template_tape = [[[_mm256_setzero_ps(); BLOCKS]; HIDDEN]; 2];
+                    let mut deform_tape = [Tape::zeroed(); 2];
+                    let mut template_tape = [Tape::zeroed(); 2];
                     let [d0, d1] = run2(deform, x, Some(&mut deform_tape));
                     let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
                     let [[t0, ..], [t1, ..]] = run2(template, y, Some(&mut template_tape));
@@ -923,23 +869,17 @@ build!(
     /// The AVX2 + FMA build.
     avx2,
     "avx2,fma",
-    sums2_avx2,
-    output_sums_avx2
+    ymm,
+    super::sums2_avx2,
+    super::output_sums_avx2
 );
 build!(
     /// The AVX-512 VNNI build.
     vnni,
-    "avx2,fma,avx512f,avx512vl,avx512vnni",
-    sums2_vnni,
-    output_sums_vnni
-);
-build!(
-    /// The VNNI build's structure by AVX2, for the tests.
-    #[cfg(test)]
-    vnni_by_avx2,
-    "avx2,fma",
-    sums2_chained_avx2,
-    output_sums_avx2
+    "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni",
+    zmm,
+    super::zmm::sums2,
+    super::zmm::output_sums
 );
 
 #[cfg(test)]
@@ -1045,7 +985,7 @@ mod tests {
             return;
         }
         if !Kernels::available().contains(&Kernels(Build::Vnni)) {
-            std::eprintln!("no AVX-512 VNNI: its build is compared with `vpdpwssd` by AVX2 only");
+            std::eprintln!("no AVX-512 VNNI here: its 512-bit build is not compared");
         }
         // The shipped models' shape (32 wide, three hidden layers, latent 32) ...
         let bytes = random_model(11, &SynthShape::siren(32, 32)).expect("emit");
