@@ -566,27 +566,36 @@ fn mul_blocks(a: Channels, b: &Channels) -> Channels {
     out
 }
 
-/// The backward pass of `net` at one point: from the gradient with respect to its first
-/// three outputs to the gradient with respect to its point input, through the sine
-/// derivatives on `tape` (the blocked path's `backward_net`: the same products, summed in
-/// the same order).
+/// The backward passes of `net` at two points: from the gradients with respect to their first
+/// three outputs to those with respect to their point inputs, through the sine derivatives
+/// on their tapes (for each point the blocked path's `backward_net`: the same products,
+/// summed in the same order). The two points go together, so that every weight loaded serves
+/// both and their chains of sums interleave.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn backward(net: &Net, tape: &Tape, grad_out: [f32; 3]) -> [f32; POINT_DIM] {
+fn backward(net: &Net, tapes: [&Tape; 2], grad_out: [[f32; 3]; 2]) -> [[f32; POINT_DIM]; 2] {
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    let mut g = output_gradient(layers, grad_out);
+    let [o0, o1] = grad_out;
+    let mut g = [output_gradient(layers, o0), output_gradient(layers, o1)];
     // Dense layer i (the network's layer i + 1) outputs hidden layer i + 1, but for the last.
     for (i, layer) in layers.iter().enumerate().rev() {
-        if let (true, Some(d)) = (i + 1 < layers.len(), tape.get(i + 1)) {
-            g = store(mul_blocks(load_blocks(&g), d));
+        if i + 1 < layers.len() {
+            for (gp, tape) in g.iter_mut().zip(tapes) {
+                if let Some(d) = tape.get(i + 1) {
+                    *gp = store(mul_blocks(load_blocks(gp), d));
+                }
+            }
         }
         g = dense_backward(layer, &g);
     }
     // Through layer 0's sine, then its point columns.
-    if let Some(d) = tape.first() {
-        g = store(mul_blocks(load_blocks(&g), d));
+    for (gp, tape) in g.iter_mut().zip(tapes) {
+        if let Some(d) = tape.first() {
+            *gp = store(mul_blocks(load_blocks(gp), d));
+        }
     }
-    point_backward(net, &bytemuck::cast(g))
+    let [g0, g1] = &g;
+    point_backward(net, [bytemuck::cast_ref(g0), bytemuck::cast_ref(g1)])
 }
 
 /// The gradient at the output layer of `layers` (the dense layers in use): `grad_out` on its
@@ -603,27 +612,30 @@ fn output_gradient(layers: &[Dense], grad_out: [f32; 3]) -> Row {
     g
 }
 
-/// Layer 0's point columns' share of the backward pass: the gradient `g` at its (post-sine)
-/// rows to the point's, summed over the rows in order.
+/// Layer 0's point columns' share of the backward pass at two points: the gradients `g` at
+/// its (post-sine) rows to the points', summed over the rows in order.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn point_backward(net: &Net, g: &[f32; WIDTH]) -> [f32; POINT_DIM] {
-    // The three coordinates in the lanes of one vector, the rows in order (each lane's sum is
-    // the blocked path's, from zero).
-    let mut acc = _mm_setzero_ps();
+fn point_backward(net: &Net, g: [&[f32; WIDTH]; 2]) -> [[f32; POINT_DIM]; 2] {
+    // Per point the three coordinates in the lanes of one vector, the rows in order (each
+    // lane's sum is the blocked path's, from zero).
+    let [g0, g1] = g;
+    let [mut a0, mut a1] = [_mm_setzero_ps(); 2];
+    let rows = g0.iter().zip(g1).zip(&net.point_rows);
     if net.rows0 == WIDTH {
         // Every row: a fixed count, so the loop unrolls without a test per row (the counted
         // loop's tests were half its instructions).
-        for (gv, w) in g.iter().zip(&net.point_rows) {
-            acc = row_product(acc, *gv, w);
+        for ((u, v), w) in rows {
+            (a0, a1) = (row_product(a0, *u, w), row_product(a1, *v, w));
         }
     } else {
-        for (gv, w) in g.iter().zip(&net.point_rows).take(net.rows0) {
-            acc = row_product(acc, *gv, w);
+        for ((u, v), w) in rows.take(net.rows0) {
+            (a0, a1) = (row_product(a0, *u, w), row_product(a1, *v, w));
         }
     }
-    let [gx, gy, gz, _]: [f32; 4] = bytemuck::cast(acc);
-    [gx, gy, gz]
+    let ([x0, y0, z0, _], [x1, y1, z1, _]): ([f32; 4], [f32; 4]) =
+        (bytemuck::cast(a0), bytemuck::cast(a1));
+    [[x0, y0, z0], [x1, y1, z1]]
 }
 
 /// `acc + w g`: one row of layer 0's backward pass.
@@ -633,38 +645,53 @@ fn row_product(acc: __m128, g: f32, w: &[f32; 4]) -> __m128 {
     _mm_add_ps(acc, _mm_mul_ps(bytemuck::cast(*w), _mm_set1_ps(g)))
 }
 
-/// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows: four rows at a time
-/// (`gi + (((w0 u0 + w1 u1) + w2 u2) + w3 u3)`, `u = g s`), then the rest one by one, from
-/// zero: the blocked path's `dense_i8_backward`.
+/// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows at two points (their gradients
+/// `g`): four rows at a time (`gi + (((w0 u0 + w1 u1) + w2 u2) + w3 u3)`, `u = g s`), then the
+/// rest one by one, from zero: for each point the blocked path's `dense_i8_backward`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn dense_backward(layer: &Dense, g: &Row) -> Row {
-    let mut gi = [_mm256_setzero_ps(); BLOCKS];
-    let u: [f32; WIDTH] =
-        bytemuck::cast(store(mul_blocks(load_blocks(g), &load_blocks(&layer.scales))));
+fn dense_backward(layer: &Dense, g: &[Row; 2]) -> [Row; 2] {
+    let scales = load_blocks(&layer.scales);
+    let [g0, g1] = g;
+    let u: [[f32; WIDTH]; 2] = [
+        bytemuck::cast(store(mul_blocks(load_blocks(g0), &scales))),
+        bytemuck::cast(store(mul_blocks(load_blocks(g1), &scales))),
+    ];
+    let mut gi = [[_mm256_setzero_ps(); BLOCKS]; 2];
     let rows = layer.rows.min(WIDTH);
     let groups = rows / 4;
-    let quads = layer.rows_f32.chunks_exact(4).zip(u.chunks_exact(4)).take(groups);
-    for (w4, u4) in quads {
-        let (Ok([w0, w1, w2, w3]), Ok(u4)) = (<&[Row; 4]>::try_from(w4), <[f32; 4]>::try_from(u4))
+    let [ua, ub] = &u;
+    let quads = layer.rows_f32.chunks_exact(4).zip(ua.chunks_exact(4).zip(ub.chunks_exact(4)));
+    for (w4, (ua, ub)) in quads.take(groups) {
+        let (Ok([w0, w1, w2, w3]), Ok(ua), Ok(ub)) =
+            (<&[Row; 4]>::try_from(w4), <[f32; 4]>::try_from(ua), <[f32; 4]>::try_from(ub))
         else {
             continue;
         };
-        let [u0, u1, u2, u3] = u4.map(splat);
         let [w0, w1, w2, w3] = [w0, w1, w2, w3].map(load_blocks);
-        for ((((gv, a), b), c), d) in gi.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
-            *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
+        for (gp, u4) in gi.iter_mut().zip([ua, ub]) {
+            let [u0, u1, u2, u3] = u4.map(splat);
+            for ((((gv, a), b), c), d) in gp.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
+                *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
+            }
         }
     }
     // By index: `take(rows).skip(..)` left `Skip::next` out of line (1% of a refinement).
     for r in 4 * groups..rows {
-        let (Some(w), Some(&ur)) = (layer.rows_f32.get(r), u.get(r)) else { continue };
-        let uv = splat(ur);
-        for (gv, wv) in gi.iter_mut().zip(load_blocks(w)) {
-            *gv = add(*gv, mul(wv, uv));
+        let (Some(w), Some(&ur0), Some(&ur1)) = (layer.rows_f32.get(r), ua.get(r), ub.get(r))
+        else {
+            continue;
+        };
+        let w = load_blocks(w);
+        for (gp, ur) in gi.iter_mut().zip([ur0, ur1]) {
+            let uv = splat(ur);
+            for (gv, wv) in gp.iter_mut().zip(w) {
+                *gv = add(*gv, mul(wv, uv));
+            }
         }
     }
-    store(gi)
+    let [gi0, gi1] = gi;
+    [store(gi0), store(gi1)]
 }
 
 /// A build of the point-major kernels that this CPU runs: made only by [`Kernels::detect`]
@@ -843,12 +870,13 @@ macro_rules! build {
                     let [d0, d1] = run2(deform, x, Some(&mut deform_tape));
                     let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
                     let [[t0, ..], [t1, ..]] = run2(template, y, Some(&mut template_tape));
-                    let tapes = deform_tape.iter().zip(&template_tape);
-                    let points = [(t0, p0), (t1, p1)].into_iter().zip(tapes);
+                    let [dt0, dt1] = &deform_tape;
+                    let [tt0, tt1] = &template_tape;
+                    let g_y = backward(template, [tt0, tt1], [[1.0, 0.0, 0.0]; 2]);
+                    let g_d = backward(deform, [dt0, dt1], g_y);
+                    let points = [(t0, p0), (t1, p1)].into_iter().zip(g_y.into_iter().zip(g_d));
                     let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(points).take(pc.len());
-                    for ((d, g), ((value, p), (dt, tt))) in outputs {
-                        let g_y = backward(template, tt, [1.0, 0.0, 0.0]);
-                        let g_d = backward(deform, dt, g_y);
+                    for ((d, g), ((value, p), (g_y, g_d))) in outputs {
                         let mut grad = Vec3::zeros();
                         for ((c, a), b) in grad.iter_mut().zip(g_y).zip(g_d) {
                             *c = a + b;

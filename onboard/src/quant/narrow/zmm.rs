@@ -233,52 +233,79 @@ pub(super) fn output_sums(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
     bytemuck::cast(sums)
 }
 
-/// The backward pass of `net` at one point ([`super::backward`], the same products summed in
-/// the same order).
+/// The backward passes of `net` at two points ([`super::backward`], the same products summed
+/// in the same order).
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-pub(super) fn backward(net: &Net, tape: &Tape, grad_out: [f32; 3]) -> [f32; POINT_DIM] {
+pub(super) fn backward(
+    net: &Net,
+    tapes: [&Tape; 2],
+    grad_out: [[f32; 3]; 2],
+) -> [[f32; POINT_DIM]; 2] {
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    let mut g = super::output_gradient(layers, grad_out);
+    let [o0, o1] = grad_out;
+    let mut g = [super::output_gradient(layers, o0), super::output_gradient(layers, o1)];
     for (i, layer) in layers.iter().enumerate().rev() {
-        if let (true, Some(d)) = (i + 1 < layers.len(), tape.get(i + 1)) {
-            g = store(mul_channels(load(&g), d));
+        if i + 1 < layers.len() {
+            for (gp, tape) in g.iter_mut().zip(tapes) {
+                if let Some(d) = tape.get(i + 1) {
+                    *gp = store(mul_channels(load(gp), d));
+                }
+            }
         }
         g = dense_backward(layer, &g);
     }
-    if let Some(d) = tape.first() {
-        g = store(mul_channels(load(&g), d));
+    for (gp, tape) in g.iter_mut().zip(tapes) {
+        if let Some(d) = tape.first() {
+            *gp = store(mul_channels(load(gp), d));
+        }
     }
-    super::point_backward(net, &bytemuck::cast(g))
+    let [g0, g1] = &g;
+    super::point_backward(net, [bytemuck::cast_ref(g0), bytemuck::cast_ref(g1)])
 }
 
 /// [`super::dense_backward`] on 16 lanes.
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-fn dense_backward(layer: &Dense, g: &Row) -> Row {
-    let mut gi = [_mm512_setzero_ps(); 2];
-    let u: [f32; WIDTH] = bytemuck::cast(mul_channels(load(g), &load(&layer.scales)));
+fn dense_backward(layer: &Dense, g: &[Row; 2]) -> [Row; 2] {
+    let scales = load(&layer.scales);
+    let [g0, g1] = g;
+    let u: [[f32; WIDTH]; 2] = [
+        bytemuck::cast(mul_channels(load(g0), &scales)),
+        bytemuck::cast(mul_channels(load(g1), &scales)),
+    ];
+    let mut gi = [[_mm512_setzero_ps(); 2]; 2];
     let rows = layer.rows.min(WIDTH);
     let groups = rows / 4;
-    let quads = layer.rows_f32.chunks_exact(4).zip(u.chunks_exact(4)).take(groups);
-    for (w4, u4) in quads {
-        let (Ok([w0, w1, w2, w3]), Ok([u0, u1, u2, u3])) =
-            (<&[Row; 4]>::try_from(w4), <[f32; 4]>::try_from(u4))
+    let [ua, ub] = &u;
+    let quads = layer.rows_f32.chunks_exact(4).zip(ua.chunks_exact(4).zip(ub.chunks_exact(4)));
+    for (w4, (ua, ub)) in quads.take(groups) {
+        let (Ok([w0, w1, w2, w3]), Ok(ua), Ok(ub)) =
+            (<&[Row; 4]>::try_from(w4), <[f32; 4]>::try_from(ua), <[f32; 4]>::try_from(ub))
         else {
             continue;
         };
-        let [u0, u1, u2, u3] = [splat(u0), splat(u1), splat(u2), splat(u3)];
         let [w0, w1, w2, w3] = [load(w0), load(w1), load(w2), load(w3)];
-        for ((((gv, a), b), c), d) in gi.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
-            *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
+        for (gp, [u0, u1, u2, u3]) in gi.iter_mut().zip([ua, ub]) {
+            let [u0, u1, u2, u3] = [splat(u0), splat(u1), splat(u2), splat(u3)];
+            for ((((gv, a), b), c), d) in gp.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
+                *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
+            }
         }
     }
     for r in 4 * groups..rows {
-        let (Some(w), Some(&ur)) = (layer.rows_f32.get(r), u.get(r)) else { continue };
-        let uv = splat(ur);
-        for (gv, wv) in gi.iter_mut().zip(load(w)) {
-            *gv = add(*gv, mul(wv, uv));
+        let (Some(w), Some(&ur0), Some(&ur1)) = (layer.rows_f32.get(r), ua.get(r), ub.get(r))
+        else {
+            continue;
+        };
+        let w = load(w);
+        for (gp, ur) in gi.iter_mut().zip([ur0, ur1]) {
+            let uv = splat(ur);
+            for (gv, wv) in gp.iter_mut().zip(w) {
+                *gv = add(*gv, mul(wv, uv));
+            }
         }
     }
-    store(gi)
+    let [gi0, gi1] = gi;
+    [store(gi0), store(gi1)]
 }
