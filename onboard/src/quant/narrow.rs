@@ -488,27 +488,22 @@ fn finish<const N: usize>(layer: &Dense, acc: &[__m256i; N], point_scale: f32) -
     out
 }
 
-/// A hidden dense layer's integer sums at two points (their Q15 pair words `a`):
-/// `vpmaddwd`, then `vpaddd` into the sums.
+/// A hidden dense layer's integer sums at `N` points (their Q15 pair words `a`): `vpmaddwd`,
+/// then `vpaddd` into the sums.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn sums2_avx2(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m256i; BLOCKS]; 2] {
-    let [w0, w1] = a;
-    let mut acc0 = [_mm256_setzero_si256(); BLOCKS];
-    let mut acc1 = [_mm256_setzero_si256(); BLOCKS];
-    // Two input pairs per iteration (LLVM keeps the loop; this halves its overhead).
-    let quads = layer.words.chunks_exact(2).zip(w0.chunks_exact(2)).zip(w1.chunks_exact(2));
-    for ((words, x0), x1) in quads {
-        for ((words, &x0), &x1) in words.iter().zip(x0).zip(x1) {
-            let (b0, b1) = (_mm256_set1_epi32(x0 as i32), _mm256_set1_epi32(x1 as i32));
-            for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
-                let w: __m256i = bytemuck::cast(*w);
-                *a0 = _mm256_add_epi32(*a0, _mm256_madd_epi16(b0, w));
-                *a1 = _mm256_add_epi32(*a1, _mm256_madd_epi16(b1, w));
+fn sums_avx2<const N: usize>(layer: &Dense, a: &[[u32; PAIRS]; N]) -> [[__m256i; BLOCKS]; N] {
+    let mut acc = [[_mm256_setzero_si256(); BLOCKS]; N];
+    for (k, words) in layer.words.iter().enumerate() {
+        for (acc, x) in acc.iter_mut().zip(a) {
+            let Some(&x) = x.get(k) else { continue };
+            let b = _mm256_set1_epi32(x as i32);
+            for (av, w) in acc.iter_mut().zip(words) {
+                *av = _mm256_add_epi32(*av, _mm256_madd_epi16(b, bytemuck::cast(*w)));
             }
         }
     }
-    [acc0, acc1]
+    acc
 }
 
 /// Per point, the derivatives of a network's hidden layers (layer 0 first).
@@ -765,18 +760,26 @@ impl Kernels {
 /// in two. The arithmetic a build's kernels call but the dense layers' sums.
 mod ymm {
     pub(super) use super::{
-        Tape, backward, cosines, layer_phases, point_layer, point_phases, point_poison, sines,
+        Channels, Tape, backward, cosines, layer_phases, point_layer, point_phases, point_poison,
+        sines,
     };
+
+    /// A point's phases (two vectors of 16 i16).
+    pub(super) type Phases = [super::__m256i; 2];
+
+    /// Points per run of the distance kernel: two (each of four vectors of sums per point
+    /// takes one of AVX2's 16 registers).
+    pub(super) const DISTANCE_POINTS: usize = 2;
 }
 
 /// The kernels, once per build: `$features` their target features, `$lanes` the module of
-/// their arithmetic ([`ymm`] or [`zmm`]: the vector types it names go with it), `$sums2` and
+/// their arithmetic ([`ymm`] or [`zmm`]: the vector types it names go with it), `$sums` and
 /// `$output_sums` the build's dense-layer sums (everything they call is code of fewer
 /// features, which inlines into the build).
 macro_rules! build {
     (
         $(#[$doc:meta])* $name:ident, $features:literal, $lanes:ident,
-        $sums2:path, $output_sums:path
+        $sums:path, $output_sums:path
     ) => {
         $(#[$doc])*
         mod $name {
@@ -784,66 +787,85 @@ macro_rules! build {
             use super::{coords, displaced, finish, INV_Q15};
             use super::$lanes::{
                 backward, cosines, layer_phases, point_layer, point_phases, point_poison, sines,
-                Tape,
+                Channels, Phases, Tape, DISTANCE_POINTS,
             };
             use bytemuck::Zeroable;
 
-            /// Runs `net` at two points; returns each point's first eight outputs. With
-            /// `tape`, the hidden layers' sine derivatives are recorded (hidden layer `i`'s in
-            /// `tape[point][i]`).
+            /// Runs `net` at `N` points together (every weight vector loaded serves all, and
+            /// their chains of dependent steps interleave); returns each point's first eight
+            /// outputs. With `tape`, the hidden layers' sine derivatives are recorded (hidden
+            /// layer `i`'s in `tape[point][i]`).
             #[target_feature(enable = $features)]
             #[inline]
-            fn run2(
+            fn run<const N: usize>(
                 net: &Net,
-                x: [[f32; POINT_DIM]; 2],
-                mut tape: Option<&mut [Tape; 2]>,
-            ) -> [[f32; 8]; 2] {
-                let [x0, x1] = &x;
-                let h = [point_layer(net, x0), point_layer(net, x1)];
-                let poisons = [point_poison(net, x0, &h[0]), point_poison(net, x1, &h[1])];
-                let mut phases = [point_phases(&h[0]), point_phases(&h[1])];
+                x: &[[f32; POINT_DIM]; N],
+                mut tape: Option<&mut [Tape; N]>,
+            ) -> [[f32; 8]; N] {
+                let mut h = [Channels::zeroed(); N];
+                let mut poisons = [0.0f32; N];
+                let mut phases = [Phases::zeroed(); N];
+                for (((h, poison), phase), x) in h.iter_mut().zip(&mut poisons).zip(&mut phases).zip(x)
+                {
+                    *h = point_layer(net, x);
+                    *poison = point_poison(net, x, h);
+                    *phase = point_phases(h);
+                }
                 let layers = net.dense.get(..net.count).unwrap_or(&[]);
                 let Some((last, inner)) = layers.split_last() else {
-                    return [[f32::NAN; 8]; 2];
+                    return [[f32::NAN; 8]; N];
                 };
-                let mut words = [[0u32; PAIRS]; 2];
+                let mut words = [[0u32; PAIRS]; N];
                 for hidden in 0..=inner.len() {
-                    words = [sines(&phases[0]), sines(&phases[1])];
-                    if let Some([t0, t1]) = tape.as_deref_mut() {
-                        match (t0.get_mut(hidden), t1.get_mut(hidden)) {
-                            (Some(d0), Some(d1)) => {
-                                *d0 = cosines(&phases[0], poisons[0]);
-                                *d1 = cosines(&phases[1], poisons[1]);
-                            }
-                            _ => return [[f32::NAN; 8]; 2],
+                    for (w, phase) in words.iter_mut().zip(&phases) {
+                        *w = sines(phase);
+                    }
+                    if let Some(tapes) = tape.as_deref_mut() {
+                        for ((t, phase), poison) in tapes.iter_mut().zip(&phases).zip(&poisons) {
+                            let Some(d) = t.get_mut(hidden) else { return [[f32::NAN; 8]; N] };
+                            *d = cosines(phase, *poison);
                         }
                     }
                     if let Some(layer) = inner.get(hidden) {
-                        let [s0, s1] = $sums2(layer, [&words[0], &words[1]]);
-                        phases = [layer_phases(layer, &s0), layer_phases(layer, &s1)];
+                        let sums = $sums(layer, &words);
+                        for (phase, s) in phases.iter_mut().zip(&sums) {
+                            *phase = layer_phases(layer, s);
+                        }
                     }
                 }
-                let (s0, s1) = ($output_sums(last, &words[0]), $output_sums(last, &words[1]));
-                let [[o0, ..], [o1, ..]] = [
-                    finish(last, &[s0], INV_Q15 + poisons[0]),
-                    finish(last, &[s1], INV_Q15 + poisons[1]),
-                ];
-                [bytemuck::cast(o0), bytemuck::cast(o1)]
+                let mut out = [[0.0f32; 8]; N];
+                for ((o, w), poison) in out.iter_mut().zip(&words).zip(&poisons) {
+                    let [o0, ..] = finish(last, &[$output_sums(last, w)], INV_Q15 + *poison);
+                    *o = bytemuck::cast(o0);
+                }
+                out
             }
 
-            /// The signed distances of `points` into `out` (up to the shorter), two points at
-            /// a time.
+            /// The coordinates of the points of `chunk` (at most `N`), the last repeated into
+            /// the lanes a short chunk leaves; `None` for an empty chunk.
+            #[inline(always)]
+            fn chunk_coords<const N: usize>(chunk: &[Vec3]) -> Option<[[f32; POINT_DIM]; N]> {
+                let mut x = [coords(chunk.last()?); N];
+                for (xv, p) in x.iter_mut().zip(chunk) {
+                    *xv = coords(p);
+                }
+                Some(x)
+            }
+
+            /// The signed distances of `points` into `out` (up to the shorter),
+            /// [`DISTANCE_POINTS`] at a time.
             #[target_feature(enable = $features)]
             pub(super) fn distances(narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
                 let [deform, template] = &narrow.nets;
-                for (pc, oc) in points.chunks(2).zip(out.chunks_mut(2)) {
-                    let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
-                    let x = [coords(p0), coords(p1)];
-                    let [d0, d1] = run2(deform, x, None);
-                    let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
-                    let [[t0, ..], [t1, ..]] = run2(template, y, None);
-                    let outputs = oc.iter_mut().zip([t0, t1]).zip([p0, p1]).take(pc.len());
-                    for ((o, t), p) in outputs {
+                for (pc, oc) in points.chunks(DISTANCE_POINTS).zip(out.chunks_mut(DISTANCE_POINTS)) {
+                    let Some(x) = chunk_coords::<DISTANCE_POINTS>(pc) else { continue };
+                    let d = run(deform, &x, None);
+                    let mut y = x;
+                    for ((yv, xv), dv) in y.iter_mut().zip(&x).zip(&d) {
+                        *yv = displaced(xv, dv);
+                    }
+                    let t = run(template, &y, None);
+                    for ((o, [t, ..]), p) in oc.iter_mut().zip(t).zip(pc) {
                         *o = if p.iter().all(|c| c.is_finite()) { t } else { f32::NAN };
                     }
                 }
@@ -863,19 +885,21 @@ macro_rules! build {
                 let chunks =
                     points.chunks(2).zip(distances.chunks_mut(2)).zip(gradients.chunks_mut(2));
                 for ((pc, dc), gc) in chunks {
-                    let (Some(p0), Some(p1)) = (pc.first(), pc.last()) else { continue };
-                    let x = [coords(p0), coords(p1)];
+                    let Some(x) = chunk_coords::<2>(pc) else { continue };
                     let mut deform_tape = [Tape::zeroed(); 2];
                     let mut template_tape = [Tape::zeroed(); 2];
-                    let [d0, d1] = run2(deform, x, Some(&mut deform_tape));
-                    let y = [displaced(&x[0], &d0), displaced(&x[1], &d1)];
-                    let [[t0, ..], [t1, ..]] = run2(template, y, Some(&mut template_tape));
+                    let d = run(deform, &x, Some(&mut deform_tape));
+                    let mut y = x;
+                    for ((yv, xv), dv) in y.iter_mut().zip(&x).zip(&d) {
+                        *yv = displaced(xv, dv);
+                    }
+                    let [[t0, ..], [t1, ..]] = run(template, &y, Some(&mut template_tape));
                     let [dt0, dt1] = &deform_tape;
                     let [tt0, tt1] = &template_tape;
                     let g_y = backward(template, [tt0, tt1], [[1.0, 0.0, 0.0]; 2]);
                     let g_d = backward(deform, [dt0, dt1], g_y);
-                    let points = [(t0, p0), (t1, p1)].into_iter().zip(g_y.into_iter().zip(g_d));
-                    let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(points).take(pc.len());
+                    let points = [t0, t1].into_iter().zip(pc).zip(g_y.into_iter().zip(g_d));
+                    let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(points);
                     for ((d, g), ((value, p), (g_y, g_d))) in outputs {
                         let mut grad = Vec3::zeros();
                         for ((c, a), b) in grad.iter_mut().zip(g_y).zip(g_d) {
@@ -898,7 +922,7 @@ build!(
     avx2,
     "avx2,fma",
     ymm,
-    super::sums2_avx2,
+    super::sums_avx2,
     super::output_sums_avx2
 );
 build!(
@@ -906,7 +930,7 @@ build!(
     vnni,
     "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni",
     zmm,
-    super::zmm::sums2,
+    super::zmm::sums,
     super::zmm::output_sums
 );
 

@@ -29,6 +29,13 @@ pub(super) type Channels = [__m512; 2];
 /// Per point, the derivatives of a network's hidden layers (layer 0 first).
 pub(super) type Tape = [Channels; HIDDEN];
 
+/// A point's phases (32 i16).
+pub(super) type Phases = __m512i;
+
+/// Points per run of the distance kernel: four (16 vectors of sums in two chains, half of
+/// AVX-512's registers), so that four points' chains of dependent steps interleave.
+pub(super) const DISTANCE_POINTS: usize = 4;
+
 /// `c` in every lane.
 #[inline(always)]
 fn splat(c: f32) -> __m512 {
@@ -190,33 +197,32 @@ pub(super) fn cosines(phase: &__m512i, poison: f32) -> Channels {
     out
 }
 
-/// A hidden dense layer's integer sums at two points (their Q15 pair words `a`): one
+/// A hidden dense layer's integer sums at `N` points (their Q15 pair words `a`): one
 /// `vpdpwssd` per 16 rows, the even and the odd input pairs on two chains of sums (the
 /// multiply's latency would otherwise sit on each sum's chain), added at the end; i32 sums
 /// wrap, so the order changes no bit.
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-pub(super) fn sums2(layer: &Dense, a: [&[u32; PAIRS]; 2]) -> [[__m512i; 2]; 2] {
-    let [w0, w1] = a;
+pub(super) fn sums<const N: usize>(layer: &Dense, a: &[[u32; PAIRS]; N]) -> [[__m512i; 2]; N] {
     // `chains[c][point]`: the sums of the input pairs `k` with `k % 2 == c`.
-    let mut chains = [[[_mm512_setzero_si512(); 2]; 2]; 2];
-    let quads = layer.words.chunks_exact(2).zip(w0.chunks_exact(2)).zip(w1.chunks_exact(2));
-    for ((words, x0), x1) in quads {
-        for (((chain, words), &x0), &x1) in chains.iter_mut().zip(words).zip(x0).zip(x1) {
-            let (b0, b1) = (_mm512_set1_epi32(x0 as i32), _mm512_set1_epi32(x1 as i32));
+    let mut chains = [[[_mm512_setzero_si512(); 2]; N]; 2];
+    for (i, words) in layer.words.chunks_exact(2).enumerate() {
+        for (c, (chain, words)) in chains.iter_mut().zip(words).enumerate() {
             let words: [__m512i; 2] = bytemuck::cast(*words);
-            let [acc0, acc1] = chain;
-            for ((a0, a1), w) in acc0.iter_mut().zip(acc1.iter_mut()).zip(words) {
-                *a0 = _mm512_dpwssd_epi32(*a0, b0, w);
-                *a1 = _mm512_dpwssd_epi32(*a1, b1, w);
+            for (acc, x) in chain.iter_mut().zip(a) {
+                let Some(&x) = x.get(2 * i + c) else { continue };
+                let b = _mm512_set1_epi32(x as i32);
+                for (av, w) in acc.iter_mut().zip(words) {
+                    *av = _mm512_dpwssd_epi32(*av, b, w);
+                }
             }
         }
     }
-    let [[mut e0, mut e1], [o0, o1]] = chains;
-    for (e, o) in e0.iter_mut().zip(o0).chain(e1.iter_mut().zip(o1)) {
-        *e = _mm512_add_epi32(*e, o);
+    let [mut even, odd] = chains;
+    for (e, o) in even.iter_mut().flatten().zip(odd.iter().flatten()) {
+        *e = _mm512_add_epi32(*e, *o);
     }
-    [e0, e1]
+    even
 }
 
 /// An output layer's integer sums at one point, its (at most 8) rows in the lanes: each the
