@@ -770,6 +770,9 @@ mod ymm {
     /// Points per run of the distance kernel: two (each of four vectors of sums per point
     /// takes one of AVX2's 16 registers).
     pub(super) const DISTANCE_POINTS: usize = 2;
+
+    /// Points per run of the gradient kernel: two.
+    pub(super) const GRADIENT_POINTS: usize = 2;
 }
 
 /// The kernels, once per build: `$features` their target features, `$lanes` the module of
@@ -787,7 +790,7 @@ macro_rules! build {
             use super::{coords, displaced, finish, INV_Q15};
             use super::$lanes::{
                 backward, cosines, layer_phases, point_layer, point_phases, point_poison, sines,
-                Channels, Phases, Tape, DISTANCE_POINTS,
+                Channels, Phases, Tape, DISTANCE_POINTS, GRADIENT_POINTS,
             };
             use bytemuck::Zeroable;
 
@@ -871,9 +874,8 @@ macro_rules! build {
                 }
             }
 
-            /// Signed distances and gradients (d sdf / dx) of `points`, two at a time: the
-            /// taped forward pass of both networks, then the backward passes (template, then
-            /// deform).
+            /// Signed distances and gradients (d sdf / dx) of `points`,
+            /// [`GRADIENT_POINTS`] at a time (a last chunk of one or two points, two).
             #[target_feature(enable = $features)]
             pub(super) fn distances_gradients(
                 narrow: &Narrow,
@@ -881,36 +883,59 @@ macro_rules! build {
                 distances: &mut [f32],
                 gradients: &mut [Vec3],
             ) {
-                let [deform, template] = &narrow.nets;
-                let chunks =
-                    points.chunks(2).zip(distances.chunks_mut(2)).zip(gradients.chunks_mut(2));
+                let chunks = points
+                    .chunks(GRADIENT_POINTS)
+                    .zip(distances.chunks_mut(GRADIENT_POINTS))
+                    .zip(gradients.chunks_mut(GRADIENT_POINTS));
                 for ((pc, dc), gc) in chunks {
-                    let Some(x) = chunk_coords::<2>(pc) else { continue };
-                    let mut deform_tape = [Tape::zeroed(); 2];
-                    let mut template_tape = [Tape::zeroed(); 2];
-                    let d = run(deform, &x, Some(&mut deform_tape));
-                    let mut y = x;
-                    for ((yv, xv), dv) in y.iter_mut().zip(&x).zip(&d) {
-                        *yv = displaced(xv, dv);
+                    if pc.len() <= 2 {
+                        gradients_at::<2>(narrow, pc, dc, gc);
+                    } else {
+                        gradients_at::<GRADIENT_POINTS>(narrow, pc, dc, gc);
                     }
-                    let [[t0, ..], [t1, ..]] = run(template, &y, Some(&mut template_tape));
-                    let [dt0, dt1] = &deform_tape;
-                    let [tt0, tt1] = &template_tape;
+                }
+            }
+
+            /// Signed distances and gradients of the (at most `N`, `N` even) points `pc`:
+            /// the taped forward pass of both networks at all, then the backward passes
+            /// (template, then deform) two points at a time.
+            #[target_feature(enable = $features)]
+            #[inline]
+            fn gradients_at<const N: usize>(
+                narrow: &Narrow,
+                pc: &[Vec3],
+                dc: &mut [f32],
+                gc: &mut [Vec3],
+            ) {
+                let [deform, template] = &narrow.nets;
+                let Some(x) = chunk_coords::<N>(pc) else { return };
+                let mut deform_tape = [Tape::zeroed(); N];
+                let mut template_tape = [Tape::zeroed(); N];
+                let d = run(deform, &x, Some(&mut deform_tape));
+                let mut y = x;
+                for ((yv, xv), dv) in y.iter_mut().zip(&x).zip(&d) {
+                    *yv = displaced(xv, dv);
+                }
+                let t = run(template, &y, Some(&mut template_tape));
+                let mut grads = [Vec3::zeros(); N];
+                let tapes = deform_tape.chunks_exact(2).zip(template_tape.chunks_exact(2));
+                for ((dt, tt), g) in tapes.zip(grads.chunks_exact_mut(2)) {
+                    let ([dt0, dt1], [tt0, tt1], [g0, g1]) = (dt, tt, g) else { continue };
                     let g_y = backward(template, [tt0, tt1], [[1.0, 0.0, 0.0]; 2]);
                     let g_d = backward(deform, [dt0, dt1], g_y);
-                    let points = [t0, t1].into_iter().zip(pc).zip(g_y.into_iter().zip(g_d));
-                    let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(points);
-                    for ((d, g), ((value, p), (g_y, g_d))) in outputs {
-                        let mut grad = Vec3::zeros();
-                        for ((c, a), b) in grad.iter_mut().zip(g_y).zip(g_d) {
+                    for ((g, g_y), g_d) in [g0, g1].into_iter().zip(g_y).zip(g_d) {
+                        for ((c, a), b) in g.iter_mut().zip(g_y).zip(g_d) {
                             *c = a + b;
                         }
-                        (*d, *g) = if p.iter().all(|c| c.is_finite()) {
-                            (value, grad)
-                        } else {
-                            (f32::NAN, Vec3::repeat(f32::NAN))
-                        };
                     }
+                }
+                let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(pc.iter().zip(t).zip(grads));
+                for ((d, g), ((p, [value, ..]), grad)) in outputs {
+                    (*d, *g) = if p.iter().all(|c| c.is_finite()) {
+                        (value, grad)
+                    } else {
+                        (f32::NAN, Vec3::repeat(f32::NAN))
+                    };
                 }
             }
         }

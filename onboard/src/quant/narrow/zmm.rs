@@ -36,6 +36,10 @@ pub(super) type Phases = __m512i;
 /// AVX-512's registers), so that four points' chains of dependent steps interleave.
 pub(super) const DISTANCE_POINTS: usize = 4;
 
+/// Points per run of the gradient kernel's forward pass: four (the backward passes go two at a
+/// time).
+pub(super) const GRADIENT_POINTS: usize = 4;
+
 /// `c` in every lane.
 #[inline(always)]
 fn splat(c: f32) -> __m512 {
