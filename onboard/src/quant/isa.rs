@@ -16,8 +16,9 @@
 //! Both are read once, at the first decoder query of the process; that reads the environment,
 //! which allocates nothing unless the variable is set (the no-allocation tests run without it).
 //!
-//! The one use of `unsafe` in the onboard crate is calling those `#[target_feature]` copies,
-//! each after [`level`] has checked the features at run time.
+//! `unsafe` in the onboard crate is calling those `#[target_feature]` copies, each after
+//! [`level`] has checked the features at run time, and one instruction of inline assembly
+//! inside such a copy (`vpdpwssd` in `narrow::zmm`, which LLVM's default tuning would split).
 
 use std::sync::OnceLock;
 

@@ -201,6 +201,31 @@ pub(super) fn cosines(phase: &__m512i, poison: f32) -> Channels {
     out
 }
 
+/// `vpdpwssd acc, a, b` on 512 bits (`_mm512_dpwssd_epi32`'s i32 lanes: `acc + a.lo * b.lo +
+/// a.hi * b.hi`, wrapping) as that one instruction. LLVM's default tuning turns the intrinsic
+/// into `vpmaddwd` + `vpaddd` wherever that shortens a chain of sums (its `fast-dpwssd`
+/// tuning, which no `#[target_feature]` can set, keeps it): in the dense layers' sums it did so
+/// for 56 of 60 (twice the instructions, on the bowl's distances a ninth of the run).
+#[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
+#[inline]
+fn dpwssd(acc: __m512i, a: __m512i, b: __m512i) -> __m512i {
+    let mut acc = acc;
+    // SAFETY: the instruction needs AVX-512 F and VNNI, which this function's target features
+    // enable, so it runs only where they are (a caller of a `#[target_feature]` function
+    // vouches for them); it touches only the three registers named, no memory, no flags.
+    #[allow(unsafe_code)]
+    unsafe {
+        core::arch::asm!(
+            "vpdpwssd {acc}, {a}, {b}",
+            acc = inout(zmm_reg) acc,
+            a = in(zmm_reg) a,
+            b = in(zmm_reg) b,
+            options(pure, nomem, nostack, preserves_flags),
+        );
+    }
+    acc
+}
+
 /// A hidden dense layer's integer sums at `N` points (their Q15 pair words `a`): one
 /// `vpdpwssd` per 16 rows, the even and the odd input pairs on two chains of sums (the
 /// multiply's latency would otherwise sit on each sum's chain), added at the end; i32 sums
@@ -217,7 +242,7 @@ pub(super) fn sums<const N: usize>(layer: &Dense, a: &[[u32; PAIRS]; N]) -> [[__
                 let Some(&x) = x.get(2 * i + c) else { continue };
                 let b = _mm512_set1_epi32(x as i32);
                 for (av, w) in acc.iter_mut().zip(words) {
-                    *av = _mm512_dpwssd_epi32(*av, b, w);
+                    *av = dpwssd(*av, b, w);
                 }
             }
         }
