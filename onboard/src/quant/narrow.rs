@@ -6,8 +6,10 @@
 //! points, but a refinement asks for ~18 distances and ~6 gradients at a time, so the blocks
 //! of 4 to 32 points run part empty, and at 32 channels the per-channel loops and buffers
 //! cost more than the multiply-adds. Here one point's 32 channels are the lanes (four 256-bit
-//! vectors), two points go through each layer together so that every weight vector loaded
-//! serves both, and nothing is padded but the last point of an odd batch.
+//! vectors, or two of 512 bits), a few points go through each layer together (two, or four
+//! for the VNNI build's distances and its gradients' forward pass) so that every weight vector
+//! loaded serves all and their chains of dependent steps interleave, and nothing is padded but
+//! a batch's last run (its last point repeated).
 //!
 //! The arithmetic is the blocked path's, operation for operation, so the results are the same
 //! bits (tests `the_narrow_kernels_give_the_blocked_bits`): layer 0 in f32 (`((wx x + wy y) +
@@ -722,7 +724,8 @@ impl Kernels {
         builds.into_iter().filter(|(l, _)| *l <= level).map(|(_, b)| Kernels(b)).collect()
     }
 
-    /// The signed distances of `points` into `out` (up to the shorter), two points at a time.
+    /// The signed distances of `points` into `out` (up to the shorter), a few points at a
+    /// time.
     pub(crate) fn distances(self, narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
         #[allow(unsafe_code)]
         match self.0 {
@@ -734,7 +737,7 @@ impl Kernels {
     }
 
     /// Signed distances and gradients (d sdf / dx) of `points` (up to the shortest of the
-    /// three), two at a time.
+    /// three), a few at a time.
     pub(crate) fn distances_gradients(
         self,
         narrow: &Narrow,
