@@ -563,17 +563,23 @@ fn mul_blocks(a: Channels, b: &Channels) -> Channels {
     out
 }
 
-/// The backward passes of `net` at two points: from the gradients with respect to their first
+/// The backward passes of `net` at `N` points: from the gradients with respect to their first
 /// three outputs to those with respect to their point inputs, through the sine derivatives
 /// on their tapes (for each point the blocked path's `backward_net`: the same products,
-/// summed in the same order). The two points go together, so that every weight loaded serves
-/// both and their chains of sums interleave.
+/// summed in the same order). The points go together, so that every weight loaded serves
+/// all and their chains of sums interleave.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn backward(net: &Net, tapes: [&Tape; 2], grad_out: [[f32; 3]; 2]) -> [[f32; POINT_DIM]; 2] {
+fn backward<const N: usize>(
+    net: &Net,
+    tapes: &[Tape; N],
+    grad_out: [[f32; 3]; N],
+) -> [[f32; POINT_DIM]; N] {
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    let [o0, o1] = grad_out;
-    let mut g = [output_gradient(layers, o0), output_gradient(layers, o1)];
+    let mut g = [[[0.0f32; 8]; BLOCKS]; N];
+    for (gp, o) in g.iter_mut().zip(grad_out) {
+        *gp = output_gradient(layers, o);
+    }
     // Dense layer i (the network's layer i + 1) outputs hidden layer i + 1, but for the last.
     for (i, layer) in layers.iter().enumerate().rev() {
         if i + 1 < layers.len() {
@@ -591,8 +597,7 @@ fn backward(net: &Net, tapes: [&Tape; 2], grad_out: [[f32; 3]; 2]) -> [[f32; POI
             *gp = store(mul_blocks(load_blocks(gp), d));
         }
     }
-    let [g0, g1] = &g;
-    point_backward(net, [bytemuck::cast_ref(g0), bytemuck::cast_ref(g1)])
+    point_backward(net, &g)
 }
 
 /// The gradient at the output layer of `layers` (the dense layers in use): `grad_out` on its
@@ -609,30 +614,37 @@ fn output_gradient(layers: &[Dense], grad_out: [f32; 3]) -> Row {
     g
 }
 
-/// Layer 0's point columns' share of the backward pass at two points: the gradients `g` at
+/// Layer 0's point columns' share of the backward pass at `N` points: the gradients `g` at
 /// its (post-sine) rows to the points', summed over the rows in order.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn point_backward(net: &Net, g: [&[f32; WIDTH]; 2]) -> [[f32; POINT_DIM]; 2] {
+fn point_backward<const N: usize>(net: &Net, g: &[Row; N]) -> [[f32; POINT_DIM]; N] {
     // Per point the three coordinates in the lanes of one vector, the rows in order (each
     // lane's sum is the blocked path's, from zero).
-    let [g0, g1] = g;
-    let [mut a0, mut a1] = [_mm_setzero_ps(); 2];
-    let rows = g0.iter().zip(g1).zip(&net.point_rows);
+    let mut acc = [_mm_setzero_ps(); N];
+    let mut step = |r: usize, w: &[f32; 4]| {
+        for (a, gp) in acc.iter_mut().zip(g) {
+            let Some(&gv) = gp.get(r / 8).and_then(|b| b.get(r % 8)) else { continue };
+            *a = row_product(*a, gv, w);
+        }
+    };
     if net.rows0 == WIDTH {
         // Every row: a fixed count, so the loop unrolls without a test per row (the counted
         // loop's tests were half its instructions).
-        for ((u, v), w) in rows {
-            (a0, a1) = (row_product(a0, *u, w), row_product(a1, *v, w));
+        for (r, w) in net.point_rows.iter().enumerate() {
+            step(r, w);
         }
     } else {
-        for ((u, v), w) in rows.take(net.rows0) {
-            (a0, a1) = (row_product(a0, *u, w), row_product(a1, *v, w));
+        for (r, w) in net.point_rows.iter().enumerate().take(net.rows0) {
+            step(r, w);
         }
     }
-    let ([x0, y0, z0, _], [x1, y1, z1, _]): ([f32; 4], [f32; 4]) =
-        (bytemuck::cast(a0), bytemuck::cast(a1));
-    [[x0, y0, z0], [x1, y1, z1]]
+    let mut out = [[0.0f32; POINT_DIM]; N];
+    for (o, a) in out.iter_mut().zip(acc) {
+        let [x, y, z, _]: [f32; 4] = bytemuck::cast(a);
+        *o = [x, y, z];
+    }
+    out
 }
 
 /// `acc + w g`: one row of layer 0's backward pass.
@@ -642,31 +654,27 @@ fn row_product(acc: __m128, g: f32, w: &[f32; 4]) -> __m128 {
     _mm_add_ps(acc, _mm_mul_ps(bytemuck::cast(*w), _mm_set1_ps(g)))
 }
 
-/// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows at two points (their gradients
+/// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows at `N` points (their gradients
 /// `g`): four rows at a time (`gi + (((w0 u0 + w1 u1) + w2 u2) + w3 u3)`, `u = g s`), then the
 /// rest one by one, from zero: for each point the blocked path's `dense_i8_backward`.
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn dense_backward(layer: &Dense, g: &[Row; 2]) -> [Row; 2] {
+fn dense_backward<const N: usize>(layer: &Dense, g: &[Row; N]) -> [Row; N] {
     let scales = load_blocks(&layer.scales);
-    let [g0, g1] = g;
-    let u: [[f32; WIDTH]; 2] = [
-        bytemuck::cast(store(mul_blocks(load_blocks(g0), &scales))),
-        bytemuck::cast(store(mul_blocks(load_blocks(g1), &scales))),
-    ];
-    let mut gi = [[_mm256_setzero_ps(); BLOCKS]; 2];
+    let mut u = [[0.0f32; WIDTH]; N];
+    for (u, g) in u.iter_mut().zip(g) {
+        *u = bytemuck::cast(store(mul_blocks(load_blocks(g), &scales)));
+    }
+    let mut gi = [[_mm256_setzero_ps(); BLOCKS]; N];
     let rows = layer.rows.min(WIDTH);
     let groups = rows / 4;
-    let [ua, ub] = &u;
-    let quads = layer.rows_f32.chunks_exact(4).zip(ua.chunks_exact(4).zip(ub.chunks_exact(4)));
-    for (w4, (ua, ub)) in quads.take(groups) {
-        let (Ok([w0, w1, w2, w3]), Ok(ua), Ok(ub)) =
-            (<&[Row; 4]>::try_from(w4), <[f32; 4]>::try_from(ua), <[f32; 4]>::try_from(ub))
-        else {
-            continue;
-        };
+    for (q, w4) in layer.rows_f32.chunks_exact(4).enumerate().take(groups) {
+        let Ok([w0, w1, w2, w3]) = <&[Row; 4]>::try_from(w4) else { continue };
         let [w0, w1, w2, w3] = [w0, w1, w2, w3].map(load_blocks);
-        for (gp, u4) in gi.iter_mut().zip([ua, ub]) {
+        for (gp, u) in gi.iter_mut().zip(&u) {
+            let Some(Ok(u4)) = u.get(4 * q..4 * q + 4).map(<[f32; 4]>::try_from) else {
+                continue;
+            };
             let [u0, u1, u2, u3] = u4.map(splat);
             for ((((gv, a), b), c), d) in gp.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
                 *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
@@ -675,20 +683,21 @@ fn dense_backward(layer: &Dense, g: &[Row; 2]) -> [Row; 2] {
     }
     // By index: `take(rows).skip(..)` left `Skip::next` out of line (1% of a refinement).
     for r in 4 * groups..rows {
-        let (Some(w), Some(&ur0), Some(&ur1)) = (layer.rows_f32.get(r), ua.get(r), ub.get(r))
-        else {
-            continue;
-        };
+        let Some(w) = layer.rows_f32.get(r) else { continue };
         let w = load_blocks(w);
-        for (gp, ur) in gi.iter_mut().zip([ur0, ur1]) {
+        for (gp, u) in gi.iter_mut().zip(&u) {
+            let Some(&ur) = u.get(r) else { continue };
             let uv = splat(ur);
             for (gv, wv) in gp.iter_mut().zip(w) {
                 *gv = add(*gv, mul(wv, uv));
             }
         }
     }
-    let [gi0, gi1] = gi;
-    [store(gi0), store(gi1)]
+    let mut out = [[[0.0f32; 8]; BLOCKS]; N];
+    for (o, gp) in out.iter_mut().zip(gi) {
+        *o = store(gp);
+    }
+    out
 }
 
 /// A build of the point-major kernels that this CPU runs: made only by [`Kernels::detect`]
@@ -899,9 +908,9 @@ macro_rules! build {
                 }
             }
 
-            /// Signed distances and gradients of the (at most `N`, `N` even) points `pc`:
-            /// the taped forward pass of both networks at all, then the backward passes
-            /// (template, then deform) two points at a time.
+            /// Signed distances and gradients of the (at most `N`) points `pc`: the taped
+            /// forward pass of both networks, then the backward passes (template, then
+            /// deform), all `N` points together.
             #[target_feature(enable = $features)]
             #[inline]
             fn gradients_at<const N: usize>(
@@ -920,16 +929,12 @@ macro_rules! build {
                     *yv = displaced(xv, dv);
                 }
                 let t = run(template, &y, Some(&mut template_tape));
+                let g_y = backward(template, &template_tape, [[1.0, 0.0, 0.0]; N]);
+                let g_d = backward(deform, &deform_tape, g_y);
                 let mut grads = [Vec3::zeros(); N];
-                let tapes = deform_tape.chunks_exact(2).zip(template_tape.chunks_exact(2));
-                for ((dt, tt), g) in tapes.zip(grads.chunks_exact_mut(2)) {
-                    let ([dt0, dt1], [tt0, tt1], [g0, g1]) = (dt, tt, g) else { continue };
-                    let g_y = backward(template, [tt0, tt1], [[1.0, 0.0, 0.0]; 2]);
-                    let g_d = backward(deform, [dt0, dt1], g_y);
-                    for ((g, g_y), g_d) in [g0, g1].into_iter().zip(g_y).zip(g_d) {
-                        for ((c, a), b) in g.iter_mut().zip(g_y).zip(g_d) {
-                            *c = a + b;
-                        }
+                for ((g, g_y), g_d) in grads.iter_mut().zip(g_y).zip(g_d) {
+                    for ((c, a), b) in g.iter_mut().zip(g_y).zip(g_d) {
+                        *c = a + b;
                     }
                 }
                 let outputs = dc.iter_mut().zip(gc.iter_mut()).zip(pc.iter().zip(t).zip(grads));

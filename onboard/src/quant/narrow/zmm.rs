@@ -20,7 +20,7 @@ use core::arch::x86_64::{
     _mm512_sub_ps,
 };
 
-use super::{Dense, HIDDEN, MAX_SINE_ARG, Net, PAIRS, POINT_DIM, ROUND_MAGIC, Row, WIDTH};
+use super::{BLOCKS, Dense, HIDDEN, MAX_SINE_ARG, Net, PAIRS, POINT_DIM, ROUND_MAGIC, Row, WIDTH};
 use super::{INV_Q15, INV_TAU, QUARTER, SIN_POLY};
 
 /// One point's channels (two vectors of sixteen).
@@ -268,18 +268,20 @@ pub(super) fn output_sums(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
     bytemuck::cast(sums)
 }
 
-/// The backward passes of `net` at two points ([`super::backward`], the same products summed
+/// The backward passes of `net` at `N` points ([`super::backward`], the same products summed
 /// in the same order).
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-pub(super) fn backward(
+pub(super) fn backward<const N: usize>(
     net: &Net,
-    tapes: [&Tape; 2],
-    grad_out: [[f32; 3]; 2],
-) -> [[f32; POINT_DIM]; 2] {
+    tapes: &[Tape; N],
+    grad_out: [[f32; 3]; N],
+) -> [[f32; POINT_DIM]; N] {
     let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    let [o0, o1] = grad_out;
-    let mut g = [super::output_gradient(layers, o0), super::output_gradient(layers, o1)];
+    let mut g = [[[0.0f32; 8]; BLOCKS]; N];
+    for (gp, o) in g.iter_mut().zip(grad_out) {
+        *gp = super::output_gradient(layers, o);
+    }
     for (i, layer) in layers.iter().enumerate().rev() {
         if i + 1 < layers.len() {
             for (gp, tape) in g.iter_mut().zip(tapes) {
@@ -295,33 +297,29 @@ pub(super) fn backward(
             *gp = store(mul_channels(load(gp), d));
         }
     }
-    let [g0, g1] = &g;
-    super::point_backward(net, [bytemuck::cast_ref(g0), bytemuck::cast_ref(g1)])
+    super::point_backward(net, &g)
 }
 
 /// [`super::dense_backward`] on 16 lanes.
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-fn dense_backward(layer: &Dense, g: &[Row; 2]) -> [Row; 2] {
+fn dense_backward<const N: usize>(layer: &Dense, g: &[Row; N]) -> [Row; N] {
     let scales = load(&layer.scales);
-    let [g0, g1] = g;
-    let u: [[f32; WIDTH]; 2] = [
-        bytemuck::cast(mul_channels(load(g0), &scales)),
-        bytemuck::cast(mul_channels(load(g1), &scales)),
-    ];
-    let mut gi = [[_mm512_setzero_ps(); 2]; 2];
+    let mut u = [[0.0f32; WIDTH]; N];
+    for (u, g) in u.iter_mut().zip(g) {
+        *u = bytemuck::cast(mul_channels(load(g), &scales));
+    }
+    let mut gi = [[_mm512_setzero_ps(); 2]; N];
     let rows = layer.rows.min(WIDTH);
     let groups = rows / 4;
-    let [ua, ub] = &u;
-    let quads = layer.rows_f32.chunks_exact(4).zip(ua.chunks_exact(4).zip(ub.chunks_exact(4)));
-    for (w4, (ua, ub)) in quads.take(groups) {
-        let (Ok([w0, w1, w2, w3]), Ok(ua), Ok(ub)) =
-            (<&[Row; 4]>::try_from(w4), <[f32; 4]>::try_from(ua), <[f32; 4]>::try_from(ub))
-        else {
-            continue;
-        };
+    for (q, w4) in layer.rows_f32.chunks_exact(4).enumerate().take(groups) {
+        let Ok([w0, w1, w2, w3]) = <&[Row; 4]>::try_from(w4) else { continue };
         let [w0, w1, w2, w3] = [load(w0), load(w1), load(w2), load(w3)];
-        for (gp, [u0, u1, u2, u3]) in gi.iter_mut().zip([ua, ub]) {
+        for (gp, u) in gi.iter_mut().zip(&u) {
+            let Some(Ok([u0, u1, u2, u3])) = u.get(4 * q..4 * q + 4).map(<[f32; 4]>::try_from)
+            else {
+                continue;
+            };
             let [u0, u1, u2, u3] = [splat(u0), splat(u1), splat(u2), splat(u3)];
             for ((((gv, a), b), c), d) in gp.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
                 *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
@@ -329,18 +327,19 @@ fn dense_backward(layer: &Dense, g: &[Row; 2]) -> [Row; 2] {
         }
     }
     for r in 4 * groups..rows {
-        let (Some(w), Some(&ur0), Some(&ur1)) = (layer.rows_f32.get(r), ua.get(r), ub.get(r))
-        else {
-            continue;
-        };
+        let Some(w) = layer.rows_f32.get(r) else { continue };
         let w = load(w);
-        for (gp, ur) in gi.iter_mut().zip([ur0, ur1]) {
+        for (gp, u) in gi.iter_mut().zip(&u) {
+            let Some(&ur) = u.get(r) else { continue };
             let uv = splat(ur);
             for (gv, wv) in gp.iter_mut().zip(w) {
                 *gv = add(*gv, mul(wv, uv));
             }
         }
     }
-    let [gi0, gi1] = gi;
-    [store(gi0), store(gi1)]
+    let mut out = [[[0.0f32; 8]; BLOCKS]; N];
+    for (o, gp) in out.iter_mut().zip(gi) {
+        *o = store(gp);
+    }
+    out
 }
