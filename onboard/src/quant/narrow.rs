@@ -563,41 +563,12 @@ fn mul_blocks(a: Channels, b: &Channels) -> Channels {
     out
 }
 
-/// The backward passes of `net` at `N` points: from the gradients with respect to their first
-/// three outputs to those with respect to their point inputs, through the sine derivatives
-/// on their tapes (for each point the blocked path's `backward_net`: the same products,
-/// summed in the same order). The points go together, so that every weight loaded serves
-/// all and their chains of sums interleave.
+/// `g * d` channel by channel (a backward pass through a sine layer, its derivatives `d`; the
+/// rows' scales).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
-fn backward<const N: usize>(
-    net: &Net,
-    tapes: &[Tape; N],
-    grad_out: [[f32; 3]; N],
-) -> [[f32; POINT_DIM]; N] {
-    let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    let mut g = [[[0.0f32; 8]; BLOCKS]; N];
-    for (gp, o) in g.iter_mut().zip(grad_out) {
-        *gp = output_gradient(layers, o);
-    }
-    // Dense layer i (the network's layer i + 1) outputs hidden layer i + 1, but for the last.
-    for (i, layer) in layers.iter().enumerate().rev() {
-        if i + 1 < layers.len() {
-            for (gp, tape) in g.iter_mut().zip(tapes) {
-                if let Some(d) = tape.get(i + 1) {
-                    *gp = store(mul_blocks(load_blocks(gp), d));
-                }
-            }
-        }
-        g = dense_backward(layer, &g);
-    }
-    // Through layer 0's sine, then its point columns.
-    for (gp, tape) in g.iter_mut().zip(tapes) {
-        if let Some(d) = tape.first() {
-            *gp = store(mul_blocks(load_blocks(gp), d));
-        }
-    }
-    point_backward(net, &g)
+fn mul_row(g: &Row, d: &Channels) -> Row {
+    store(mul_blocks(load_blocks(g), d))
 }
 
 /// The gradient at the output layer of `layers` (the dense layers in use): `grad_out` on its
@@ -652,52 +623,6 @@ fn point_backward<const N: usize>(net: &Net, g: &[Row; N]) -> [[f32; POINT_DIM];
 #[inline]
 fn row_product(acc: __m128, g: f32, w: &[f32; 4]) -> __m128 {
     _mm_add_ps(acc, _mm_mul_ps(bytemuck::cast(*w), _mm_set1_ps(g)))
-}
-
-/// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows at `N` points (their gradients
-/// `g`): four rows at a time (`gi + (((w0 u0 + w1 u1) + w2 u2) + w3 u3)`, `u = g s`), then the
-/// rest one by one, from zero: for each point the blocked path's `dense_i8_backward`.
-#[target_feature(enable = "avx2,fma")]
-#[inline]
-fn dense_backward<const N: usize>(layer: &Dense, g: &[Row; N]) -> [Row; N] {
-    let scales = load_blocks(&layer.scales);
-    let mut u = [[0.0f32; WIDTH]; N];
-    for (u, g) in u.iter_mut().zip(g) {
-        *u = bytemuck::cast(store(mul_blocks(load_blocks(g), &scales)));
-    }
-    let mut gi = [[_mm256_setzero_ps(); BLOCKS]; N];
-    let rows = layer.rows.min(WIDTH);
-    let groups = rows / 4;
-    for (q, w4) in layer.rows_f32.chunks_exact(4).enumerate().take(groups) {
-        let Ok([w0, w1, w2, w3]) = <&[Row; 4]>::try_from(w4) else { continue };
-        let [w0, w1, w2, w3] = [w0, w1, w2, w3].map(load_blocks);
-        for (gp, u) in gi.iter_mut().zip(&u) {
-            let Some(Ok(u4)) = u.get(4 * q..4 * q + 4).map(<[f32; 4]>::try_from) else {
-                continue;
-            };
-            let [u0, u1, u2, u3] = u4.map(splat);
-            for ((((gv, a), b), c), d) in gp.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
-                *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
-            }
-        }
-    }
-    // By index: `take(rows).skip(..)` left `Skip::next` out of line (1% of a refinement).
-    for r in 4 * groups..rows {
-        let Some(w) = layer.rows_f32.get(r) else { continue };
-        let w = load_blocks(w);
-        for (gp, u) in gi.iter_mut().zip(&u) {
-            let Some(&ur) = u.get(r) else { continue };
-            let uv = splat(ur);
-            for (gv, wv) in gp.iter_mut().zip(w) {
-                *gv = add(*gv, mul(wv, uv));
-            }
-        }
-    }
-    let mut out = [[[0.0f32; 8]; BLOCKS]; N];
-    for (o, gp) in out.iter_mut().zip(gi) {
-        *o = store(gp);
-    }
-    out
 }
 
 /// A build of the point-major kernels that this CPU runs: made only by [`Kernels::detect`]
@@ -772,8 +697,8 @@ impl Kernels {
 /// in two. The arithmetic a build's kernels call but the dense layers' sums.
 mod ymm {
     pub(super) use super::{
-        Channels, Tape, backward, cosines, layer_phases, point_layer, point_phases, point_poison,
-        sines,
+        Channels, Tape, add, cosines, layer_phases, load_blocks as load, mul, mul_row, point_layer,
+        point_phases, point_poison, sines, splat, store,
     };
 
     /// A point's phases (two vectors of 16 i16).
@@ -798,11 +723,12 @@ macro_rules! build {
     ) => {
         $(#[$doc])*
         mod $name {
-            use super::{Narrow, Net, PAIRS, POINT_DIM, Vec3};
-            use super::{coords, displaced, finish, INV_Q15};
+            use super::{Dense, Narrow, Net, Row, BLOCKS, PAIRS, POINT_DIM, WIDTH, Vec3};
+            use super::{coords, displaced, finish, output_gradient, point_backward, INV_Q15};
             use super::$lanes::{
-                backward, cosines, layer_phases, point_layer, point_phases, point_poison, sines,
-                Channels, Phases, Tape, DISTANCE_POINTS, GRADIENT_POINTS,
+                add, cosines, layer_phases, load, mul, mul_row, point_layer, point_phases,
+                point_poison, sines, splat, store, Channels, Phases, Tape, DISTANCE_POINTS,
+                GRADIENT_POINTS,
             };
             use bytemuck::Zeroable;
 
@@ -820,8 +746,8 @@ macro_rules! build {
                 let mut h = [Channels::zeroed(); N];
                 let mut poisons = [0.0f32; N];
                 let mut phases = [Phases::zeroed(); N];
-                for (((h, poison), phase), x) in h.iter_mut().zip(&mut poisons).zip(&mut phases).zip(x)
-                {
+                let first = h.iter_mut().zip(&mut poisons).zip(&mut phases).zip(x);
+                for (((h, poison), phase), x) in first {
                     *h = point_layer(net, x);
                     *poison = point_poison(net, x, h);
                     *phase = point_phases(h);
@@ -856,6 +782,97 @@ macro_rules! build {
                 out
             }
 
+            /// The backward passes of `net` at `N` points: from the gradients with respect to
+            /// their first three outputs to those with respect to their point inputs, through
+            /// the sine derivatives on their tapes (for each point the blocked path's
+            /// `backward_net`: the same products, summed in the same order). The points go
+            /// together, so that every weight loaded serves all and their chains of sums
+            /// interleave.
+            #[target_feature(enable = $features)]
+            #[inline]
+            fn backward<const N: usize>(
+                net: &Net,
+                tapes: &[Tape; N],
+                grad_out: [[f32; 3]; N],
+            ) -> [[f32; POINT_DIM]; N] {
+                let layers = net.dense.get(..net.count).unwrap_or(&[]);
+                let mut g = [[[0.0f32; 8]; BLOCKS]; N];
+                for (gp, o) in g.iter_mut().zip(grad_out) {
+                    *gp = output_gradient(layers, o);
+                }
+                // Dense layer i (the network's layer i + 1) outputs hidden layer i + 1, but for
+                // the last.
+                for (i, layer) in layers.iter().enumerate().rev() {
+                    if i + 1 < layers.len() {
+                        for (gp, tape) in g.iter_mut().zip(tapes) {
+                            if let Some(d) = tape.get(i + 1) {
+                                *gp = mul_row(gp, d);
+                            }
+                        }
+                    }
+                    g = dense_backward(layer, &g);
+                }
+                // Through layer 0's sine, then its point columns.
+                for (gp, tape) in g.iter_mut().zip(tapes) {
+                    if let Some(d) = tape.first() {
+                        *gp = mul_row(gp, d);
+                    }
+                }
+                point_backward(net, &g)
+            }
+
+            /// `grad_in[j] = sum_r s_r q_rj g_r` over the layer's rows at `N` points (their
+            /// gradients `g`): four rows at a time (`gi + (((w0 u0 + w1 u1) + w2 u2) + w3 u3)`,
+            /// `u = g s`), then the rest one by one, from zero: for each point the blocked
+            /// path's `dense_i8_backward`.
+            #[target_feature(enable = $features)]
+            #[inline]
+            fn dense_backward<const N: usize>(layer: &Dense, g: &[Row; N]) -> [Row; N] {
+                let scales = load(&layer.scales);
+                let mut u = [[0.0f32; WIDTH]; N];
+                for (u, g) in u.iter_mut().zip(g) {
+                    *u = bytemuck::cast(mul_row(g, &scales));
+                }
+                let mut gi = [Channels::zeroed(); N];
+                let rows = layer.rows.min(WIDTH);
+                let groups = rows / 4;
+                for (q, w4) in layer.rows_f32.chunks_exact(4).enumerate().take(groups) {
+                    let Ok([w0, w1, w2, w3]) = <&[Row; 4]>::try_from(w4) else { continue };
+                    let [w0, w1, w2, w3] = [load(w0), load(w1), load(w2), load(w3)];
+                    for (gp, u) in gi.iter_mut().zip(&u) {
+                        let Some(Ok([u0, u1, u2, u3])) =
+                            u.get(4 * q..4 * q + 4).map(<[f32; 4]>::try_from)
+                        else {
+                            continue;
+                        };
+                        let [u0, u1, u2, u3] = [splat(u0), splat(u1), splat(u2), splat(u3)];
+                        let quad = gp.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3);
+                        for ((((gv, a), b), c), d) in quad {
+                            let sum = add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3));
+                            *gv = add(*gv, sum);
+                        }
+                    }
+                }
+                // By index: `take(rows).skip(..)` left `Skip::next` out of line (1% of a
+                // refinement).
+                for r in 4 * groups..rows {
+                    let Some(w) = layer.rows_f32.get(r) else { continue };
+                    let w = load(w);
+                    for (gp, u) in gi.iter_mut().zip(&u) {
+                        let Some(&ur) = u.get(r) else { continue };
+                        let uv = splat(ur);
+                        for (gv, wv) in gp.iter_mut().zip(w) {
+                            *gv = add(*gv, mul(wv, uv));
+                        }
+                    }
+                }
+                let mut out = [[[0.0f32; 8]; BLOCKS]; N];
+                for (o, gp) in out.iter_mut().zip(gi) {
+                    *o = store(gp);
+                }
+                out
+            }
+
             /// The coordinates of the points of `chunk` (at most `N`), the last repeated into
             /// the lanes a short chunk leaves; `None` for an empty chunk.
             #[inline(always)]
@@ -872,7 +889,8 @@ macro_rules! build {
             #[target_feature(enable = $features)]
             pub(super) fn distances(narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
                 let [deform, template] = &narrow.nets;
-                for (pc, oc) in points.chunks(DISTANCE_POINTS).zip(out.chunks_mut(DISTANCE_POINTS)) {
+                let chunks = points.chunks(DISTANCE_POINTS).zip(out.chunks_mut(DISTANCE_POINTS));
+                for (pc, oc) in chunks {
                     let Some(x) = chunk_coords::<DISTANCE_POINTS>(pc) else { continue };
                     let d = run(deform, &x, None);
                     let mut y = x;

@@ -20,7 +20,7 @@ use core::arch::x86_64::{
     _mm512_sub_ps,
 };
 
-use super::{BLOCKS, Dense, HIDDEN, MAX_SINE_ARG, Net, PAIRS, POINT_DIM, ROUND_MAGIC, Row, WIDTH};
+use super::{Dense, HIDDEN, MAX_SINE_ARG, Net, PAIRS, POINT_DIM, ROUND_MAGIC, Row};
 use super::{INV_Q15, INV_TAU, QUARTER, SIN_POLY};
 
 /// One point's channels (two vectors of sixteen).
@@ -42,30 +42,30 @@ pub(super) const GRADIENT_POINTS: usize = 4;
 
 /// `c` in every lane.
 #[inline(always)]
-fn splat(c: f32) -> __m512 {
+pub(super) fn splat(c: f32) -> __m512 {
     bytemuck::cast([c; 16])
 }
 
 /// A [`Row`] (32 values) as two vectors.
 #[inline(always)]
-fn load(v: &Row) -> Channels {
+pub(super) fn load(v: &Row) -> Channels {
     bytemuck::cast(*v)
 }
 
 #[inline(always)]
-fn store(v: Channels) -> Row {
+pub(super) fn store(v: Channels) -> Row {
     bytemuck::cast(v)
 }
 
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-fn mul(a: __m512, b: __m512) -> __m512 {
+pub(super) fn mul(a: __m512, b: __m512) -> __m512 {
     _mm512_mul_ps(a, b)
 }
 
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-fn add(a: __m512, b: __m512) -> __m512 {
+pub(super) fn add(a: __m512, b: __m512) -> __m512 {
     _mm512_add_ps(a, b)
 }
 
@@ -268,78 +268,9 @@ pub(super) fn output_sums(layer: &Dense, a: &[u32; PAIRS]) -> __m256i {
     bytemuck::cast(sums)
 }
 
-/// The backward passes of `net` at `N` points ([`super::backward`], the same products summed
-/// in the same order).
+/// `g * d` channel by channel ([`super::mul_row`]).
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
-pub(super) fn backward<const N: usize>(
-    net: &Net,
-    tapes: &[Tape; N],
-    grad_out: [[f32; 3]; N],
-) -> [[f32; POINT_DIM]; N] {
-    let layers = net.dense.get(..net.count).unwrap_or(&[]);
-    let mut g = [[[0.0f32; 8]; BLOCKS]; N];
-    for (gp, o) in g.iter_mut().zip(grad_out) {
-        *gp = super::output_gradient(layers, o);
-    }
-    for (i, layer) in layers.iter().enumerate().rev() {
-        if i + 1 < layers.len() {
-            for (gp, tape) in g.iter_mut().zip(tapes) {
-                if let Some(d) = tape.get(i + 1) {
-                    *gp = store(mul_channels(load(gp), d));
-                }
-            }
-        }
-        g = dense_backward(layer, &g);
-    }
-    for (gp, tape) in g.iter_mut().zip(tapes) {
-        if let Some(d) = tape.first() {
-            *gp = store(mul_channels(load(gp), d));
-        }
-    }
-    super::point_backward(net, &g)
-}
-
-/// [`super::dense_backward`] on 16 lanes.
-#[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
-#[inline]
-fn dense_backward<const N: usize>(layer: &Dense, g: &[Row; N]) -> [Row; N] {
-    let scales = load(&layer.scales);
-    let mut u = [[0.0f32; WIDTH]; N];
-    for (u, g) in u.iter_mut().zip(g) {
-        *u = bytemuck::cast(mul_channels(load(g), &scales));
-    }
-    let mut gi = [[_mm512_setzero_ps(); 2]; N];
-    let rows = layer.rows.min(WIDTH);
-    let groups = rows / 4;
-    for (q, w4) in layer.rows_f32.chunks_exact(4).enumerate().take(groups) {
-        let Ok([w0, w1, w2, w3]) = <&[Row; 4]>::try_from(w4) else { continue };
-        let [w0, w1, w2, w3] = [load(w0), load(w1), load(w2), load(w3)];
-        for (gp, u) in gi.iter_mut().zip(&u) {
-            let Some(Ok([u0, u1, u2, u3])) = u.get(4 * q..4 * q + 4).map(<[f32; 4]>::try_from)
-            else {
-                continue;
-            };
-            let [u0, u1, u2, u3] = [splat(u0), splat(u1), splat(u2), splat(u3)];
-            for ((((gv, a), b), c), d) in gp.iter_mut().zip(w0).zip(w1).zip(w2).zip(w3) {
-                *gv = add(*gv, add(add(add(mul(a, u0), mul(b, u1)), mul(c, u2)), mul(d, u3)));
-            }
-        }
-    }
-    for r in 4 * groups..rows {
-        let Some(w) = layer.rows_f32.get(r) else { continue };
-        let w = load(w);
-        for (gp, u) in gi.iter_mut().zip(&u) {
-            let Some(&ur) = u.get(r) else { continue };
-            let uv = splat(ur);
-            for (gv, wv) in gp.iter_mut().zip(w) {
-                *gv = add(*gv, mul(wv, uv));
-            }
-        }
-    }
-    let mut out = [[[0.0f32; 8]; BLOCKS]; N];
-    for (o, gp) in out.iter_mut().zip(gi) {
-        *o = store(gp);
-    }
-    out
+pub(super) fn mul_row(g: &Row, d: &Channels) -> Row {
+    store(mul_channels(load(g), d))
 }
