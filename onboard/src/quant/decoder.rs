@@ -143,7 +143,7 @@ fn integer_layer<const P: usize, const C: usize>(
     });
 }
 
-/// What [`run_net`] does after each hidden layer: activate, or activate and record the
+/// What [`Decoder::run_net`] does after each hidden layer: activate, or activate and record the
 /// derivatives on a tape (value blocks of a reverse-mode gradient).
 enum Hidden<'t, const P: usize> {
     Activate,

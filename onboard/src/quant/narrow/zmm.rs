@@ -3,7 +3,8 @@
 //! 256-bit lanes ([`super`]'s helpers) take four and two. Every function is its 256-bit twin's
 //! operation for operation on wider lanes, so the bits are the same (the narrow tests compare
 //! every build the CPU runs with the blocked kernels); the dense layers' multiply-adds are
-//! `vpdpwssd` on 512 bits, two per point and input pair instead of four.
+//! `vpdpwssd` on 512 bits ([`dpwssd`]), two per point and input pair instead of four, and the
+//! kernels take four points a run where AVX2's take two ([`DISTANCE_POINTS`]).
 //!
 //! On a core with a full 512-bit datapath (Zen 5, Intel's server cores) that halves the
 //! instructions of every vector step; a core that splits 512-bit operations in two (Zen 4)
@@ -36,8 +37,7 @@ pub(super) type Phases = __m512i;
 /// AVX-512's registers), so that four points' chains of dependent steps interleave.
 pub(super) const DISTANCE_POINTS: usize = 4;
 
-/// Points per run of the gradient kernel's forward pass: four (the backward passes go two at a
-/// time).
+/// Points per run of the gradient kernel (its forward and its backward passes): four.
 pub(super) const GRADIENT_POINTS: usize = 4;
 
 /// `c` in every lane.
