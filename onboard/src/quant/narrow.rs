@@ -155,6 +155,15 @@ impl Narrow {
 }
 
 impl Net {
+    /// Whether every coordinate of `p` is within [`Net::in_range`] (NaN is not), so that no
+    /// layer-0 pre-activation can leave the sine's range.
+    #[inline(always)]
+    fn within_reach(&self, p: &[f32; POINT_DIM]) -> bool {
+        let [x, y, z] = *p;
+        let r = self.in_range;
+        (x.abs() <= r) & (y.abs() <= r) & (z.abs() <= r)
+    }
+
     /// Sets [`Net::in_range`] from layer 0's weights and bias.
     fn set_in_range(&mut self) {
         let (mut weights, mut bias) = (0.0f32, 0.0f32);
@@ -374,9 +383,7 @@ fn poison(h: &Channels) -> f32 {
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 fn point_poison(net: &Net, p: &[f32; POINT_DIM], h: &Channels) -> f32 {
-    let [x, y, z] = *p;
-    let r = net.in_range;
-    if (x.abs() <= r) & (y.abs() <= r) & (z.abs() <= r) { 0.0 } else { poison(h) }
+    if net.within_reach(p) { 0.0 } else { poison(h) }
 }
 
 /// 32 channels' i32 values as two vectors of 16 saturated i16, in channel order (`packs`
@@ -563,8 +570,8 @@ fn mul_blocks(a: Channels, b: &Channels) -> Channels {
     out
 }
 
-/// `g * d` channel by channel (a backward pass through a sine layer, its derivatives `d`; the
-/// rows' scales).
+/// `g * d` channel by channel: the backward pass through a sine layer (`d` its derivatives),
+/// or a dense layer's row scales applied (`d` the scales).
 #[target_feature(enable = "avx2,fma")]
 #[inline]
 fn mul_row(g: &Row, d: &Channels) -> Row {
@@ -592,10 +599,11 @@ fn output_gradient(layers: &[Dense], grad_out: [f32; 3]) -> Row {
 fn point_backward<const N: usize>(net: &Net, g: &[Row; N]) -> [[f32; POINT_DIM]; N] {
     // Per point the three coordinates in the lanes of one vector, the rows in order (each
     // lane's sum is the blocked path's, from zero).
+    let g: [[f32; WIDTH]; N] = g.map(bytemuck::cast);
     let mut acc = [_mm_setzero_ps(); N];
     let mut step = |r: usize, w: &[f32; 4]| {
-        for (a, gp) in acc.iter_mut().zip(g) {
-            let Some(&gv) = gp.get(r / 8).and_then(|b| b.get(r % 8)) else { continue };
+        for (a, gp) in acc.iter_mut().zip(&g) {
+            let Some(&gv) = gp.get(r) else { continue };
             *a = row_product(*a, gv, w);
         }
     };
@@ -873,6 +881,29 @@ macro_rules! build {
                 out
             }
 
+            /// Both networks at `N` points: the Deform-Net at `x`, the Template-Net at the
+            /// displaced points; returns the Template-Net's outputs. With `tapes` (the
+            /// Deform-Net's, then the Template-Net's), their sine derivatives are recorded.
+            #[target_feature(enable = $features)]
+            #[inline]
+            fn sdf_run<const N: usize>(
+                narrow: &Narrow,
+                x: &[[f32; POINT_DIM]; N],
+                tapes: Option<&mut [[Tape; N]; 2]>,
+            ) -> [[f32; 8]; N] {
+                let [deform, template] = &narrow.nets;
+                let (deform_tape, template_tape) = match tapes {
+                    Some([d, t]) => (Some(d), Some(t)),
+                    None => (None, None),
+                };
+                let d = run(deform, x, deform_tape);
+                let mut y = *x;
+                for ((yv, xv), dv) in y.iter_mut().zip(x).zip(&d) {
+                    *yv = displaced(xv, dv);
+                }
+                run(template, &y, template_tape)
+            }
+
             /// The coordinates of the points of `chunk` (at most `N`), the last repeated into
             /// the lanes a short chunk leaves; `None` for an empty chunk.
             #[inline(always)]
@@ -888,16 +919,10 @@ macro_rules! build {
             /// [`DISTANCE_POINTS`] at a time.
             #[target_feature(enable = $features)]
             pub(super) fn distances(narrow: &Narrow, points: &[Vec3], out: &mut [f32]) {
-                let [deform, template] = &narrow.nets;
                 let chunks = points.chunks(DISTANCE_POINTS).zip(out.chunks_mut(DISTANCE_POINTS));
                 for (pc, oc) in chunks {
                     let Some(x) = chunk_coords::<DISTANCE_POINTS>(pc) else { continue };
-                    let d = run(deform, &x, None);
-                    let mut y = x;
-                    for ((yv, xv), dv) in y.iter_mut().zip(&x).zip(&d) {
-                        *yv = displaced(xv, dv);
-                    }
-                    let t = run(template, &y, None);
+                    let t = sdf_run(narrow, &x, None);
                     for ((o, [t, ..]), p) in oc.iter_mut().zip(t).zip(pc) {
                         *o = if p.iter().all(|c| c.is_finite()) { t } else { f32::NAN };
                     }
@@ -939,16 +964,11 @@ macro_rules! build {
             ) {
                 let [deform, template] = &narrow.nets;
                 let Some(x) = chunk_coords::<N>(pc) else { return };
-                let mut deform_tape = [Tape::zeroed(); N];
-                let mut template_tape = [Tape::zeroed(); N];
-                let d = run(deform, &x, Some(&mut deform_tape));
-                let mut y = x;
-                for ((yv, xv), dv) in y.iter_mut().zip(&x).zip(&d) {
-                    *yv = displaced(xv, dv);
-                }
-                let t = run(template, &y, Some(&mut template_tape));
-                let g_y = backward(template, &template_tape, [[1.0, 0.0, 0.0]; N]);
-                let g_d = backward(deform, &deform_tape, g_y);
+                let mut tapes = [[Tape::zeroed(); N]; 2];
+                let t = sdf_run(narrow, &x, Some(&mut tapes));
+                let [deform_tape, template_tape] = &tapes;
+                let g_y = backward(template, template_tape, [[1.0, 0.0, 0.0]; N]);
+                let g_d = backward(deform, deform_tape, g_y);
                 let mut grads = [Vec3::zeros(); N];
                 for ((g, g_y), g_d) in grads.iter_mut().zip(g_y).zip(g_d) {
                     for ((c, a), b) in g.iter_mut().zip(g_y).zip(g_d) {

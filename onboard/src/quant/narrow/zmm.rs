@@ -101,9 +101,7 @@ pub(super) fn point_layer(net: &Net, p: &[f32; POINT_DIM]) -> Channels {
 #[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
 #[inline]
 pub(super) fn point_poison(net: &Net, p: &[f32; POINT_DIM], h: &Channels) -> f32 {
-    let [x, y, z] = *p;
-    let r = net.in_range;
-    if (x.abs() <= r) & (y.abs() <= r) & (z.abs() <= r) {
+    if net.within_reach(p) {
         return 0.0;
     }
     // A lane is in range where `|h| <= MAX_SINE_ARG` (false for NaN).
