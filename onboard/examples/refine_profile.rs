@@ -80,7 +80,7 @@ fn main() -> Result<(), String> {
     }
     times.sort_by(f64::total_cmp);
     if let (Some(min), Some(median)) = (times.first(), times.get(times.len() / 2)) {
-        println!("time of 100 x 10 over {repeat} runs: min {min:.1} ms, median {median:.1} ms");
+        println!("time of 100 x 10 over {repeat} runs: min {min:.3} ms, median {median:.3} ms");
     }
     let steps = (grasps.len() * config.steps as usize) as f64;
     let v = counting.values.get() as f64 / steps;

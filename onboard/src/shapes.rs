@@ -128,19 +128,15 @@ impl<S: Sdf> Sdf for Scaled<S> {
 
     /// Forwards to the inner field's batched form in blocks of [`SCALED_BLOCK`] points.
     fn distance_batch(&self, points: &[Vec3], out: &mut [f32]) {
-        let mut local = [Vec3::zeros(); SCALED_BLOCK];
-        for (pts, dst) in points.chunks(SCALED_BLOCK).zip(out.chunks_mut(SCALED_BLOCK)) {
-            for (l, p) in local.iter_mut().zip(pts) {
-                *l = p / self.scale;
-            }
-            let n = pts.len().min(dst.len());
-            if let (Some(l), Some(d)) = (local.get(..n), dst.get_mut(..n)) {
-                self.inner.distance_batch(l, d);
+        let n = points.len().min(out.len());
+        self.each_block(points.get(..n).unwrap_or(&[]), |local, start| {
+            if let Some(d) = out.get_mut(start..start + local.len()) {
+                self.inner.distance_batch(local, d);
                 for di in d.iter_mut() {
                     *di *= self.scale;
                 }
             }
-        }
+        });
     }
 
     /// Forwards to the inner field's batched form in blocks of [`SCALED_BLOCK`] points.
@@ -150,23 +146,44 @@ impl<S: Sdf> Sdf for Scaled<S> {
         distances: &mut [f32],
         gradients: &mut [Vec3],
     ) {
-        let mut local = [Vec3::zeros(); SCALED_BLOCK];
-        let blocks = points
-            .chunks(SCALED_BLOCK)
-            .zip(distances.chunks_mut(SCALED_BLOCK))
-            .zip(gradients.chunks_mut(SCALED_BLOCK));
-        for ((pts, dst), grd) in blocks {
-            for (l, p) in local.iter_mut().zip(pts) {
-                *l = p / self.scale;
-            }
-            let n = pts.len().min(dst.len()).min(grd.len());
-            if let (Some(l), Some(d), Some(g)) =
-                (local.get(..n), dst.get_mut(..n), grd.get_mut(..n))
+        let n = points.len().min(distances.len()).min(gradients.len());
+        self.each_block(points.get(..n).unwrap_or(&[]), |local, start| {
+            let end = start + local.len();
+            if let (Some(d), Some(g)) =
+                (distances.get_mut(start..end), gradients.get_mut(start..end))
             {
-                self.inner.distance_gradient_batch(l, d, g);
+                self.inner.distance_gradient_batch(local, d, g);
                 for di in d.iter_mut() {
                     *di *= self.scale;
                 }
+            }
+        });
+    }
+}
+
+impl<S> Scaled<S> {
+    /// Calls `f(local, start)` for each block of `points` (up to [`SCALED_BLOCK`]) in the
+    /// inner field's units, `start` the block's first index: a few points (the Hessian
+    /// probes) go through a small buffer, so that no call clears a whole block's.
+    #[inline]
+    fn each_block(&self, points: &[Vec3], f: impl FnMut(&[Vec3], usize)) {
+        const SMALL: usize = 8;
+        if points.len() <= SMALL {
+            self.in_blocks::<SMALL>(points, f);
+        } else {
+            self.in_blocks::<SCALED_BLOCK>(points, f);
+        }
+    }
+
+    #[inline]
+    fn in_blocks<const B: usize>(&self, points: &[Vec3], mut f: impl FnMut(&[Vec3], usize)) {
+        let mut local = [Vec3::zeros(); B];
+        for (b, pts) in points.chunks(B).enumerate() {
+            for (l, p) in local.iter_mut().zip(pts) {
+                *l = p / self.scale;
+            }
+            if let Some(l) = local.get(..pts.len()) {
+                f(l, b * B);
             }
         }
     }

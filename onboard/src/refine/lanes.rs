@@ -50,27 +50,47 @@ impl Lanes {
 }
 
 /// Gripper point `k`'s anchor of the culling bound: a point `point[k]` where the field was
-/// measured `distance[k]` (NaN: none, the point is evaluated).
+/// measured `distance[k]` (NaN: none, the point is evaluated), and the squared radius around
+/// it within which that measurement proves the field more than the limit.
 #[derive(Debug, Clone)]
 pub(super) struct Anchors {
     pub(super) point: Lanes,
     pub(super) distance: [f32; MAX_GRIPPER_POINTS],
+    /// `((s - limit) / lipschitz)^2`, or -1 where the anchor proves nothing (none, NaN,
+    /// `s <= limit`): the bound `s - lipschitz |p - q| > limit` as `|p - q|^2 < reach2`, so
+    /// that a test costs no square root ([`crate::bounds`]' pairs keep the same figure).
+    reach2: [f32; MAX_GRIPPER_POINTS],
+    limit: f32,
+    lipschitz: f32,
 }
 
 impl Anchors {
-    pub(super) const NONE: Anchors =
-        Anchors { point: Lanes::ZERO, distance: [f32::NAN; MAX_GRIPPER_POINTS] };
+    /// No anchors yet, for bounds above `limit` of a field of gradient norm at most
+    /// `lipschitz`.
+    pub(super) const fn none(limit: f32, lipschitz: f32) -> Anchors {
+        Anchors {
+            point: Lanes::ZERO,
+            distance: [f32::NAN; MAX_GRIPPER_POINTS],
+            reach2: [-1.0; MAX_GRIPPER_POINTS],
+            limit,
+            lipschitz,
+        }
+    }
 
+    #[inline]
     pub(super) fn set(&mut self, k: usize, q: &Vec3, d: f32) {
-        if let Some(s) = self.distance.get_mut(k) {
+        if let (Some(s), Some(r)) = (self.distance.get_mut(k), self.reach2.get_mut(k)) {
             *s = d;
+            let reach = (d - self.limit) / self.lipschitz;
+            // NaN and non-positive reaches prove nothing.
+            *r = if reach > 0.0 { reach * reach } else { -1.0 };
             self.point.set(k, q);
         }
     }
 
     #[inline(always)]
-    pub(super) fn distance_chunk(&self, c: usize) -> f32x4 {
-        lanes4(&self.distance, c, f32::NAN)
+    pub(super) fn reach2_chunk(&self, c: usize) -> f32x4 {
+        lanes4(&self.reach2, c, -1.0)
     }
 }
 
@@ -78,21 +98,4 @@ impl Anchors {
 #[inline(always)]
 pub(super) fn lanes4(v: &[f32; MAX_GRIPPER_POINTS], c: usize, fill: f32) -> f32x4 {
     f32x4::from(v.as_chunks::<4>().0.get(c).copied().unwrap_or([fill; 4]))
-}
-
-/// Lane-wise square root, correctly rounded like `libm::sqrtf` (the vector instruction where
-/// the target has one).
-#[inline]
-pub(super) fn sqrt4(v: f32x4) -> f32x4 {
-    #[cfg(any(target_feature = "sse", all(target_feature = "neon", target_arch = "aarch64")))]
-    {
-        v.sqrt()
-    }
-    #[cfg(not(any(
-        target_feature = "sse",
-        all(target_feature = "neon", target_arch = "aarch64")
-    )))]
-    {
-        f32x4::from(v.to_array().map(libm::sqrtf))
-    }
 }

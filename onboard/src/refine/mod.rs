@@ -203,6 +203,15 @@ impl Culling {
     /// [`DEFAULT_CULL_LIPSCHITZ`].
     pub const DEFAULT: Culling = Culling::Lipschitz { constant: DEFAULT_CULL_LIPSCHITZ };
 
+    /// The bound on the field's gradient norm the culling assumes (infinite without culling:
+    /// no measurement proves anything).
+    fn lipschitz(&self) -> f32 {
+        match *self {
+            Culling::Off => f32::INFINITY,
+            Culling::Lipschitz { constant } => constant,
+        }
+    }
+
     fn validate(&self) -> Result<(), RefineError> {
         match *self {
             Culling::Off => Ok(()),
@@ -520,8 +529,9 @@ fn sign_or_zero(x: f32) -> f32 {
     }
 }
 
+#[inline]
 fn finite3(v: &Vec3) -> bool {
-    v.iter().all(|c| c.is_finite())
+    v.x.is_finite() & v.y.is_finite() & v.z.is_finite()
 }
 
 /// Reads three consecutive parameters.

@@ -2,7 +2,7 @@
 //! Algorithm 2 and culled, the losses and their analytic gradients, the culling's anchors and
 //! the palm's back-off; and Adam over it ([`refine_objective`]).
 
-use super::lanes::{Anchors, Lanes, sqrt4};
+use super::lanes::{Anchors, Lanes};
 use super::*;
 
 /// The refinement objective of one grasp: its losses and their analytic gradient as functions
@@ -69,7 +69,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
             initial: *initial,
             lanes: Lanes::of(points.points()),
             points,
-            anchors: Anchors::NONE,
+            anchors: Anchors::none(config.collision_margin, culling.lipschitz()),
         };
         objective.set_anchors();
         Ok(objective)
@@ -85,7 +85,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     /// itself; most of the 150 points lie centimetres from the object, so two batches measure
     /// a fraction of them.
     fn set_anchors(&mut self) {
-        self.anchors = Anchors::NONE;
+        self.anchors = Anchors::none(self.config.collision_margin, self.culling.lipschitz());
         let Culling::Lipschitz { constant } = self.culling else { return };
         if !self.initial.is_finite() {
             return;
@@ -186,9 +186,9 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     /// Gripper points `4 c .. 4 c + 4` posed by `pose` (lanes `[x, y, z]`; per coordinate
     /// `((r0 qx + r1 qy) + r2 qz) + t`, [`GraspPose::transform_point`]'s operations: the same
     /// bits), and a mask of those the culling bound cannot prove outside the object (bit `l`
-    /// for point `4 c + l`: not `s0 - lambda |p - q0| > margin` for its anchor `(q0, s0)`, the
-    /// norm summed as nalgebra's, `(dx^2 + dy^2) + dz^2`). Points beyond the sample are in no
-    /// mask.
+    /// for point `4 c + l`: not `s0 - lambda |p - q0| > margin` for its anchor `(q0, s0)`,
+    /// tested as `|p - q0|^2 < ((s0 - margin) / lambda)^2`). Points beyond the sample are in
+    /// no mask.
     fn pose_and_cull(&self, pose: &GraspPose, c: usize) -> ([f32x4; 3], u32) {
         let [qx, qy, qz] = self.lanes.chunk(c);
         let (r, t) = (&pose.rotation, &pose.translation);
@@ -203,15 +203,16 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         ];
         let n = self.points.len();
         let valid = if 4 * c + 4 <= n { 0b1111 } else { (1u32 << n.saturating_sub(4 * c)) - 1 };
-        let Culling::Lipschitz { constant } = self.culling else { return (posed, valid) };
+        if self.culling == Culling::Off {
+            return (posed, valid);
+        }
         let [ax, ay, az] = self.anchors.point.chunk(c);
         let [px, py, pz] = posed;
         let (dx, dy, dz) = (px - ax, py - ay, pz - az);
-        let norm = sqrt4((dx * dx + dy * dy) + dz * dz);
-        let slack = self.anchors.distance_chunk(c) - f32x4::splat(constant) * norm;
-        // NaN (no anchor) compares false: the point is evaluated.
-        let outside = slack.simd_gt(f32x4::splat(self.config.collision_margin)).to_bitmask();
-        (posed, !outside & valid)
+        // Within the anchor's reach (-1 without one; a NaN distance compares false): the
+        // point is evaluated otherwise.
+        let outside = ((dx * dx + dy * dy) + dz * dz).simd_lt(self.anchors.reach2_chunk(c));
+        (posed, !outside.to_bitmask() & valid)
     }
 
     /// Losses at the offsets `params`; with `gradient`, also writes `dL/dparams` into it.
@@ -288,17 +289,19 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         // `CONTACTS` (both pushes land: the buffers hold `MAX_QUERY_POINTS`).
         let gripper_start = n;
         for c in 0..self.points.len().div_ceil(4).min(MAX_GRIPPER_POINTS / 4) {
-            let ([px, py, pz], mut mask) = self.pose_and_cull(&pose, c);
+            let ([px, py, pz], mask) = self.pose_and_cull(&pose, c);
             let (px, py, pz) = (px.to_array(), py.to_array(), pz.to_array());
-            while mask != 0 {
-                let l = mask.trailing_zeros() as usize;
-                mask &= mask - 1;
-                if let (Some(w), Some(&x), Some(&y), Some(&z)) =
-                    (which.get_mut(n - gripper_start), px.get(l), py.get(l), pz.get(l))
+            // Branch-free compaction: every lane is written at the next free slot, which
+            // advances only past the lanes the bound cannot rule out (a loop over the mask's
+            // bits mispredicted its unpredictable trip count). A slot is never past its lane
+            // (`n - gripper_start <= 4 c + l`), so every write lands.
+            for (l, ((&x, &y), &z)) in px.iter().zip(&py).zip(&pz).enumerate() {
+                if let (Some(w), Some(slot)) = (which.get_mut(n - gripper_start), query.get_mut(n))
                 {
                     *w = 4 * c + l;
-                    push(Vec3::new(x, y, z), &mut n);
+                    *slot = Vec3::new(x, y, z);
                 }
+                n += (mask >> l) as usize & 1;
             }
         }
         let (Some(qs), Some(ds), Some(gs)) = (query.get(..n), dist.get_mut(..n), grad.get_mut(..n))
@@ -322,7 +325,9 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
         contacts_and_inside(
             self.sdf, batch, contacts, contact_d, contact_g, points, point_d, inside,
         );
-        if ds.iter().any(|d| !d.is_finite()) || gs.iter().any(|g| !finite3(g)) {
+        // Folded without branches, so that the test runs in lanes.
+        let finite = ds.iter().fold(true, |ok, d| ok & d.is_finite());
+        if !gs.iter().fold(finite, |ok, g| ok & finite3(g)) {
             return Err(InvalidReason::NonFiniteField);
         }
         let at = |i: usize| {
