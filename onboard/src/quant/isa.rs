@@ -17,8 +17,9 @@
 //! which allocates nothing unless the variable is set (the no-allocation tests run without it).
 //!
 //! `unsafe` in the onboard crate is calling those `#[target_feature]` copies, each after
-//! [`level`] has checked the features at run time, and one instruction of inline assembly
-//! inside such a copy (`vpdpwssd` in `narrow::zmm`, which LLVM's default tuning would split).
+//! [`level`] has checked the features at run time, and two single instructions of inline
+//! assembly inside such a copy (in `narrow::zmm`: `vpdpwssd`, which LLVM's default tuning would
+//! split, and `vpbroadcastd` from memory, which it would turn into a shuffle).
 
 use std::sync::OnceLock;
 

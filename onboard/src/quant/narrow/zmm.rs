@@ -3,8 +3,9 @@
 //! 256-bit lanes ([`super`]'s helpers) take four and two. Every function is its 256-bit twin's
 //! operation for operation on wider lanes, so the bits are the same (the narrow tests compare
 //! every build the CPU runs with the blocked kernels); the dense layers' multiply-adds are
-//! `vpdpwssd` on 512 bits ([`dpwssd`]), two per point and input pair instead of four, and the
-//! kernels take four points a run where AVX2's take two ([`DISTANCE_POINTS`]).
+//! `vpdpwssd` on 512 bits ([`dpwssd`]), two per point and input pair instead of four, each
+//! pair word broadcast by a load ([`broadcast`]), and the kernels take four points a run where
+//! AVX2's take two ([`DISTANCE_POINTS`]).
 //!
 //! On a core with a full 512-bit datapath (Zen 5, Intel's server cores) that halves the
 //! instructions of every vector step; a core that splits 512-bit operations in two (Zen 4)
@@ -237,19 +238,43 @@ pub(super) fn sums<const N: usize>(layer: &Dense, a: &[[u32; PAIRS]; N]) -> [[__
         for (c, (chain, words)) in chains.iter_mut().zip(words).enumerate() {
             let words: [__m512i; 2] = bytemuck::cast(*words);
             for (acc, x) in chain.iter_mut().zip(a) {
-                let Some(&x) = x.get(2 * i + c) else { continue };
-                let b = _mm512_set1_epi32(x as i32);
+                let Some(x) = x.get(2 * i + c) else { continue };
+                let b = broadcast(x);
                 for (av, w) in acc.iter_mut().zip(words) {
                     *av = dpwssd(*av, b, w);
                 }
             }
         }
     }
-    let [mut even, odd] = chains;
-    for (e, o) in even.iter_mut().flatten().zip(odd.iter().flatten()) {
-        *e = _mm512_add_epi32(*e, *o);
+    let [even, odd] = &chains;
+    let mut out = [[_mm512_setzero_si512(); 2]; N];
+    for ((o, e), d) in out.iter_mut().zip(even).zip(odd) {
+        *o = [_mm512_add_epi32(e[0], d[0]), _mm512_add_epi32(e[1], d[1])];
     }
-    even
+    out
+}
+
+/// `x` in every 32-bit lane, loaded from memory by `vpbroadcastd` (a load, no shuffle). Left to
+/// itself LLVM broadcasts a point's pair words from the register its sines are in by `vpermd`,
+/// which takes the shuffle unit once per point and pair, half as often as the multiply-adds:
+/// on the Zen 5 the load made the three fixtures' refinements 7.5-8.6% faster (the AVX2 build
+/// broadcasts from memory already).
+#[target_feature(enable = "avx2,fma,avx512f,avx512bw,avx512vl,avx512vnni")]
+#[inline]
+fn broadcast(x: &u32) -> __m512i {
+    let out: __m512i;
+    // SAFETY: reads the four bytes of `x`, a valid reference; needs AVX-512 F, which this
+    // function's target features enable; writes only the register named, no flags.
+    #[allow(unsafe_code)]
+    unsafe {
+        core::arch::asm!(
+            "vpbroadcastd {out}, dword ptr [{x}]",
+            out = out(zmm_reg) out,
+            x = in(reg) x,
+            options(pure, readonly, nostack, preserves_flags),
+        );
+    }
+    out
 }
 
 /// An output layer's integer sums at one point, its (at most 8) rows in the lanes: each the
