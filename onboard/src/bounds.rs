@@ -5,6 +5,8 @@
 //! back-off (`palm`) use such pairs to spare queries; both keep the pairs by coordinate, so
 //! that a search over them runs in vector lanes.
 
+use wide::f32x4;
+
 use crate::sdf::Vec3;
 
 /// Up to `N` measured `(point, distance)` pairs, each with the squared radius within which it
@@ -68,56 +70,65 @@ impl<const N: usize> KnownDistances<N> {
     /// True when a pair proves the field more than the limit at `p`: eight pairs at a time,
     /// branch-free within them (they vectorise), stopping at the first eight with a proof
     /// (the palm's face points are proven by the palm's own points, which come first).
-    pub(crate) fn proves(&self, p: &Vec3) -> bool {
-        self.first_proof(p).is_some()
-    }
-
-    /// A pair that proves the field more than the limit at `p`, if any: of the first eight
-    /// pairs with one that does, the one with the most room (the largest squared reach less
-    /// squared distance; the first of equals). Any proving pair is as exact a bound; more
-    /// room lets a culled point move farther before it needs a query, and the first eight
-    /// with a proof save the search through the rest (on the refinement's anchors, 41
-    /// pivots, 1-3% of a refinement at the cost of 0-3% more queries).
-    pub(crate) fn best(&self, p: &Vec3) -> Option<(Vec3, f32)> {
-        let (c, margins) = self.first_proof(p)?;
-        let least = margins.iter().fold(0.0f32, |a, &m| if m < a { m } else { a });
-        let j = LANES * c + margins.iter().position(|&m| m == least)?;
-        Some((Vec3::new(*self.x.get(j)?, *self.y.get(j)?, *self.z.get(j)?), *self.d.get(j)?))
-    }
-
-    /// The first chunk of [`LANES`] pairs of which one proves the field more than the limit
-    /// at `p`: its index and its lanes' margins (negative: a proof; lanes past the pairs in
-    /// use never prove).
-    fn first_proof<'a>(&'a self, p: &Vec3) -> Option<(usize, [f32; LANES])> {
-        // The pairs in use, to a whole chunk.
-        let used = (self.len.div_ceil(LANES) * LANES).min(N);
-        let part = |v: &'a [f32; N]| v.get(..used).unwrap_or(&[]).chunks(LANES);
-        let chunks = part(&self.x).zip(part(&self.y)).zip(part(&self.z)).zip(part(&self.reach2));
-        for (c, (((x, y), z), r)) in chunks.enumerate() {
-            let mut margins = [0.0f32; LANES];
-            for (m, lane) in margins.iter_mut().zip(x.iter().zip(y).zip(z).zip(r)) {
-                *m = self.margin(p, lane);
-            }
-            if margins.iter().fold(false, |any, &m| any | (m < 0.0)) {
-                return Some((c, margins));
+    pub(crate) fn proves<'a>(&'a self, p: &Vec3) -> bool {
+        const L: usize = 8;
+        // The pairs in use, to a whole chunk (the lanes past them never prove).
+        let used = (self.len.div_ceil(L) * L).min(N);
+        let part = |v: &'a [f32; N]| v.get(..used).unwrap_or(&[]).chunks(L);
+        let chunks = part(&self.x).zip(part(&self.y)).zip(part(&self.z));
+        for (((x, y), z), r) in chunks.zip(part(&self.reach2)) {
+            let lanes = x.iter().zip(y).zip(z).zip(r);
+            if lanes.fold(false, |any, lane| any | (self.margin(p, lane) < 0.0)) {
+                return true;
             }
         }
-        None
+        false
+    }
+
+    /// The pair that proves the field more than the limit at `p` with the most room (the
+    /// largest squared reach less squared distance), if any.
+    pub(crate) fn best(&self, p: &Vec3) -> Option<(Vec3, f32)> {
+        let mut margins = [0.0f32; N];
+        let lanes = self.x.iter().zip(&self.y).zip(&self.z).zip(&self.reach2);
+        for (m, lane) in margins.iter_mut().zip(lanes) {
+            *m = self.margin(p, lane);
+        }
+        // The first index of the smallest negative margin: the smallest by four lanes
+        // (`minps`' select, `m < l ? m : l`: NaN never wins; a scalar select chain was a third
+        // of this function), then its first position (the scalar fold that carried the index
+        // was 5% of a refinement). The least negative value is the same in any order.
+        let (chunks, rest) = margins.as_chunks::<4>();
+        let mut lanes = f32x4::splat(0.0);
+        for chunk in chunks {
+            lanes = f32x4::from(*chunk).fast_min(lanes);
+        }
+        let least =
+            lanes.to_array().iter().chain(rest).fold(0.0f32, |a, &m| if m < a { m } else { a });
+        if least >= 0.0 {
+            return None;
+        }
+        let splat = f32x4::splat(least);
+        let first = |(c, chunk): (usize, &[f32; 4])| {
+            let bits = f32x4::from(*chunk).simd_eq(splat).to_bitmask();
+            (bits != 0).then(|| 4 * c + bits.trailing_zeros() as usize)
+        };
+        let j = chunks
+            .iter()
+            .enumerate()
+            .find_map(first)
+            .or_else(|| rest.iter().position(|&m| m == least).map(|i| 4 * chunks.len() + i))?;
+        Some((Vec3::new(*self.x.get(j)?, *self.y.get(j)?, *self.z.get(j)?), *self.d.get(j)?))
     }
 }
-
-/// Pairs per chunk of the searches (eight lanes: two SSE vectors, one AVX).
-const LANES: usize = 8;
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
-    fn the_best_pair_is_the_first_with_the_most_room_in_the_first_eight_with_a_proof() {
+    fn the_best_pair_is_the_first_with_the_most_room() {
         // 41 pairs (a pivot set's size: not a multiple of eight lanes), equal margins
-        // included: the answer of a sequential first-minimum search over each eight pairs,
-        // stopping at the first eight with a proof.
+        // included: the answer of a sequential first-minimum search.
         let mut rng = crate::gripper_points::SplitMix64::new(3);
         for round in 0..300 {
             let mut k = KnownDistances::<41>::new(0.0, 2.0);
@@ -131,24 +142,17 @@ mod tests {
                 pairs.push((q, s));
             }
             let p = Vec3::new(grid(), grid(), 0.0);
-            let mut want = None;
-            for eight in pairs.chunks(8) {
-                let mut best = 0.0f32;
-                for &(q, s) in eight {
-                    let reach = s / 2.0;
-                    let r2 = if reach > 0.0 { reach * reach } else { -1.0 };
-                    let (dx, dy, dz) = (p.x - q.x, p.y - q.y, p.z - q.z);
-                    let m = dx * dx + dy * dy + dz * dz - r2;
-                    if m < best {
-                        (best, want) = (m, Some((q, s)));
-                    }
-                }
-                if want.is_some() {
-                    break;
+            let (mut want, mut best) = (None, 0.0f32);
+            for &(q, s) in &pairs {
+                let reach = s / 2.0;
+                let r2 = if reach > 0.0 { reach * reach } else { -1.0 };
+                let (dx, dy, dz) = (p.x - q.x, p.y - q.y, p.z - q.z);
+                let m = dx * dx + dy * dy + dz * dz - r2;
+                if m < best {
+                    (best, want) = (m, Some((q, s)));
                 }
             }
             assert_eq!(k.best(&p), want, "round {round}");
-            assert_eq!(k.proves(&p), want.is_some(), "round {round}");
         }
         let k = KnownDistances::<4>::new(0.0, 1.0);
         assert_eq!(k.best(&Vec3::new(f32::NAN, 0.0, 0.0)), None);

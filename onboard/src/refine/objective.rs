@@ -80,7 +80,7 @@ impl<'a, S: Sdf + ?Sized> GraspObjective<'a, S> {
     ///
     /// Every [`ANCHOR_PIVOT_STRIDE`]-th gripper point (a *pivot*) is measured first; another
     /// point that a pivot's distance already proves outside (`s_j - lambda |q_k - q_j| > 0`)
-    /// takes that pivot's pair as its anchor ([`KnownDistances::best`]: any measured pair
+    /// takes that pivot's pair as its anchor (the one with the most slack: any measured pair
     /// bounds the field everywhere), and only the rest are measured. Exact like the culling
     /// itself; most of the 150 points lie centimetres from the object, so two batches measure
     /// a fraction of them.
