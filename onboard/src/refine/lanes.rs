@@ -99,3 +99,43 @@ impl Anchors {
 pub(super) fn lanes4(v: &[f32; MAX_GRIPPER_POINTS], c: usize, fill: f32) -> f32x4 {
     f32x4::from(v.as_chunks::<4>().0.get(c).copied().unwrap_or([fill; 4]))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::gripper_points::SplitMix64;
+
+    /// An anchor's squared reach proves a point outside exactly where the Lipschitz bound
+    /// `s - lambda |p - q| > limit` does (away from rounding's reach of the boundary), and
+    /// nothing where there is no anchor or its distance is NaN or within the limit.
+    #[test]
+    fn an_anchors_reach_is_the_lipschitz_bound() {
+        let (limit, lambda) = (0.004f32, 2.0f32);
+        let mut rng = SplitMix64::new(11);
+        let mut uniform = |lo: f32, hi: f32| lo + (hi - lo) * rng.next_f32();
+        let mut anchors = Anchors::none(limit, lambda);
+        let never = anchors.reach2_chunk(0).to_array();
+        assert!(never.iter().all(|&r| r < 0.0), "no anchor proves nothing: {never:?}");
+        let (mut proved, mut tested) = (0, 0);
+        for round in 0..2000 {
+            let k = round % MAX_GRIPPER_POINTS;
+            let q = Vec3::new(uniform(-0.1, 0.1), uniform(-0.1, 0.1), uniform(-0.1, 0.1));
+            let s = if round % 97 == 0 { f32::NAN } else { uniform(-0.02, 0.1) };
+            anchors.set(k, &q, s);
+            let reach2 = anchors.reach2_chunk(k / 4).to_array()[k % 4];
+            let p = q + Vec3::new(uniform(-0.05, 0.05), uniform(-0.05, 0.05), uniform(-0.05, 0.05));
+            let dist = (p - q).norm();
+            let bound = s - lambda * dist - limit;
+            let culled = (p - q).norm_squared() < reach2;
+            if s.is_nan() || s <= limit {
+                assert!(!culled, "round {round}: s = {s} proves nothing");
+            } else if bound.abs() > 1e-6 {
+                assert_eq!(culled, bound > 0.0, "round {round}: s {s}, |p - q| {dist}");
+                tested += 1;
+                proved += usize::from(culled);
+            }
+        }
+        // Both sides of the boundary are exercised.
+        assert!(proved > 100 && tested - proved > 100, "{proved} of {tested} proved");
+    }
+}
