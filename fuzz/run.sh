@@ -3,7 +3,9 @@
 # low CPU priority (nice 10, one job), and prints libFuzzer's final statistics (executions;
 # crashes go to fuzz/artifacts/<target>/). No sanitizer (`-s none`): the crates fuzzed here deny
 # `unsafe_code` but for calls of the decoder's `#[target_feature]` kernels after the CPU check
-# (no raw pointers), so a sanitizer adds little over the panic check and costs executions.
+# (no raw pointers) and two one-instruction `asm!` blocks in them (one loads a u32 through a
+# reference; a sanitizer does not see into asm), so a sanitizer adds little over the panic
+# check and costs executions.
 #
 #   fuzz/run.sh <target> [seconds] [runs]
 #   targets: link_frame actuator_parse can_reassembly service_loop
