@@ -9,6 +9,17 @@ use wide::f32x4;
 
 use crate::sdf::Vec3;
 
+/// The squared radius around a point where a field of gradient norm at most `lipschitz`
+/// measured `s` is proven more than `limit` (`|p - q|^2 < reach2`, the bound
+/// `s - lipschitz |p - q| > limit` without a square root): `((s - limit) / lipschitz)^2`, or
+/// -1 where the measurement proves nothing (NaN, `s <= limit`).
+#[inline]
+pub(crate) fn reach2(s: f32, limit: f32, lipschitz: f32) -> f32 {
+    let reach = (s - limit) / lipschitz;
+    // NaN and non-positive reaches prove nothing.
+    if reach > 0.0 { reach * reach } else { -1.0 }
+}
+
 /// Up to `N` measured `(point, distance)` pairs, each with the squared radius within which it
 /// proves the field more than `limit` (`s - lipschitz |p - q| > limit`). Beyond `N` pairs the
 /// rest are ignored: they only spare queries.
@@ -51,9 +62,7 @@ impl<const N: usize> KnownDistances<N> {
             self.reach2.get_mut(i),
         ) {
             (*x, *y, *z, *d) = (q.x, q.y, q.z, s);
-            let reach = (s - self.limit) / self.lipschitz;
-            // NaN and non-positive reaches prove nothing.
-            *r = if reach > 0.0 { reach * reach } else { -1.0 };
+            *r = reach2(s, self.limit, self.lipschitz);
             self.len += 1;
         }
     }

@@ -56,9 +56,8 @@ impl Lanes {
 pub(super) struct Anchors {
     pub(super) point: Lanes,
     pub(super) distance: [f32; MAX_GRIPPER_POINTS],
-    /// `((s - limit) / lipschitz)^2`, or -1 where the anchor proves nothing (none, NaN,
-    /// `s <= limit`): the bound `s - lipschitz |p - q| > limit` as `|p - q|^2 < reach2`, so
-    /// that a test costs no square root ([`crate::bounds`]' pairs keep the same figure).
+    /// Each anchor's [`crate::bounds::reach2`] (-1 where there is none), so that a test
+    /// costs no square root.
     reach2: [f32; MAX_GRIPPER_POINTS],
     limit: f32,
     lipschitz: f32,
@@ -81,9 +80,7 @@ impl Anchors {
     pub(super) fn set(&mut self, k: usize, q: &Vec3, d: f32) {
         if let (Some(s), Some(r)) = (self.distance.get_mut(k), self.reach2.get_mut(k)) {
             *s = d;
-            let reach = (d - self.limit) / self.lipschitz;
-            // NaN and non-positive reaches prove nothing.
-            *r = if reach > 0.0 { reach * reach } else { -1.0 };
+            *r = crate::bounds::reach2(d, self.limit, self.lipschitz);
             self.point.set(k, q);
         }
     }
