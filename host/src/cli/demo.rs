@@ -214,15 +214,42 @@ fn make_object(args: &Args, assets: Option<&CategoryAssets>) -> anyhow::Result<O
         let (mesh, frame) =
             to_object_frame(&clean, UpAxis::Z, path).map_err(|e| BadInput(e.to_string()))?;
         let name = path.file_stem().map_or("mesh".into(), |s| s.to_string_lossy().to_string());
+        // A mug's canonical frame (handle along +x) fitted to the whole mesh, as `eval
+        // --meshes` does, so that the pose error printed is against the frame the estimate
+        // means; a scan's own yaw is arbitrary. Bottles and bowls keep the centred box.
+        let (mesh, size, frame_note) = match assets
+            .and_then(|a| Some((a, a.model.encoder.as_ref()?)))
+        {
+            Some((a, encoder)) => match crate::pose::canonical_mesh(
+                &mesh,
+                &a.prior,
+                &crate::transfer::pipeline::EncoderInit(encoder),
+                &a.mean_code,
+                args.category,
+            ) {
+                Ok((placed, fit)) => {
+                    let note = fit.map(|fit| format!(", canonical frame fitted: {fit}"));
+                    let size = placed.diagonal();
+                    (placed, size, note.unwrap_or_default())
+                }
+                // The demo runs on in the file's frame; only the printed errors mean less.
+                Err(e) => (
+                    mesh,
+                    frame.size,
+                    format!(", canonical frame not fitted ({e}): pose errors in the file's frame"),
+                ),
+            },
+            None => (mesh, frame.size, String::new()),
+        };
         return Ok(Object {
             detail: format!(
-                "{} ({} triangles, size {:.3} m)",
+                "{} ({} triangles, size {:.3} m{frame_note})",
                 path.display(),
                 mesh.triangles.len(),
-                frame.size
+                size
             ),
             mesh,
-            size: frame.size,
+            size,
             name,
         });
     }
@@ -588,20 +615,24 @@ fn pipeline(
     };
     let est = pose.pose;
     let truth = view.meta.object_to_camera;
-    let true_t = Vector3::new(truth.translation[0], truth.translation[1], truth.translation[2]);
-    let true_r = Matrix3::from_fn(|i, j| truth.rotation[i][j]);
-    let rot_err = {
-        let c = ((est.rotation.transpose() * true_r).trace() - 1.0) * 0.5;
-        c.clamp(-1.0, 1.0).acos().to_degrees()
-    };
+    // NOCS's rotation error: of the axis alone for a category symmetric about it.
+    let symmetric = crate::pose::metrics::symmetric_about_z(args.category);
+    let errors = crate::pose::metrics::pose_errors(
+        &est,
+        &crate::pose::ObjectPose::of_view(&view.meta),
+        symmetric,
+    );
     report.done(
         "pose+latent",
         t,
         format!(
-            "size {:.3} m (true {:.3}), translation error {:.1} mm, rotation error {rot_err:.1} deg, residual {:.2} mm",
+            "size {:.3} m (true {:.3}), translation error {:.1} mm, rotation error {:.1} deg{}, \
+             residual {:.2} mm",
             est.scale,
             object.size,
-            (est.translation - true_t).norm() * 1e3,
+            errors.translation_m * 1e3,
+            errors.rotation_deg,
+            if symmetric { " (of the axis)" } else { "" },
             pose.residual * 1e3
         ),
     );
