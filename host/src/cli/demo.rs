@@ -182,12 +182,14 @@ const STAGES: [&str; 10] = [
     "execute",
 ];
 
-/// The unseen object: its mesh in the object frame, size and identity.
+/// The unseen object: its mesh in the object frame, size and identity, and the generated shape
+/// it is (its part labels), if it is one.
 struct Object {
     mesh: TriMesh,
     size: f32,
     name: String,
     detail: String,
+    shape: Option<GeneratedShape>,
 }
 
 /// The training split of a model: its dataset seed and number of training shapes.
@@ -251,6 +253,7 @@ fn make_object(args: &Args, assets: Option<&CategoryAssets>) -> anyhow::Result<O
             mesh,
             size,
             name,
+            shape: None,
         });
     }
     let (train_seed, n_train, how) = training_split(assets);
@@ -273,6 +276,7 @@ fn make_object(args: &Args, assets: Option<&CategoryAssets>) -> anyhow::Result<O
         mesh,
         size,
         name: format!("{}-test-base-{base}", args.category),
+        shape: Some(shape),
     })
 }
 
@@ -615,24 +619,39 @@ fn pipeline(
     };
     let est = pose.pose;
     let truth = view.meta.object_to_camera;
-    // NOCS's rotation error: of the axis alone for a category symmetric about it.
+    // NOCS's rotation error: of the axis alone for a category symmetric about it, and for a
+    // mug whose handle the view does not show (its yaw is not observable), also the axis's.
+    let gt = crate::pose::ObjectPose::of_view(&view.meta);
     let symmetric = crate::pose::metrics::symmetric_about_z(args.category);
-    let errors = crate::pose::metrics::pose_errors(
-        &est,
-        &crate::pose::ObjectPose::of_view(&view.meta),
-        symmetric,
-    );
+    let errors = crate::pose::metrics::pose_errors(&est, &gt, symmetric);
+    let hidden_handle = object.shape.as_ref().filter(|_| !symmetric).and_then(|shape| {
+        let handle = object_points
+            .iter()
+            .filter(|p| {
+                let q = gt.camera_to_object(&Vector3::new(p[0], p[1], p[2]));
+                shape.semantics(&q).0 == crate::shapes::Part::Handle
+            })
+            .count();
+        (!crate::pose::metrics::handle_seen(handle, object_points.len()))
+            .then(|| crate::pose::metrics::pose_errors(&est, &gt, true).rotation_deg)
+    });
+    let rotation = match hidden_handle {
+        _ if symmetric => format!("{:.1} deg (of the axis)", errors.rotation_deg),
+        Some(axis) => format!(
+            "{:.1} deg (the handle is not in view: {axis:.1} deg of the axis, NOCS's rule)",
+            errors.rotation_deg
+        ),
+        None => format!("{:.1} deg", errors.rotation_deg),
+    };
     report.done(
         "pose+latent",
         t,
         format!(
-            "size {:.3} m (true {:.3}), translation error {:.1} mm, rotation error {:.1} deg{}, \
+            "size {:.3} m (true {:.3}), translation error {:.1} mm, rotation error {rotation}, \
              residual {:.2} mm",
             est.scale,
             object.size,
             errors.translation_m * 1e3,
-            errors.rotation_deg,
-            if symmetric { " (of the axis)" } else { "" },
             pose.residual * 1e3
         ),
     );
