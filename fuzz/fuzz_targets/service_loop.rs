@@ -80,13 +80,17 @@ impl ActuatorBus for Fingers {
     }
 }
 
+/// The synthetic decoder the service refines on: 8 wide, two hidden layers a network, so that
+/// a refinement runs a hidden dense layer (the point-major kernels' integer sums, phase maps
+/// and sines; on an AVX-512 VNNI core their `vpdpwssd` and broadcast `asm!`) besides layer 0
+/// and the output.
 fn model() -> &'static [u8] {
     static MODEL: std::sync::OnceLock<Vec<u8>> = std::sync::OnceLock::new();
     MODEL.get_or_init(|| {
         let shape = SynthShape {
             latent_dim: LATENT,
-            template_hidden: vec![8],
-            deform_hidden: vec![8],
+            template_hidden: vec![8, 8],
+            deform_hidden: vec![8, 8],
             activation: Activation::Sine,
         };
         random_model(1, &shape).expect("synthetic model")
