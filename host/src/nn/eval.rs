@@ -351,6 +351,15 @@ fn correspondence_source(
     Ok((points.into_iter().map(|p| p.map(|c| c * inv)).collect(), normals))
 }
 
+/// Bands of the target's height fraction [`EvalReport::part_agreement_by_height`] splits the
+/// agreement into (tenths, from the bottom).
+pub const HEIGHT_BANDS: usize = 10;
+
+/// The band of height fraction `h` (in [0, 1]; 1 falls in the top band).
+fn height_band(h: f32) -> usize {
+    ((h * HEIGHT_BANDS as f32) as usize).min(HEIGHT_BANDS - 1)
+}
+
 /// One source shape of the correspondence measure: its dense surface points mapped into
 /// template space (a kd-tree), their part labels and normals.
 struct CorrespondenceSource {
@@ -367,6 +376,9 @@ struct PairAgreement {
     facing: f32,
     /// Mean height-fraction difference to the nearest one.
     height_error: f32,
+    /// Per tenth of the target's height ([`HEIGHT_BANDS`], from the bottom): its target
+    /// points and how many of them have the nearest source point's part.
+    by_height: [(usize, usize); HEIGHT_BANDS],
     /// Per target point whose nearest source point has another part: the two parts, the
     /// template-space distance to that nearest point and to the nearest source point of the
     /// target's own part among the [`crate::transfer::FACING_CANDIDATES`] nearest (infinite
@@ -408,6 +420,7 @@ impl CorrespondenceSource {
         let k = std::num::NonZeroUsize::new(crate::transfer::FACING_CANDIDATES)
             .unwrap_or(std::num::NonZeroUsize::MIN);
         let (mut same, mut same_facing, mut herr) = (0usize, 0usize, 0.0f32);
+        let mut by_height = [(0usize, 0usize); HEIGHT_BANDS];
         let mut mismatches = Vec::new();
         let normals = target.normals.iter().map(Some).chain(std::iter::repeat(None));
         for (((part_t, c_t), q), n) in target.parts.iter().zip(&target.mapped).zip(normals) {
@@ -415,6 +428,10 @@ impl CorrespondenceSource {
             let Some(nearest) = found.first().map(|r| r.item as usize) else { continue };
             let (part_s, c_s) = self.parts[nearest];
             same += usize::from(*part_t == part_s);
+            if let Some(band) = by_height.get_mut(height_band(c_t.height)) {
+                band.0 += 1;
+                band.1 += usize::from(*part_t == part_s);
+            }
             if *part_t != part_s {
                 let own = found
                     .iter()
@@ -438,6 +455,7 @@ impl CorrespondenceSource {
             agreement: same as f32 / m,
             facing: same_facing as f32 / m,
             height_error: herr / m,
+            by_height,
             mismatches,
         }
     }
@@ -596,6 +614,12 @@ pub struct EvalReport {
     /// badly whatever the source.
     #[serde(default)]
     pub part_agreement_by_target: Vec<Option<f32>>,
+    /// Over every ordered pair of test shapes, per tenth of the target's height (from the
+    /// bottom): the share of all target points that lie there and the agreement among them,
+    /// `(share, agreement)` (agreement NaN where none lie): where on the objects the
+    /// correspondence goes wrong (a bowl's floor and rim, a bottle's shoulder).
+    #[serde(default)]
+    pub part_agreement_by_height: Vec<(f32, f32)>,
     /// Height-fraction error of the matched points (mean over test pairs of the mean).
     pub height_error: Stats,
     /// Where the first shape's matches go wrong: per (target part, nearest source part) pair of
@@ -631,6 +655,18 @@ pub struct PartConfusion {
     /// Median distance to the nearest mapped source point of the target's part (among the
     /// [`crate::transfer::FACING_CANDIDATES`] nearest; `None` when for half the group none is).
     pub own_part_median: Option<f32>,
+}
+
+/// `(share of all points, agreement)` per band from `(points, agreeing)` counts.
+fn height_bands(counts: &[(usize, usize)]) -> Vec<(f32, f32)> {
+    let total = counts.iter().map(|c| c.0).sum::<usize>().max(1) as f32;
+    counts
+        .iter()
+        .map(|&(n, same)| {
+            let agreement = if n > 0 { same as f32 / n as f32 } else { f32::NAN };
+            (n as f32 / total, agreement)
+        })
+        .collect()
 }
 
 /// Groups the mismatches of `n_points` target points by their pair of parts, largest first.
@@ -757,6 +793,7 @@ pub fn evaluate(
     let (mut agree, mut agree_facing, mut height) = (Vec::new(), Vec::new(), Vec::new());
     let mut agree_all = Vec::new();
     let mut by_target = vec![(0.0f32, 0usize); shapes.len()];
+    let mut by_height = [(0usize, 0usize); HEIGHT_BANDS];
     let (mut mismatches, mut first_points) = (Vec::new(), 0usize);
     let decoders: Vec<Decoder> =
         codes.iter().map(|z| model.dif.decoder(z)).collect::<Result<_>>()?;
@@ -771,6 +808,10 @@ pub fn evaluate(
             }
             let pair = source.agreement(target);
             agree_all.push(pair.agreement);
+            for (band, (n, same)) in by_height.iter_mut().zip(pair.by_height) {
+                band.0 += n;
+                band.1 += same;
+            }
             if let Some((sum, n)) = by_target.get_mut(j) {
                 *sum += pair.agreement;
                 *n += 1;
@@ -847,6 +888,7 @@ pub fn evaluate(
             .iter()
             .map(|&(sum, n)| (n > 0).then(|| sum / n as f32))
             .collect(),
+        part_agreement_by_height: height_bands(&by_height),
         height_error: Stats::of(&height),
         part_confusion: confusion(&mismatches, first_points),
         encode_and_extract_ms: Stats::of(&t_enc),
@@ -956,6 +998,22 @@ mod tests {
         assert_eq!((c[0].nearest_median, c[0].own_part_median), (0.02, Some(0.02)));
         assert_eq!((c[1].target, c[1].own_part_median), (Rim, None));
         assert!(confusion(&[], 0).is_empty());
+    }
+
+    #[test]
+    fn height_bands_split_the_points_by_tenths_and_give_each_its_agreement() {
+        assert_eq!(
+            [0.0, 0.05, 0.1, 0.55, 0.999, 1.0].map(height_band),
+            [0, 0, 1, 5, HEIGHT_BANDS - 1, HEIGHT_BANDS - 1]
+        );
+        let mut counts = [(0usize, 0usize); HEIGHT_BANDS];
+        counts[0] = (30, 15);
+        counts[9] = (10, 10);
+        let bands = height_bands(&counts);
+        assert_eq!(bands.len(), HEIGHT_BANDS);
+        assert_eq!(bands[0], (0.75, 0.5));
+        assert_eq!(bands[9], (0.25, 1.0));
+        assert!(bands[4].0 == 0.0 && bands[4].1.is_nan());
     }
 
     #[test]
