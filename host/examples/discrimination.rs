@@ -13,7 +13,8 @@
 //! 4. the labelled grasps as they are.
 //!
 //! Run: `cargo run --release -p transgrasp --example discrimination -- MESH LABELS [N] [SEED]`
-//! (`STAB=N` sets the physics' stabilization iterations; `PROTOCOL=lift-shake` runs the
+//! (`STAB=N` sets the physics' stabilization iterations; `FRICTION=MU` the finger pads'
+//! friction coefficient instead of the gripper file's; `PROTOCOL=lift-shake` runs the
 //! stricter protocol instead of the reference one; `TABLE=C` puts the object on a table, as
 //! labels made with a support are (`label` without `--free-floating`): a random grasp whose
 //! opened palm or fingers reach below the mesh's lowest point plus `C` metres, at its
@@ -60,7 +61,13 @@ fn main() -> anyhow::Result<()> {
     let file = GraspsFile::read(&PathBuf::from(&args[2]))?;
     let n: usize = args.get(3).and_then(|a| a.parse().ok()).unwrap_or(1000);
     let seed: u64 = args.get(4).and_then(|a| a.parse().ok()).unwrap_or(3);
-    let gripper = transgrasp::gripper::load(&file.header.gripper)?.geometry;
+    let mut gripper = transgrasp::gripper::load(&file.header.gripper)?.geometry;
+    // FRICTION=MU: the finger pads' friction coefficient instead of the gripper file's (how much
+    // of each figure the friction cone decides).
+    if let Some(mu) = std::env::var("FRICTION").ok().and_then(|v| v.parse::<f32>().ok()) {
+        anyhow::ensure!(mu > 0.0 && mu <= 5.0, "FRICTION={mu}: give a coefficient in (0, 5]");
+        gripper.friction = mu;
+    }
     let (lo, hi) = mesh.vertices.iter().fold(([f32::MAX; 3], [f32::MIN; 3]), |(lo, hi), v| {
         ([0, 1, 2].map(|i| lo[i].min(v[i])), [0, 1, 2].map(|i| hi[i].max(v[i])))
     });
