@@ -72,6 +72,12 @@ pub struct Args {
     /// (MEASUREMENTS issue 4: the bowl's part agreement 0.891 at 1e4, 0.923 at 100).
     #[arg(long)]
     pub fit_latent_weight: Option<f32>,
+    /// The evaluation's latent fitting: weight of training's normal term, 1 - cos(grad sdf,
+    /// n) on the dense samples' surface points (default: the model's training weight, 100; 0:
+    /// the SDF alone, as before 2026-12-25). Evaluation only (MEASUREMENTS issue 4: the bowl's
+    /// part agreement 0.891 with the SDF alone, 0.916 with the normals).
+    #[arg(long)]
+    pub fit_normal_weight: Option<f32>,
     /// Weight of a deformation-offset term, mean |D(z, x)|^2 on every point (default 0;
     /// REFERENCE has none).
     #[arg(long)]
@@ -231,7 +237,7 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
     let report = evaluate(
         model,
         &test,
-        &eval_fit(model, args.fit_latent_weight)?,
+        &eval_fit(model, args.fit_latent_weight, args.fit_normal_weight)?,
         args.resolution,
         args.seed,
         &mut || pb.inc(1),
@@ -277,7 +283,7 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
     let report = evaluate_meshes(
         model,
         &meshes,
-        &eval_fit(model, args.fit_latent_weight)?,
+        &eval_fit(model, args.fit_latent_weight, args.fit_normal_weight)?,
         args.resolution,
         args.seed,
         &mut || pb.inc(1),
@@ -401,6 +407,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     cfg.weights.template_eikonal_target = template_eikonal_target(args.template_eikonal_target)?;
     fit_latent_weight(args.fit_latent_weight)?;
+    fit_normal_weight(args.fit_normal_weight)?;
     if args.evaluate_only {
         let fixed = architecture_flags(&args);
         if !fixed.is_empty() {
@@ -502,12 +509,33 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// The evaluation's fitting: the model's training balance ([`FitConfig::for_model`]), with
 /// `--fit-latent-weight` (finite, >= 0) in place of its latent weight if given.
-fn eval_fit(model: &ShapeModel, latent_weight: Option<f32>) -> anyhow::Result<FitConfig> {
+fn eval_fit(
+    model: &ShapeModel,
+    latent_weight: Option<f32>,
+    normal_weight: Option<f32>,
+) -> anyhow::Result<FitConfig> {
     let mut fit = FitConfig::for_model(model);
     if let Some(w) = fit_latent_weight(latent_weight)? {
         fit.latent_weight = w;
     }
+    // The dense samples carry their surface normals; fit them as training did.
+    fit.normal_weight = match fit_normal_weight(normal_weight)? {
+        Some(w) => w,
+        None => model.config.train.as_ref().map_or(0.0, |t| t.weights.normal),
+    };
     Ok(fit)
+}
+
+/// `--fit-normal-weight`, checked: finite and >= 0.
+fn fit_normal_weight(w: Option<f32>) -> anyhow::Result<Option<f32>> {
+    match w {
+        Some(w) if !(w.is_finite() && w >= 0.0) => Err(BadInput(format!(
+            "--fit-normal-weight {w}: give a finite weight >= 0 (the model's training weight is \
+             the default; 0 fits the SDF alone)"
+        ))
+        .into()),
+        w => Ok(w),
+    }
 }
 
 /// `--fit-latent-weight`, checked: finite and >= 0 (checked before training, so that a bad
@@ -540,17 +568,23 @@ mod tests {
     use super::*;
 
     #[test]
-    fn the_evaluations_latent_weight_is_the_models_unless_given_and_a_bad_one_names_the_flag() {
+    fn the_evaluations_fit_weights_are_the_models_unless_given_and_a_bad_one_names_the_flag() {
         let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models"));
         let model = ShapeModel::load(dir, "bowl").unwrap();
-        let trained = model.config.train.as_ref().map(|t| t.weights.latent).unwrap();
-        assert_eq!(eval_fit(&model, None).unwrap().latent_weight, trained);
-        assert_eq!(eval_fit(&model, Some(100.0)).unwrap().latent_weight, 100.0);
-        assert_eq!(eval_fit(&model, Some(0.0)).unwrap().latent_weight, 0.0);
+        let weights = model.config.train.as_ref().map(|t| t.weights.clone()).unwrap();
+        let fit = eval_fit(&model, None, None).unwrap();
+        assert_eq!((fit.latent_weight, fit.normal_weight), (weights.latent, weights.normal));
+        assert!(fit.normal_weight > 0.0);
+        assert_eq!(eval_fit(&model, Some(100.0), None).unwrap().latent_weight, 100.0);
+        assert_eq!(eval_fit(&model, Some(0.0), None).unwrap().latent_weight, 0.0);
+        assert_eq!(eval_fit(&model, None, Some(0.0)).unwrap().normal_weight, 0.0);
         for bad in [-1.0, f32::NAN, f32::INFINITY] {
-            let err = eval_fit(&model, Some(bad)).unwrap_err();
+            let err = eval_fit(&model, Some(bad), None).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
             assert!(err.to_string().contains("--fit-latent-weight"), "{bad}: {err}");
+            let err = eval_fit(&model, None, Some(bad)).unwrap_err();
+            assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
+            assert!(err.to_string().contains("--fit-normal-weight"), "{bad}: {err}");
         }
     }
 

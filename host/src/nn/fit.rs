@@ -2,9 +2,11 @@
 //! of a new shape moves, by Adam on the SDF loss plus the latent regulariser of training.
 //!
 //! Two targets: dense samples of a known shape ([`FitTarget::Dense`]: surface, near and uniform
-//! points with ground-truth SDF, as in training), or only the surface points of a partial cloud
+//! points with ground-truth SDF, as in training, and the surface points' normals, which
+//! [`FitConfig::normal_weight`] can fit too), or only the surface points of a partial cloud
 //! ([`FitTarget::Surface`]: sdf = 0 there). The gradient with respect to z comes from burn's
-//! autodiff; the update is a hand-written Adam over the L numbers of the code.
+//! autodiff (through the forward-mode input gradient for the normal term); the update is a
+//! hand-written Adam over the L numbers of the code.
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -41,6 +43,13 @@ pub struct FitConfig {
     pub sdf_weight: f32,
     /// Weight of mean(z^2) (training's).
     pub latent_weight: f32,
+    /// Weight of training's normal term, 1 - cos(grad sdf, n), on a quarter as many of a dense
+    /// target's surface points a step (0: none, the SDF alone, as before 2026-12-25). A bowl's
+    /// floor and underside are a few millimetres apart with opposite normals, and the SDF alone
+    /// fits some thin bowls with the floor where the template's underside is (docs/MEASUREMENTS.md
+    /// issue 4, "The normals in the latent fit"). Ignored for a [`FitTarget::Surface`].
+    #[serde(default)]
+    pub normal_weight: f32,
     /// SDF clamp.
     pub clamp: f32,
     /// Seed of the point sampling.
@@ -55,6 +64,7 @@ impl Default for FitConfig {
             points_per_step: 1024,
             sdf_weight: 3000.0,
             latent_weight: 1e4,
+            normal_weight: 0.0,
             clamp: 0.5,
             seed: 0,
         }
@@ -154,9 +164,18 @@ impl FrozenDecoder {
             let gtt = Tensor::<2>::from_data(TensorData::new(g, [n, 1]), &self.device);
             let sdf = dif_sdf(&self.template, &self.deform, xt, zt.clone().repeat_dim(0, n));
             let c = cfg.clamp;
-            let loss =
+            let mut loss =
                 (sdf.clamp(-c, c) - gtt.clamp(-c, c)).abs().mean().mul_scalar(cfg.sdf_weight)
                     + zt.clone().square().mean().mul_scalar(cfg.latent_weight);
+            let fit_normals = cfg.normal_weight > 0.0;
+            if let FitTarget::Dense(samples) = target
+                && fit_normals
+                && !samples.surface.is_empty()
+                && !samples.normals.is_empty()
+            {
+                let normal = self.normal_term(samples, &zt, (n / 4).max(1), &mut rng);
+                loss = loss + normal.mul_scalar(cfg.normal_weight);
+            }
             last = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
             if !last.is_finite() {
                 return Err(NnError::Diverged { step, loss: last });
@@ -173,5 +192,37 @@ impl FrozenDecoder {
             }
         }
         Ok((z, last))
+    }
+
+    /// Training's normal term, mean(1 - cos(grad sdf, n)), at `m` random surface points of
+    /// `samples` with their normals, for the code `z` (`[1, L]`, tracked): the SDF's input
+    /// gradient by forward-mode tangents ([`super::deform_net::dif_eval`]), so that the backward
+    /// pass reaches the code through it.
+    fn normal_term(
+        &self,
+        samples: &ShapeSamples,
+        z: &Tensor<2>,
+        m: usize,
+        rng: &mut ChaCha8Rng,
+    ) -> Tensor<1> {
+        let (mut x, mut normals) = (Vec::with_capacity(m * 3), Vec::with_capacity(m * 3));
+        let count = samples.surface.len().min(samples.normals.len());
+        for _ in 0..m {
+            let k = rng.random_range(0..count.max(1));
+            if let (Some(p), Some(nk)) = (samples.surface.get(k), samples.normals.get(k)) {
+                x.extend_from_slice(p);
+                normals.extend_from_slice(nk);
+            }
+        }
+        let rows = x.len() / 3;
+        let x = Tensor::<2>::from_data(TensorData::new(x, [rows, 3]), &self.device);
+        let normals = Tensor::<2>::from_data(TensorData::new(normals, [rows, 3]), &self.device);
+        let eval = super::deform_net::dif_eval(
+            &self.template,
+            &self.deform,
+            x,
+            z.clone().repeat_dim(0, rows),
+        );
+        super::train::cosine(eval.gradient, normals).neg().add_scalar(1.0).mean()
     }
 }

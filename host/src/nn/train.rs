@@ -304,7 +304,7 @@ fn tensor2(v: Vec<f32>, rows: usize, cols: usize, device: &Device) -> Tensor<2> 
     Tensor::from_data(TensorData::new(v, [rows, cols]), device)
 }
 
-fn cosine(a: Tensor<2>, b: Tensor<2>) -> Tensor<2> {
+pub(crate) fn cosine(a: Tensor<2>, b: Tensor<2>) -> Tensor<2> {
     let dot = (a.clone() * b.clone()).sum_dim(1);
     let na = a.square().sum_dim(1).add_scalar(NORM_EPS).sqrt();
     let nb = b.square().sum_dim(1).add_scalar(NORM_EPS).sqrt();
@@ -1039,8 +1039,37 @@ mod tests {
             .map(|i| mean(&model.latents.iter().map(|z| z[i]).collect::<Vec<_>>()))
             .collect();
         assert!(err(&z) < err(&mean_code), "fitted {} vs mean code {}", err(&z), err(&mean_code));
+        // With the normal term the fit follows the surface normals too (on these capsules the
+        // SDF alone already gets them to 0.3%: the term moves the code, keeps the normals as
+        // good and the fit better than the mean code; its gain is a bowl's, MEASUREMENTS
+        // issue 4).
+        let normal_err = |z: &[f32]| {
+            let dec = model.dif.decoder(z).unwrap();
+            let (_, g) = dec.sdf_gradient_many(&target.surface);
+            let c: Vec<f32> = g
+                .iter()
+                .zip(&target.normals)
+                .map(|(g, n)| {
+                    let dot = g[0] * n[0] + g[1] * n[1] + g[2] * n[2];
+                    1.0 - dot / (g[0] * g[0] + g[1] * g[1] + g[2] * g[2]).sqrt().max(1e-9)
+                })
+                .collect();
+            mean(&c)
+        };
+        let with_normals = FitConfig { normal_weight: 100.0, ..fit_cfg.clone() };
+        let (zn, loss) = frozen.fit(FitTarget::Dense(target), &with_normals).unwrap();
+        assert!(loss.is_finite());
+        assert_ne!(zn, z, "the normal term changed nothing");
+        let (with, without, mean_err) = (normal_err(&zn), normal_err(&z), normal_err(&mean_code));
+        assert!(with < 1.1 * without && with < mean_err, "{with} vs {without}, mean {mean_err}");
+        assert!(err(&zn) < err(&mean_code), "fitted {} vs mean code {}", err(&zn), err(&mean_code));
         let empty: [[f32; 3]; 0] = [];
         assert!(frozen.fit(FitTarget::Surface(&empty), &fit_cfg).is_err());
+        // A partial cloud has no normals: the weight changes nothing there.
+        let cloud = &target.surface[..200];
+        let (zs, _) = frozen.fit(FitTarget::Surface(cloud), &fit_cfg).unwrap();
+        let (zs_n, _) = frozen.fit(FitTarget::Surface(cloud), &with_normals).unwrap();
+        assert_eq!(zs, zs_n);
     }
 
     #[test]
