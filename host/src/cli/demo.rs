@@ -625,13 +625,7 @@ fn pipeline(
     let symmetric = crate::pose::metrics::symmetric_about_z(args.category);
     let errors = crate::pose::metrics::pose_errors(&est, &gt, symmetric);
     let hidden_handle = object.shape.as_ref().filter(|_| !symmetric).and_then(|shape| {
-        let handle = object_points
-            .iter()
-            .filter(|p| {
-                let q = gt.camera_to_object(&Vector3::new(p[0], p[1], p[2]));
-                shape.semantics(&q).0 == crate::shapes::Part::Handle
-            })
-            .count();
+        let handle = crate::pose::metrics::handle_points(shape, &gt, &object_points);
         (!crate::pose::metrics::handle_seen(handle, object_points.len()))
             .then(|| crate::pose::metrics::pose_errors(&est, &gt, true).rotation_deg)
     });

@@ -608,15 +608,11 @@ fn eval_object(
         Err(e) => return Err(e.into()),
     };
     // NOCS's rule: a mug whose handle is not in view counts as symmetric about its axis.
-    let handle_points = obj.shape.as_ref().filter(|_| category == Category::Mug).map(|shape| {
-        object_pts
-            .iter()
-            .filter(|p| {
-                let q = gt.camera_to_object(&Vector3::new(p[0], p[1], p[2]));
-                shape.semantics(&q).0 == crate::shapes::Part::Handle
-            })
-            .count()
-    });
+    let handle_points = obj
+        .shape
+        .as_ref()
+        .filter(|_| category == Category::Mug)
+        .map(|shape| crate::pose::metrics::handle_points(shape, &gt, &object_pts));
     let handle_share = handle_points.map(|h| h as f32 / object_pts.len().max(1) as f32);
     let seen = handle_points.map(|h| handle_seen(h, object_pts.len()));
     let pose_nocs = match (&est_pose, seen) {

@@ -507,8 +507,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The evaluation's fitting: the model's training balance ([`FitConfig::for_model`]), with
-/// `--fit-latent-weight` (finite, >= 0) in place of its latent weight if given.
+/// The evaluation's fitting: the model's training balance ([`FitConfig::for_model`]: its SDF,
+/// normal and latent weights; the dense samples carry their surface normals), with
+/// `--fit-latent-weight` and `--fit-normal-weight` (finite, >= 0) in place of those if given.
 fn eval_fit(
     model: &ShapeModel,
     latent_weight: Option<f32>,
@@ -518,33 +519,29 @@ fn eval_fit(
     if let Some(w) = fit_latent_weight(latent_weight)? {
         fit.latent_weight = w;
     }
-    // The dense samples carry their surface normals; fit them as training did.
-    fit.normal_weight = match fit_normal_weight(normal_weight)? {
-        Some(w) => w,
-        None => model.config.train.as_ref().map_or(0.0, |t| t.weights.normal),
-    };
+    if let Some(w) = fit_normal_weight(normal_weight)? {
+        fit.normal_weight = w;
+    }
     Ok(fit)
 }
 
 /// `--fit-normal-weight`, checked: finite and >= 0.
 fn fit_normal_weight(w: Option<f32>) -> anyhow::Result<Option<f32>> {
-    match w {
-        Some(w) if !(w.is_finite() && w >= 0.0) => Err(BadInput(format!(
-            "--fit-normal-weight {w}: give a finite weight >= 0 (the model's training weight is \
-             the default; 0 fits the SDF alone)"
-        ))
-        .into()),
-        w => Ok(w),
-    }
+    fit_weight("--fit-normal-weight", w, "; 0 fits the SDF alone")
 }
 
 /// `--fit-latent-weight`, checked: finite and >= 0 (checked before training, so that a bad
 /// value does not wait for the evaluation after it).
 fn fit_latent_weight(w: Option<f32>) -> anyhow::Result<Option<f32>> {
+    fit_weight("--fit-latent-weight", w, "")
+}
+
+/// An evaluation fit weight `flag` checked: finite and >= 0 (`also` ends the message's note).
+fn fit_weight(flag: &str, w: Option<f32>, also: &str) -> anyhow::Result<Option<f32>> {
     match w {
         Some(w) if !(w.is_finite() && w >= 0.0) => Err(BadInput(format!(
-            "--fit-latent-weight {w}: give a finite weight >= 0 (the model's training weight \
-             is the default)"
+            "{flag} {w}: give a finite weight >= 0 (the model's training weight is the \
+             default{also})"
         ))
         .into()),
         w => Ok(w),

@@ -72,13 +72,15 @@ impl Default for FitConfig {
 }
 
 impl FitConfig {
-    /// The defaults with the SDF clamp and the SDF and latent weights `model` was trained with
-    /// (so the code sees the same balance between data and prior as in training).
+    /// The defaults with the SDF clamp and the SDF, normal and latent weights `model` was
+    /// trained with (so the code sees the same balance between data and prior as in training;
+    /// the normal term acts on dense targets only).
     pub fn for_model(model: &ShapeModel) -> Self {
         let mut cfg = Self::default();
         if let Some(t) = &model.config.train {
             cfg.sdf_weight = t.weights.sdf;
             cfg.latent_weight = t.weights.latent;
+            cfg.normal_weight = t.weights.normal;
             cfg.clamp = t.clamp;
         }
         cfg
@@ -167,13 +169,10 @@ impl FrozenDecoder {
             let mut loss =
                 (sdf.clamp(-c, c) - gtt.clamp(-c, c)).abs().mean().mul_scalar(cfg.sdf_weight)
                     + zt.clone().square().mean().mul_scalar(cfg.latent_weight);
-            let fit_normals = cfg.normal_weight > 0.0;
             if let FitTarget::Dense(samples) = target
-                && fit_normals
-                && !samples.surface.is_empty()
-                && !samples.normals.is_empty()
+                && cfg.normal_weight > 0.0
+                && let Some(normal) = self.normal_term(samples, &zt, (n / 4).max(1), &mut rng)
             {
-                let normal = self.normal_term(samples, &zt, (n / 4).max(1), &mut rng);
                 loss = loss + normal.mul_scalar(cfg.normal_weight);
             }
             last = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
@@ -197,32 +196,28 @@ impl FrozenDecoder {
     /// Training's normal term, mean(1 - cos(grad sdf, n)), at `m` random surface points of
     /// `samples` with their normals, for the code `z` (`[1, L]`, tracked): the SDF's input
     /// gradient by forward-mode tangents ([`super::deform_net::dif_eval`]), so that the backward
-    /// pass reaches the code through it.
+    /// pass reaches the code through it. `None` when no surface point has a normal.
     fn normal_term(
         &self,
         samples: &ShapeSamples,
         z: &Tensor<2>,
         m: usize,
         rng: &mut ChaCha8Rng,
-    ) -> Tensor<1> {
-        let (mut x, mut normals) = (Vec::with_capacity(m * 3), Vec::with_capacity(m * 3));
+    ) -> Option<Tensor<1>> {
         let count = samples.surface.len().min(samples.normals.len());
-        for _ in 0..m {
-            let k = rng.random_range(0..count.max(1));
-            if let (Some(p), Some(nk)) = (samples.surface.get(k), samples.normals.get(k)) {
-                x.extend_from_slice(p);
-                normals.extend_from_slice(nk);
-            }
+        if count == 0 {
+            return None;
         }
-        let rows = x.len() / 3;
-        let x = Tensor::<2>::from_data(TensorData::new(x, [rows, 3]), &self.device);
-        let normals = Tensor::<2>::from_data(TensorData::new(normals, [rows, 3]), &self.device);
-        let eval = super::deform_net::dif_eval(
-            &self.template,
-            &self.deform,
-            x,
-            z.clone().repeat_dim(0, rows),
-        );
-        super::train::cosine(eval.gradient, normals).neg().add_scalar(1.0).mean()
+        let (mut x, mut normals) = (Vec::with_capacity(m * 3), Vec::with_capacity(m * 3));
+        for _ in 0..m {
+            let k = rng.random_range(0..count);
+            x.extend_from_slice(&samples.surface[k]);
+            normals.extend_from_slice(&samples.normals[k]);
+        }
+        let x = Tensor::<2>::from_data(TensorData::new(x, [m, 3]), &self.device);
+        let normals = Tensor::<2>::from_data(TensorData::new(normals, [m, 3]), &self.device);
+        let z = z.clone().repeat_dim(0, m);
+        let eval = super::deform_net::dif_eval(&self.template, &self.deform, x, z);
+        Some(super::train::cosine(eval.gradient, normals).neg().add_scalar(1.0).mean())
     }
 }

@@ -45,6 +45,22 @@ pub fn handle_seen(handle: usize, total: usize) -> bool {
     handle >= MIN_HANDLE_POINTS && handle as f32 >= MIN_HANDLE_SHARE * total as f32
 }
 
+/// How many of the observed `points` (camera frame, metres) lie on `shape`'s handle, placed by
+/// its true pose `truth`: what [`handle_seen`] judges.
+pub fn handle_points(
+    shape: &crate::shapes::GeneratedShape,
+    truth: &ObjectPose,
+    points: &[[f32; 3]],
+) -> usize {
+    points
+        .iter()
+        .filter(|p| {
+            let q = truth.camera_to_object(&nalgebra::Vector3::new(p[0], p[1], p[2]));
+            shape.semantics(&q).0 == crate::shapes::Part::Handle
+        })
+        .count()
+}
+
 /// Angle of the rotation `a^T b` (degrees).
 pub fn rotation_angle_deg(a: &Matrix3<f32>, b: &Matrix3<f32>) -> f32 {
     let r = a.transpose() * b;
