@@ -5,6 +5,10 @@
 //! several sizes. A thin wall (a bowl's 4 mm) puts the other face's points nearer than the own
 //! face's when the source is sparse.
 //!
+//! Across instances there is a second ceiling, whatever the map: a target point whose part the
+//! source does not have (a bowl's foot against a footless source) can never agree. The example
+//! prints it too, for the measure's first source and over every ordered pair.
+//!
 //! Run: `cargo run --release -p transgrasp --example part_ceiling -- CATEGORY [SHAPES] [PLAN]`
 //! (the first SHAPES held-out test objects, default 16, of the PLAN-shape plan, default 240: the
 //! shapes of `train --evaluate-only --eval 16 --plan-shapes 240`).
@@ -12,7 +16,8 @@
 use transgrasp::nn::data::{sample_test_objects, spec};
 use transgrasp::nn::eval::{CORRESPONDENCE_TARGET_POINTS, exact_correspondence_agreement};
 use transgrasp::samples::SampleCounts;
-use transgrasp::shapes::Category;
+use transgrasp::shapes::{Category, Part};
+use transgrasp_onboard::Vec3;
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -44,5 +49,33 @@ fn main() -> anyhow::Result<()> {
             "  {n:>6} source points: agreement with the exact correspondence mean {mean:.3}, worst shape {worst:.3}"
         );
     }
+    // The parts of each shape's measured target points, and the set of parts its surface has.
+    let parts: Vec<Vec<Part>> = test
+        .iter()
+        .map(|s| {
+            let size = s.shape.size();
+            s.samples
+                .surface
+                .iter()
+                .map(|p| s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size)).0)
+                .collect()
+        })
+        .collect();
+    let ceiling = |src: usize, tgt: usize| {
+        let target = &parts[tgt][..CORRESPONDENCE_TARGET_POINTS.min(parts[tgt].len())];
+        let has = |p: &Part| parts[src].contains(p);
+        target.iter().filter(|p| has(p)).count() as f32 / target.len().max(1) as f32
+    };
+    let first: Vec<f32> = (1..test.len()).map(|t| ceiling(0, t)).collect();
+    let pairs: Vec<f32> = (0..test.len())
+        .flat_map(|s| (0..test.len()).filter(move |&t| t != s).map(move |t| (s, t)))
+        .map(|(s, t)| ceiling(s, t))
+        .collect();
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len().max(1) as f32;
+    println!(
+        "  target points whose part the source has (the ceiling of any map): first source {:.3}, every ordered pair {:.3}",
+        mean(&first),
+        mean(&pairs)
+    );
     Ok(())
 }

@@ -17,7 +17,9 @@ use crate::nn::data::{
 use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
 use crate::nn::fit::FitConfig;
 use crate::nn::io::ShapeModel;
-use crate::nn::train::{GradientMethod, Progress, TrainConfig, default_model_config, train_model};
+use crate::nn::train::{
+    EarlyWeight, GradientMethod, Progress, TrainConfig, default_model_config, train_model,
+};
 use crate::samples::SampleCounts;
 use crate::shapes::Category;
 use crate::shapes::dataset::{DatasetSpec, Split};
@@ -56,6 +58,10 @@ pub struct Args {
     /// surface (default 100, REFERENCE's; 1 for bowls, measured).
     #[arg(long)]
     pub template_normal_weight: Option<f32>,
+    /// Another template normal weight for the first fraction of the decoder's steps, WEIGHT,UNTIL
+    /// (e.g. 30,0.5: x30 for the first half, then `--template-normal-weight`'s); default none.
+    #[arg(long, value_delimiter = ',', value_name = "WEIGHT,UNTIL")]
+    pub template_normal_early: Option<Vec<f32>>,
     /// Weight of the deformation smoothness term, the norm of D's Jacobian (default 5, 4 for
     /// bowls: REFERENCE's).
     #[arg(long)]
@@ -202,6 +208,23 @@ fn architecture_flags(args: &Args) -> Vec<&'static str> {
     .into_iter()
     .filter_map(|(flag, given)| given.then_some(flag))
     .collect()
+}
+
+/// `--template-normal-early WEIGHT,UNTIL`, checked.
+fn early_weight(v: Option<&[f32]>) -> anyhow::Result<Option<EarlyWeight>> {
+    match v {
+        None => Ok(None),
+        Some(&[weight, until])
+            if weight.is_finite() && weight >= 0.0 && (0.0..=1.0).contains(&until) =>
+        {
+            Ok(Some(EarlyWeight { weight, until }))
+        }
+        Some(v) => Err(BadInput(format!(
+            "--template-normal-early {v:?}: give WEIGHT,UNTIL, a finite weight >= 0 and the \
+             fraction of the steps it holds for, in [0, 1] (e.g. 30,0.5)"
+        ))
+        .into()),
+    }
 }
 
 /// The training samples' counts, with `--near-sigma` if given.
@@ -406,6 +429,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         }
     }
     cfg.weights.template_eikonal_target = template_eikonal_target(args.template_eikonal_target)?;
+    cfg.weights.template_normal_early = early_weight(args.template_normal_early.as_deref())?;
     fit_latent_weight(args.fit_latent_weight)?;
     fit_normal_weight(args.fit_normal_weight)?;
     if args.evaluate_only {
@@ -599,6 +623,15 @@ mod tests {
     #[test]
     fn near_sigma_takes_two_positive_finite_deviations_and_names_the_fix_otherwise() {
         assert_eq!(training_counts(None).unwrap(), SampleCounts::default());
+        assert_eq!(early_weight(None).unwrap(), None);
+        assert_eq!(
+            early_weight(Some(&[30.0, 0.5])).unwrap(),
+            Some(EarlyWeight { weight: 30.0, until: 0.5 })
+        );
+        for bad in [&[30.0][..], &[30.0, 1.5], &[-1.0, 0.5], &[f32::NAN, 0.5]] {
+            let err = early_weight(Some(bad)).unwrap_err();
+            assert!(err.to_string().contains("WEIGHT,UNTIL"), "{bad:?}: {err}");
+        }
         assert_eq!(training_counts(Some(&[0.003, 0.02])).unwrap().near_sigma, [0.003, 0.02]);
         for bad in
             [&[0.01][..], &[0.01, 0.02, 0.03], &[0.0, 0.02], &[-0.01, 0.02], &[0.01, f32::NAN]]

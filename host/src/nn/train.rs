@@ -83,6 +83,29 @@ pub struct LossWeights {
     /// no such term), against instances sliding their faces along the template differently.
     #[serde(default)]
     pub deform_offset: f32,
+    /// Another template normal weight for the run's first steps (`None` by default: one weight
+    /// throughout, as REFERENCE).
+    #[serde(default)]
+    pub template_normal_early: Option<EarlyWeight>,
+}
+
+/// A weight that holds for the first `until` fraction of the decoder's steps.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct EarlyWeight {
+    /// The weight.
+    pub weight: f32,
+    /// Fraction of the steps, in [0, 1].
+    pub until: f32,
+}
+
+impl LossWeights {
+    /// The template normal weight at `frac` of the run (in [0, 1)).
+    pub fn template_normal_at(&self, frac: f32) -> f32 {
+        match self.template_normal_early {
+            Some(e) if frac < e.until => e.weight,
+            _ => self.template_normal,
+        }
+    }
 }
 
 fn unit() -> f32 {
@@ -102,6 +125,7 @@ impl Default for LossWeights {
             template_eikonal: 0.0,
             template_eikonal_target: 1.0,
             deform_offset: 0.0,
+            template_normal_early: None,
         }
     }
 }
@@ -384,8 +408,13 @@ fn make_batch(
     }
 }
 
-/// The weighted loss terms of one batch: `(total, [terms])`.
-fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [Tensor<1>; 7]) {
+/// The weighted loss terms of one batch at `frac` of the run: `(total, [terms])`.
+fn dif_loss(
+    model: &DifModel,
+    batch: &Batch,
+    cfg: &TrainConfig,
+    frac: f32,
+) -> (Tensor<1>, [Tensor<1>; 7]) {
     let w = &cfg.weights;
     let codes = model.codes();
     let z = codes.clone().select(0, batch.idx.clone());
@@ -456,7 +485,7 @@ fn dif_loss(model: &DifModel, batch: &Batch, cfg: &TrainConfig) -> (Tensor<1>, [
             None => eik.mul_scalar(w.eikonal),
         },
         lat.mul_scalar(w.latent),
-        tn.mul_scalar(w.template_normal),
+        tn.mul_scalar(w.template_normal_at(frac)),
         match offset {
             Some(o) => smooth.mul_scalar(w.deform_smooth) + o,
             None => smooth.mul_scalar(w.deform_smooth),
@@ -525,7 +554,7 @@ pub fn train_decoder(
         }
         let chosen: Vec<usize> = order.drain(..b).collect();
         let batch = make_batch(data, &chosen, cfg, &mut rng, device);
-        let (total, terms) = dif_loss(&model, &batch, cfg);
+        let (total, terms) = dif_loss(&model, &batch, cfg, step as f32 / cfg.steps as f32);
         let loss = values(total.clone())?.first().copied().unwrap_or(f32::NAN);
         if !loss.is_finite() {
             return Err(NnError::Diverged { step, loss });
@@ -929,6 +958,17 @@ mod tests {
         let totals: Vec<f32> = curve.iter().map(|p| p.total).collect();
         let (first, last) = (mean(&totals[..5]), mean(&totals[totals.len() - 5..]));
         assert!(last < 0.7 * first, "loss went from {first} to {last}");
+    }
+
+    #[test]
+    fn the_early_template_normal_weight_holds_until_its_fraction_then_the_weight() {
+        let mut w = LossWeights { template_normal: 1.0, ..LossWeights::default() };
+        assert_eq!(w.template_normal_at(0.0), 1.0);
+        w.template_normal_early = Some(EarlyWeight { weight: 30.0, until: 0.5 });
+        assert_eq!(w.template_normal_at(0.0), 30.0);
+        assert_eq!(w.template_normal_at(0.49), 30.0);
+        assert_eq!(w.template_normal_at(0.5), 1.0);
+        assert_eq!(w.template_normal_at(0.99), 1.0);
     }
 
     #[test]
