@@ -8,8 +8,10 @@
 //! Run: `cargo run --release -p transgrasp --example rim_map -- CATEGORY [SHAPES]
 //! [FIT_LATENT_WEIGHT] [MODELS]` (the model in MODELS, default `assets/models`, fitted with its
 //! training's latent weight unless given; the 240-shape plan's test objects, as `train
-//! --evaluate-only --eval SHAPES`). The last line sums it up: the spread of the rims' mean
-//! template heights over the instances against their own.
+//! --evaluate-only --eval SHAPES`). Then the rims' summary, the spread of their mean template
+//! heights over the instances against their own, and the template's own profile near the top:
+//! the radii where T changes sign along four directions at each height (T alone: the
+//! Deform-Net's last layer zeroed), and how far off it each part's mapped points are (|T|).
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -19,7 +21,7 @@ use transgrasp::nn::eval::CORRESPONDENCE_TARGET_POINTS;
 use transgrasp::nn::fit::{FitConfig, FitTarget, FrozenDecoder};
 use transgrasp::nn::io::ShapeModel;
 use transgrasp::samples::SampleCounts;
-use transgrasp::shapes::{Category, ShapeParams};
+use transgrasp::shapes::{Category, Part, ShapeParams};
 use transgrasp_onboard::Vec3;
 
 fn main() -> anyhow::Result<()> {
@@ -43,6 +45,12 @@ fn main() -> anyhow::Result<()> {
     let frozen = FrozenDecoder::new(&model);
     // Per instance: the rim's mean template height and its own spread.
     let mut rims: Vec<[f32; 2]> = Vec::new();
+    let mut template = model.dif.clone();
+    if let Some(last) = template.deform.layers.last_mut() {
+        last.weight.iter_mut().for_each(|w| *w = 0.0);
+        last.bias.iter_mut().for_each(|b| *b = 0.0);
+    }
+    let t = template.decoder(&vec![0.0; template.latent_dim])?;
     println!(
         "{category:?}: template-space height z and radius r of each part's target points (mean +- sd)"
     );
@@ -53,13 +61,16 @@ fn main() -> anyhow::Result<()> {
         let points = &s.samples.surface[..m];
         let mapped = dec.to_template(points);
         let size = s.shape.size();
-        let mut by_part: BTreeMap<String, Vec<[f32; 2]>> = BTreeMap::new();
-        for (p, q) in points.iter().zip(&mapped) {
+        // Per part: template height, radius and |T| of each mapped point.
+        let mut by_part: BTreeMap<Part, Vec<[f32; 3]>> = BTreeMap::new();
+        let on_template = t.sdf_many(&mapped);
+        for ((p, q), tq) in points.iter().zip(&mapped).zip(&on_template) {
             let part = s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size)).0;
-            by_part
-                .entry(format!("{part:?}"))
-                .or_default()
-                .push([q[2], (q[0] * q[0] + q[1] * q[1]).sqrt()]);
+            by_part.entry(part).or_default().push([
+                q[2],
+                (q[0] * q[0] + q[1] * q[1]).sqrt(),
+                tq.abs(),
+            ]);
         }
         let what = match s.shape.params() {
             ShapeParams::Bowl(b) => format!(
@@ -71,7 +82,11 @@ fn main() -> anyhow::Result<()> {
             ),
             other => format!("{:?}", other.category()),
         };
-        println!("test object {k}: {what}, size {:.0} mm", size * 1e3);
+        println!(
+            "test object {k}: {what}, size {:.0} mm; mean |T| at its mapped points {:.4}",
+            size * 1e3,
+            on_template.iter().map(|v| v.abs()).sum::<f32>() / on_template.len().max(1) as f32
+        );
         for (part, v) in &by_part {
             let n = v.len() as f32;
             let mean = |i: usize| v.iter().map(|x| x[i]).sum::<f32>() / n;
@@ -79,14 +94,16 @@ fn main() -> anyhow::Result<()> {
                 |i: usize, m: f32| (v.iter().map(|x| (x[i] - m).powi(2)).sum::<f32>() / n).sqrt();
             let (mz, mr) = (mean(0), mean(1));
             let top = v.iter().map(|x| x[0]).fold(f32::NEG_INFINITY, f32::max);
-            if part == "Rim" {
+            if *part == Part::Rim {
                 rims.push([mz, sd(0, mz)]);
             }
             println!(
-                "  {part:<10} {:>4} points: z {mz:+.4} +- {:.4} (top {top:+.4}), r {mr:.4} +- {:.4}",
+                "  {:<10} {:>4} points: z {mz:+.4} +- {:.4} (top {top:+.4}), r {mr:.4} +- {:.4}, |T| {:.4}",
+                part.name(),
                 v.len(),
                 sd(0, mz),
-                sd(1, mr)
+                sd(1, mr),
+                mean(2)
             );
         }
     }
@@ -100,5 +117,36 @@ fn main() -> anyhow::Result<()> {
         "rims' mean template height over {} instances: {mean:+.4}, sd between instances {between:.4} (range {lo:+.4} .. {hi:+.4}), mean sd within one {within:.4}",
         rims.len()
     );
+    println!(
+        "the template's surface along +x, +y, -x and -y (radii where T changes sign), by height:"
+    );
+    const STEPS: usize = 400;
+    for k in 0..=16 {
+        for (ax, ay, name) in
+            [(1.0f32, 0.0f32, "+x"), (0.0, 1.0, "+y"), (-1.0, 0.0, "-x"), (0.0, -1.0, "-y")]
+        {
+            let z = lo - 0.03 + k as f32 * 0.005;
+            let line: Vec<[f32; 3]> = (0..=STEPS)
+                .map(|i| {
+                    let r = 0.45 * i as f32 / STEPS as f32;
+                    [ax * r, ay * r, z]
+                })
+                .collect();
+            let v = t.sdf_many(&line);
+            let crossings: Vec<String> = v
+                .windows(2)
+                .zip(&line)
+                .filter(|(w, _)| (w[0] < 0.0) != (w[1] < 0.0))
+                .map(|(w, p)| {
+                    format!(
+                        "{:.3}{}",
+                        (p[0] * p[0] + p[1] * p[1]).sqrt(),
+                        if w[1] < 0.0 { " in" } else { " out" }
+                    )
+                })
+                .collect();
+            println!("  z {z:+.3} {name}: {}", crossings.join(", "));
+        }
+    }
     Ok(())
 }
