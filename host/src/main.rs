@@ -84,7 +84,7 @@ fn main() -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(err) => {
-            eprintln!("error: {err:#}");
+            eprintln!("error: {}", cli::error_report(&err));
             std::process::ExitCode::from(cli::exit_code_for(&err) as u8)
         }
     }

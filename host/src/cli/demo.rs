@@ -406,7 +406,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         return result;
     }
     if let Err(e) = &result {
-        report.notes.push(format!("error: {e:#}"));
+        report.notes.push(format!("error: {}", super::error_report(e)));
     }
     // Stages that never started.
     let seen: Vec<&str> = report.rows.iter().map(|r| r.name).collect();
@@ -424,7 +424,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     format!("stage `{n}` is not available: {w}")
                 }
                 Some((StageStatus::Failed(w), n)) => format!("stage `{n}` failed: {w}"),
-                _ => result.err().map_or("the demo stopped".into(), |e| format!("{e:#}")),
+                _ => result.err().map_or("the demo stopped".into(), |e| super::error_report(&e)),
             };
             Err(anyhow::anyhow!("the demo did not complete: {why}"))
         }
@@ -713,7 +713,7 @@ fn pipeline(
             let mut s = match started {
                 Ok(s) => s,
                 Err(e) => {
-                    report.failed("refine", Some(t), format!("{e:#}"));
+                    report.failed("refine", Some(t), super::error_report(&e));
                     return Ok(());
                 }
             };
@@ -739,7 +739,7 @@ fn pipeline(
                     r
                 }
                 Err(e) => {
-                    report.failed("refine", Some(t), format!("{e:#}"));
+                    report.failed("refine", Some(t), super::error_report(&e));
                     return Ok(());
                 }
             }
@@ -975,7 +975,7 @@ fn pipeline(
         let exec = match s.execute(index, Box::new(contact)) {
             Ok(e) => e,
             Err(e) => {
-                report.failed("execute", Some(t), format!("{e:#}"));
+                report.failed("execute", Some(t), super::error_report(&e));
                 return Ok(());
             }
         };

@@ -179,8 +179,8 @@ pub fn run(args: ImportArgs) -> anyhow::Result<()> {
         let (object, frame, clean, report) = match import_one(file, args.up) {
             Ok(x) => x,
             Err(e) if args.skip_bad => {
-                eprintln!("skipped: {e:#}");
-                manifest.skipped.push((file.clone(), format!("{e:#}")));
+                eprintln!("skipped: {}", super::error_report(&e));
+                manifest.skipped.push((file.clone(), super::error_report(&e)));
                 continue;
             }
             Err(e) => return Err(e),

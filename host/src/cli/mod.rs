@@ -79,6 +79,24 @@ pub fn exit_code_for(err: &anyhow::Error) -> ExitCode {
     }
 }
 
+/// The message of an error and its causes, outermost first, joined by ": " (as anyhow's
+/// `{:#}`), leaving out a cause whose text the message already holds: an error whose own
+/// text names its source (`"model file {path}: {source}"`) is not followed by it again.
+pub fn error_report(err: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in err.chain() {
+        let text = cause.to_string();
+        if out.contains(&text) {
+            continue;
+        }
+        if !out.is_empty() {
+            out.push_str(": ");
+        }
+        out.push_str(&text);
+    }
+    out
+}
+
 /// The shipped assets a pipeline command reads (`estimate`, `eval`).
 #[derive(Debug, Clone, clap::Args)]
 pub struct AssetArgs {
@@ -96,4 +114,22 @@ pub struct AssetArgs {
     /// hand) or TOML file.
     #[arg(long, default_value = "jaco2-2f")]
     pub gripper: String,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_error_report_names_each_cause_once() {
+        // An error whose text holds its source, under a context: the source once, not twice.
+        let io = std::io::Error::new(std::io::ErrorKind::NotFound, "no such file");
+        let nn = crate::nn::NnError::Io { path: "m.json".into(), source: io };
+        let err = anyhow::Error::new(nn).context("loading the mug model");
+        assert_eq!(error_report(&err), "loading the mug model: model file m.json: no such file");
+        // Causes that do not repeat are all kept, outermost first.
+        let err = anyhow::anyhow!("inner").context("middle").context("outer");
+        assert_eq!(error_report(&err), "outer: middle: inner");
+        assert_eq!(exit_code_for(&err), ExitCode::Failure);
+    }
 }
