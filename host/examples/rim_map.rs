@@ -24,6 +24,10 @@ use transgrasp::samples::SampleCounts;
 use transgrasp::shapes::{Category, Part, ShapeParams};
 use transgrasp_onboard::Vec3;
 
+/// Shape-space distance from the axis within which a bottom point counts as the central floor
+/// (inner face) or underside (outer face).
+const FLOOR_RADIUS: f32 = 0.08;
+
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
     let category: Category =
@@ -64,8 +68,18 @@ fn main() -> anyhow::Result<()> {
         // Per part: template height, radius and |T| of each mapped point.
         let mut by_part: BTreeMap<Part, Vec<[f32; 3]>> = BTreeMap::new();
         let on_template = t.sdf_many(&mapped);
+        // The central floor's and underside's template heights (the bottom fifth, within
+        // FLOOR_RADIUS of the axis: inner face, outer face) and their shape-space heights.
+        let (mut floor, mut under) = (Vec::new(), Vec::new());
         for ((p, q), tq) in points.iter().zip(&mapped).zip(&on_template) {
-            let part = s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size)).0;
+            let (part, c) = s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size));
+            if c.height < 0.2 && (p[0] * p[0] + p[1] * p[1]).sqrt() < FLOOR_RADIUS {
+                match part {
+                    Part::InnerWall => floor.push([q[2], p[2]]),
+                    Part::OuterWall => under.push([q[2], p[2]]),
+                    _ => {}
+                }
+            }
             by_part.entry(part).or_default().push([
                 q[2],
                 (q[0] * q[0] + q[1] * q[1]).sqrt(),
@@ -86,6 +100,20 @@ fn main() -> anyhow::Result<()> {
             "test object {k}: {what}, size {:.0} mm; mean |T| at its mapped points {:.4}",
             size * 1e3,
             on_template.iter().map(|v| v.abs()).sum::<f32>() / on_template.len().max(1) as f32
+        );
+        // NaN (printed as such) when the band has no point: a wide floor fillet.
+        let mean2 = |v: &[[f32; 2]], i: usize| v.iter().map(|x| x[i]).sum::<f32>() / v.len() as f32;
+        let rim = by_part
+            .get(&Part::Rim)
+            .map_or(f32::NAN, |v| v.iter().map(|x| x[0]).sum::<f32>() / v.len().max(1) as f32);
+        let (f, u) = (mean2(&floor, 0), mean2(&under, 0));
+        println!(
+            "  template heights: rim {rim:+.4}, floor {f:+.4} ({} points), underside {u:+.4} ({}); rim - floor {:.4}, floor - underside {:.4} (in shape space {:.4})",
+            floor.len(),
+            under.len(),
+            rim - f,
+            f - u,
+            mean2(&floor, 1) - mean2(&under, 1)
         );
         for (part, v) in &by_part {
             let n = v.len() as f32;

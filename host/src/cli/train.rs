@@ -88,6 +88,11 @@ pub struct Args {
     /// REFERENCE has none).
     #[arg(long)]
     pub deform_offset_weight: Option<f32>,
+    /// Weight of an extremes-consistency term: the variance over a step's shapes of the mean
+    /// template height of each one's topmost (and lowest) surface points, x_z + D_z (default 0;
+    /// REFERENCE has none): against rims that land at different template heights
+    #[arg(long)]
+    pub extreme_weight: Option<f32>,
     /// Standard deviations of the training samples' near-surface noise, tight and wide, in
     /// shape-space units (fractions of the object size; default 0.008,0.025). Training only
     /// (the measurements keep the default). A bowl's 4 mm wall is about 0.017: tighter noise
@@ -417,6 +422,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "0",
         ),
         ("--deform-offset-weight", args.deform_offset_weight, &mut cfg.weights.deform_offset, "0"),
+        ("--extreme-weight", args.extreme_weight, &mut cfg.weights.extreme_consistency, "0"),
     ] {
         if let Some(w) = weight {
             if !(w.is_finite() && w >= 0.0) {

@@ -87,7 +87,20 @@ pub struct LossWeights {
     /// throughout, as REFERENCE).
     #[serde(default)]
     pub template_normal_early: Option<EarlyWeight>,
+    /// The spread over a step's shapes of where their extremes land in template space: the
+    /// variance of each shape's mean template height x_z + D_z over its topmost surface points,
+    /// and over its lowest ([`EXTREME_BAND`]); 0 by default (REFERENCE has no such term).
+    /// Against instances whose rims (and bottoms) land at different template heights.
+    #[serde(default)]
+    pub extreme_consistency: f32,
 }
+
+/// Shape-space band below a shape's highest surface sample (above its lowest) whose points are
+/// its top (bottom) for [`LossWeights::extreme_consistency`].
+pub const EXTREME_BAND: f32 = 0.01;
+
+/// Top and bottom points per shape per step of [`LossWeights::extreme_consistency`].
+const EXTREME_POINTS: usize = 16;
 
 /// A weight that holds for the first `until` fraction of the decoder's steps.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -126,6 +139,7 @@ impl Default for LossWeights {
             template_eikonal_target: 1.0,
             deform_offset: 0.0,
             template_normal_early: None,
+            extreme_consistency: 0.0,
         }
     }
 }
@@ -347,10 +361,33 @@ struct Batch {
     off_mask: Tensor<2>,
     n_surface: usize,
     n_total: usize,
+    /// With [`LossWeights::extreme_consistency`]: each shape's [`EXTREME_POINTS`] top then
+    /// [`EXTREME_POINTS`] bottom surface points (`[b * 2 K, 3]`) and their codes' indices.
+    extremes: Option<(Tensor<2>, Tensor<1, Int>)>,
+}
+
+/// Each shape's top and bottom surface samples (indices into `surface`), within
+/// [`EXTREME_BAND`] of its highest and lowest.
+fn extreme_points(data: &[ShapeSamples]) -> Vec<[Vec<usize>; 2]> {
+    data.iter()
+        .map(|s| {
+            let z = |k: &usize| s.surface[*k][2];
+            let (lo, hi) = s
+                .surface
+                .iter()
+                .fold((f32::INFINITY, f32::NEG_INFINITY), |a, p| (a.0.min(p[2]), a.1.max(p[2])));
+            let all = 0..s.surface.len();
+            [
+                all.clone().filter(|k| z(k) >= hi - EXTREME_BAND).collect(),
+                all.filter(|k| z(k) <= lo + EXTREME_BAND).collect(),
+            ]
+        })
+        .collect()
 }
 
 fn make_batch(
     data: &[ShapeSamples],
+    extremes: &[[Vec<usize>; 2]],
     chosen: &[usize],
     cfg: &TrainConfig,
     rng: &mut ChaCha8Rng,
@@ -396,6 +433,22 @@ fn make_batch(
         }
     }
     let shapes: Vec<i64> = chosen.iter().map(|&c| c as i64).collect();
+    let extremes = (cfg.weights.extreme_consistency > 0.0 && !extremes.is_empty()).then(|| {
+        let mut ex = Vec::with_capacity(b * 2 * EXTREME_POINTS * 3);
+        let mut ei = Vec::with_capacity(b * 2 * EXTREME_POINTS);
+        for &c in chosen {
+            for band in &extremes[c] {
+                for _ in 0..EXTREME_POINTS {
+                    // Never empty: the highest (lowest) sample is in its own band.
+                    let k = band.get(rng.random_range(0..band.len().max(1))).copied().unwrap_or(0);
+                    ex.extend_from_slice(&data[c].surface[k]);
+                    ei.push(c as i64);
+                }
+            }
+        }
+        let n = ei.len();
+        (tensor2(ex, n, 3, device), Tensor::from_data(TensorData::new(ei, [n]), device))
+    });
     Batch {
         x: tensor2(x, total, 3, device),
         idx: Tensor::from_data(TensorData::new(idx, [total]), device),
@@ -405,6 +458,7 @@ fn make_batch(
         off_mask: tensor2(off, total, 1, device),
         n_surface: b * s,
         n_total: total,
+        extremes,
     }
 }
 
@@ -473,8 +527,21 @@ fn dif_loss(
             .mean()
             .mul_scalar(w.template_eikonal)
     });
-    let offset = (w.deform_offset != 0.0)
+    let mut offset = (w.deform_offset != 0.0)
         .then(|| eval.offset.clone().square().sum_dim(1).mean().mul_scalar(w.deform_offset));
+    if let Some((xe, ie)) = &batch.extremes {
+        // Template heights of each shape's top and bottom points, `[b, 2, K]`.
+        let ze = codes.clone().select(0, ie.clone());
+        let dz = model.deform.forward(xe.clone(), ze) + xe.clone();
+        let b = batch.shapes.dims()[0];
+        let heights = dz.narrow(1, 2, 1).reshape([b, 2, EXTREME_POINTS]).mean_dim(2);
+        let spread = (heights.clone() - heights.mean_dim(0)).square().mean();
+        let term = spread.mul_scalar(w.extreme_consistency);
+        offset = Some(match offset {
+            Some(o) => o + term,
+            None => term,
+        });
+    }
     let lat = codes.select(0, batch.shapes.clone()).square().mean();
     let terms = [
         sdf.mul_scalar(w.sdf),
@@ -542,6 +609,8 @@ pub fn train_decoder(
     );
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0001);
+    let extremes =
+        if cfg.weights.extreme_consistency > 0.0 { extreme_points(data) } else { Vec::new() };
     let mut order: Vec<usize> = Vec::new();
     let mut curve = Vec::new();
     let b = cfg.shapes_per_step.clamp(1, data.len());
@@ -553,7 +622,7 @@ pub fn train_decoder(
             order.extend(perm);
         }
         let chosen: Vec<usize> = order.drain(..b).collect();
-        let batch = make_batch(data, &chosen, cfg, &mut rng, device);
+        let batch = make_batch(data, &extremes, &chosen, cfg, &mut rng, device);
         let (total, terms) = dif_loss(&model, &batch, cfg, step as f32 / cfg.steps as f32);
         let loss = values(total.clone())?.first().copied().unwrap_or(f32::NAN);
         if !loss.is_finite() {
@@ -958,6 +1027,33 @@ mod tests {
         let totals: Vec<f32> = curve.iter().map(|p| p.total).collect();
         let (first, last) = (mean(&totals[..5]), mean(&totals[totals.len() - 5..]));
         assert!(last < 0.7 * first, "loss went from {first} to {last}");
+    }
+
+    #[test]
+    fn the_extremes_term_takes_each_shapes_top_and_bottom_band_and_prices_their_spread() {
+        let data = data(3, 256);
+        for (s, [top, bottom]) in data.iter().zip(extreme_points(&data)) {
+            let z: Vec<f32> = s.surface.iter().map(|p| p[2]).collect();
+            let hi = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let lo = z.iter().copied().fold(f32::INFINITY, f32::min);
+            assert!(!top.is_empty() && !bottom.is_empty());
+            assert!(top.iter().all(|&k| z[k] >= hi - EXTREME_BAND));
+            assert!(bottom.iter().all(|&k| z[k] <= lo + EXTREME_BAND));
+            let in_band = z.iter().filter(|&&v| v >= hi - EXTREME_BAND).count();
+            assert_eq!(top.len(), in_band, "every sample of the band is a top point");
+        }
+        // The term is in the deformation slot of the loss curve, and only when weighted.
+        let device = Device::flex().autodiff();
+        let run = |w: f32| {
+            let mut tc = small_train(2, 3);
+            tc.weights.extreme_consistency = w;
+            let (_, curve) =
+                train_decoder(&small_config(), &data, &tc, &device, &mut |_| {}).unwrap();
+            curve[0].terms
+        };
+        let (plain, with) = (run(0.0), run(1e6));
+        assert_eq!(plain[..6], with[..6], "the other terms are the same");
+        assert!(with[6] > plain[6], "{} vs {}", with[6], plain[6]);
     }
 
     #[test]
