@@ -20,6 +20,7 @@ use transgrasp::nn::data::{sample_test_objects, spec};
 use transgrasp::nn::eval::CORRESPONDENCE_TARGET_POINTS;
 use transgrasp::nn::fit::{FitConfig, FitTarget, FrozenDecoder};
 use transgrasp::nn::io::ShapeModel;
+use transgrasp::nn::train::EXTREME_BAND;
 use transgrasp::samples::SampleCounts;
 use transgrasp::shapes::{Category, Part, ShapeParams};
 use transgrasp_onboard::Vec3;
@@ -49,6 +50,8 @@ fn main() -> anyhow::Result<()> {
     let frozen = FrozenDecoder::new(&model);
     // Per instance: the rim's mean template height and its own spread.
     let mut rims: Vec<[f32; 2]> = Vec::new();
+    // Per instance: the mean template heights of its top and bottom bands (`--fit-extremes`'s).
+    let mut extremes: Vec<[f32; 2]> = Vec::new();
     let mut template = model.dif.clone();
     if let Some(last) = template.deform.layers.last_mut() {
         last.weight.iter_mut().for_each(|w| *w = 0.0);
@@ -64,6 +67,24 @@ fn main() -> anyhow::Result<()> {
         let m = CORRESPONDENCE_TARGET_POINTS.min(s.samples.surface.len());
         let points = &s.samples.surface[..m];
         let mapped = dec.to_template(points);
+        let all = dec.to_template(&s.samples.surface);
+        let (lo, hi) = s
+            .samples
+            .surface
+            .iter()
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |a, p| (a.0.min(p[2]), a.1.max(p[2])));
+        let band = |keep: &dyn Fn(f32) -> bool| {
+            let v: Vec<f32> = s
+                .samples
+                .surface
+                .iter()
+                .zip(&all)
+                .filter(|(p, _)| keep(p[2]))
+                .map(|(_, q)| q[2])
+                .collect();
+            v.iter().sum::<f32>() / v.len() as f32
+        };
+        extremes.push([band(&|z| z >= hi - EXTREME_BAND), band(&|z| z <= lo + EXTREME_BAND)]);
         let size = s.shape.size();
         // Per part: template height, radius and |T| of each mapped point.
         let mut by_part: BTreeMap<Part, Vec<[f32; 3]>> = BTreeMap::new();
@@ -144,6 +165,15 @@ fn main() -> anyhow::Result<()> {
     println!(
         "rims' mean template height over {} instances: {mean:+.4}, sd between instances {between:.4} (range {lo:+.4} .. {hi:+.4}), mean sd within one {within:.4}",
         rims.len()
+    );
+    let n = extremes.len().max(1) as f32;
+    let [top, bottom] = [0, 1].map(|i| extremes.iter().map(|e| e[i]).sum::<f32>() / n);
+    let sd =
+        |i: usize, m: f32| (extremes.iter().map(|e| (e[i] - m).powi(2)).sum::<f32>() / n).sqrt();
+    println!(
+        "top and bottom bands (within {EXTREME_BAND} of each instance's highest and lowest sample): mean template heights {top:+.4} (sd {:.4}) and {bottom:+.4} (sd {:.4}): `--fit-extremes W,{top:.4},{bottom:.4}`",
+        sd(0, top),
+        sd(1, bottom)
     );
     println!(
         "the template's surface along +x, +y, -x and -y (radii where T changes sign), by height:"

@@ -15,7 +15,7 @@ use crate::nn::data::{
     MeshPlacement, sample_mesh_folder, sample_split, sample_test_objects, spec, test_plan_shapes,
 };
 use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
-use crate::nn::fit::FitConfig;
+use crate::nn::fit::{ExtremeTarget, FitConfig};
 use crate::nn::io::ShapeModel;
 use crate::nn::train::{
     EarlyWeight, GradientMethod, Progress, TrainConfig, default_model_config, train_model,
@@ -84,6 +84,12 @@ pub struct Args {
     /// part agreement 0.891 with the SDF alone, 0.916 with the normals).
     #[arg(long)]
     pub fit_normal_weight: Option<f32>,
+    /// The evaluation's latent fitting: pull each dense target's top and bottom (its surface
+    /// points within 0.01 of its highest and lowest) to these template heights, WEIGHT,TOP,BOTTOM
+    /// (squared distances of their mean x_z + D_z; default none). Evaluation only; `cargo run
+    /// --example rim_map` prints where they land unpulled
+    #[arg(long, value_delimiter = ',', value_name = "WEIGHT,TOP[,BOTTOM]")]
+    pub fit_extremes: Option<Vec<f32>>,
     /// Weight of a deformation-offset term, mean |D(z, x)|^2 on every point (default 0;
     /// REFERENCE has none).
     #[arg(long)]
@@ -265,7 +271,12 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
     let report = evaluate(
         model,
         &test,
-        &eval_fit(model, args.fit_latent_weight, args.fit_normal_weight)?,
+        &eval_fit(
+            model,
+            args.fit_latent_weight,
+            args.fit_normal_weight,
+            args.fit_extremes.as_deref(),
+        )?,
         args.resolution,
         args.seed,
         &mut || pb.inc(1),
@@ -311,7 +322,12 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
     let report = evaluate_meshes(
         model,
         &meshes,
-        &eval_fit(model, args.fit_latent_weight, args.fit_normal_weight)?,
+        &eval_fit(
+            model,
+            args.fit_latent_weight,
+            args.fit_normal_weight,
+            args.fit_extremes.as_deref(),
+        )?,
         args.resolution,
         args.seed,
         &mut || pb.inc(1),
@@ -438,6 +454,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     cfg.weights.template_normal_early = early_weight(args.template_normal_early.as_deref())?;
     fit_latent_weight(args.fit_latent_weight)?;
     fit_normal_weight(args.fit_normal_weight)?;
+    fit_extremes(args.fit_extremes.as_deref())?;
     if args.evaluate_only {
         let fixed = architecture_flags(&args);
         if !fixed.is_empty() {
@@ -544,8 +561,10 @@ fn eval_fit(
     model: &ShapeModel,
     latent_weight: Option<f32>,
     normal_weight: Option<f32>,
+    extremes: Option<&[f32]>,
 ) -> anyhow::Result<FitConfig> {
     let mut fit = FitConfig::for_model(model);
+    fit.extremes = fit_extremes(extremes)?;
     if let Some(w) = fit_latent_weight(latent_weight)? {
         fit.latent_weight = w;
     }
@@ -553,6 +572,26 @@ fn eval_fit(
         fit.normal_weight = w;
     }
     Ok(fit)
+}
+
+/// `--fit-extremes WEIGHT,TOP,BOTTOM`, checked.
+fn fit_extremes(v: Option<&[f32]>) -> anyhow::Result<Option<ExtremeTarget>> {
+    match v {
+        None => Ok(None),
+        Some(&[weight, top]) if weight.is_finite() && weight >= 0.0 && top.is_finite() => {
+            Ok(Some(ExtremeTarget { weight, top, bottom: None }))
+        }
+        Some(&[weight, top, bottom])
+            if weight.is_finite() && weight >= 0.0 && top.is_finite() && bottom.is_finite() =>
+        {
+            Ok(Some(ExtremeTarget { weight, top, bottom: Some(bottom) }))
+        }
+        Some(v) => Err(BadInput(format!(
+            "--fit-extremes {v:?}: give WEIGHT,TOP[,BOTTOM], a finite weight >= 0 and one or \
+             two finite template heights (e.g. 1e4,0.105 or 1e4,0.105,-0.17)"
+        ))
+        .into()),
+    }
 }
 
 /// `--fit-normal-weight`, checked: finite and >= 0.
@@ -599,19 +638,30 @@ mod tests {
         let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models"));
         let model = ShapeModel::load(dir, "bowl").unwrap();
         let weights = model.config.train.as_ref().map(|t| t.weights.clone()).unwrap();
-        let fit = eval_fit(&model, None, None).unwrap();
+        let fit = eval_fit(&model, None, None, None).unwrap();
         assert_eq!((fit.latent_weight, fit.normal_weight), (weights.latent, weights.normal));
         assert!(fit.normal_weight > 0.0);
-        assert_eq!(eval_fit(&model, Some(100.0), None).unwrap().latent_weight, 100.0);
-        assert_eq!(eval_fit(&model, Some(0.0), None).unwrap().latent_weight, 0.0);
-        assert_eq!(eval_fit(&model, None, Some(0.0)).unwrap().normal_weight, 0.0);
+        assert_eq!(eval_fit(&model, Some(100.0), None, None).unwrap().latent_weight, 100.0);
+        assert_eq!(eval_fit(&model, Some(0.0), None, None).unwrap().latent_weight, 0.0);
+        assert_eq!(eval_fit(&model, None, Some(0.0), None).unwrap().normal_weight, 0.0);
         for bad in [-1.0, f32::NAN, f32::INFINITY] {
-            let err = eval_fit(&model, Some(bad), None).unwrap_err();
+            let err = eval_fit(&model, Some(bad), None, None).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
             assert!(err.to_string().contains("--fit-latent-weight"), "{bad}: {err}");
-            let err = eval_fit(&model, None, Some(bad)).unwrap_err();
+            let err = eval_fit(&model, None, Some(bad), None).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
             assert!(err.to_string().contains("--fit-normal-weight"), "{bad}: {err}");
+        }
+        assert_eq!(fit.extremes, None);
+        let pulled = eval_fit(&model, None, None, Some(&[1e4, 0.1, -0.17])).unwrap();
+        let pulled = pulled.extremes;
+        assert_eq!(pulled, Some(ExtremeTarget { weight: 1e4, top: 0.1, bottom: Some(-0.17) }));
+        let top_only = eval_fit(&model, None, None, Some(&[1e4, 0.1])).unwrap().extremes;
+        assert_eq!(top_only, Some(ExtremeTarget { weight: 1e4, top: 0.1, bottom: None }));
+        for bad in [&[1e4][..], &[-1.0, 0.1, -0.17], &[1e4, f32::NAN, -0.17], &[1e4, 0.1, 0.2, 0.3]]
+        {
+            let err = eval_fit(&model, None, None, Some(bad)).unwrap_err();
+            assert!(err.to_string().contains("WEIGHT,TOP[,BOTTOM]"), "{bad:?}: {err}");
         }
     }
 

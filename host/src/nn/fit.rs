@@ -50,10 +50,27 @@ pub struct FitConfig {
     /// issue 4, "The normals in the latent fit"). Ignored for a [`FitTarget::Surface`].
     #[serde(default)]
     pub normal_weight: f32,
+    /// Where a dense target's extremes should land in template space (`None` by default):
+    /// the squared distance of the mean template height x_z + D_z of its topmost surface points
+    /// (within [`super::train::EXTREME_BAND`] of its highest) to `top`, and of its lowest to
+    /// `bottom`, weighted. Ignored for a [`FitTarget::Surface`].
+    #[serde(default)]
+    pub extremes: Option<ExtremeTarget>,
     /// SDF clamp.
     pub clamp: f32,
     /// Seed of the point sampling.
     pub seed: u64,
+}
+
+/// Template heights a fit pulls a dense target's top and bottom to ([`FitConfig::extremes`]).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct ExtremeTarget {
+    /// Weight of the two squared distances.
+    pub weight: f32,
+    /// Template height of the top.
+    pub top: f32,
+    /// Template height of the bottom, if it is pulled too.
+    pub bottom: Option<f32>,
 }
 
 impl Default for FitConfig {
@@ -65,6 +82,7 @@ impl Default for FitConfig {
             sdf_weight: 3000.0,
             latent_weight: 1e4,
             normal_weight: 0.0,
+            extremes: None,
             clamp: 0.5,
             seed: 0,
         }
@@ -86,6 +104,9 @@ impl FitConfig {
         cfg
     }
 }
+
+/// Top and bottom points a fit step takes for [`FitConfig::extremes`].
+const EXTREME_FIT_POINTS: usize = 64;
 
 /// Frozen burn copies of a model's networks.
 pub struct FrozenDecoder {
@@ -148,6 +169,12 @@ impl FrozenDecoder {
         let l = self.latent_dim;
         let n = cfg.points_per_step.clamp(1, pts.len().max(1) * 4);
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let extremes = match (target, cfg.extremes) {
+            (FitTarget::Dense(samples), Some(e)) if e.weight > 0.0 => {
+                super::train::extreme_points(std::slice::from_ref(samples)).pop().map(|b| (b, e))
+            }
+            _ => None,
+        };
         let mut z = self.init.clone();
         let (mut m1, mut m2) = (vec![0.0f32; l], vec![0.0f32; l]);
         let (b1, b2, eps) = (0.9f32, 0.999f32, 1e-8f32);
@@ -174,6 +201,24 @@ impl FrozenDecoder {
                 && let Some(normal) = self.normal_term(samples, &zt, (n / 4).max(1), &mut rng)
             {
                 loss = loss + normal.mul_scalar(cfg.normal_weight);
+            }
+            if let (FitTarget::Dense(samples), Some((bands, e))) = (target, &extremes) {
+                let [top, bottom] = bands.each_ref().map(|band| {
+                    let m = EXTREME_FIT_POINTS.min(band.len()).max(1);
+                    let mut x = Vec::with_capacity(m * 3);
+                    for _ in 0..m {
+                        let k = band.get(rng.random_range(0..band.len().max(1))).copied();
+                        x.extend_from_slice(&samples.surface[k.unwrap_or(0)]);
+                    }
+                    let x = Tensor::<2>::from_data(TensorData::new(x, [m, 3]), &self.device);
+                    let dx = self.deform.forward(x.clone(), zt.clone().repeat_dim(0, m));
+                    (x + dx).narrow(1, 2, 1).mean()
+                });
+                let mut pull = top.sub_scalar(e.top).square();
+                if let Some(b) = e.bottom {
+                    pull = pull + bottom.sub_scalar(b).square();
+                }
+                loss = loss + pull.mul_scalar(e.weight);
             }
             last = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
             if !last.is_finite() {

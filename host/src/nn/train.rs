@@ -368,7 +368,7 @@ struct Batch {
 
 /// Each shape's top and bottom surface samples (indices into `surface`), within
 /// [`EXTREME_BAND`] of its highest and lowest.
-fn extreme_points(data: &[ShapeSamples]) -> Vec<[Vec<usize>; 2]> {
+pub(crate) fn extreme_points(data: &[ShapeSamples]) -> Vec<[Vec<usize>; 2]> {
     data.iter()
         .map(|s| {
             let z = |k: &usize| s.surface[*k][2];
@@ -1199,6 +1199,24 @@ mod tests {
         let (with, without, mean_err) = (normal_err(&zn), normal_err(&z), normal_err(&mean_code));
         assert!(with < 1.1 * without && with < mean_err, "{with} vs {without}, mean {mean_err}");
         assert!(err(&zn) < err(&mean_code), "fitted {} vs mean code {}", err(&zn), err(&mean_code));
+        // Pulled, the target's top lands nearer the asked template height than unpulled.
+        let top_height = |z: &[f32]| {
+            let bands = extreme_points(std::slice::from_ref(target)).pop().unwrap_or_default();
+            let top: Vec<[f32; 3]> = bands[0].iter().map(|&k| target.surface[k]).collect();
+            let mapped = model.dif.decoder(z).unwrap().to_template(&top);
+            mean(&mapped.iter().map(|q| q[2]).collect::<Vec<_>>())
+        };
+        let asked = top_height(&z) + 0.05;
+        let extremes =
+            Some(crate::nn::fit::ExtremeTarget { weight: 1e5, top: asked, bottom: None });
+        let (zp, _) = frozen
+            .fit(FitTarget::Dense(target), &FitConfig { extremes, ..fit_cfg.clone() })
+            .unwrap();
+        let (pulled, free) = (top_height(&zp), top_height(&z));
+        assert!(
+            (pulled - asked).abs() < 0.5 * (free - asked).abs(),
+            "{pulled} vs {free}, asked {asked}"
+        );
         let empty: [[f32; 3]; 0] = [];
         assert!(frozen.fit(FitTarget::Surface(&empty), &fit_cfg).is_err());
         // A partial cloud has no normals: the weight changes nothing there.
