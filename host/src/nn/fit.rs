@@ -171,7 +171,11 @@ impl FrozenDecoder {
         let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
         let extremes = match (target, cfg.extremes) {
             (FitTarget::Dense(samples), Some(e)) if e.weight > 0.0 => {
-                super::train::extreme_points(std::slice::from_ref(samples)).pop().map(|b| (b, e))
+                // Both bands hold a point whenever the target has a surface point.
+                super::train::extreme_points(std::slice::from_ref(samples))
+                    .pop()
+                    .filter(|bands| bands.iter().all(|b| !b.is_empty()))
+                    .map(|b| (b, e))
             }
             _ => None,
         };
@@ -203,20 +207,23 @@ impl FrozenDecoder {
                 loss = loss + normal.mul_scalar(cfg.normal_weight);
             }
             if let (FitTarget::Dense(samples), Some((bands, e))) = (target, &extremes) {
-                let [top, bottom] = bands.each_ref().map(|band| {
-                    let m = EXTREME_FIT_POINTS.min(band.len()).max(1);
+                // The mean template height of EXTREME_FIT_POINTS random points of a band.
+                let mut height = |band: &[usize]| {
+                    let m = EXTREME_FIT_POINTS;
                     let mut x = Vec::with_capacity(m * 3);
                     for _ in 0..m {
-                        let k = band.get(rng.random_range(0..band.len().max(1))).copied();
-                        x.extend_from_slice(&samples.surface[k.unwrap_or(0)]);
+                        x.extend_from_slice(
+                            &samples.surface[band[rng.random_range(0..band.len())]],
+                        );
                     }
                     let x = Tensor::<2>::from_data(TensorData::new(x, [m, 3]), &self.device);
                     let dx = self.deform.forward(x.clone(), zt.clone().repeat_dim(0, m));
                     (x + dx).narrow(1, 2, 1).mean()
-                });
-                let mut pull = top.sub_scalar(e.top).square();
+                };
+                let [top, bottom] = bands;
+                let mut pull = height(top).sub_scalar(e.top).square();
                 if let Some(b) = e.bottom {
-                    pull = pull + bottom.sub_scalar(b).square();
+                    pull = pull + height(bottom).sub_scalar(b).square();
                 }
                 loss = loss + pull.mul_scalar(e.weight);
             }
