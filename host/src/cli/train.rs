@@ -268,19 +268,10 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
         .with_context(|| format!("generating the {name} test shapes"))?;
     pb.finish();
     let pb = bar(test.len(), "evaluate");
-    let report = evaluate(
-        model,
-        &test,
-        &eval_fit(
-            model,
-            args.fit_latent_weight,
-            args.fit_normal_weight,
-            args.fit_extremes.as_deref(),
-        )?,
-        args.resolution,
-        args.seed,
-        &mut || pb.inc(1),
-    )?;
+    let report =
+        evaluate(model, &test, &args.eval_fit(model)?, args.resolution, args.seed, &mut || {
+            pb.inc(1)
+        })?;
     pb.finish();
     write_report(&args.out.join(format!("{name}.eval.json")), &report)
 }
@@ -322,12 +313,7 @@ fn run_mesh_eval(model: &ShapeModel, dir: &std::path::Path, args: &Args) -> anyh
     let report = evaluate_meshes(
         model,
         &meshes,
-        &eval_fit(
-            model,
-            args.fit_latent_weight,
-            args.fit_normal_weight,
-            args.fit_extremes.as_deref(),
-        )?,
+        &args.eval_fit(model)?,
         args.resolution,
         args.seed,
         &mut || pb.inc(1),
@@ -554,9 +540,22 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
+impl Args {
+    /// [`eval_fit`] with this command line's `--fit-*` flags.
+    fn eval_fit(&self, model: &ShapeModel) -> anyhow::Result<FitConfig> {
+        eval_fit(
+            model,
+            self.fit_latent_weight,
+            self.fit_normal_weight,
+            self.fit_extremes.as_deref(),
+        )
+    }
+}
+
 /// The evaluation's fitting: the model's training balance ([`FitConfig::for_model`]: its SDF,
 /// normal and latent weights; the dense samples carry their surface normals), with
-/// `--fit-latent-weight` and `--fit-normal-weight` (finite, >= 0) in place of those if given.
+/// `--fit-latent-weight` and `--fit-normal-weight` (finite, >= 0) in place of those if given,
+/// and `--fit-extremes`' pull if given.
 fn eval_fit(
     model: &ShapeModel,
     latent_weight: Option<f32>,
