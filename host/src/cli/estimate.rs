@@ -30,7 +30,8 @@ pub struct Args {
     /// Category: mug, bottle or bowl.
     #[arg(long)]
     pub category: Category,
-    /// The partial cloud (PLY or PCD), camera frame (OpenCV axes), metres.
+    /// The partial cloud (PLY or PCD), camera frame (OpenCV axes), metres; points NaN in all
+    /// three coordinates (an organised cloud's pixels without depth) are dropped.
     #[arg(long)]
     pub cloud: PathBuf,
     /// Gravity in the camera frame, e.g. 0,1,0 for a level camera (OpenCV y down).

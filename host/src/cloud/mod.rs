@@ -77,9 +77,11 @@ pub enum CloudError {
         /// What was wrong.
         detail: String,
     },
-    /// A point is NaN or infinite.
+    /// A point is infinite, or NaN in some coordinates but not all (a point that is NaN in
+    /// all three is a camera's missing return, dropped on loading as PCL's organised clouds
+    /// mean it).
     #[error(
-        "{path}: point {index} is not finite ({value:?}); drop invalid points before saving (PCD clouds from cameras mark missing depth with NaN: save the dense cloud)"
+        "{path}: point {index} is not finite ({value:?}); only a point that is NaN in all three coordinates (a camera's missing depth) is dropped on loading: fix or drop this one before saving"
     )]
     NonFinitePoint {
         /// The file.
@@ -94,6 +96,16 @@ pub enum CloudError {
     Empty {
         /// The file.
         path: PathBuf,
+    },
+    /// Every point is a missing return (NaN in all three coordinates).
+    #[error(
+        "{path}: all {count} points are missing returns (NaN); the camera saw nothing of the object: check the segmentation mask and the depth range"
+    )]
+    AllMissing {
+        /// The file.
+        path: PathBuf,
+        /// Points in the file.
+        count: usize,
     },
 }
 
@@ -113,14 +125,39 @@ impl PointCloud {
         self.points.is_empty()
     }
 
-    fn check(self, path: &Path) -> Result<Self, CloudError> {
+    /// Drops the missing returns (points NaN in all three coordinates, as an organised cloud
+    /// of a depth camera marks the pixels without depth; their normals with them) and refuses
+    /// any other non-finite point.
+    fn check(mut self, path: &Path) -> Result<Self, CloudError> {
         if self.points.is_empty() {
             return Err(CloudError::Empty { path: path.into() });
         }
-        if let Some((index, p)) =
-            self.points.iter().enumerate().find(|(_, p)| p.iter().any(|c| !c.is_finite()))
+        let missing = |p: &[f32; 3]| p.iter().all(|c| c.is_nan());
+        if let Some((index, p)) = self
+            .points
+            .iter()
+            .enumerate()
+            .find(|(_, p)| !missing(p) && p.iter().any(|c| !c.is_finite()))
         {
             return Err(CloudError::NonFinitePoint { path: path.into(), index, value: *p });
+        }
+        let count = self.points.len();
+        let dropped = self.points.iter().filter(|p| missing(p)).count();
+        if dropped == count {
+            return Err(CloudError::AllMissing { path: path.into(), count });
+        }
+        if dropped > 0 {
+            let keep: Vec<bool> = self.points.iter().map(|p| !missing(p)).collect();
+            let mut kept = keep.iter();
+            self.points.retain(|_| kept.next().copied().unwrap_or(false));
+            if let Some(normals) = &mut self.normals {
+                let mut kept = keep.iter();
+                normals.retain(|_| kept.next().copied().unwrap_or(false));
+            }
+            tracing::warn!(
+                "{}: dropped {dropped} of {count} points that are missing returns (NaN)",
+                path.display()
+            );
         }
         Ok(self)
     }
@@ -226,6 +263,26 @@ mod tests {
     }
 
     #[test]
+    fn missing_returns_are_dropped_with_their_normals() {
+        let nan = [f32::NAN; 3];
+        let cloud = PointCloud {
+            points: vec![[0.0, 0.0, 1.0], nan, [0.1, 0.0, 1.0], nan],
+            normals: Some(vec![
+                [0.0, 0.0, -1.0],
+                [1.0, 0.0, 0.0],
+                [0.0, 1.0, 0.0],
+                [1.0, 0.0, 0.0],
+            ]),
+        };
+        for format in [CloudFormat::PcdAscii, CloudFormat::PcdBinary, CloudFormat::PlyBinary] {
+            let name = if matches!(format, CloudFormat::PlyBinary) { "c.ply" } else { "c.pcd" };
+            let back = parse_cloud(&encode_cloud(&cloud, format), Path::new(name)).unwrap();
+            assert_eq!(back.points, vec![[0.0, 0.0, 1.0], [0.1, 0.0, 1.0]], "{name}");
+            assert_eq!(back.normals, Some(vec![[0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]), "{name}");
+        }
+    }
+
+    #[test]
     fn bad_clouds_are_errors_naming_the_problem() {
         let dir = std::env::temp_dir().join(format!("transgrasp-cloud-bad-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
@@ -245,6 +302,18 @@ mod tests {
         assert!(matches!(
             parse_cloud(&bytes, Path::new("n.pcd")),
             Err(CloudError::NonFinitePoint { index: 0, .. })
+        ));
+        let inf = PointCloud::from_points(vec![[0.0, 0.0, 1.0], [f32::INFINITY, 0.0, 1.0]]);
+        let bytes = encode_cloud(&inf, CloudFormat::PlyAscii);
+        assert!(matches!(
+            parse_cloud(&bytes, Path::new("i.ply")),
+            Err(CloudError::NonFinitePoint { index: 1, .. })
+        ));
+        let none = PointCloud::from_points(vec![[f32::NAN; 3]; 4]);
+        let bytes = encode_cloud(&none, CloudFormat::PcdBinary);
+        assert!(matches!(
+            parse_cloud(&bytes, Path::new("m.pcd")),
+            Err(CloudError::AllMissing { count: 4, .. })
         ));
         let empty = encode_cloud(&PointCloud::default(), CloudFormat::PlyBinary);
         assert!(matches!(parse_cloud(&empty, Path::new("z.ply")), Err(CloudError::Empty { .. })));
