@@ -13,6 +13,8 @@
 //! (the first SHAPES held-out test objects, default 16, of the PLAN-shape plan, default 240: the
 //! shapes of `train --evaluate-only --eval 16 --plan-shapes 240`).
 
+use std::collections::BTreeSet;
+
 use transgrasp::nn::data::{sample_test_objects, spec};
 use transgrasp::nn::eval::{CORRESPONDENCE_TARGET_POINTS, exact_correspondence_agreement};
 use transgrasp::samples::SampleCounts;
@@ -49,7 +51,8 @@ fn main() -> anyhow::Result<()> {
             "  {n:>6} source points: agreement with the exact correspondence mean {mean:.3}, worst shape {worst:.3}"
         );
     }
-    // The parts of each shape's measured target points, and the set of parts its surface has.
+    // The parts of each shape's surface samples (the first CORRESPONDENCE_TARGET_POINTS are
+    // its target points), and the set of parts its surface has.
     let parts: Vec<Vec<Part>> = test
         .iter()
         .map(|s| {
@@ -61,10 +64,11 @@ fn main() -> anyhow::Result<()> {
                 .collect()
         })
         .collect();
+    let present: Vec<BTreeSet<Part>> = parts.iter().map(|p| p.iter().copied().collect()).collect();
     let ceiling = |src: usize, tgt: usize| {
         let target = &parts[tgt][..CORRESPONDENCE_TARGET_POINTS.min(parts[tgt].len())];
-        let has = |p: &Part| parts[src].contains(p);
-        target.iter().filter(|p| has(p)).count() as f32 / target.len().max(1) as f32
+        let has = target.iter().filter(|p| present[src].contains(p)).count();
+        has as f32 / target.len().max(1) as f32
     };
     let first: Vec<f32> = (1..test.len()).map(|t| ceiling(0, t)).collect();
     let pairs: Vec<f32> = (0..test.len())

@@ -20,7 +20,7 @@ use transgrasp::nn::data::{sample_test_objects, spec};
 use transgrasp::nn::eval::CORRESPONDENCE_TARGET_POINTS;
 use transgrasp::nn::fit::{FitConfig, FitTarget, FrozenDecoder};
 use transgrasp::nn::io::ShapeModel;
-use transgrasp::nn::train::EXTREME_BAND;
+use transgrasp::nn::train::{EXTREME_BAND, extreme_points};
 use transgrasp::samples::SampleCounts;
 use transgrasp::shapes::{Category, Part, ShapeParams};
 use transgrasp_onboard::Vec3;
@@ -66,33 +66,20 @@ fn main() -> anyhow::Result<()> {
         let dec = model.dif.decoder(&z)?;
         let m = CORRESPONDENCE_TARGET_POINTS.min(s.samples.surface.len());
         let points = &s.samples.surface[..m];
-        let mapped = dec.to_template(points);
+        // Every surface sample mapped once; the measure's target points are the first m.
         let all = dec.to_template(&s.samples.surface);
-        let (lo, hi) = s
-            .samples
-            .surface
-            .iter()
-            .fold((f32::INFINITY, f32::NEG_INFINITY), |a, p| (a.0.min(p[2]), a.1.max(p[2])));
-        let band = |keep: &dyn Fn(f32) -> bool| {
-            let v: Vec<f32> = s
-                .samples
-                .surface
-                .iter()
-                .zip(&all)
-                .filter(|(p, _)| keep(p[2]))
-                .map(|(_, q)| q[2])
-                .collect();
-            v.iter().sum::<f32>() / v.len() as f32
-        };
-        extremes.push([band(&|z| z >= hi - EXTREME_BAND), band(&|z| z <= lo + EXTREME_BAND)]);
+        let mapped = &all[..m];
+        let band_height =
+            |band: &[usize]| band.iter().map(|&k| all[k][2]).sum::<f32>() / band.len() as f32;
+        extremes.push(extreme_points(&s.samples).each_ref().map(|b| band_height(b)));
         let size = s.shape.size();
         // Per part: template height, radius and |T| of each mapped point.
         let mut by_part: BTreeMap<Part, Vec<[f32; 3]>> = BTreeMap::new();
-        let on_template = t.sdf_many(&mapped);
+        let on_template = t.sdf_many(mapped);
         // The central floor's and underside's template heights (the bottom fifth, within
         // FLOOR_RADIUS of the axis: inner face, outer face) and their shape-space heights.
         let (mut floor, mut under) = (Vec::new(), Vec::new());
-        for ((p, q), tq) in points.iter().zip(&mapped).zip(&on_template) {
+        for ((p, q), tq) in points.iter().zip(mapped).zip(&on_template) {
             let (part, c) = s.shape.semantics(&Vec3::new(p[0] * size, p[1] * size, p[2] * size));
             if c.height < 0.2 && (p[0] * p[0] + p[1] * p[1]).sqrt() < FLOOR_RADIUS {
                 match part {

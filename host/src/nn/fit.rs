@@ -172,10 +172,8 @@ impl FrozenDecoder {
         let extremes = match (target, cfg.extremes) {
             (FitTarget::Dense(samples), Some(e)) if e.weight > 0.0 => {
                 // Both bands hold a point whenever the target has a surface point.
-                super::train::extreme_points(std::slice::from_ref(samples))
-                    .pop()
-                    .filter(|bands| bands.iter().all(|b| !b.is_empty()))
-                    .map(|b| (b, e))
+                let bands = super::train::extreme_points(samples);
+                bands.iter().all(|b| !b.is_empty()).then_some((bands, e))
             }
             _ => None,
         };

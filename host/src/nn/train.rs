@@ -366,23 +366,19 @@ struct Batch {
     extremes: Option<(Tensor<2>, Tensor<1, Int>)>,
 }
 
-/// Each shape's top and bottom surface samples (indices into `surface`), within
-/// [`EXTREME_BAND`] of its highest and lowest.
-pub(crate) fn extreme_points(data: &[ShapeSamples]) -> Vec<[Vec<usize>; 2]> {
-    data.iter()
-        .map(|s| {
-            let z = |k: &usize| s.surface[*k][2];
-            let (lo, hi) = s
-                .surface
-                .iter()
-                .fold((f32::INFINITY, f32::NEG_INFINITY), |a, p| (a.0.min(p[2]), a.1.max(p[2])));
-            let all = 0..s.surface.len();
-            [
-                all.clone().filter(|k| z(k) >= hi - EXTREME_BAND).collect(),
-                all.filter(|k| z(k) <= lo + EXTREME_BAND).collect(),
-            ]
-        })
-        .collect()
+/// A shape's top and bottom surface samples (indices into `surface`), within
+/// [`EXTREME_BAND`] of its highest and lowest (both empty only without a finite sample).
+pub fn extreme_points(s: &ShapeSamples) -> [Vec<usize>; 2] {
+    let z = |k: &usize| s.surface[*k][2];
+    let (lo, hi) = s
+        .surface
+        .iter()
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |a, p| (a.0.min(p[2]), a.1.max(p[2])));
+    let all = 0..s.surface.len();
+    [
+        all.clone().filter(|k| z(k) >= hi - EXTREME_BAND).collect(),
+        all.filter(|k| z(k) <= lo + EXTREME_BAND).collect(),
+    ]
 }
 
 fn make_batch(
@@ -433,7 +429,8 @@ fn make_batch(
         }
     }
     let shapes: Vec<i64> = chosen.iter().map(|&c| c as i64).collect();
-    let extremes = (cfg.weights.extreme_consistency > 0.0 && !extremes.is_empty()).then(|| {
+    // `extremes` is empty unless the term is weighted.
+    let extremes = (!extremes.is_empty()).then(|| {
         let mut ex = Vec::with_capacity(b * 2 * EXTREME_POINTS * 3);
         let mut ei = Vec::with_capacity(b * 2 * EXTREME_POINTS);
         for &c in chosen {
@@ -609,8 +606,11 @@ pub fn train_decoder(
     );
     let mut optim = AdamConfig::new().with_epsilon(1e-8).init();
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_0001);
-    let extremes =
-        if cfg.weights.extreme_consistency > 0.0 { extreme_points(data) } else { Vec::new() };
+    let extremes: Vec<[Vec<usize>; 2]> = if cfg.weights.extreme_consistency > 0.0 {
+        data.iter().map(extreme_points).collect()
+    } else {
+        Vec::new()
+    };
     let mut order: Vec<usize> = Vec::new();
     let mut curve = Vec::new();
     let b = cfg.shapes_per_step.clamp(1, data.len());
@@ -1032,7 +1032,7 @@ mod tests {
     #[test]
     fn the_extremes_term_takes_each_shapes_top_and_bottom_band_and_prices_their_spread() {
         let data = data(3, 256);
-        for (s, [top, bottom]) in data.iter().zip(extreme_points(&data)) {
+        for (s, [top, bottom]) in data.iter().zip(data.iter().map(extreme_points)) {
             let z: Vec<f32> = s.surface.iter().map(|p| p[2]).collect();
             let hi = z.iter().copied().fold(f32::NEG_INFINITY, f32::max);
             let lo = z.iter().copied().fold(f32::INFINITY, f32::min);
@@ -1201,8 +1201,8 @@ mod tests {
         assert!(err(&zn) < err(&mean_code), "fitted {} vs mean code {}", err(&zn), err(&mean_code));
         // Pulled, the target's top lands nearer the asked template height than unpulled.
         let top_height = |z: &[f32]| {
-            let bands = extreme_points(std::slice::from_ref(target)).pop().unwrap_or_default();
-            let top: Vec<[f32; 3]> = bands[0].iter().map(|&k| target.surface[k]).collect();
+            let [top, _] = extreme_points(target);
+            let top: Vec<[f32; 3]> = top.iter().map(|&k| target.surface[k]).collect();
             let mapped = model.dif.decoder(z).unwrap().to_template(&top);
             mean(&mapped.iter().map(|q| q[2]).collect::<Vec<_>>())
         };
