@@ -90,6 +90,13 @@ pub struct Args {
     /// --example rim_map` prints where they land unpulled
     #[arg(long, value_delimiter = ',', value_name = "WEIGHT,TOP[,BOTTOM]")]
     pub fit_extremes: Option<Vec<f32>>,
+    /// The evaluation's correspondence: also measure it with every target's code fitted again
+    /// for each of its sources, aligned to that source's map in template space, with this
+    /// weight on the two maps' Chamfer distance (default none; the report's
+    /// `part_agreement_aligned`; one more fit per ordered pair, ~5 minutes for 16 shapes).
+    /// Evaluation only
+    #[arg(long, value_name = "WEIGHT")]
+    pub fit_align: Option<f32>,
     /// Weight of a deformation-offset term, mean |D(z, x)|^2 on every point (default 0;
     /// REFERENCE has none).
     #[arg(long)]
@@ -441,6 +448,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     fit_latent_weight(args.fit_latent_weight)?;
     fit_normal_weight(args.fit_normal_weight)?;
     fit_extremes(args.fit_extremes.as_deref())?;
+    fit_weight("--fit-align", args.fit_align, "")?;
     if args.evaluate_only {
         let fixed = architecture_flags(&args);
         if !fixed.is_empty() {
@@ -548,6 +556,7 @@ impl Args {
             self.fit_latent_weight,
             self.fit_normal_weight,
             self.fit_extremes.as_deref(),
+            self.fit_align,
         )
     }
 }
@@ -561,9 +570,13 @@ fn eval_fit(
     latent_weight: Option<f32>,
     normal_weight: Option<f32>,
     extremes: Option<&[f32]>,
+    align: Option<f32>,
 ) -> anyhow::Result<FitConfig> {
     let mut fit = FitConfig::for_model(model);
     fit.extremes = fit_extremes(extremes)?;
+    if let Some(w) = fit_weight("--fit-align", align, "; none: no aligned fits")? {
+        fit.align_weight = w;
+    }
     if let Some(w) = fit_latent_weight(latent_weight)? {
         fit.latent_weight = w;
     }
@@ -637,29 +650,33 @@ mod tests {
         let dir = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models"));
         let model = ShapeModel::load(dir, "bowl").unwrap();
         let weights = model.config.train.as_ref().map(|t| t.weights.clone()).unwrap();
-        let fit = eval_fit(&model, None, None, None).unwrap();
+        let fit = eval_fit(&model, None, None, None, None).unwrap();
         assert_eq!((fit.latent_weight, fit.normal_weight), (weights.latent, weights.normal));
         assert!(fit.normal_weight > 0.0);
-        assert_eq!(eval_fit(&model, Some(100.0), None, None).unwrap().latent_weight, 100.0);
-        assert_eq!(eval_fit(&model, Some(0.0), None, None).unwrap().latent_weight, 0.0);
-        assert_eq!(eval_fit(&model, None, Some(0.0), None).unwrap().normal_weight, 0.0);
+        assert_eq!(eval_fit(&model, Some(100.0), None, None, None).unwrap().latent_weight, 100.0);
+        assert_eq!(eval_fit(&model, Some(0.0), None, None, None).unwrap().latent_weight, 0.0);
+        assert_eq!(eval_fit(&model, None, Some(0.0), None, None).unwrap().normal_weight, 0.0);
         for bad in [-1.0, f32::NAN, f32::INFINITY] {
-            let err = eval_fit(&model, Some(bad), None, None).unwrap_err();
+            let err = eval_fit(&model, Some(bad), None, None, None).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
             assert!(err.to_string().contains("--fit-latent-weight"), "{bad}: {err}");
-            let err = eval_fit(&model, None, Some(bad), None).unwrap_err();
+            let err = eval_fit(&model, None, Some(bad), None, None).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
             assert!(err.to_string().contains("--fit-normal-weight"), "{bad}: {err}");
+            let err = eval_fit(&model, None, None, None, Some(bad)).unwrap_err();
+            assert!(err.to_string().contains("--fit-align"), "{bad}: {err}");
         }
+        assert_eq!(fit.align_weight, 0.0);
+        assert_eq!(eval_fit(&model, None, None, None, Some(1e7)).unwrap().align_weight, 1e7);
         assert_eq!(fit.extremes, None);
-        let pulled = eval_fit(&model, None, None, Some(&[1e4, 0.1, -0.17])).unwrap();
+        let pulled = eval_fit(&model, None, None, Some(&[1e4, 0.1, -0.17]), None).unwrap();
         let pulled = pulled.extremes;
         assert_eq!(pulled, Some(ExtremeTarget { weight: 1e4, top: 0.1, bottom: Some(-0.17) }));
-        let top_only = eval_fit(&model, None, None, Some(&[1e4, 0.1])).unwrap().extremes;
+        let top_only = eval_fit(&model, None, None, Some(&[1e4, 0.1]), None).unwrap().extremes;
         assert_eq!(top_only, Some(ExtremeTarget { weight: 1e4, top: 0.1, bottom: None }));
         for bad in [&[1e4][..], &[-1.0, 0.1, -0.17], &[1e4, f32::NAN, -0.17], &[1e4, 0.1, 0.2, 0.3]]
         {
-            let err = eval_fit(&model, None, None, Some(bad)).unwrap_err();
+            let err = eval_fit(&model, None, None, Some(bad), None).unwrap_err();
             assert!(err.to_string().contains("WEIGHT,TOP[,BOTTOM]"), "{bad:?}: {err}");
         }
     }

@@ -331,6 +331,9 @@ pub fn march_values(grid: &Grid, values: &[f32]) -> Result<TriMesh> {
 /// transgrasp --example part_ceiling -- C`), 2000 source points agree on 0.863 of a bowl's
 /// target points, 0.877 of a mug's, 0.982 of a bottle's; 16 000 on 0.987, 0.991 and 0.994.
 pub const CORRESPONDENCE_SOURCE_POINTS: usize = 16_000;
+/// A source's surface samples [`EvalReport::part_agreement_aligned`]'s fits align to.
+const ALIGN_REFERENCE_POINTS: usize = 4000;
+
 /// Target points per target shape of the correspondence measure.
 pub const CORRESPONDENCE_TARGET_POINTS: usize = 2000;
 
@@ -609,6 +612,11 @@ pub struct EvalReport {
     /// its code fitted as the test shapes' are.
     #[serde(default)]
     pub part_agreement_labels_source: Stats,
+    /// With [`FitConfig::align_weight`] > 0: the agreements again with each target's code
+    /// fitted aligned to its source's map ([`FrozenDecoder::fit_aligned`]; one fit per ordered
+    /// pair).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub part_agreement_aligned: Option<AlignedAgreement>,
     /// Per test shape (in the test split's order), its mean agreement as the target of every
     /// other test shape (none with a single test shape): the instances the model corresponds
     /// badly whatever the source.
@@ -639,6 +647,56 @@ pub struct EvalReport {
     pub queries_per_second_one_thread: f64,
     /// Surface-extraction resolution.
     pub resolution: usize,
+}
+
+/// The correspondence figures with the targets' codes fitted aligned to their source
+/// ([`EvalReport::part_agreement_aligned`]).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct AlignedAgreement {
+    /// The first test shape as the source ([`EvalReport::part_agreement`]'s pairs).
+    pub first_source: Stats,
+    /// The same with the transfer's matching ([`EvalReport::part_agreement_facing`]).
+    pub first_source_facing: Stats,
+    /// Every ordered pair of test shapes.
+    pub all_pairs: Stats,
+    /// The labels' source as the source.
+    pub labels_source: Stats,
+    /// Over every ordered pair, per tenth of the target's height: `(share, agreement)`.
+    pub by_height: Vec<(f32, f32)>,
+}
+
+/// [`AlignedAgreement`] being gathered.
+#[derive(Default)]
+struct AlignedAcc {
+    first_source: Vec<f32>,
+    first_source_facing: Vec<f32>,
+    all_pairs: Vec<f32>,
+    labels_source: Vec<f32>,
+    by_height: [(usize, usize); HEIGHT_BANDS],
+}
+
+/// Every test shape but `skip`, its code fitted to its dense samples aligned to the source
+/// whose samples are `source` and map `map` ([`FrozenDecoder::fit_aligned`] on
+/// [`ALIGN_REFERENCE_POINTS`] of the source's surface samples mapped): `(map, shape)`.
+fn align_fits<'a>(
+    frozen: &FrozenDecoder,
+    model: &ShapeModel,
+    fit: &FitConfig,
+    shapes: &'a [SampledShape],
+    source: &ShapeSamples,
+    map: &Decoder,
+    skip: Option<usize>,
+) -> Result<Vec<(Decoder, &'a SampledShape)>> {
+    let n = ALIGN_REFERENCE_POINTS.min(source.surface.len());
+    let reference = crate::transfer::TemplateMap::to_template(map, &source.surface[..n]);
+    let mut out = Vec::with_capacity(shapes.len());
+    for (j, t) in shapes.iter().enumerate() {
+        if Some(j) != skip {
+            let (z, _) = frozen.fit_aligned(FitTarget::Dense(&t.samples), fit, &reference)?;
+            out.push((model.dif.decoder(&z)?, t));
+        }
+    }
+    Ok(out)
 }
 
 /// One kind of correspondence mistake of [`EvalReport::part_confusion`].
@@ -799,9 +857,24 @@ pub fn evaluate(
         codes.iter().map(|z| model.dif.decoder(z)).collect::<Result<_>>()?;
     let targets: Vec<CorrespondenceTarget<'_>> =
         shapes.iter().zip(&decoders).map(|(t, d)| CorrespondenceTarget::new(d, t)).collect();
+    let mut aligned = (fit.align_weight > 0.0).then(AlignedAcc::default);
     for (i, (src, map)) in shapes.iter().zip(&decoders).enumerate() {
         let source =
             CorrespondenceSource::new(map, &src.shape, CORRESPONDENCE_SOURCE_POINTS, seed)?;
+        if let Some(acc) = &mut aligned {
+            for (dec, t) in align_fits(&frozen, model, fit, shapes, &src.samples, map, Some(i))? {
+                let pair = source.agreement(&CorrespondenceTarget::new(&dec, t));
+                acc.all_pairs.push(pair.agreement);
+                if i == 0 {
+                    acc.first_source.push(pair.agreement);
+                    acc.first_source_facing.push(pair.facing);
+                }
+                for (band, (n, same)) in acc.by_height.iter_mut().zip(pair.by_height) {
+                    band.0 += n;
+                    band.1 += same;
+                }
+            }
+        }
         for (j, target) in targets.iter().enumerate() {
             if i == j {
                 continue;
@@ -853,6 +926,13 @@ pub fn evaluate(
         for target in &targets {
             agree_typical.push(source.agreement(target).agreement);
         }
+        if let Some(acc) = &mut aligned {
+            let fits = align_fits(&frozen, model, fit, shapes, &samples, &map, None)?;
+            for (dec, t) in &fits {
+                acc.labels_source
+                    .push(source.agreement(&CorrespondenceTarget::new(dec, t)).agreement);
+            }
+        }
     }
     // Throughput: 150k SDF+gradient queries (the onboard refinement's budget) near the surface.
     let (qps, qps1) = match (shapes.first(), codes.first()) {
@@ -884,6 +964,13 @@ pub fn evaluate(
         part_agreement_facing: Stats::of(&agree_facing),
         part_agreement_all_pairs: Stats::of(&agree_all),
         part_agreement_labels_source: Stats::of(&agree_typical),
+        part_agreement_aligned: aligned.map(|a| AlignedAgreement {
+            first_source: Stats::of(&a.first_source),
+            first_source_facing: Stats::of(&a.first_source_facing),
+            all_pairs: Stats::of(&a.all_pairs),
+            labels_source: Stats::of(&a.labels_source),
+            by_height: height_bands(&a.by_height),
+        }),
         part_agreement_by_target: by_target
             .iter()
             .map(|&(sum, n)| (n > 0).then(|| sum / n as f32))

@@ -6,7 +6,9 @@
 //! [`FitConfig::normal_weight`] can fit too), or only the surface points of a partial cloud
 //! ([`FitTarget::Surface`]: sdf = 0 there). The gradient with respect to z comes from burn's
 //! autodiff (through the forward-mode input gradient for the normal term); the update is a
-//! hand-written Adam over the L numbers of the code.
+//! hand-written Adam over the L numbers of the code. [`FrozenDecoder::fit_aligned`] also pulls
+//! a dense target's map onto another instance's in template space (a diagnostic of the
+//! correspondence, docs/MEASUREMENTS.md issue 4, "Fits aligned to the source").
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
@@ -56,6 +58,13 @@ pub struct FitConfig {
     /// `bottom`, weighted. Ignored for a [`FitTarget::Surface`].
     #[serde(default)]
     pub extremes: Option<ExtremeTarget>,
+    /// Weight of the alignment to a reference instance in template space
+    /// ([`FrozenDecoder::fit_aligned`]): the two-sided Chamfer (squared distances) between
+    /// [`ALIGN_POINTS`] of a dense target's surface points mapped by the code and the
+    /// reference's mapped points (0: none, the default). Ignored without a reference and for a
+    /// [`FitTarget::Surface`].
+    #[serde(default)]
+    pub align_weight: f32,
     /// SDF clamp.
     pub clamp: f32,
     /// Seed of the point sampling.
@@ -83,6 +92,7 @@ impl Default for FitConfig {
             latent_weight: 1e4,
             normal_weight: 0.0,
             extremes: None,
+            align_weight: 0.0,
             clamp: 0.5,
             seed: 0,
         }
@@ -107,6 +117,14 @@ impl FitConfig {
 
 /// Top and bottom points a fit step takes for [`FitConfig::extremes`].
 const EXTREME_FIT_POINTS: usize = 64;
+
+/// Target surface points (and reference points) a fit step takes for
+/// [`FitConfig::align_weight`].
+pub const ALIGN_POINTS: usize = 512;
+
+/// Target surface points (the first) whose maps a fit step searches for the reference points'
+/// nearest ([`FitConfig::align_weight`]).
+const ALIGN_TARGET_POINTS: usize = 4000;
 
 /// Frozen burn copies of a model's networks.
 pub struct FrozenDecoder {
@@ -147,6 +165,20 @@ impl FrozenDecoder {
 
     /// Fits a code to `target`; returns it and the final loss.
     pub fn fit(&self, target: FitTarget<'_>, cfg: &FitConfig) -> Result<(Vec<f32>, f32)> {
+        self.fit_aligned(target, cfg, &[])
+    }
+
+    /// [`FrozenDecoder::fit`], with a dense target's mapped surface also pulled onto
+    /// `reference` (another instance's surface points in template space) with
+    /// [`FitConfig::align_weight`]: the template-space Chamfer distance between the two, so
+    /// that the target's map lands where the reference's does (where both instances share a
+    /// surface), not only anywhere on the template's surface.
+    pub fn fit_aligned(
+        &self,
+        target: FitTarget<'_>,
+        cfg: &FitConfig,
+        reference: &[[f32; 3]],
+    ) -> Result<(Vec<f32>, f32)> {
         let (pts, gt): (Vec<[f32; 3]>, Vec<f32>) = match target {
             FitTarget::Dense(s) => {
                 let mut p = s.surface.clone();
@@ -174,6 +206,18 @@ impl FrozenDecoder {
                 // Both bands hold a point whenever the target has a surface point.
                 let bands = super::train::extreme_points(samples);
                 bands.iter().all(|b| !b.is_empty()).then_some((bands, e))
+            }
+            _ => None,
+        };
+        let align = match target {
+            FitTarget::Dense(samples)
+                if cfg.align_weight > 0.0
+                    && !reference.is_empty()
+                    && !samples.surface.is_empty() =>
+            {
+                let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(reference)
+                    .map_err(|e| NnError::Data(format!("kd-tree of the reference: {e:?}")))?;
+                Some((samples, tree))
             }
             _ => None,
         };
@@ -225,6 +269,10 @@ impl FrozenDecoder {
                 }
                 loss = loss + pull.mul_scalar(e.weight);
             }
+            if let Some((samples, tree)) = &align {
+                let term = self.align_term(samples, reference, tree, &zt, &mut rng)?;
+                loss = loss + term.mul_scalar(cfg.align_weight);
+            }
             last = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
             if !last.is_finite() {
                 return Err(NnError::Diverged { step, loss: last });
@@ -241,6 +289,61 @@ impl FrozenDecoder {
             }
         }
         Ok((z, last))
+    }
+
+    /// The template-space Chamfer term of [`FrozenDecoder::fit_aligned`]: [`ALIGN_POINTS`]
+    /// random surface points of `samples` mapped by `z` (`[1, L]`, tracked), each to its
+    /// nearest `reference` point (`tree`), and as many random reference points each to its
+    /// nearest of those mapped points; the mean squared distances of both, summed.
+    fn align_term(
+        &self,
+        samples: &ShapeSamples,
+        reference: &[[f32; 3]],
+        tree: &kiddo::ImmutableKdTree<f32, 3>,
+        z: &Tensor<2>,
+        rng: &mut ChaCha8Rng,
+    ) -> Result<Tensor<1>> {
+        let m = ALIGN_POINTS;
+        let mut x = Vec::with_capacity(m * 3);
+        for _ in 0..m {
+            x.extend_from_slice(&samples.surface[rng.random_range(0..samples.surface.len())]);
+        }
+        let x = Tensor::<2>::from_data(TensorData::new(x, [m, 3]), &self.device);
+        let dx = self.deform.forward(x.clone(), z.clone().repeat_dim(0, m));
+        let mapped = x + dx;
+        let now = values(mapped.clone())?;
+        let now: Vec<[f32; 3]> = now.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        // Target -> reference: each mapped point's nearest reference point.
+        let mut near = Vec::with_capacity(m * 3);
+        for p in &now {
+            let nn = tree.query(p).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute();
+            near.extend_from_slice(&reference[nn.item as usize]);
+        }
+        let near = Tensor::<2>::from_data(TensorData::new(near, [m, 3]), &self.device);
+        // Reference -> target: random reference points, each to its nearest among the
+        // target's first ALIGN_TARGET_POINTS surface points mapped (untracked), then that
+        // point mapped again, tracked.
+        let dense = &samples.surface[..ALIGN_TARGET_POINTS.min(samples.surface.len())];
+        let xd: Vec<f32> = dense.iter().flatten().copied().collect();
+        let xd = Tensor::<2>::from_data(TensorData::new(xd, [dense.len(), 3]), &self.device);
+        let zd = Tensor::<2>::from_data(z.to_data(), &self.device).repeat_dim(0, dense.len());
+        let all = values(xd.clone() + self.deform.forward(xd, zd))?;
+        let all: Vec<[f32; 3]> = all.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let all_tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&all)
+            .map_err(|e| NnError::Data(format!("kd-tree of the target: {e:?}")))?;
+        let (mut q, mut xb) = (Vec::with_capacity(m * 3), Vec::with_capacity(m * 3));
+        for _ in 0..m {
+            let r = reference[rng.random_range(0..reference.len())];
+            let nn = all_tree.query(&r).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute();
+            q.extend_from_slice(&r);
+            xb.extend_from_slice(&dense[nn.item as usize]);
+        }
+        let xb = Tensor::<2>::from_data(TensorData::new(xb, [m, 3]), &self.device);
+        let back = xb.clone() + self.deform.forward(xb, z.clone().repeat_dim(0, m));
+        let q = Tensor::<2>::from_data(TensorData::new(q, [m, 3]), &self.device);
+        let forward = (mapped - near).square().sum_dim(1).mean();
+        let backward = (back - q).square().sum_dim(1).mean();
+        Ok(forward + backward)
     }
 
     /// Training's normal term, mean(1 - cos(grad sdf, n)), at `m` random surface points of

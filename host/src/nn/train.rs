@@ -1217,6 +1217,35 @@ mod tests {
             (pulled - asked).abs() < 0.5 * (free - asked).abs(),
             "{pulled} vs {free}, asked {asked}"
         );
+        // Aligned to another shape's map, the target's map lands nearer it in template space.
+        let (zr, _) = frozen.fit(FitTarget::Dense(&data[2]), &fit_cfg).unwrap();
+        let reference = model.dif.decoder(&zr).unwrap().to_template(&data[2].surface);
+        let chamfer = |z: &[f32]| {
+            let mapped = model.dif.decoder(z).unwrap().to_template(&target.surface);
+            let one_way = |a: &[[f32; 3]], b: &[[f32; 3]]| {
+                let d = |p: &[f32; 3], q: &[f32; 3]| (0..3).map(|k| (p[k] - q[k]).powi(2)).sum();
+                mean(
+                    &a.iter()
+                        .map(|p| b.iter().map(|q| d(p, q)).fold(f32::MAX, f32::min))
+                        .collect::<Vec<_>>(),
+                )
+            };
+            one_way(&mapped, &reference) + one_way(&reference, &mapped)
+        };
+        let aligned = FitConfig { align_weight: 1e7, ..fit_cfg.clone() };
+        let (za, _) = frozen.fit_aligned(FitTarget::Dense(target), &aligned, &reference).unwrap();
+        assert!(chamfer(&za) < 0.99 * chamfer(&z), "aligned {} vs {}", chamfer(&za), chamfer(&z));
+        assert!(
+            err(&za) < err(&mean_code),
+            "aligned {} vs mean code {}",
+            err(&za),
+            err(&mean_code)
+        );
+        // With no weight the reference changes nothing.
+        assert_eq!(
+            frozen.fit_aligned(FitTarget::Dense(target), &fit_cfg, &reference).unwrap().0,
+            z
+        );
         let empty: [[f32; 3]; 0] = [];
         assert!(frozen.fit(FitTarget::Surface(&empty), &fit_cfg).is_err());
         // A partial cloud has no normals: the weight changes nothing there.
