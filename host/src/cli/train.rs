@@ -14,7 +14,7 @@ use super::BadInput;
 use crate::nn::data::{
     MeshPlacement, sample_mesh_folder, sample_split, sample_test_objects, spec, test_plan_shapes,
 };
-use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes};
+use crate::nn::eval::{SURFACE_RESOLUTION, evaluate, evaluate_meshes, evaluation_steps};
 use crate::nn::fit::{ExtremeTarget, FitConfig};
 use crate::nn::io::ShapeModel;
 use crate::nn::train::{
@@ -274,11 +274,9 @@ fn run_eval(model: &ShapeModel, dataset: &DatasetSpec, args: &Args) -> anyhow::R
     let test = sample_test_objects(dataset, args.eval, &counts, 1, &|| pb.inc(1))
         .with_context(|| format!("generating the {name} test shapes"))?;
     pb.finish();
-    let pb = bar(test.len(), "evaluate");
-    let report =
-        evaluate(model, &test, &args.eval_fit(model)?, args.resolution, args.seed, &mut || {
-            pb.inc(1)
-        })?;
+    let fit = args.eval_fit(model)?;
+    let pb = bar(evaluation_steps(test.len(), &fit), "evaluate");
+    let report = evaluate(model, &test, &fit, args.resolution, args.seed, &mut || pb.inc(1))?;
     pb.finish();
     write_report(&args.out.join(format!("{name}.eval.json")), &report)
 }

@@ -675,28 +675,40 @@ struct AlignedAcc {
     by_height: [(usize, usize); HEIGHT_BANDS],
 }
 
-/// Every test shape but `skip`, its code fitted to its dense samples aligned to the source
-/// whose samples are `source` and map `map` ([`FrozenDecoder::fit_aligned`] on
-/// [`ALIGN_REFERENCE_POINTS`] of the source's surface samples mapped): `(map, shape)`.
-fn align_fits<'a>(
-    frozen: &FrozenDecoder,
-    model: &ShapeModel,
-    fit: &FitConfig,
+/// The evaluation's aligned fits ([`EvalReport::part_agreement_aligned`]): the frozen
+/// networks, the fit and the test shapes.
+struct Aligner<'a> {
+    frozen: &'a FrozenDecoder,
+    model: &'a ShapeModel,
+    fit: &'a FitConfig,
     shapes: &'a [SampledShape],
-    source: &ShapeSamples,
-    map: &Decoder,
-    skip: Option<usize>,
-) -> Result<Vec<(Decoder, &'a SampledShape)>> {
-    let n = ALIGN_REFERENCE_POINTS.min(source.surface.len());
-    let reference = crate::transfer::TemplateMap::to_template(map, &source.surface[..n]);
-    let mut out = Vec::with_capacity(shapes.len());
-    for (j, t) in shapes.iter().enumerate() {
-        if Some(j) != skip {
-            let (z, _) = frozen.fit_aligned(FitTarget::Dense(&t.samples), fit, &reference)?;
-            out.push((model.dif.decoder(&z)?, t));
+}
+
+impl<'a> Aligner<'a> {
+    /// Every test shape but `skip`, its code fitted to its dense samples aligned to the source
+    /// whose samples are `source` and map `map` ([`FrozenDecoder::fit_aligned`] on
+    /// [`ALIGN_REFERENCE_POINTS`] of the source's surface samples mapped): `(map, shape)`;
+    /// `progress` after each fit.
+    fn fits(
+        &self,
+        source: &ShapeSamples,
+        map: &Decoder,
+        skip: Option<usize>,
+        progress: &mut dyn FnMut(),
+    ) -> Result<Vec<(Decoder, &'a SampledShape)>> {
+        let n = ALIGN_REFERENCE_POINTS.min(source.surface.len());
+        let reference = crate::transfer::TemplateMap::to_template(map, &source.surface[..n]);
+        let mut out = Vec::with_capacity(self.shapes.len());
+        for (j, t) in self.shapes.iter().enumerate() {
+            if Some(j) != skip {
+                let target = FitTarget::Dense(&t.samples);
+                let (z, _) = self.frozen.fit_aligned(target, self.fit, &reference)?;
+                out.push((self.model.dif.decoder(&z)?, t));
+                progress();
+            }
         }
+        Ok(out)
     }
-    Ok(out)
 }
 
 /// One kind of correspondence mistake of [`EvalReport::part_confusion`].
@@ -796,7 +808,15 @@ fn report(r: &(Vec<f32>, Vec<f32>, usize)) -> ReconstructionReport {
     }
 }
 
-/// Measures `model` on held-out `shapes` (see the module docs); `progress` is called per shape.
+/// How many times [`evaluate`] calls its `progress` on `n` shapes with `fit`: once a shape, and
+/// with [`FitConfig::align_weight`] > 0 once more an aligned fit (`n - 1` a test source, `n`
+/// for the labels' source).
+pub fn evaluation_steps(n: usize, fit: &FitConfig) -> usize {
+    if fit.align_weight > 0.0 { n + n * n } else { n }
+}
+
+/// Measures `model` on held-out `shapes` (see the module docs); `progress` is called per shape
+/// (and per aligned fit, [`evaluation_steps`]).
 pub fn evaluate(
     model: &ShapeModel,
     shapes: &[SampledShape],
@@ -858,11 +878,12 @@ pub fn evaluate(
     let targets: Vec<CorrespondenceTarget<'_>> =
         shapes.iter().zip(&decoders).map(|(t, d)| CorrespondenceTarget::new(d, t)).collect();
     let mut aligned = (fit.align_weight > 0.0).then(AlignedAcc::default);
+    let aligner = Aligner { frozen: &frozen, model, fit, shapes };
     for (i, (src, map)) in shapes.iter().zip(&decoders).enumerate() {
         let source =
             CorrespondenceSource::new(map, &src.shape, CORRESPONDENCE_SOURCE_POINTS, seed)?;
         if let Some(acc) = &mut aligned {
-            for (dec, t) in align_fits(&frozen, model, fit, shapes, &src.samples, map, Some(i))? {
+            for (dec, t) in aligner.fits(&src.samples, map, Some(i), progress)? {
                 let pair = source.agreement(&CorrespondenceTarget::new(&dec, t));
                 acc.all_pairs.push(pair.agreement);
                 if i == 0 {
@@ -927,7 +948,7 @@ pub fn evaluate(
             agree_typical.push(source.agreement(target).agreement);
         }
         if let Some(acc) = &mut aligned {
-            let fits = align_fits(&frozen, model, fit, shapes, &samples, &map, None)?;
+            let fits = aligner.fits(&samples, &map, None, progress)?;
             for (dec, t) in &fits {
                 acc.labels_source
                     .push(source.agreement(&CorrespondenceTarget::new(dec, t)).agreement);
