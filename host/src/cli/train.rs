@@ -446,7 +446,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     fit_latent_weight(args.fit_latent_weight)?;
     fit_normal_weight(args.fit_normal_weight)?;
     fit_extremes(args.fit_extremes.as_deref())?;
-    fit_weight("--fit-align", args.fit_align, "")?;
+    fit_align(args.fit_align)?;
     if args.evaluate_only {
         let fixed = architecture_flags(&args);
         if !fixed.is_empty() {
@@ -572,7 +572,7 @@ fn eval_fit(
 ) -> anyhow::Result<FitConfig> {
     let mut fit = FitConfig::for_model(model);
     fit.extremes = fit_extremes(extremes)?;
-    if let Some(w) = fit_weight("--fit-align", align, "; none: no aligned fits")? {
+    if let Some(w) = fit_align(align)? {
         fit.align_weight = w;
     }
     if let Some(w) = fit_latent_weight(latent_weight)? {
@@ -604,25 +604,33 @@ fn fit_extremes(v: Option<&[f32]>) -> anyhow::Result<Option<ExtremeTarget>> {
     }
 }
 
+/// `--fit-align`, checked: finite and >= 0.
+fn fit_align(w: Option<f32>) -> anyhow::Result<Option<f32>> {
+    fit_weight("--fit-align", w, "e.g. 1e7; without the flag there are no aligned fits")
+}
+
 /// `--fit-normal-weight`, checked: finite and >= 0.
 fn fit_normal_weight(w: Option<f32>) -> anyhow::Result<Option<f32>> {
-    fit_weight("--fit-normal-weight", w, "; 0 fits the SDF alone")
+    fit_weight(
+        "--fit-normal-weight",
+        w,
+        "the model's training weight is the default; 0 fits the SDF alone",
+    )
 }
 
 /// `--fit-latent-weight`, checked: finite and >= 0 (checked before training, so that a bad
 /// value does not wait for the evaluation after it).
 fn fit_latent_weight(w: Option<f32>) -> anyhow::Result<Option<f32>> {
-    fit_weight("--fit-latent-weight", w, "")
+    fit_weight("--fit-latent-weight", w, "the model's training weight is the default")
 }
 
-/// An evaluation fit weight `flag` checked: finite and >= 0 (`also` ends the message's note).
-fn fit_weight(flag: &str, w: Option<f32>, also: &str) -> anyhow::Result<Option<f32>> {
+/// An evaluation fit weight `flag` checked: finite and >= 0 (`note` in the message, in
+/// brackets: what the default is).
+fn fit_weight(flag: &str, w: Option<f32>, note: &str) -> anyhow::Result<Option<f32>> {
     match w {
-        Some(w) if !(w.is_finite() && w >= 0.0) => Err(BadInput(format!(
-            "{flag} {w}: give a finite weight >= 0 (the model's training weight is the \
-             default{also})"
-        ))
-        .into()),
+        Some(w) if !(w.is_finite() && w >= 0.0) => {
+            Err(BadInput(format!("{flag} {w}: give a finite weight >= 0 ({note})")).into())
+        }
         w => Ok(w),
     }
 }

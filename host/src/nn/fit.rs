@@ -294,7 +294,8 @@ impl FrozenDecoder {
     /// The template-space Chamfer term of [`FrozenDecoder::fit_aligned`]: [`ALIGN_POINTS`]
     /// random surface points of `samples` mapped by `z` (`[1, L]`, tracked), each to its
     /// nearest `reference` point (`tree`), and as many random reference points each to its
-    /// nearest of those mapped points; the mean squared distances of both, summed.
+    /// nearest among the first [`ALIGN_TARGET_POINTS`] surface points mapped; the mean squared
+    /// distances of both, summed.
     fn align_term(
         &self,
         samples: &ShapeSamples,
@@ -326,7 +327,7 @@ impl FrozenDecoder {
         let dense = &samples.surface[..ALIGN_TARGET_POINTS.min(samples.surface.len())];
         let xd: Vec<f32> = dense.iter().flatten().copied().collect();
         let xd = Tensor::<2>::from_data(TensorData::new(xd, [dense.len(), 3]), &self.device);
-        let zd = Tensor::<2>::from_data(z.to_data(), &self.device).repeat_dim(0, dense.len());
+        let zd = z.clone().detach().repeat_dim(0, dense.len());
         let all = values(xd.clone() + self.deform.forward(xd, zd))?;
         let all: Vec<[f32; 3]> = all.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         let all_tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&all)
