@@ -106,6 +106,11 @@ pub struct Args {
     /// REFERENCE has none): against rims that land at different template heights
     #[arg(long)]
     pub extreme_weight: Option<f32>,
+    /// Weight of a pairwise alignment term: for each of a step's shapes and the next, the
+    /// two-sided template-space Chamfer distance (squared) between their mapped surfaces
+    /// (default 0; REFERENCE has none): the training form of --fit-align
+    #[arg(long)]
+    pub pair_align_weight: Option<f32>,
     /// Standard deviations of the training samples' near-surface noise, tight and wide, in
     /// shape-space units (fractions of the object size; default 0.008,0.025). Training only
     /// (the measurements keep the default). A bowl's 4 mm wall is about 0.017: tighter noise
@@ -117,6 +122,10 @@ pub struct Args {
     /// refinement about width^2 less per point.
     #[arg(long)]
     pub width: Option<usize>,
+    /// Width of the Template-Net's hidden layers alone (default --width's): a template with
+    /// more room for thin walls and rims than the deformation has to slide with
+    #[arg(long)]
+    pub template_width: Option<usize>,
     /// SIREN frequency w0 of the Deform-Net's sine layers (default 30, REFERENCE's): a lower
     /// one limits the deformation to smoother, lower-frequency fields.
     #[arg(long)]
@@ -174,24 +183,28 @@ pub enum GradientChoice {
     Fd,
 }
 
-/// The default model of `category`, its DIF-Decoder's hidden layers `width` wide and its
-/// sine layers' frequencies `[deform, template]` w0 where given (`--width`, `--deform-w0`,
-/// `--template-w0`).
+/// The default model of `category`, its DIF-Decoder's hidden layers `[deform, template]`
+/// wide and its sine layers' frequencies `[deform, template]` w0 where given (`--width`,
+/// `--template-width`, `--deform-w0`, `--template-w0`).
 fn model_config(
     category: &str,
-    width: Option<usize>,
+    width: [Option<usize>; 2],
     w0: [Option<f32>; 2],
 ) -> anyhow::Result<crate::nn::io::ModelConfig> {
     let mut config = default_model_config(category);
-    if let Some(w) = width {
-        if !(4..=transgrasp_onboard::quant::format::MAX_WIDTH).contains(&w) {
-            return Err(BadInput(format!(
-                "--width {w}: give a width from 4 to {} (the onboard format's widest layer)",
-                transgrasp_onboard::quant::format::MAX_WIDTH
-            ))
-            .into());
-        }
-        for mlp in [&mut config.template.mlp, &mut config.deform.mlp] {
+    let [deform_width, template_width] = width;
+    for (flag, width, mlp) in [
+        ("--width", deform_width, &mut config.deform.mlp),
+        ("--template-width", template_width, &mut config.template.mlp),
+    ] {
+        if let Some(w) = width {
+            if !(4..=transgrasp_onboard::quant::format::MAX_WIDTH).contains(&w) {
+                return Err(BadInput(format!(
+                    "{flag} {w}: give a width from 4 to {} (the onboard format's widest layer)",
+                    transgrasp_onboard::quant::format::MAX_WIDTH
+                ))
+                .into());
+            }
             mlp.hidden = vec![w; mlp.hidden.len()];
         }
     }
@@ -218,6 +231,7 @@ fn model_config(
 fn architecture_flags(args: &Args) -> Vec<&'static str> {
     [
         ("--width", args.width.is_some()),
+        ("--template-width", args.template_width.is_some()),
         ("--deform-w0", args.deform_w0.is_some()),
         ("--template-w0", args.template_w0.is_some()),
         ("--deform-condition-all", args.deform_condition_all),
@@ -430,6 +444,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ),
         ("--deform-offset-weight", args.deform_offset_weight, &mut cfg.weights.deform_offset, "0"),
         ("--extreme-weight", args.extreme_weight, &mut cfg.weights.extreme_consistency, "0"),
+        ("--pair-align-weight", args.pair_align_weight, &mut cfg.weights.pair_alignment, "0"),
     ] {
         if let Some(w) = weight {
             if !(w.is_finite() && w >= 0.0) {
@@ -519,7 +534,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     };
-    let mut config = model_config(name, args.width, [args.deform_w0, args.template_w0])?;
+    let mut config = model_config(
+        name,
+        [args.width, args.template_width.or(args.width)],
+        [args.deform_w0, args.template_w0],
+    )?;
     config.deform.condition_all = args.deform_condition_all;
     config.deform.level = args.level_offset;
     let mut model = train_model(name, &config, &samples, &views, &cfg, &mut progress)
@@ -735,8 +754,14 @@ mod tests {
         assert!(architecture_flags(&parse(&[])).is_empty());
         assert!(architecture_flags(&parse(&["--fit-latent-weight", "100"])).is_empty());
         assert_eq!(
-            architecture_flags(&parse(&["--width", "16", "--level-offset"])),
-            ["--width", "--level-offset"]
+            architecture_flags(&parse(&[
+                "--width",
+                "16",
+                "--template-width",
+                "8",
+                "--level-offset"
+            ])),
+            ["--width", "--template-width", "--level-offset"]
         );
         assert_eq!(
             architecture_flags(&parse(&["--deform-condition-all", "--template-w0", "20"])),
@@ -746,17 +771,19 @@ mod tests {
 
     #[test]
     fn width_and_frequencies_reach_the_model_config_and_bad_ones_name_the_range() {
-        let config = model_config("bowl", Some(16), [Some(10.0), None]).unwrap();
+        let config = model_config("bowl", [Some(16); 2], [Some(10.0), None]).unwrap();
         assert_eq!(config.deform.mlp.hidden, vec![16; 3]);
         assert_eq!(config.template.mlp.hidden, vec![16; 3]);
         assert_eq!((config.deform.mlp.w0, config.template.mlp.w0), (10.0, 30.0));
-        let config = model_config("mug", None, [None, Some(45.0)]).unwrap();
+        let config = model_config("mug", [None, Some(48)], [None, Some(45.0)]).unwrap();
         assert_eq!((config.deform.mlp.w0, config.template.mlp.w0), (30.0, 45.0));
+        assert_eq!((config.deform.mlp.hidden[0], config.template.mlp.hidden), (32, vec![48; 3]));
         for (width, w0, names) in [
-            (Some(2), [None, None], "from 4 to"),
-            (None, [Some(0.0), None], "--deform-w0"),
-            (None, [None, Some(f32::NAN)], "--template-w0"),
-            (None, [Some(500.0), None], "from 0.5 to 100"),
+            ([Some(2); 2], [None, None], "--width 2: give a width from 4 to"),
+            ([None, Some(1000)], [None, None], "--template-width 1000"),
+            ([None; 2], [Some(0.0), None], "--deform-w0"),
+            ([None; 2], [None, Some(f32::NAN)], "--template-w0"),
+            ([None; 2], [Some(500.0), None], "from 0.5 to 100"),
         ] {
             let err = model_config("mug", width, w0).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{width:?} {w0:?}: {err}");

@@ -93,7 +93,25 @@ pub struct LossWeights {
     /// Against instances whose rims (and bottoms) land at different template heights.
     #[serde(default)]
     pub extreme_consistency: f32,
+    /// Two training shapes' maps landing on each other: for each of a step's shapes and the
+    /// next one (cyclically), the two-sided template-space Chamfer distance (squared) between
+    /// their mapped surfaces, each point's nearest among [`PAIR_DENSE_POINTS`] of the other's
+    /// (untracked); 0 by default (REFERENCE has no such term). The training form of the
+    /// evaluation's `FitConfig::align_weight`, so that the codes' maps are aligned by the model
+    /// rather than by a fit per pair.
+    #[serde(default)]
+    pub pair_alignment: f32,
 }
+
+/// Surface samples per shape per step that [`LossWeights::pair_alignment`] maps (untracked) for
+/// the nearest-point searches.
+pub const PAIR_DENSE_POINTS: usize = 2048;
+
+/// Weight of the shape-space normal in [`LossWeights::pair_alignment`]'s nearest-point
+/// searches (a search key is the mapped point and this times the normal): opposite normals
+/// then cost 4 x 0.1^2 = 0.04 of squared distance, so a thin wall's inner face does not take
+/// the other shape's outer face for its nearest.
+const PAIR_FACING_SCALE: f32 = 0.1;
 
 /// Shape-space band below a shape's highest surface sample (above its lowest) whose points are
 /// its top (bottom) for [`LossWeights::extreme_consistency`].
@@ -140,6 +158,7 @@ impl Default for LossWeights {
             deform_offset: 0.0,
             template_normal_early: None,
             extreme_consistency: 0.0,
+            pair_alignment: 0.0,
         }
     }
 }
@@ -364,6 +383,109 @@ struct Batch {
     /// With [`LossWeights::extreme_consistency`]: each shape's [`EXTREME_POINTS`] top then
     /// [`EXTREME_POINTS`] bottom surface points (`[b * 2 K, 3]`) and their codes' indices.
     extremes: Option<(Tensor<2>, Tensor<1, Int>)>,
+    /// With [`LossWeights::pair_alignment`]: the samples its nearest-point searches take.
+    pairs: Option<PairSamples>,
+}
+
+/// The shape-space samples of [`LossWeights::pair_alignment`] for one step.
+struct PairSamples {
+    /// Each shape's [`PAIR_DENSE_POINTS`] surface samples, `b * P`, and their normals.
+    dense: Vec<[f32; 3]>,
+    dense_normals: Vec<[f32; 3]>,
+    /// The normals of the batch's surface points, `b * s`.
+    surface_normals: Vec<[f32; 3]>,
+    /// The nearest points under the model before the step (filled in by [`pair_targets`]).
+    targets: Option<PairTargets>,
+}
+
+/// The nearest points of [`LossWeights::pair_alignment`] for one step, found under the model
+/// before the step (untracked), so that the loss is a plain squared distance.
+struct PairTargets {
+    /// For every surface point of the batch, its partner's nearest mapped point, `[b * s, 3]`.
+    forward: Tensor<2>,
+    /// Shape-space points of each shape nearest (mapped) to its partner's random mapped
+    /// points, `[b * s, 3]`, with their codes' indices...
+    back_x: Tensor<2>,
+    back_idx: Tensor<1, Int>,
+    /// ...and those partner points, `[b * s, 3]`.
+    back_to: Tensor<2>,
+}
+
+/// Rows of a `[N, 3]` tensor's values.
+fn points3(t: Tensor<2>) -> Result<Vec<[f32; 3]>> {
+    Ok(values(t)?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
+/// The targets of [`LossWeights::pair_alignment`] for `batch` under `model`: shape `k` of the
+/// step is paired with shape `k + 1` (cyclically); each of its surface points takes the nearest
+/// of the partner's dense mapped points that faces its way ([`PAIR_FACING_SCALE`]), and as
+/// many random points of the partner's take the nearest of shape `k`'s. `None` with fewer than
+/// two shapes.
+fn pair_targets(
+    model: &DifModel,
+    batch: &Batch,
+    chosen: &[usize],
+    pairs: &PairSamples,
+    rng: &mut ChaCha8Rng,
+) -> Result<Option<PairTargets>> {
+    let b = chosen.len();
+    let (ns, p) = (batch.n_surface, PAIR_DENSE_POINTS);
+    let dense = &pairs.dense;
+    if b < 2 || dense.len() != b * p || ns % b != 0 || pairs.surface_normals.len() != ns {
+        return Ok(None);
+    }
+    let s = ns / b;
+    let device = batch.x.device();
+    let codes = model.codes().detach();
+    let map = |x: Tensor<2>, idx: Tensor<1, Int>| -> Result<Vec<[f32; 3]>> {
+        let z = codes.clone().select(0, idx);
+        points3(x.clone() + model.deform.forward(x, z).detach())
+    };
+    let key = |q: &[f32; 3], n: &[f32; 3]| {
+        let f = PAIR_FACING_SCALE;
+        [q[0], q[1], q[2], f * n[0], f * n[1], f * n[2]]
+    };
+    let surface = map(batch.x.clone().narrow(0, 0, ns), batch.idx.clone().narrow(0, 0, ns))?;
+    let dense_idx: Vec<i64> =
+        chosen.iter().flat_map(|&c| std::iter::repeat_n(c as i64, p)).collect();
+    let dense_t = tensor2(dense.iter().flatten().copied().collect(), b * p, 3, &device);
+    let dense_idx_t = Tensor::from_data(TensorData::new(dense_idx.clone(), [b * p]), &device);
+    let mapped = map(dense_t, dense_idx_t)?;
+    let keys: Vec<[f32; 6]> =
+        mapped.iter().zip(&pairs.dense_normals).map(|(q, n)| key(q, n)).collect();
+    let trees = keys
+        .chunks_exact(p)
+        .map(kiddo::ImmutableKdTree::<f32, 6>::new_from_slice)
+        .collect::<std::result::Result<Vec<_>, _>>()
+        .map_err(|e| NnError::Data(format!("kd-tree of a mapped surface: {e:?}")))?;
+    let nearest = |tree: &kiddo::ImmutableKdTree<f32, 6>, q: &[f32; 6]| {
+        tree.query(q).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute().item as usize
+    };
+    let (mut forward, mut back_x, mut back_idx, mut back_to) = (
+        Vec::with_capacity(ns * 3),
+        Vec::with_capacity(ns * 3),
+        Vec::with_capacity(ns),
+        Vec::with_capacity(ns * 3),
+    );
+    for k in 0..b {
+        let j = (k + 1) % b;
+        for (q, n) in surface[k * s..(k + 1) * s].iter().zip(&pairs.surface_normals[k * s..]) {
+            forward.extend_from_slice(&mapped[j * p + nearest(&trees[j], &key(q, n))]);
+        }
+        for _ in 0..s {
+            let r = j * p + rng.random_range(0..p);
+            let near = nearest(&trees[k], &keys[r]);
+            back_x.extend_from_slice(&dense[k * p + near]);
+            back_idx.push(dense_idx[k * p]);
+            back_to.extend_from_slice(&mapped[r]);
+        }
+    }
+    Ok(Some(PairTargets {
+        forward: tensor2(forward, ns, 3, &device),
+        back_x: tensor2(back_x, ns, 3, &device),
+        back_idx: Tensor::from_data(TensorData::new(back_idx, [ns]), &device),
+        back_to: tensor2(back_to, ns, 3, &device),
+    }))
 }
 
 /// A shape's top and bottom surface samples (indices into `surface`), within
@@ -446,6 +568,20 @@ fn make_batch(
         let n = ei.len();
         (tensor2(ex, n, 3, device), Tensor::from_data(TensorData::new(ei, [n]), device))
     });
+    let pairs = (cfg.weights.pair_alignment > 0.0).then(|| {
+        let mut dense = Vec::with_capacity(b * PAIR_DENSE_POINTS);
+        let mut dense_normals = Vec::with_capacity(b * PAIR_DENSE_POINTS);
+        for &c in chosen {
+            let sh = &data[c];
+            for _ in 0..PAIR_DENSE_POINTS {
+                let k = rng.random_range(0..sh.surface.len());
+                dense.push(sh.surface[k]);
+                dense_normals.push(sh.normals[k]);
+            }
+        }
+        let surface_normals = normals.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        PairSamples { dense, dense_normals, surface_normals, targets: None }
+    });
     Batch {
         x: tensor2(x, total, 3, device),
         idx: Tensor::from_data(TensorData::new(idx, [total]), device),
@@ -456,6 +592,7 @@ fn make_batch(
         n_surface: b * s,
         n_total: total,
         extremes,
+        pairs,
     }
 }
 
@@ -534,6 +671,18 @@ fn dif_loss(
         let heights = dz.narrow(1, 2, 1).reshape([b, 2, EXTREME_POINTS]).mean_dim(2);
         let spread = (heights.clone() - heights.mean_dim(0)).square().mean();
         let term = spread.mul_scalar(w.extreme_consistency);
+        offset = Some(match offset {
+            Some(o) => o + term,
+            None => term,
+        });
+    }
+    if let Some(t) = batch.pairs.as_ref().and_then(|p| p.targets.as_ref()) {
+        let mapped = batch.x.clone().narrow(0, 0, ns) + eval.offset.clone().narrow(0, 0, ns);
+        let forward = (mapped - t.forward.clone()).square().sum_dim(1).mean();
+        let zb = codes.clone().select(0, t.back_idx.clone());
+        let back = t.back_x.clone() + model.deform.forward(t.back_x.clone(), zb);
+        let backward = (back - t.back_to.clone()).square().sum_dim(1).mean();
+        let term = (forward + backward).mul_scalar(w.pair_alignment);
         offset = Some(match offset {
             Some(o) => o + term,
             None => term,
@@ -622,7 +771,11 @@ pub fn train_decoder(
             order.extend(perm);
         }
         let chosen: Vec<usize> = order.drain(..b).collect();
-        let batch = make_batch(data, &extremes, &chosen, cfg, &mut rng, device);
+        let mut batch = make_batch(data, &extremes, &chosen, cfg, &mut rng, device);
+        if let Some(mut pairs) = batch.pairs.take() {
+            pairs.targets = pair_targets(&model, &batch, &chosen, &pairs, &mut rng)?;
+            batch.pairs = Some(pairs);
+        }
         let (total, terms) = dif_loss(&model, &batch, cfg, step as f32 / cfg.steps as f32);
         let loss = values(total.clone())?.first().copied().unwrap_or(f32::NAN);
         if !loss.is_finite() {
@@ -1052,6 +1205,66 @@ mod tests {
             curve[0].terms
         };
         let (plain, with) = (run(0.0), run(1e6));
+        assert_eq!(plain[..6], with[..6], "the other terms are the same");
+        assert!(with[6] > plain[6], "{} vs {}", with[6], plain[6]);
+    }
+
+    #[test]
+    fn the_pair_alignment_term_matches_each_point_to_the_next_shapes_nearest_facing_point() {
+        let data = data(3, 256);
+        let device = Device::flex().autodiff();
+        let mut tc = small_train(1, 5);
+        tc.weights.pair_alignment = 1e4;
+        let model = init_model(&small_config(), data.len(), 5, 1.0, &device);
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        let chosen = [2, 0, 1];
+        let batch = make_batch(&data, &[], &chosen, &tc, &mut rng, &device);
+        let pairs = batch.pairs.as_ref().unwrap();
+        let t = pair_targets(&model, &batch, &chosen, pairs, &mut rng).unwrap().unwrap();
+        // Brute force: every surface point's target is the partner's mapped dense point with the
+        // least squared distance plus the normals' scaled one.
+        let codes = model.codes();
+        let map = |x: &[[f32; 3]], c: usize| {
+            let xt = tensor2(x.iter().flatten().copied().collect(), x.len(), 3, &device);
+            let z = codes.clone().narrow(0, c, 1).repeat_dim(0, x.len());
+            points3(xt.clone() + model.deform.forward(xt, z)).unwrap()
+        };
+        let (s, p) = (tc.surface_per_shape, PAIR_DENSE_POINTS);
+        let xs = points3(batch.x.clone().narrow(0, 0, 3 * s)).unwrap();
+        let forward = points3(t.forward.clone()).unwrap();
+        let d2 = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(u, v)| (u - v).powi(2)).sum::<f32>();
+        let f2 = PAIR_FACING_SCALE * PAIR_FACING_SCALE;
+        let mut crossed = 0;
+        for k in 0..3 {
+            let j = (k + 1) % 3;
+            let partner = map(&pairs.dense[j * p..(j + 1) * p], chosen[j]);
+            let normals = &pairs.dense_normals[j * p..(j + 1) * p];
+            let mine = map(&xs[k * s..(k + 1) * s], chosen[k]);
+            for (i, q) in mine.iter().enumerate() {
+                let n = pairs.surface_normals[k * s + i];
+                let cost = |m: usize| d2(q, &partner[m]) + f2 * d2(&n, &normals[m]);
+                let best = (0..p).min_by(|&a, &b| cost(a).total_cmp(&cost(b))).unwrap();
+                let got = forward[k * s + i];
+                assert!(d2(&got, &partner[best]) < 1e-10, "shape {k} point {i}");
+                crossed += usize::from(d2(&n, &normals[best]) > 2.0);
+            }
+        }
+        assert!(crossed < 3 * s / 20, "{crossed} matches face the other way");
+        // Each backward point is one of its own shape's dense points.
+        let back_x = points3(t.back_x.clone()).unwrap();
+        for (k, chunk) in back_x.chunks(s).enumerate() {
+            let own = &pairs.dense[k * p..(k + 1) * p];
+            assert!(chunk.iter().all(|q| own.contains(q)), "shape {k}");
+        }
+        // The term is in the deformation slot of the loss curve, and only when weighted.
+        let run = |w: f32| {
+            let mut tc = small_train(2, 3);
+            tc.weights.pair_alignment = w;
+            let (_, curve) =
+                train_decoder(&small_config(), &data, &tc, &device, &mut |_| {}).unwrap();
+            curve[0].terms
+        };
+        let (plain, with) = (run(0.0), run(1e4));
         assert_eq!(plain[..6], with[..6], "the other terms are the same");
         assert!(with[6] > plain[6], "{} vs {}", with[6], plain[6]);
     }
