@@ -93,10 +93,11 @@ pub struct Args {
     /// The evaluation's correspondence: also measure it with every target's code fitted again
     /// for each of its sources, aligned to that source's map in template space, with this
     /// weight on the two maps' Chamfer distance (default none; the report's
-    /// `part_agreement_aligned`; one more fit per ordered pair, ~5 minutes for 16 shapes).
-    /// Evaluation only
-    #[arg(long, value_name = "WEIGHT")]
-    pub fit_align: Option<f32>,
+    /// `part_agreement_aligned`; one more fit per ordered pair, ~5 minutes for 16 shapes),
+    /// and optionally the weight of the normals in its nearest-point searches (default 0, the
+    /// positions alone; 0.1 keeps a thin wall's faces apart). Evaluation only
+    #[arg(long, value_delimiter = ',', value_name = "WEIGHT[,FACING]")]
+    pub fit_align: Option<Vec<f32>>,
     /// Weight of a deformation-offset term, mean |D(z, x)|^2 on every point (default 0;
     /// REFERENCE has none).
     #[arg(long)]
@@ -461,7 +462,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     fit_latent_weight(args.fit_latent_weight)?;
     fit_normal_weight(args.fit_normal_weight)?;
     fit_extremes(args.fit_extremes.as_deref())?;
-    fit_align(args.fit_align)?;
+    fit_align(args.fit_align.as_deref())?;
     if args.evaluate_only {
         let fixed = architecture_flags(&args);
         if !fixed.is_empty() {
@@ -573,7 +574,7 @@ impl Args {
             self.fit_latent_weight,
             self.fit_normal_weight,
             self.fit_extremes.as_deref(),
-            self.fit_align,
+            self.fit_align.as_deref(),
         )
     }
 }
@@ -587,12 +588,13 @@ fn eval_fit(
     latent_weight: Option<f32>,
     normal_weight: Option<f32>,
     extremes: Option<&[f32]>,
-    align: Option<f32>,
+    align: Option<&[f32]>,
 ) -> anyhow::Result<FitConfig> {
     let mut fit = FitConfig::for_model(model);
     fit.extremes = fit_extremes(extremes)?;
-    if let Some(w) = fit_align(align)? {
+    if let Some((w, facing)) = fit_align(align)? {
         fit.align_weight = w;
+        fit.align_facing = facing;
     }
     if let Some(w) = fit_latent_weight(latent_weight)? {
         fit.latent_weight = w;
@@ -623,9 +625,22 @@ fn fit_extremes(v: Option<&[f32]>) -> anyhow::Result<Option<ExtremeTarget>> {
     }
 }
 
-/// `--fit-align`, checked: finite and >= 0.
-fn fit_align(w: Option<f32>) -> anyhow::Result<Option<f32>> {
-    fit_weight("--fit-align", w, "e.g. 1e7; without the flag there are no aligned fits")
+/// `--fit-align WEIGHT[,FACING]`, checked: both finite and >= 0 (the facing 0 if not given).
+fn fit_align(v: Option<&[f32]>) -> anyhow::Result<Option<(f32, f32)>> {
+    let note = "e.g. 1e7 or 1e7,0.1; without the flag there are no aligned fits";
+    match v {
+        None => Ok(None),
+        Some(&[w]) => Ok(fit_weight("--fit-align", Some(w), note)?.map(|w| (w, 0.0))),
+        Some(&[w, facing]) => {
+            let w = fit_weight("--fit-align", Some(w), note)?.unwrap_or(0.0);
+            let facing = fit_weight("--fit-align's FACING", Some(facing), note)?.unwrap_or(0.0);
+            Ok(Some((w, facing)))
+        }
+        Some(v) => {
+            Err(BadInput(format!("--fit-align {v:?}: give WEIGHT or WEIGHT,FACING ({note})"))
+                .into())
+        }
+    }
 }
 
 /// `--fit-normal-weight`, checked: finite and >= 0.
@@ -688,11 +703,17 @@ mod tests {
             let err = eval_fit(&model, None, Some(bad), None, None).unwrap_err();
             assert!(err.downcast_ref::<BadInput>().is_some(), "{bad}: {err}");
             assert!(err.to_string().contains("--fit-normal-weight"), "{bad}: {err}");
-            let err = eval_fit(&model, None, None, None, Some(bad)).unwrap_err();
+            let err = eval_fit(&model, None, None, None, Some(&[bad])).unwrap_err();
             assert!(err.to_string().contains("--fit-align"), "{bad}: {err}");
         }
         assert_eq!(fit.align_weight, 0.0);
-        assert_eq!(eval_fit(&model, None, None, None, Some(1e7)).unwrap().align_weight, 1e7);
+        assert_eq!(eval_fit(&model, None, None, None, Some(&[1e7])).unwrap().align_weight, 1e7);
+        let facing = eval_fit(&model, None, None, None, Some(&[1e7, 0.1])).unwrap();
+        assert_eq!((facing.align_weight, facing.align_facing), (1e7, 0.1));
+        for bad in [&[1e7, -1.0][..], &[1e7, f32::NAN], &[1.0, 2.0, 3.0]] {
+            let err = eval_fit(&model, None, None, None, Some(bad)).unwrap_err();
+            assert!(err.to_string().contains("--fit-align"), "{bad:?}: {err}");
+        }
         assert_eq!(fit.extremes, None);
         let pulled = eval_fit(&model, None, None, Some(&[1e4, 0.1, -0.17]), None).unwrap();
         let pulled = pulled.extremes;

@@ -702,7 +702,8 @@ impl<'a> Aligner<'a> {
         for (j, t) in self.shapes.iter().enumerate() {
             if Some(j) != skip {
                 let target = FitTarget::Dense(&t.samples);
-                let (z, _) = self.frozen.fit_aligned(target, self.fit, &reference)?;
+                let normals = &source.normals[..n.min(source.normals.len())];
+                let (z, _) = self.frozen.fit_aligned(target, self.fit, &reference, normals)?;
                 out.push((self.model.dif.decoder(&z)?, t));
                 progress();
             }

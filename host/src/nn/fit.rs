@@ -12,6 +12,7 @@
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
+use kiddo::SquaredEuclidean;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -65,6 +66,12 @@ pub struct FitConfig {
     /// [`FitTarget::Surface`].
     #[serde(default)]
     pub align_weight: f32,
+    /// Weight of the shape-space normals in the alignment's nearest-point searches (0: the
+    /// positions alone, the default): a search key is the mapped point and this times the
+    /// normal, so that with 0.1 opposite normals cost 0.04 of squared distance and a thin wall's
+    /// inner face does not take the reference's outer face for its nearest.
+    #[serde(default)]
+    pub align_facing: f32,
     /// SDF clamp.
     pub clamp: f32,
     /// Seed of the point sampling.
@@ -93,6 +100,7 @@ impl Default for FitConfig {
             normal_weight: 0.0,
             extremes: None,
             align_weight: 0.0,
+            align_facing: 0.0,
             clamp: 0.5,
             seed: 0,
         }
@@ -125,6 +133,54 @@ pub const ALIGN_POINTS: usize = 512;
 /// Target surface points (the first) whose maps a fit step searches for the reference points'
 /// nearest ([`FitConfig::align_weight`]).
 const ALIGN_TARGET_POINTS: usize = 4000;
+
+/// A kd-tree over an aligned fit's mapped points: their positions alone, or with their
+/// shape-space normals weighted by [`FitConfig::align_facing`] (a search key is the point, then
+/// that weight times the normal).
+enum AlignTree {
+    Positions(kiddo::ImmutableKdTree<f32, 3>),
+    Facing(kiddo::ImmutableKdTree<f32, 6>, f32),
+}
+
+impl AlignTree {
+    /// A tree over `points`, with `normals` (one a point) when `facing` > 0.
+    fn new(points: &[[f32; 3]], normals: &[[f32; 3]], facing: f32) -> Result<Self> {
+        let err = |e: String| NnError::Data(format!("kd-tree of an aligned fit's map: {e}"));
+        if facing > 0.0 {
+            let keys: Vec<[f32; 6]> =
+                points.iter().zip(normals).map(|(p, n)| facing_key(p, n, facing)).collect();
+            kiddo::ImmutableKdTree::new_from_slice(&keys)
+                .map(|t| Self::Facing(t, facing))
+                .map_err(|e| err(format!("{e:?}")))
+        } else {
+            kiddo::ImmutableKdTree::new_from_slice(points)
+                .map(Self::Positions)
+                .map_err(|e| err(format!("{e:?}")))
+        }
+    }
+
+    /// The index of the point nearest to `p`, whose normal is `n`.
+    fn nearest(&self, p: &[f32; 3], n: &[f32; 3]) -> usize {
+        let nearest = match self {
+            Self::Positions(t) => t.query(p).nearest_one::<SquaredEuclidean<f32>>().execute(),
+            Self::Facing(t, f) => {
+                t.query(&facing_key(p, n, *f)).nearest_one::<SquaredEuclidean<f32>>().execute()
+            }
+        };
+        nearest.item as usize
+    }
+}
+
+/// An aligned fit's search key of a point `p` with normal `n` ([`AlignTree::Facing`]).
+fn facing_key(p: &[f32; 3], n: &[f32; 3], facing: f32) -> [f32; 6] {
+    [p[0], p[1], p[2], facing * n[0], facing * n[1], facing * n[2]]
+}
+
+/// The normal of surface sample `k` (zero for samples without normals, which only a fit with
+/// [`FitConfig::align_facing`] 0 accepts).
+fn normal_of(normals: &[[f32; 3]], k: usize) -> &[f32; 3] {
+    normals.get(k).unwrap_or(&[0.0; 3])
+}
 
 /// Frozen burn copies of a model's networks.
 pub struct FrozenDecoder {
@@ -165,19 +221,22 @@ impl FrozenDecoder {
 
     /// Fits a code to `target`; returns it and the final loss.
     pub fn fit(&self, target: FitTarget<'_>, cfg: &FitConfig) -> Result<(Vec<f32>, f32)> {
-        self.fit_aligned(target, cfg, &[])
+        self.fit_aligned(target, cfg, &[], &[])
     }
 
     /// [`FrozenDecoder::fit`], with a dense target's mapped surface also pulled onto
     /// `reference` (another instance's surface points in template space) with
     /// [`FitConfig::align_weight`]: the template-space Chamfer distance between the two, so
     /// that the target's map lands where the reference's does (where both instances share a
-    /// surface), not only anywhere on the template's surface.
+    /// surface), not only anywhere on the template's surface. `reference_normals` are the
+    /// reference points' shape-space normals, which the searches weigh with
+    /// [`FitConfig::align_facing`] (needed only when that is above 0).
     pub fn fit_aligned(
         &self,
         target: FitTarget<'_>,
         cfg: &FitConfig,
         reference: &[[f32; 3]],
+        reference_normals: &[[f32; 3]],
     ) -> Result<(Vec<f32>, f32)> {
         let (pts, gt): (Vec<[f32; 3]>, Vec<f32>) = match target {
             FitTarget::Dense(s) => {
@@ -215,9 +274,22 @@ impl FrozenDecoder {
                     && !reference.is_empty()
                     && !samples.surface.is_empty() =>
             {
-                let tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(reference)
-                    .map_err(|e| NnError::Data(format!("kd-tree of the reference: {e:?}")))?;
-                Some((samples, tree))
+                let f = cfg.align_facing;
+                if f > 0.0
+                    && (reference_normals.len() != reference.len()
+                        || samples.normals.len() != samples.surface.len())
+                {
+                    return Err(NnError::Data(format!(
+                        "the aligned fit weighs normals (align_facing {f}) but has {} reference \
+                         normals for {} points and {} target normals for {}: give one normal \
+                         per point, or align_facing 0",
+                        reference_normals.len(),
+                        reference.len(),
+                        samples.normals.len(),
+                        samples.surface.len()
+                    )));
+                }
+                Some((samples, AlignTree::new(reference, reference_normals, f)?))
             }
             _ => None,
         };
@@ -270,7 +342,8 @@ impl FrozenDecoder {
                 loss = loss + pull.mul_scalar(e.weight);
             }
             if let Some((samples, tree)) = &align {
-                let term = self.align_term(samples, reference, tree, &zt, &mut rng)?;
+                let reference = (reference, reference_normals, tree);
+                let term = self.align_term(samples, reference, cfg.align_facing, &zt, &mut rng)?;
                 loss = loss + term.mul_scalar(cfg.align_weight);
             }
             last = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
@@ -295,19 +368,23 @@ impl FrozenDecoder {
     /// random surface points of `samples` mapped by `z` (`[1, L]`, tracked), each to its
     /// nearest `reference` point (`tree`), and as many random reference points each to its
     /// nearest among the first [`ALIGN_TARGET_POINTS`] surface points mapped; the mean squared
-    /// distances of both, summed.
+    /// distances of both, summed. The searches weigh the normals by `facing`
+    /// ([`FitConfig::align_facing`]).
     fn align_term(
         &self,
         samples: &ShapeSamples,
-        reference: &[[f32; 3]],
-        tree: &kiddo::ImmutableKdTree<f32, 3>,
+        (reference, reference_normals, tree): (&[[f32; 3]], &[[f32; 3]], &AlignTree),
+        facing: f32,
         z: &Tensor<2>,
         rng: &mut ChaCha8Rng,
     ) -> Result<Tensor<1>> {
         let m = ALIGN_POINTS;
         let mut x = Vec::with_capacity(m * 3);
+        let mut normals = Vec::with_capacity(m);
         for _ in 0..m {
-            x.extend_from_slice(&samples.surface[rng.random_range(0..samples.surface.len())]);
+            let k = rng.random_range(0..samples.surface.len());
+            x.extend_from_slice(&samples.surface[k]);
+            normals.push(normal_of(&samples.normals, k));
         }
         let x = Tensor::<2>::from_data(TensorData::new(x, [m, 3]), &self.device);
         let dx = self.deform.forward(x.clone(), z.clone().repeat_dim(0, m));
@@ -316,9 +393,8 @@ impl FrozenDecoder {
         let now: Vec<[f32; 3]> = now.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         // Target -> reference: each mapped point's nearest reference point.
         let mut near = Vec::with_capacity(m * 3);
-        for p in &now {
-            let nn = tree.query(p).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute();
-            near.extend_from_slice(&reference[nn.item as usize]);
+        for (p, n) in now.iter().zip(normals) {
+            near.extend_from_slice(&reference[tree.nearest(p, n)]);
         }
         let near = Tensor::<2>::from_data(TensorData::new(near, [m, 3]), &self.device);
         // Reference -> target: random reference points, each to its nearest among the
@@ -330,14 +406,14 @@ impl FrozenDecoder {
         let zd = z.clone().detach().repeat_dim(0, dense.len());
         let all = values(xd.clone() + self.deform.forward(xd, zd))?;
         let all: Vec<[f32; 3]> = all.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
-        let all_tree = kiddo::ImmutableKdTree::<f32, 3>::new_from_slice(&all)
-            .map_err(|e| NnError::Data(format!("kd-tree of the target: {e:?}")))?;
+        let all_normals = &samples.normals[..dense.len().min(samples.normals.len())];
+        let all_tree = AlignTree::new(&all, all_normals, facing)?;
         let (mut q, mut xb) = (Vec::with_capacity(m * 3), Vec::with_capacity(m * 3));
         for _ in 0..m {
-            let r = reference[rng.random_range(0..reference.len())];
-            let nn = all_tree.query(&r).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute();
-            q.extend_from_slice(&r);
-            xb.extend_from_slice(&dense[nn.item as usize]);
+            let r = rng.random_range(0..reference.len());
+            let nearest = all_tree.nearest(&reference[r], normal_of(reference_normals, r));
+            q.extend_from_slice(&reference[r]);
+            xb.extend_from_slice(&dense[nearest]);
         }
         let xb = Tensor::<2>::from_data(TensorData::new(xb, [m, 3]), &self.device);
         let back = xb.clone() + self.deform.forward(xb, z.clone().repeat_dim(0, m));

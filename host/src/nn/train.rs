@@ -260,6 +260,11 @@ pub struct LossPoint {
     /// Weighted terms: sdf, off_surface, normal, eikonal, latent, template_normal, deform_smooth
     /// (the encoder curve uses `sdf` for its L1 x100).
     pub terms: [f32; 7],
+    /// The weighted terms REFERENCE lacks, summed: template eikonal, deformation offset,
+    /// extremes and pair alignment (0 when none is weighted; before 2026-12-25 they were
+    /// counted in `eikonal` and `deform_smooth`).
+    #[serde(default)]
+    pub extra: f32,
 }
 
 /// What training did (stored in the model JSON).
@@ -596,13 +601,14 @@ fn make_batch(
     }
 }
 
-/// The weighted loss terms of one batch at `frac` of the run: `(total, [terms])`.
+/// The weighted loss terms of one batch at `frac` of the run: `(total, [terms], extra)`, `extra`
+/// the sum of the weighted terms REFERENCE lacks ([`LossPoint::extra`]) if any is weighted.
 fn dif_loss(
     model: &DifModel,
     batch: &Batch,
     cfg: &TrainConfig,
     frac: f32,
-) -> (Tensor<1>, [Tensor<1>; 7]) {
+) -> (Tensor<1>, [Tensor<1>; 7], Option<Tensor<1>>) {
     let w = &cfg.weights;
     let codes = model.codes();
     let z = codes.clone().select(0, batch.idx.clone());
@@ -648,21 +654,26 @@ fn dif_loss(
         .mean();
     // Rows of the Jacobian: component i's gradient is (jac[0][:, i], jac[1][:, i], jac[2][:, i]).
     let smooth = eval.jacobian.square().sum_dim(0).add_scalar(NORM_EPS).sqrt().sum_dim(2).mean();
-    // Only when weighted: the default (0) leaves the graph, and the training, as before.
-    let template_eik = (w.template_eikonal != 0.0).then(|| {
-        eval.template_gradient
-            .clone()
-            .square()
-            .sum_dim(1)
-            .add_scalar(NORM_EPS)
-            .sqrt()
-            .sub_scalar(w.template_eikonal_target)
-            .abs()
-            .mean()
-            .mul_scalar(w.template_eikonal)
-    });
-    let mut offset = (w.deform_offset != 0.0)
-        .then(|| eval.offset.clone().square().sum_dim(1).mean().mul_scalar(w.deform_offset));
+    // The terms REFERENCE lacks, each only when weighted: the defaults (0) leave the graph,
+    // and the training, as before.
+    let mut extra: Vec<Tensor<1>> = Vec::new();
+    if w.template_eikonal != 0.0 {
+        extra.push(
+            eval.template_gradient
+                .clone()
+                .square()
+                .sum_dim(1)
+                .add_scalar(NORM_EPS)
+                .sqrt()
+                .sub_scalar(w.template_eikonal_target)
+                .abs()
+                .mean()
+                .mul_scalar(w.template_eikonal),
+        );
+    }
+    if w.deform_offset != 0.0 {
+        extra.push(eval.offset.clone().square().sum_dim(1).mean().mul_scalar(w.deform_offset));
+    }
     if let Some((xe, ie)) = &batch.extremes {
         // Template heights of each shape's top and bottom points, `[b, 2, K]`.
         let ze = codes.clone().select(0, ie.clone());
@@ -670,11 +681,7 @@ fn dif_loss(
         let b = batch.shapes.dims()[0];
         let heights = dz.narrow(1, 2, 1).reshape([b, 2, EXTREME_POINTS]).mean_dim(2);
         let spread = (heights.clone() - heights.mean_dim(0)).square().mean();
-        let term = spread.mul_scalar(w.extreme_consistency);
-        offset = Some(match offset {
-            Some(o) => o + term,
-            None => term,
-        });
+        extra.push(spread.mul_scalar(w.extreme_consistency));
     }
     if let Some(t) = batch.pairs.as_ref().and_then(|p| p.targets.as_ref()) {
         let mapped = batch.x.clone().narrow(0, 0, ns) + eval.offset.clone().narrow(0, 0, ns);
@@ -682,34 +689,26 @@ fn dif_loss(
         let zb = codes.clone().select(0, t.back_idx.clone());
         let back = t.back_x.clone() + model.deform.forward(t.back_x.clone(), zb);
         let backward = (back - t.back_to.clone()).square().sum_dim(1).mean();
-        let term = (forward + backward).mul_scalar(w.pair_alignment);
-        offset = Some(match offset {
-            Some(o) => o + term,
-            None => term,
-        });
+        extra.push((forward + backward).mul_scalar(w.pair_alignment));
     }
     let lat = codes.select(0, batch.shapes.clone()).square().mean();
     let terms = [
         sdf.mul_scalar(w.sdf),
         off.mul_scalar(w.off_surface),
         normal.mul_scalar(w.normal),
-        match template_eik {
-            Some(t) => eik.mul_scalar(w.eikonal) + t,
-            None => eik.mul_scalar(w.eikonal),
-        },
+        eik.mul_scalar(w.eikonal),
         lat.mul_scalar(w.latent),
         tn.mul_scalar(w.template_normal_at(frac)),
-        match offset {
-            Some(o) => smooth.mul_scalar(w.deform_smooth) + o,
-            None => smooth.mul_scalar(w.deform_smooth),
-        },
+        smooth.mul_scalar(w.deform_smooth),
     ];
+    let extra = extra.into_iter().reduce(|a, b| a + b);
     let total = terms
         .iter()
         .cloned()
+        .chain(extra.clone())
         .reduce(|a, b| a + b)
         .unwrap_or_else(|| Tensor::zeros([1], &batch.x.device()));
-    (total, terms)
+    (total, terms, extra)
 }
 
 /// A fresh model for `n_shapes` training shapes.
@@ -776,7 +775,7 @@ pub fn train_decoder(
             pairs.targets = pair_targets(&model, &batch, &chosen, &pairs, &mut rng)?;
             batch.pairs = Some(pairs);
         }
-        let (total, terms) = dif_loss(&model, &batch, cfg, step as f32 / cfg.steps as f32);
+        let (total, terms, extra) = dif_loss(&model, &batch, cfg, step as f32 / cfg.steps as f32);
         let loss = values(total.clone())?.first().copied().unwrap_or(f32::NAN);
         if !loss.is_finite() {
             return Err(NnError::Diverged { step, loss });
@@ -786,7 +785,11 @@ pub fn train_decoder(
             for (o, term) in t.iter_mut().zip(terms.iter()) {
                 *o = values(term.clone())?.first().copied().unwrap_or(f32::NAN);
             }
-            curve.push(LossPoint { step, total: loss, terms: t });
+            let extra = match extra {
+                Some(e) => values(e)?.first().copied().unwrap_or(f32::NAN),
+                None => 0.0,
+            };
+            curve.push(LossPoint { step, total: loss, terms: t, extra });
         }
         let grads = GradientsParams::from_grads(total.backward(), &model);
         model = optim.step(cfg.lr_at(cfg.lr, step, cfg.steps), model, grads);
@@ -972,7 +975,12 @@ pub fn train_encoder(
             return Err(NnError::Diverged { step, loss: lv });
         }
         if step % cfg.log_every.max(1) == 0 || step + 1 == cfg.encoder_steps {
-            curve.push(LossPoint { step, total: lv, terms: [lv, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0] });
+            curve.push(LossPoint {
+                step,
+                total: lv,
+                terms: [lv, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+                extra: 0.0,
+            });
         }
         let grads = GradientsParams::from_grads(loss.backward(), &enc);
         enc = optim.step(cfg.lr_at(cfg.encoder_lr, step, cfg.encoder_steps), enc, grads);
@@ -1195,18 +1203,19 @@ mod tests {
             let in_band = z.iter().filter(|&&v| v >= hi - EXTREME_BAND).count();
             assert_eq!(top.len(), in_band, "every sample of the band is a top point");
         }
-        // The term is in the deformation slot of the loss curve, and only when weighted.
+        // The term is the loss curve's extra, and only when weighted.
         let device = Device::flex().autodiff();
         let run = |w: f32| {
             let mut tc = small_train(2, 3);
             tc.weights.extreme_consistency = w;
             let (_, curve) =
                 train_decoder(&small_config(), &data, &tc, &device, &mut |_| {}).unwrap();
-            curve[0].terms
+            curve[0].clone()
         };
         let (plain, with) = (run(0.0), run(1e6));
-        assert_eq!(plain[..6], with[..6], "the other terms are the same");
-        assert!(with[6] > plain[6], "{} vs {}", with[6], plain[6]);
+        assert_eq!(plain.terms, with.terms, "the other terms are the same");
+        assert!(plain.extra == 0.0 && with.extra > 0.0, "{} vs {}", with.extra, plain.extra);
+        assert!((with.total - plain.total - with.extra).abs() < 1e-3 * with.total);
     }
 
     #[test]
@@ -1256,17 +1265,17 @@ mod tests {
             let own = &pairs.dense[k * p..(k + 1) * p];
             assert!(chunk.iter().all(|q| own.contains(q)), "shape {k}");
         }
-        // The term is in the deformation slot of the loss curve, and only when weighted.
+        // The term is the loss curve's extra, and only when weighted.
         let run = |w: f32| {
             let mut tc = small_train(2, 3);
             tc.weights.pair_alignment = w;
             let (_, curve) =
                 train_decoder(&small_config(), &data, &tc, &device, &mut |_| {}).unwrap();
-            curve[0].terms
+            curve[0].clone()
         };
         let (plain, with) = (run(0.0), run(1e4));
-        assert_eq!(plain[..6], with[..6], "the other terms are the same");
-        assert!(with[6] > plain[6], "{} vs {}", with[6], plain[6]);
+        assert_eq!(plain.terms, with.terms, "the other terms are the same");
+        assert!(plain.extra == 0.0 && with.extra > 0.0, "{} vs {}", with.extra, plain.extra);
     }
 
     #[test]
@@ -1446,7 +1455,8 @@ mod tests {
             one_way(&mapped, &reference) + one_way(&reference, &mapped)
         };
         let aligned = FitConfig { align_weight: 1e7, ..fit_cfg.clone() };
-        let (za, _) = frozen.fit_aligned(FitTarget::Dense(target), &aligned, &reference).unwrap();
+        let (za, _) =
+            frozen.fit_aligned(FitTarget::Dense(target), &aligned, &reference, &[]).unwrap();
         assert!(chamfer(&za) < 0.99 * chamfer(&z), "aligned {} vs {}", chamfer(&za), chamfer(&z));
         assert!(
             err(&za) < err(&mean_code),
@@ -1454,9 +1464,21 @@ mod tests {
             err(&za),
             err(&mean_code)
         );
+        // The searches weighing the normals: aligned as well, and a fit without the reference's
+        // normals is refused with the counts.
+        let facing = FitConfig { align_facing: 0.02, ..aligned.clone() };
+        let normals = &data[2].normals;
+        let (zf, _) =
+            frozen.fit_aligned(FitTarget::Dense(target), &facing, &reference, normals).unwrap();
+        assert_ne!(zf, za, "the normals changed no search");
+        assert!(chamfer(&zf) < 0.99 * chamfer(&z), "facing {} vs {}", chamfer(&zf), chamfer(&z));
+        assert!(err(&zf) < err(&mean_code), "facing {} vs {}", err(&zf), err(&mean_code));
+        let refused = frozen.fit_aligned(FitTarget::Dense(target), &facing, &reference, &[]);
+        let msg = refused.unwrap_err().to_string();
+        assert!(msg.contains("0 reference normals") && msg.contains("align_facing 0"), "{msg}");
         // With no weight the reference changes nothing.
         assert_eq!(
-            frozen.fit_aligned(FitTarget::Dense(target), &fit_cfg, &reference).unwrap().0,
+            frozen.fit_aligned(FitTarget::Dense(target), &fit_cfg, &reference, &[]).unwrap().0,
             z
         );
         let empty: [[f32; 3]; 0] = [];
