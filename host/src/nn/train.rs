@@ -1203,16 +1203,23 @@ mod tests {
             let in_band = z.iter().filter(|&&v| v >= hi - EXTREME_BAND).count();
             assert_eq!(top.len(), in_band, "every sample of the band is a top point");
         }
-        // The term is the loss curve's extra, and only when weighted.
+        assert_an_extra_term(&data, |w| w.extreme_consistency = 1e6);
+    }
+
+    /// A 2-step run's first loss-curve point with and without a term REFERENCE lacks (`set`
+    /// weighs it): the term is the curve's `extra`, and only when weighted.
+    fn assert_an_extra_term(data: &[ShapeSamples], set: impl Fn(&mut LossWeights)) {
         let device = Device::flex().autodiff();
-        let run = |w: f32| {
+        let run = |weighted: bool| {
             let mut tc = small_train(2, 3);
-            tc.weights.extreme_consistency = w;
+            if weighted {
+                set(&mut tc.weights);
+            }
             let (_, curve) =
-                train_decoder(&small_config(), &data, &tc, &device, &mut |_| {}).unwrap();
+                train_decoder(&small_config(), data, &tc, &device, &mut |_| {}).unwrap();
             curve[0].clone()
         };
-        let (plain, with) = (run(0.0), run(1e6));
+        let (plain, with) = (run(false), run(true));
         assert_eq!(plain.terms, with.terms, "the other terms are the same");
         assert!(plain.extra == 0.0 && with.extra > 0.0, "{} vs {}", with.extra, plain.extra);
         assert!((with.total - plain.total - with.extra).abs() < 1e-3 * with.total);
@@ -1265,17 +1272,7 @@ mod tests {
             let own = &pairs.dense[k * p..(k + 1) * p];
             assert!(chunk.iter().all(|q| own.contains(q)), "shape {k}");
         }
-        // The term is the loss curve's extra, and only when weighted.
-        let run = |w: f32| {
-            let mut tc = small_train(2, 3);
-            tc.weights.pair_alignment = w;
-            let (_, curve) =
-                train_decoder(&small_config(), &data, &tc, &device, &mut |_| {}).unwrap();
-            curve[0].clone()
-        };
-        let (plain, with) = (run(0.0), run(1e4));
-        assert_eq!(plain.terms, with.terms, "the other terms are the same");
-        assert!(plain.extra == 0.0 && with.extra > 0.0, "{} vs {}", with.extra, plain.extra);
+        assert_an_extra_term(&data, |w| w.pair_alignment = 1e4);
     }
 
     #[test]
