@@ -698,11 +698,11 @@ impl<'a> Aligner<'a> {
     ) -> Result<Vec<(Decoder, &'a SampledShape)>> {
         let n = ALIGN_REFERENCE_POINTS.min(source.surface.len());
         let reference = crate::transfer::TemplateMap::to_template(map, &source.surface[..n]);
+        let normals = &source.normals[..n.min(source.normals.len())];
         let mut out = Vec::with_capacity(self.shapes.len());
         for (j, t) in self.shapes.iter().enumerate() {
             if Some(j) != skip {
                 let target = FitTarget::Dense(&t.samples);
-                let normals = &source.normals[..n.min(source.normals.len())];
                 let (z, _) = self.frozen.fit_aligned(target, self.fit, &reference, normals)?;
                 out.push((self.model.dif.decoder(&z)?, t));
                 progress();

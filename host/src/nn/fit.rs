@@ -19,7 +19,7 @@ use serde::{Deserialize, Serialize};
 
 use super::deform_net::{DeformNet, dif_sdf};
 use super::io::ShapeModel;
-use super::tangent::{Mlp, values};
+use super::tangent::{Mlp, points3, values};
 use super::template_net::TemplateNet;
 use super::{NnError, Result};
 use crate::samples::ShapeSamples;
@@ -136,15 +136,16 @@ const ALIGN_TARGET_POINTS: usize = 4000;
 
 /// A kd-tree over an aligned fit's mapped points: their positions alone, or with their
 /// shape-space normals weighted by [`FitConfig::align_facing`] (a search key is the point, then
-/// that weight times the normal).
-enum AlignTree {
+/// that weight times the normal). Also the training's pair-alignment searches
+/// ([`super::train::LossWeights::pair_alignment`]).
+pub(crate) enum AlignTree {
     Positions(kiddo::ImmutableKdTree<f32, 3>),
     Facing(kiddo::ImmutableKdTree<f32, 6>, f32),
 }
 
 impl AlignTree {
     /// A tree over `points`, with `normals` (one a point) when `facing` > 0.
-    fn new(points: &[[f32; 3]], normals: &[[f32; 3]], facing: f32) -> Result<Self> {
+    pub(crate) fn new(points: &[[f32; 3]], normals: &[[f32; 3]], facing: f32) -> Result<Self> {
         let err = |e: String| NnError::Data(format!("kd-tree of an aligned fit's map: {e}"));
         if facing > 0.0 {
             let keys: Vec<[f32; 6]> =
@@ -159,8 +160,16 @@ impl AlignTree {
         }
     }
 
+    /// The weight of the normals in the keys (0 for positions alone).
+    fn facing(&self) -> f32 {
+        match self {
+            Self::Positions(_) => 0.0,
+            Self::Facing(_, f) => *f,
+        }
+    }
+
     /// The index of the point nearest to `p`, whose normal is `n`.
-    fn nearest(&self, p: &[f32; 3], n: &[f32; 3]) -> usize {
+    pub(crate) fn nearest(&self, p: &[f32; 3], n: &[f32; 3]) -> usize {
         let nearest = match self {
             Self::Positions(t) => t.query(p).nearest_one::<SquaredEuclidean<f32>>().execute(),
             Self::Facing(t, f) => {
@@ -169,6 +178,14 @@ impl AlignTree {
         };
         nearest.item as usize
     }
+}
+
+/// An aligned fit's reference: another instance's template-space points, their shape-space
+/// normals (empty unless the searches weigh them) and a tree over them.
+struct AlignReference<'a> {
+    points: &'a [[f32; 3]],
+    normals: &'a [[f32; 3]],
+    tree: AlignTree,
 }
 
 /// An aligned fit's search key of a point `p` with normal `n` ([`AlignTree::Facing`]).
@@ -289,7 +306,11 @@ impl FrozenDecoder {
                         samples.surface.len()
                     )));
                 }
-                Some((samples, AlignTree::new(reference, reference_normals, f)?))
+                let tree = AlignTree::new(reference, reference_normals, f)?;
+                Some((
+                    samples,
+                    AlignReference { points: reference, normals: reference_normals, tree },
+                ))
             }
             _ => None,
         };
@@ -341,9 +362,8 @@ impl FrozenDecoder {
                 }
                 loss = loss + pull.mul_scalar(e.weight);
             }
-            if let Some((samples, tree)) = &align {
-                let reference = (reference, reference_normals, tree);
-                let term = self.align_term(samples, reference, cfg.align_facing, &zt, &mut rng)?;
+            if let Some((samples, reference)) = &align {
+                let term = self.align_term(samples, reference, &zt, &mut rng)?;
                 loss = loss + term.mul_scalar(cfg.align_weight);
             }
             last = values(loss.clone())?.first().copied().unwrap_or(f32::NAN);
@@ -366,15 +386,14 @@ impl FrozenDecoder {
 
     /// The template-space Chamfer term of [`FrozenDecoder::fit_aligned`]: [`ALIGN_POINTS`]
     /// random surface points of `samples` mapped by `z` (`[1, L]`, tracked), each to its
-    /// nearest `reference` point (`tree`), and as many random reference points each to its
-    /// nearest among the first [`ALIGN_TARGET_POINTS`] surface points mapped; the mean squared
-    /// distances of both, summed. The searches weigh the normals by `facing`
+    /// nearest `reference` point, and as many random reference points each to its nearest
+    /// among the first [`ALIGN_TARGET_POINTS`] surface points mapped; the mean squared
+    /// distances of both, summed. The searches weigh the normals as the reference's tree does
     /// ([`FitConfig::align_facing`]).
     fn align_term(
         &self,
         samples: &ShapeSamples,
-        (reference, reference_normals, tree): (&[[f32; 3]], &[[f32; 3]], &AlignTree),
-        facing: f32,
+        reference: &AlignReference<'_>,
         z: &Tensor<2>,
         rng: &mut ChaCha8Rng,
     ) -> Result<Tensor<1>> {
@@ -389,12 +408,10 @@ impl FrozenDecoder {
         let x = Tensor::<2>::from_data(TensorData::new(x, [m, 3]), &self.device);
         let dx = self.deform.forward(x.clone(), z.clone().repeat_dim(0, m));
         let mapped = x + dx;
-        let now = values(mapped.clone())?;
-        let now: Vec<[f32; 3]> = now.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
         // Target -> reference: each mapped point's nearest reference point.
         let mut near = Vec::with_capacity(m * 3);
-        for (p, n) in now.iter().zip(normals) {
-            near.extend_from_slice(&reference[tree.nearest(p, n)]);
+        for (p, n) in points3(mapped.clone())?.iter().zip(normals) {
+            near.extend_from_slice(&reference.points[reference.tree.nearest(p, n)]);
         }
         let near = Tensor::<2>::from_data(TensorData::new(near, [m, 3]), &self.device);
         // Reference -> target: random reference points, each to its nearest among the
@@ -404,15 +421,14 @@ impl FrozenDecoder {
         let xd: Vec<f32> = dense.iter().flatten().copied().collect();
         let xd = Tensor::<2>::from_data(TensorData::new(xd, [dense.len(), 3]), &self.device);
         let zd = z.clone().detach().repeat_dim(0, dense.len());
-        let all = values(xd.clone() + self.deform.forward(xd, zd))?;
-        let all: Vec<[f32; 3]> = all.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect();
+        let all = points3(xd.clone() + self.deform.forward(xd, zd))?;
         let all_normals = &samples.normals[..dense.len().min(samples.normals.len())];
-        let all_tree = AlignTree::new(&all, all_normals, facing)?;
+        let all_tree = AlignTree::new(&all, all_normals, reference.tree.facing())?;
         let (mut q, mut xb) = (Vec::with_capacity(m * 3), Vec::with_capacity(m * 3));
         for _ in 0..m {
-            let r = rng.random_range(0..reference.len());
-            let nearest = all_tree.nearest(&reference[r], normal_of(reference_normals, r));
-            q.extend_from_slice(&reference[r]);
+            let r = rng.random_range(0..reference.points.len());
+            let nearest = all_tree.nearest(&reference.points[r], normal_of(reference.normals, r));
+            q.extend_from_slice(&reference.points[r]);
             xb.extend_from_slice(&dense[nearest]);
         }
         let xb = Tensor::<2>::from_data(TensorData::new(xb, [m, 3]), &self.device);

@@ -97,6 +97,11 @@ pub(crate) fn values<const D: usize>(t: Tensor<D>) -> Result<Vec<f32>> {
         .map_err(|e| NnError::Data(format!("reading a tensor back failed: {e:?}")))
 }
 
+/// The rows of a `[N, 3]` tensor's values.
+pub(crate) fn points3(t: Tensor<2>) -> Result<Vec<[f32; 3]>> {
+    Ok(values(t)?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
+}
+
 /// Layer `l`'s pre-activation `z` plus `shifts[l - 1]` where there is one.
 fn shifted(z: Tensor<2>, l: usize, shifts: &[Tensor<2>]) -> Tensor<2> {
     match l.checked_sub(1).and_then(|i| shifts.get(i)) {

@@ -48,8 +48,9 @@ use serde::{Deserialize, Serialize};
 use super::decoder::{DifWeights, FloatMlp};
 use super::deform_net::{DeformNet, DeformNetConfig, dif_eval, dif_sdf};
 use super::encoder::{EncoderConfig, ShapeEncoder, subsample};
+use super::fit::AlignTree;
 use super::io::{ModelConfig, ShapeModel};
-use super::tangent::values;
+use super::tangent::{points3, values};
 use super::template_net::{TemplateNet, TemplateNetConfig};
 use super::{NnError, Result};
 use crate::samples::ShapeSamples;
@@ -416,11 +417,6 @@ struct PairTargets {
     back_to: Tensor<2>,
 }
 
-/// Rows of a `[N, 3]` tensor's values.
-fn points3(t: Tensor<2>) -> Result<Vec<[f32; 3]>> {
-    Ok(values(t)?.chunks_exact(3).map(|c| [c[0], c[1], c[2]]).collect())
-}
-
 /// The targets of [`LossWeights::pair_alignment`] for `batch` under `model`: shape `k` of the
 /// step is paired with shape `k + 1` (cyclically); each of its surface points takes the nearest
 /// of the partner's dense mapped points that faces its way ([`PAIR_FACING_SCALE`]), and as
@@ -436,7 +432,8 @@ fn pair_targets(
     let b = chosen.len();
     let (ns, p) = (batch.n_surface, PAIR_DENSE_POINTS);
     let dense = &pairs.dense;
-    if b < 2 || dense.len() != b * p || ns % b != 0 || pairs.surface_normals.len() != ns {
+    let sizes_fit = dense.len() == b * p && pairs.dense_normals.len() == b * p;
+    if b < 2 || !sizes_fit || ns % b != 0 || pairs.surface_normals.len() != ns {
         return Ok(None);
     }
     let s = ns / b;
@@ -446,26 +443,18 @@ fn pair_targets(
         let z = codes.clone().select(0, idx);
         points3(x.clone() + model.deform.forward(x, z).detach())
     };
-    let key = |q: &[f32; 3], n: &[f32; 3]| {
-        let f = PAIR_FACING_SCALE;
-        [q[0], q[1], q[2], f * n[0], f * n[1], f * n[2]]
-    };
     let surface = map(batch.x.clone().narrow(0, 0, ns), batch.idx.clone().narrow(0, 0, ns))?;
     let dense_idx: Vec<i64> =
         chosen.iter().flat_map(|&c| std::iter::repeat_n(c as i64, p)).collect();
     let dense_t = tensor2(dense.iter().flatten().copied().collect(), b * p, 3, &device);
     let dense_idx_t = Tensor::from_data(TensorData::new(dense_idx.clone(), [b * p]), &device);
     let mapped = map(dense_t, dense_idx_t)?;
-    let keys: Vec<[f32; 6]> =
-        mapped.iter().zip(&pairs.dense_normals).map(|(q, n)| key(q, n)).collect();
-    let trees = keys
+    let normals = &pairs.dense_normals;
+    let trees = mapped
         .chunks_exact(p)
-        .map(kiddo::ImmutableKdTree::<f32, 6>::new_from_slice)
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| NnError::Data(format!("kd-tree of a mapped surface: {e:?}")))?;
-    let nearest = |tree: &kiddo::ImmutableKdTree<f32, 6>, q: &[f32; 6]| {
-        tree.query(q).nearest_one::<kiddo::SquaredEuclidean<f32>>().execute().item as usize
-    };
+        .zip(normals.chunks_exact(p))
+        .map(|(m, n)| AlignTree::new(m, n, PAIR_FACING_SCALE))
+        .collect::<Result<Vec<_>>>()?;
     let (mut forward, mut back_x, mut back_idx, mut back_to) = (
         Vec::with_capacity(ns * 3),
         Vec::with_capacity(ns * 3),
@@ -475,11 +464,11 @@ fn pair_targets(
     for k in 0..b {
         let j = (k + 1) % b;
         for (q, n) in surface[k * s..(k + 1) * s].iter().zip(&pairs.surface_normals[k * s..]) {
-            forward.extend_from_slice(&mapped[j * p + nearest(&trees[j], &key(q, n))]);
+            forward.extend_from_slice(&mapped[j * p + trees[j].nearest(q, n)]);
         }
         for _ in 0..s {
             let r = j * p + rng.random_range(0..p);
-            let near = nearest(&trees[k], &keys[r]);
+            let near = trees[k].nearest(&mapped[r], &normals[r]);
             back_x.extend_from_slice(&dense[k * p + near]);
             back_idx.push(dense_idx[k * p]);
             back_to.extend_from_slice(&mapped[r]);
